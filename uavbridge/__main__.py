@@ -1,0 +1,5 @@
+import sys
+
+from uavbridge.cli import main
+
+sys.exit(main())

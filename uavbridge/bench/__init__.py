@@ -1,0 +1,1 @@
+"""Benchmarks printing figures (never timed unit tests). See `uavbridge bench --help`."""

@@ -1,0 +1,1 @@
+"""CLI sub-commands of the core package (eval, plot, bench)."""

@@ -1,0 +1,66 @@
+"""`uavbridge eval`: batched offline episodes; rates, optional JSON and plot."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from tqdm import tqdm
+
+from uavbridge.cli import print_json_line
+from uavbridge.commands.common import (add_controller_arguments, add_scenario_arguments, controller_names,
+                                       make_controller, scenarios_from_args)
+from uavbridge.config import DEFAULT
+from uavbridge.errors import UserError
+from uavbridge.evaluation import evaluate
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_scenario_arguments(p)
+    add_controller_arguments(p, multiple=True)
+    p.add_argument("--formation", action="store_true", help="fly the six-UAV formation (leader + consensus followers)")
+    p.add_argument("--batch", type=int, default=256, help="episodes per batch (default 256)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
+    p.add_argument("--plot", metavar="FILE", help="also fly the first scenario recorded and write a PNG")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.batch <= 0:
+        raise UserError("--batch must be > 0")
+    cfg = DEFAULT
+    scenarios = scenarios_from_args(args)
+    names = controller_names(args)
+    summaries = {}
+    for name in names:
+        ctl = make_controller(name, args, cfg)
+        t0 = time.perf_counter()
+        bar = tqdm(total=len(scenarios), desc=f"eval {name}", unit="ep", file=sys.stderr,
+                   disable=args.no_progress or len(scenarios) < 4, leave=False)
+        summary = evaluate(scenarios, ctl, cfg, formation=args.formation, batch=args.batch, progress=bar.update)
+        bar.close()
+        summary["controller"] = name
+        summary["wall_s"] = round(time.perf_counter() - t0, 3)
+        summaries[name] = summary
+        line = (f"{name:<10} episodes {summary['episodes']:4d}  success {summary['success']:6.1%}  "
+                f"collision {summary['collision']:6.1%}  out-of-bounds {summary['out_of_bounds']:6.1%}  "
+                f"timeout {summary['timeout']:6.1%}  mean steps (success) "
+                f"{summary['mean_steps_success'] if summary['mean_steps_success'] is not None else float('nan'):6.1f}")
+        if args.formation:
+            line += (f"  final RMSE {summary['mean_final_rmse_m']:.2f} m  max RMSE {summary['max_rmse_m']:.2f} m  "
+                     f"inter-vehicle collisions {summary['inter_vehicle_collisions']}  "
+                     f"follower obstacle hits {summary['follower_obstacle_collisions']}")
+        print(line + f"  ({summary['wall_s']:.1f} s)", flush=True)
+        if args.plot:
+            from uavbridge.plotting import plot_flight
+            from uavbridge.sim import run_episodes
+
+            ctl.reset(1)
+            res = run_episodes([scenarios[0]], make_controller(name, args, cfg), cfg, formation=args.formation, record=True)
+            out = args.plot if len(names) == 1 else args.plot.replace(".png", f"-{name}.png")
+            files = plot_flight(scenarios[0], res, cfg, out, title=f"{scenarios[0].name} — {name}")
+            print("wrote " + ", ".join(files))
+    if args.json:
+        print_json_line(summaries[names[0]] if len(names) == 1 else {"controllers": summaries})
+    return 0

@@ -1,0 +1,200 @@
+"""Every constant of the paper, in one place, each with its equation or table.
+
+Frames and units: MAVLink local NED everywhere (x north, y east, metres; heading =
+yaw, clockwise from north, radians). The paper's y-down pygame frame (eq 6's minus
+sign) is not reproduced anywhere.
+
+Choices the paper leaves open are marked ``CHOICE`` and explained in docs/models.md.
+All configs are frozen dataclasses, validated once in ``__post_init__``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+#: OBSTACLE_DISTANCE "no return" value (MAVLink common.xml: UINT16_MAX = no obstacle).
+UINT16_MAX = 65535
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its allowed range."""
+
+
+def _require(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+@dataclass(frozen=True)
+class KinematicsConfig:
+    """Unicycle kinematics, eqs 3-9 and Table I."""
+
+    dt_s: float = 0.1  # §IV.A: simulation step Δt = 0.1 s
+    v_min_m_s: float = 0.0  # eq 3/8. CHOICE: 0 (Table I starts at 0 m/s; multirotors hover)
+    v_max_m_s: float = 30.0  # Table I: maximum speed 30 m/s
+    a_max_m_s2: float = 10.0  # Table I: maximum acceleration 10 m/s^2 (bound on a_c)
+    #: eq 4 / eq 8 Ω_max. CHOICE: Table I's "angular speed acceleration 2 rad/s^2" is read
+    #: as the turn-rate bound Ω_max = 2 rad/s: the state (eq 1) holds no angular rate an
+    #: angular-acceleration limit could act on.
+    omega_max_rad_s: float = 2.0
+    #: eq 3 K_a. CHOICE: K_a = Δt so that a_c is a true acceleration in m/s^2.
+    k_a: float = 0.1
+    #: eq 4 K_ω. CHOICE: 1, so that ω_c is the commanded turn rate in rad/s.
+    k_omega: float = 1.0
+    #: CHOICE (not in the paper): heading-error gain of the force→command law, 1/s.
+    k_heading: float = 4.0
+    #: CHOICE: physical radius of a vehicle for collision checks, m.
+    vehicle_radius_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        _require(self.dt_s > 0, "dt_s must be > 0")
+        _require(0 <= self.v_min_m_s < self.v_max_m_s, "need 0 <= v_min < v_max")
+        _require(self.a_max_m_s2 > 0 and self.omega_max_rad_s > 0, "limits must be > 0")
+        _require(self.k_a > 0 and self.k_omega > 0 and self.k_heading > 0, "gains must be > 0")
+        _require(self.vehicle_radius_m > 0, "vehicle_radius_m must be > 0")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Range sensor, eq 10, reported as MAVLink OBSTACLE_DISTANCE."""
+
+    range_m: float = 60.0  # Table I: perception range R_sense = 60 m
+    sectors: int = 72  # OBSTACLE_DISTANCE: 72 distances
+    increment_deg: float = 5.0  # 72 x 5° = 360°
+    min_distance_cm: int = 1  # OBSTACLE_DISTANCE.min_distance
+    #: OBSTACLE_DISTANCE.max_distance; the sensor's range in cm.
+    max_distance_cm: int = 6000
+
+    def __post_init__(self) -> None:
+        _require(self.range_m > 0, "range_m must be > 0")
+        _require(self.sectors * self.increment_deg == 360.0, "sectors x increment must cover 360°")
+        _require(round(self.range_m * 100) == self.max_distance_cm, "max_distance_cm must equal range")
+
+
+@dataclass(frozen=True)
+class ApfConfig:
+    """Artificial potential field, eq 19 and Table II; deflection eqs 14-16."""
+
+    k_att_min: float = 0.3  # Table II: attractive force factor 0.3-1.5
+    k_att_max: float = 1.5
+    k_rep_min: float = 50.0  # Table II: repulsive force factor 50-300 (η of eq 19)
+    k_rep_max: float = 300.0
+    f_att_max: float = 800.0  # Table II: attractive force limitation 800
+    #: Table II: repulsive force limitation 1000. CHOICE: on the norm of the sum over obstacles.
+    f_rep_max: float = 1000.0
+    warning_range_m: float = 50.0  # Table II: warning range 50 m (R_out of eq 27)
+    hazard_range_m: float = 30.0  # Table II: hazardous action range 30 m (R_in of eq 27)
+    #: eq 19 ρ0. CHOICE: the warning range; distances in eq 19 are in units of ρ0.
+    rho0_m: float = 50.0
+    #: CHOICE: floor on ρ̃ = ρ/ρ0 in eq 19 so the field stays finite at contact.
+    rho_floor: float = 0.02
+    #: CHOICE (force→command): force norm at which the leader commands v_max.
+    f_full_speed: float = 100.0
+    #: CHOICE (force→command): leader speed at full field, m/s; below v_max so that
+    #: followers can close formation gaps.
+    v_cruise_m_s: float = 20.0
+    k_att_default: float = 1.0  # CHOICE: best fixed gains, tuned by `uavbridge eval`
+    k_rep_default: float = 150.0
+
+    def __post_init__(self) -> None:
+        _require(0 < self.k_att_min < self.k_att_max, "need 0 < k_att_min < k_att_max")
+        _require(0 < self.k_rep_min < self.k_rep_max, "need 0 < k_rep_min < k_rep_max")
+        _require(0 < self.hazard_range_m < self.warning_range_m, "need 0 < hazard < warning range")
+        _require(self.rho0_m > 0 and 0 < self.rho_floor < 1, "bad rho0 / rho_floor")
+        _require(self.f_full_speed > 0, "f_full_speed must be > 0")
+
+
+@dataclass(frozen=True)
+class EscapeConfig:
+    """The apf-escape baseline (not in the paper): a stagnation detector plus a vortex."""
+
+    window_steps: int = 30  # sliding window of 3 s (same detector as eq 25's r_stag)
+    min_progress_m: float = 6.0  # stuck if the leader moved less than this over the window
+    hold_steps: int = 40  # keep the tangential component this long after detection
+    tangential_gain: float = 1.0  # tangential force = gain x |F_rep| + this floor
+    tangential_floor: float = 40.0
+
+    def __post_init__(self) -> None:
+        _require(self.window_steps >= 2 and self.hold_steps >= 1, "bad escape window")
+
+
+@dataclass(frozen=True)
+class ConsensusConfig:
+    """Second-order consensus for followers, eqs 17-21 and Fig. 4.
+
+    Vehicles are numbered 1..N as in the paper; UAV 5 leads. Offsets δ_i0 are NED metres
+    relative to the leader (CHOICE: fixed in NED, not rotating with the leader's heading).
+    """
+
+    n_uav: int = 6
+    leader_id: int = 5  # Fig. 4: UAV No. 5 is the leader
+    k_p: float = 0.6  # eqs 18/20 position gain. CHOICE (paper gives no value)
+    k_v: float = 1.4  # eqs 18/20 velocity gain. CHOICE
+    #: δ_i0 per UAV id (1-based), NED m. CHOICE: a wedge opening behind the leader.
+    offsets_ned_m: tuple[tuple[float, float], ...] = (
+        (-30.0, -30.0),  # UAV 1
+        (-30.0, 0.0),  # UAV 2
+        (-30.0, 30.0),  # UAV 3
+        (-15.0, -15.0),  # UAV 4
+        (0.0, 0.0),  # UAV 5 (leader)
+        (-15.0, 15.0),  # UAV 6
+    )
+    #: d_i of eq 18: followers that observe the leader. CHOICE: all of them.
+    observes_leader: tuple[int, ...] = (1, 2, 3, 4, 6)
+    #: a_ij of eq 20 (undirected follower-follower edges, weight 1). CHOICE: chain 1-4-6-3 plus 1-2-3.
+    follower_edges: tuple[tuple[int, int], ...] = ((1, 4), (4, 6), (6, 3), (1, 2), (2, 3))
+    #: CHOICE: followers' own obstacle repulsion, eq-19 form evaluated as an acceleration
+    #: (m/s^2) on ρ̃ = ρ/ρ0_f: |u_avd| = k_rep_f (1/ρ̃ − 1)/ρ̃².
+    k_rep_follower: float = 3.0
+    rho0_follower_m: float = 25.0
+    #: CHOICE: inter-vehicle separation, same form on disc-to-disc distance, m/s^2 and m.
+    separation_range_m: float = 8.0
+    k_sep: float = 5.0
+    #: CHOICE: cap on a follower's acceleration command |u_i|, m/s^2 (= a_max).
+    u_max_m_s2: float = 10.0
+
+    def __post_init__(self) -> None:
+        _require(self.n_uav >= 1, "n_uav must be >= 1")
+        _require(1 <= self.leader_id <= self.n_uav, "leader_id must be in 1..n_uav")
+        _require(len(self.offsets_ned_m) == self.n_uav, "one offset per UAV")
+        ids = set(range(1, self.n_uav + 1))
+        _require(set(self.observes_leader) <= ids - {self.leader_id}, "observes_leader: follower ids only")
+        for i, j in self.follower_edges:
+            _require(i != j and {i, j} <= ids - {self.leader_id}, f"bad follower edge ({i}, {j})")
+        _require(self.k_p > 0 and self.k_v > 0, "k_p, k_v must be > 0")
+
+    @property
+    def follower_ids(self) -> tuple[int, ...]:
+        return tuple(i for i in range(1, self.n_uav + 1) if i != self.leader_id)
+
+    def edges(self) -> list[tuple[int, int]]:
+        """The topology's edges (eq 32's ℰ): leader edges (d_i = 1) then follower edges."""
+        return [(self.leader_id, i) for i in self.observes_leader] + list(self.follower_edges)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole model configuration, built once at an entry point."""
+
+    kin: KinematicsConfig = field(default_factory=KinematicsConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    apf: ApfConfig = field(default_factory=ApfConfig)
+    escape: EscapeConfig = field(default_factory=EscapeConfig)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    goal_radius_m: float = 10.0  # scenario default (issue schema)
+    max_steps: int = 800  # Table III: maximum step length per round
+
+
+DEFAULT = Config()
+
+__all__ = [
+    "UINT16_MAX",
+    "ConfigError",
+    "KinematicsConfig",
+    "SensorConfig",
+    "ApfConfig",
+    "EscapeConfig",
+    "ConsensusConfig",
+    "Config",
+    "DEFAULT",
+]

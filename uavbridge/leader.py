@@ -1,0 +1,149 @@
+"""The leader's field controllers (pure; the same objects fly offline, in RL and on board).
+
+A controller maps a :class:`LeaderContext` (what the onboard computer knows: its own
+state, the goal, and obstacle points perceived from its own range sensor) to the APF
+field force. ``apf`` uses fixed gains; ``apf-escape`` adds a tangential component while a
+sliding-window stagnation detector says it is stuck; the TD3 controller (policies/) sets
+k_att, k_rep and the deflection θ from the policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from uavbridge.config import ApfConfig, Config, EscapeConfig
+from uavbridge.models.apf import attractive, repulsive, tangent_side, tangential
+
+
+@dataclass
+class LeaderContext:
+    """Batch of B leaders. state (B, 4), goal_m (B, 2), rel_m (B, K, 2), mask (B, K)."""
+
+    state: np.ndarray
+    goal_m: np.ndarray
+    rel_m: np.ndarray
+    mask: np.ndarray
+
+    @property
+    def pos_m(self) -> np.ndarray:
+        return self.state[:, :2]
+
+
+@dataclass
+class FieldOutput:
+    """What a controller decided this step, all (B, ...)."""
+
+    force: np.ndarray  # total field force (B, 2)
+    f_att: np.ndarray
+    f_rep: np.ndarray  # deflected repulsion
+    k_att: np.ndarray
+    k_rep: np.ndarray
+    theta: np.ndarray
+
+
+def field_force(ctx: LeaderContext, k_att: np.ndarray, k_rep: np.ndarray, theta: np.ndarray, apf: ApfConfig) -> FieldOutput:
+    """F = F_att(k_att) + R(θ)·F_rep(k_rep) from perceived points (eq 19, Table II)."""
+    f_att = attractive(ctx.pos_m, ctx.goal_m, k_att, apf)
+    f_rep = repulsive(ctx.rel_m, ctx.mask, k_rep, theta, apf)
+    return FieldOutput(f_att + f_rep, f_att, f_rep, np.asarray(k_att, float), np.asarray(k_rep, float), np.asarray(theta, float))
+
+
+class LeaderController(Protocol):
+    name: str
+
+    def reset(self, batch: int, rows: np.ndarray | None = None) -> None: ...
+
+    def act(self, ctx: LeaderContext) -> FieldOutput: ...
+
+
+@dataclass
+class ApfController:
+    """Plain APF with fixed gains (θ = 0)."""
+
+    cfg: Config
+    k_att: float
+    k_rep: float
+    name: str = "apf"
+
+    def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        pass
+
+    def act(self, ctx: LeaderContext) -> FieldOutput:
+        b = ctx.state.shape[0]
+        return field_force(ctx, np.full(b, self.k_att), np.full(b, self.k_rep), np.zeros(b), self.cfg.apf)
+
+
+class StagnationDetector:
+    """Sliding window over positions: stuck when the net displacement over the last
+    ``window`` steps is below ``min_progress_m`` (shared by apf-escape and eq 25's r_stag)."""
+
+    def __init__(self, window: int, min_progress_m: float):
+        self.window = window
+        self.min_progress_m = min_progress_m
+        self.hist = np.zeros((0, window, 2))
+        self.count = np.zeros(0, dtype=int)
+
+    def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        if rows is None or self.hist.shape[0] != batch:
+            self.hist = np.zeros((batch, self.window, 2))
+            self.count = np.zeros(batch, dtype=int)
+        else:
+            self.count[rows] = 0
+
+    def update(self, pos_m: np.ndarray) -> np.ndarray:
+        """Push positions (B, 2); return (B,) bool stuck (needs a full window)."""
+        idx = self.count % self.window
+        b = np.arange(pos_m.shape[0])
+        oldest = self.hist[b, idx].copy()  # the sample `window` steps ago (once full)
+        self.hist[b, idx] = pos_m
+        self.count += 1
+        full = self.count > self.window
+        moved = np.linalg.norm(pos_m - oldest, axis=-1)
+        return full & (moved < self.min_progress_m)
+
+
+@dataclass
+class EscapeController:
+    """apf-escape: plain APF plus a tangential 'vortex' while stuck (classical, not learned)."""
+
+    cfg: Config
+    k_att: float
+    k_rep: float
+    name: str = "apf-escape"
+    detector: StagnationDetector = field(init=False)
+    hold: np.ndarray = field(init=False)
+    side: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        e: EscapeConfig = self.cfg.escape
+        self.detector = StagnationDetector(e.window_steps, e.min_progress_m)
+        self.hold = np.zeros(0, dtype=int)
+        self.side = np.ones(0)
+
+    def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        self.detector.reset(batch, rows)
+        if rows is None or self.hold.shape[0] != batch:
+            self.hold = np.zeros(batch, dtype=int)
+            self.side = np.ones(batch)
+        else:
+            self.hold[rows] = 0
+
+    def act(self, ctx: LeaderContext) -> FieldOutput:
+        e = self.cfg.escape
+        b = ctx.state.shape[0]
+        out = field_force(ctx, np.full(b, self.k_att), np.full(b, self.k_rep), np.zeros(b), self.cfg.apf)
+        stuck = self.detector.update(ctx.pos_m)
+        fire = stuck & (self.hold == 0)
+        # the vortex's turning side is latched when it fires, so it cannot dither
+        self.side = np.where(fire, tangent_side(out.f_rep, out.f_att), self.side)
+        self.hold = np.where(fire, e.hold_steps, np.maximum(self.hold - 1, 0))
+        tang = tangential(out.f_rep, self.side)
+        mag = e.tangential_gain * np.linalg.norm(out.f_rep, axis=-1) + e.tangential_floor
+        active = (self.hold > 0) & (np.linalg.norm(out.f_rep, axis=-1) > 0)
+        extra = np.where(active[:, None], tang * mag[:, None], 0.0)
+        out.force = out.force + extra
+        out.f_rep = out.f_rep + extra
+        return out

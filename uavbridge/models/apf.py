@@ -1,0 +1,94 @@
+"""Artificial potential field, eq 19 and Table II, with the deflection of eqs 14-16.
+
+Normalisation (CHOICE, docs/models.md): eq 19 is evaluated on ρ̃ = ρ/ρ0 with ρ0 = 50 m
+(the warning range), so |F| = η(1/ρ̃ − 1)/ρ̃² for ρ̃ < 1 and 0 beyond. With η in Table
+II's 50..300 this gives 92..556 at the 30 m hazard range and reaches the 1000 limit
+(applied to the norm of the summed repulsion) a few metres from a surface.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uavbridge.config import ApfConfig
+
+
+def clip_norm(vec: np.ndarray, max_norm: float) -> np.ndarray:
+    """Scale (..., 2) vectors down to at most max_norm."""
+    n = np.linalg.norm(vec, axis=-1, keepdims=True)
+    scale = np.where(n > max_norm, max_norm / np.where(n > 0, n, 1.0), 1.0)
+    return vec * scale
+
+
+def attractive(pos_m: np.ndarray, goal_m: np.ndarray, k_att: np.ndarray | float, apf: ApfConfig) -> np.ndarray:
+    """F_att = k_att (goal − p), its norm limited to 800 (Table II)."""
+    f = np.asarray(k_att, dtype=float)[..., None] * (np.asarray(goal_m) - np.asarray(pos_m))
+    return clip_norm(f, apf.f_att_max)
+
+
+def repulsive_magnitude(rho_m: np.ndarray, eta: np.ndarray | float, rho0_m: float, rho_floor: float) -> np.ndarray:
+    """eq 19 magnitude η(1/ρ̃ − 1)(1/ρ̃²), ρ̃ = max(ρ/ρ0, floor); zero for ρ >= ρ0."""
+    rt = np.maximum(np.asarray(rho_m, dtype=float) / rho0_m, rho_floor)
+    mag = np.asarray(eta, dtype=float) * (1.0 / rt - 1.0) / (rt * rt)
+    return np.where(np.asarray(rho_m) < rho0_m, mag, 0.0)
+
+
+def deflection_angle(a3: np.ndarray, a4: np.ndarray) -> np.ndarray:
+    """θ from δ_dir = (ã3, ã4) (eqs 14-16): θ = atan2(ã4, 1 + ã3) ∈ [−π/2, π/2].
+
+    CHOICE: the literal θ = atan2(ã4, ã3) is undefined at δ = 0 (where a fresh tanh actor
+    sits) and flips the field by π across it. The half-angle form equals half of δ's polar
+    angle on the unit circle, is smooth on the action box except its corner (−1, 0)
+    (θ := 0 there), gives θ = 0 at δ = 0, and never turns repulsion toward the obstacle.
+    """
+    a3 = np.asarray(a3, dtype=float)
+    a4 = np.asarray(a4, dtype=float)
+    c = 1.0 + a3
+    corner = (np.abs(c) < 1e-12) & (np.abs(a4) < 1e-12)
+    return np.where(corner, 0.0, np.arctan2(a4, np.where(corner, 1.0, c)))
+
+
+def rotate(vec: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
+    """R(θ)·v for (..., 2) NED vectors; positive θ turns north toward east (clockwise)."""
+    th = np.asarray(theta, dtype=float)
+    c, s = np.cos(th), np.sin(th)
+    x, y = vec[..., 0], vec[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def repulsive(
+    rel_m: np.ndarray,
+    mask: np.ndarray,
+    k_rep: np.ndarray | float,
+    theta: np.ndarray | float,
+    apf: ApfConfig,
+) -> np.ndarray:
+    """Summed eq-19 repulsion from perceived obstacle points, deflected by R(θ).
+
+    rel_m (..., K, 2): offsets vehicle → obstacle point (ρ = its norm, n = −rel/ρ);
+    mask (..., K). Returns (..., 2), norm limited to 1000 (Table II). R(θ) is linear, so
+    deflecting each radial direction equals deflecting the sum.
+    """
+    rho = np.linalg.norm(rel_m, axis=-1)
+    safe = np.where(rho > 1e-9, rho, 1.0)
+    n = -rel_m / safe[..., None]
+    eta = np.asarray(k_rep, dtype=float)[..., None]
+    mag = repulsive_magnitude(rho, eta, apf.rho0_m, apf.rho_floor)
+    mag = np.where(mask & (rho > 1e-9), mag, 0.0)
+    f = np.sum(mag[..., None] * n, axis=-2)
+    return rotate(clip_norm(f, apf.f_rep_max), theta)
+
+
+def tangent_side(f_rep: np.ndarray, f_att: np.ndarray) -> np.ndarray:
+    """+1 or −1: the side of the repulsion the attraction leans to (+1 when collinear)."""
+    perp = np.stack([-f_rep[..., 1], f_rep[..., 0]], axis=-1)
+    side = np.sign(np.sum(perp * f_att, axis=-1))
+    return np.where(side == 0, 1.0, side)
+
+
+def tangential(f_rep: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """Unit vector perpendicular to the repulsion, R(side·π/2)·F̂_rep. Used by apf-escape."""
+    perp = np.stack([-f_rep[..., 1], f_rep[..., 0]], axis=-1)
+    t = perp * np.asarray(side, dtype=float)[..., None]
+    n = np.linalg.norm(t, axis=-1, keepdims=True)
+    return np.where(n > 1e-9, t / np.where(n > 1e-9, n, 1.0), 0.0)

@@ -1,0 +1,1 @@
+"""Built-in scenarios (JSON files in this package)."""

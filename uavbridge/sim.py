@@ -1,0 +1,209 @@
+"""Offline simulator: batched episodes of a leader (and optionally its formation), no I/O.
+
+B scenarios fly at once (their worlds padded into one :class:`World` batch); each has V
+vehicles (1, or N for ``formation``). Per step, exactly as the SITL and agents do it:
+range scan (sensor) → perception → leader field / follower consensus → [a_c, ω_c] →
+kinematics → movers. The leader's outcome ends an episode: success (within goal radius),
+collision, out of bounds, or timeout (max_steps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from uavbridge.config import Config
+from uavbridge.leader import LeaderContext, LeaderController
+from uavbridge.models import consensus as cons
+from uavbridge.models import kinematics as kin_mod
+from uavbridge.models.control import force_to_velocity, setpoint_to_command
+from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
+from uavbridge.models.sensor import perceive, scan_cm
+from uavbridge.models.world import (World, clearance, collided, out_of_bounds, stack_worlds,
+                                    step_obstacles, vehicle_pair_distance)
+from uavbridge.scenario import Scenario
+
+
+@dataclass
+class Trace:
+    """Per-step record of one batch (T steps): positions (T, B, V, 2), commands (T, B, V, 2),
+    speed (T, B, V), rmse (T, B), gains (T, B, 3) = (k_att, k_rep, θ), obstacles (T, B, M, 2)."""
+
+    pos: list = field(default_factory=list)
+    cmd: list = field(default_factory=list)
+    speed: list = field(default_factory=list)
+    rmse: list = field(default_factory=list)
+    gains: list = field(default_factory=list)
+    obstacles: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(getattr(self, k)) for k in ("pos", "cmd", "speed", "rmse", "gains", "obstacles")}
+
+
+@dataclass
+class EpisodeResults:
+    names: list[str]
+    outcome: np.ndarray  # (B,) metrics codes
+    steps: np.ndarray  # (B,) steps flown
+    min_clearance_m: np.ndarray  # (B,) leader's min clearance to obstacles
+    final_rmse_m: np.ndarray | None = None  # formation only
+    max_rmse_m: np.ndarray | None = None
+    inter_vehicle_collisions: np.ndarray | None = None  # (B,) pairs that touched
+    follower_collisions: np.ndarray | None = None  # (B,) followers that hit obstacles
+    leader_path: np.ndarray | None = None  # (T, B, 2) when recorded
+    trace: Trace | None = None
+
+
+def _initial_states(scenarios: list[Scenario], formation: bool, cfg: Config) -> tuple[np.ndarray, int]:
+    """(B, V, 4) states and the leader's row."""
+    rows = []
+    leader = 0
+    for sc in scenarios:
+        if formation:
+            cc = sc.consensus(cfg.consensus)
+            starts = sc.formation_starts(cc)
+            leader = cc.leader_id - 1
+            starts[leader] = sc.start_m
+            st = np.zeros((cc.n_uav, 4))
+            st[:, :2] = starts
+            st[:, 2] = sc.heading_rad
+        else:
+            st = np.array([[sc.start_m[0], sc.start_m[1], sc.heading_rad, 0.0]])
+        rows.append(st)
+    return np.stack(rows), leader
+
+
+def run_episodes(
+    scenarios: list[Scenario],
+    controller: LeaderController,
+    cfg: Config,
+    formation: bool = False,
+    record: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> EpisodeResults:
+    """Fly every scenario to its end, batched. ``progress(n_done)`` is called as episodes end."""
+    b = len(scenarios)
+    world: World = stack_worlds([sc.world() for sc in scenarios])
+    state, lead = _initial_states(scenarios, formation, cfg)
+    v = state.shape[1]
+    goal = np.array([sc.goal_m for sc in scenarios], float)
+    goal_r = np.array([sc.goal_radius_m for sc in scenarios], float)
+    max_steps = np.array([sc.max_steps for sc in scenarios])
+    kin = cfg.kin
+    arena_lo = world.arena_min_m[:, None, :]
+    arena_hi = world.arena_max_m[:, None, :]
+    controller.reset(b)
+
+    if formation:
+        ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
+        if len({(c.n_uav, c.leader_id, c.offsets_ned_m, c.observes_leader, c.follower_edges) for c in ccs}) != 1:
+            raise ValueError("a formation batch needs one topology for all scenarios")
+        cc = ccs[0]
+        topo = cons.Topology.from_config(cc)
+        followers = np.array([i for i in range(v) if i != lead])
+        follower_dead = np.zeros((b, v), bool)
+        max_rmse = np.zeros(b)
+        final_rmse = np.zeros(b)
+        iv_coll = np.zeros(b, int)
+        touching = np.zeros((b, v, v), bool)
+
+    outcome = np.full(b, RUNNING)
+    steps = np.zeros(b, int)
+    min_clear = np.full(b, np.inf)
+    trace = Trace() if record else None
+    path = [] if record else None
+    t = 0
+    while np.any(outcome == RUNNING):
+        active = outcome == RUNNING
+        pos = state[..., :2]
+        scan = scan_cm(pos, world, cfg.sensor)  # (B, V, 72)
+        rel, mask = perceive(scan, cfg.sensor)  # (B, V, K, 2)
+        ctx = LeaderContext(state[:, lead], goal, rel[:, lead], mask[:, lead])
+        fo = controller.act(ctx)
+        v_des = np.zeros((b, v, 2))
+        v_des[:, lead] = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
+        if formation:
+            vel = kin_mod.velocity_ned(state)
+            u = cons.swarm_consensus(pos, vel, topo, cc)
+            u += cons.obstacle_accel(rel, mask, cc)
+            others = pos[:, None, :, :].repeat(v, axis=1)  # (B, V, V, 2)
+            omask = ~np.eye(v, dtype=bool)[None].repeat(b, axis=0)
+            u += cons.separation_accel(pos, others, omask, cc, kin)
+            u = cons.follower_accel(u, 0.0, 0.0, cc)
+            v_des[:, followers] = cons.accel_to_velocity(vel, u, kin)[:, followers]
+        cmd = setpoint_to_command(state, v_des, kin)
+        new_state = kin_mod.step(state, cmd, kin, arena_lo, arena_hi)
+        if formation:
+            new_state[follower_dead] = state[follower_dead] * np.array([1, 1, 1, 0])
+        state = np.where(active[:, None, None], new_state, state)
+        world_next = step_obstacles(world, kin.dt_s)
+        world = World(*(np.where(active.reshape((b,) + (1,) * (a.ndim - 1)), an, a)
+                        for a, an in zip((world.centers_m, world.half_m, world.kind, world.vel_m_s, world.mask, world.arena_max_m),
+                                         (world_next.centers_m, world_next.half_m, world_next.kind, world_next.vel_m_s, world_next.mask, world_next.arena_max_m))))
+        t += 1
+        steps = np.where(active, steps + 1, steps)
+        pos = state[..., :2]
+        lp = pos[:, lead]
+        clear = clearance(pos, world, kin.vehicle_radius_m)
+        min_clear = np.where(active, np.minimum(min_clear, clear[:, lead]), min_clear)
+        hit = collided(pos, world, kin.vehicle_radius_m)
+        oob = out_of_bounds(pos, world)
+        arrived = np.linalg.norm(lp - goal, axis=-1) <= goal_r
+        new = np.full(b, RUNNING)
+        new = np.where(steps >= max_steps, TIMEOUT, new)
+        new = np.where(oob[:, lead], OUT_OF_BOUNDS, new)
+        new = np.where(arrived, SUCCESS, new)
+        new = np.where(hit[:, lead], COLLISION, new)
+        if formation:
+            follower_dead |= hit & active[:, None]
+            follower_dead[:, lead] = False
+            rm = formation_rmse(pos, topo.offsets_m, topo.edges)
+            max_rmse = np.where(active & (t > 50), np.maximum(max_rmse, rm), max_rmse)
+            final_rmse = np.where(active, rm, final_rmse)
+            now_touch = vehicle_pair_distance(pos) <= 2 * kin.vehicle_radius_m
+            iv_coll += np.where(active, np.sum(np.triu(now_touch & ~touching, 1), axis=(1, 2)), 0)
+            touching = now_touch
+        outcome = np.where(active, new, outcome)
+        if record:
+            trace.pos.append(pos.copy())
+            trace.cmd.append(cmd.copy())
+            trace.speed.append(state[..., 3].copy())
+            trace.rmse.append(formation_rmse(pos, topo.offsets_m, topo.edges) if formation else np.zeros(b))
+            trace.gains.append(np.stack([fo.k_att * np.ones(b), fo.k_rep * np.ones(b), fo.theta * np.ones(b)], -1))
+            trace.obstacles.append(world.centers_m.copy())
+            path.append(lp.copy())
+        if progress is not None:
+            progress(int(np.sum(outcome != RUNNING)))
+    res = EpisodeResults([sc.name for sc in scenarios], outcome, steps, min_clear, trace=trace,
+                         leader_path=np.asarray(path) if record else None)
+    if formation:
+        res.final_rmse_m = final_rmse
+        res.max_rmse_m = max_rmse
+        res.inter_vehicle_collisions = iv_coll
+        res.follower_collisions = follower_dead.sum(axis=1)
+    return res
+
+
+def summarize(res: EpisodeResults) -> dict:
+    """The JSON summary of `uavbridge eval --json` (rates as fractions)."""
+    n = len(res.outcome)
+    succ = res.outcome == SUCCESS
+    out = {
+        "episodes": n,
+        "success": float(np.mean(succ)) if n else 0.0,
+        "collision": float(np.mean(res.outcome == COLLISION)) if n else 0.0,
+        "out_of_bounds": float(np.mean(res.outcome == OUT_OF_BOUNDS)) if n else 0.0,
+        "timeout": float(np.mean(res.outcome == TIMEOUT)) if n else 0.0,
+        "mean_steps_success": float(np.mean(res.steps[succ])) if succ.any() else None,
+    }
+    if res.final_rmse_m is not None:
+        out["mean_final_rmse_m"] = float(np.mean(res.final_rmse_m))
+        out["max_rmse_m"] = float(np.max(res.max_rmse_m)) if n else 0.0
+        out["inter_vehicle_collisions"] = int(np.sum(res.inter_vehicle_collisions))
+        out["follower_obstacle_collisions"] = int(np.sum(res.follower_collisions))
+    from uavbridge.models.metrics import OUTCOME_NAMES
+    out["per_scenario"] = {nm: {"outcome": OUTCOME_NAMES[int(o)], "steps": int(s)}
+                           for nm, o, s in zip(res.names, res.outcome, res.steps)}
+    return out
