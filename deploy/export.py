@@ -1,0 +1,269 @@
+"""Export the leader policy for the flight computer — ALL export code lives here, so a
+``torch.export``/ExecuTorch path can be added next to the two below.
+
+Every artefact computes the same documented function (the *leader gains*)::
+
+    forward(obs: float32[B, D]) -> float32[B, 4] = (k_att, k_rep, cos θ, sin θ)
+
+with the observation normalisation and the action → physical-gain mapping inside
+(:meth:`policies.networks.LeaderPolicy.gains`; D = the layout's width, 21 for the paper's
+s_t). B is dynamic. Artefacts written by :func:`export_policy` into one folder:
+
+- ``leader.ts``   TorchScript (``torch.jit.script`` of :class:`LeaderGains`, frozen,
+  ``torch.jit.optimize_for_inference``); metadata as ``_extra_files["metadata.json"]``.
+- ``leader.onnx`` ONNX (``torch.onnx.export(dynamo=True)``, the exporter that works in
+  torch 2.13; weights inside the file, dynamic batch axis ``batch``); the same metadata
+  JSON in the model's ``metadata_props["uavbridge"]``.
+- ``manifest.json`` SHA-256 and size of each file, plus the metadata and parity figures.
+
+PyTorch 2.13 marks TorchScript deprecated and warns on every ``torch.jit`` call; the
+warning is silenced only around the calls made here on purpose (:func:`quiet_jit`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import subprocess
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+ARTIFACT_FORMAT = "uavbridge-leader-artifact/1"
+MANIFEST_FORMAT = "uavbridge-export-manifest/1"
+TS_NAME = "leader.ts"
+ONNX_NAME = "leader.onnx"
+MANIFEST_NAME = "manifest.json"
+#: key of the metadata JSON in leader.ts's _extra_files and in leader.onnx's metadata_props
+META_KEY = "metadata.json"
+ONNX_META_KEY = "uavbridge"
+INPUT_NAME = "obs"
+OUTPUT_NAME = "gains"
+FORMATS = ("torchscript", "onnx")
+SIGNATURE = ("forward(obs: float32[B, {dim}]) -> float32[B, 4] = (k_att, k_rep, cos theta, sin theta); "
+             "obs in the layout {version}, normalisation and action->gain mapping inside, B dynamic")
+#: the parity bound of the issue, on the range-normalised gains (see :func:`parity`)
+PARITY_TOL = 1e-5
+
+
+@contextlib.contextmanager
+def quiet_jit() -> Iterator[None]:
+    """Silence exactly torch 2.13's "`torch.jit.X` is deprecated" warning, nothing else."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"`torch\.jit\.\w+` is deprecated", category=DeprecationWarning)
+        yield
+
+
+class LeaderGains(nn.Module):
+    """The exported function: physical gains of a :class:`policies.networks.LeaderPolicy`."""
+
+    def __init__(self, policy: nn.Module, obs_dim: int):
+        super().__init__()
+        self.policy = policy
+        self.obs_dim = obs_dim
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs float32 (B, D) -> (B, 4) = (k_att, k_rep, cos θ, sin θ)."""
+        if obs.dim() != 2 or obs.size(1) != self.obs_dim:
+            raise ValueError("leader gains: obs must be float32 [B, D] with D = the layout width")
+        return self.policy.gains(obs)
+
+
+def code_commit() -> str | None:
+    """The running code's git commit (None outside a checkout)."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def artifact_metadata(policy: nn.Module, metadata: dict[str, Any], kind: str, source: Path | None) -> dict[str, Any]:
+    """What every artefact carries: layout (version + table hash), action ranges, the
+    training run, the code commits (training and export), the documented signature."""
+    dim = int(policy.obs_dim)
+    version = str(metadata.get("obs_layout_version"))
+    ranges = metadata.get("action_ranges") or {"k_att": policy.k_att_range.tolist(), "k_rep": policy.k_rep_range.tolist()}
+    training = {k: metadata[k] for k in ("seed", "env_steps", "train_wall_s", "command", "run") if k in metadata}
+    return {
+        "format": ARTIFACT_FORMAT,
+        "kind": kind,
+        "obs_dim": dim,
+        "obs_layout_version": version,
+        "obs_layout_hash": metadata.get("obs_layout_hash"),
+        "action_ranges": ranges,
+        "gain_ranges": {"k_att": policy.k_att_range.tolist(), "k_rep": policy.k_rep_range.tolist()},
+        "training": training,
+        "code_commit": metadata.get("code_commit"),
+        "export_code_commit": code_commit(),
+        "source_policy": None if source is None else {"name": source.name, "sha256": sha256_file(source)},
+        "signature": SIGNATURE.format(dim=dim, version=version),
+        "input": INPUT_NAME,
+        "output": OUTPUT_NAME,
+        "torch_version": torch.__version__,
+    }
+
+
+def export_torchscript(policy: nn.Module, meta: dict[str, Any], path: str | Path) -> Path:
+    """Script, freeze and optimise :class:`LeaderGains`; embed ``meta`` as _extra_files."""
+    path = Path(path)
+    module = LeaderGains(policy, int(policy.obs_dim)).eval()
+    with quiet_jit(), torch.no_grad():
+        scripted = torch.jit.script(module)
+        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(scripted))
+        tmp = path.with_name(path.name + ".tmp")
+        torch.jit.save(frozen, str(tmp), _extra_files={META_KEY: json.dumps(meta, sort_keys=True)})
+    tmp.replace(path)
+    return path
+
+
+def export_onnx(policy: nn.Module, meta: dict[str, Any], path: str | Path) -> Path:
+    """ONNX of :class:`LeaderGains` with a dynamic batch axis, weights inside the file."""
+    try:
+        import onnx  # noqa: F401  (needed by the exporter and for the metadata below)
+        import onnxscript  # noqa: F401
+    except ImportError:
+        raise RuntimeError("ONNX export needs the 'onnx' extra (onnx, onnxscript): pip install 'uavbridge[onnx]'") from None
+    import onnx
+
+    path = Path(path)
+    module = LeaderGains(policy, int(policy.obs_dim)).eval()
+    example = (torch.zeros(2, int(policy.obs_dim)),)
+    noisy = [logging.getLogger(n) for n in ("torch.onnx", "onnxscript", "onnx_ir")]
+    levels = [lg.level for lg in noisy]
+    try:
+        for lg in noisy:  # per-pass INFO lines and "torchvision is not installed" on every export
+            lg.setLevel(logging.ERROR)
+        with warnings.catch_warnings(), torch.no_grad():
+            # torch 2.13's exporter trips pytree's own FutureWarning about LeafSpec
+            warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
+            program = torch.onnx.export(module, example, None, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                                        dynamic_shapes={"obs": {0: torch.export.Dim("batch")}},
+                                        dynamo=True, external_data=False, verbose=False, optimize=True)
+    finally:
+        for lg, lv in zip(noisy, levels):
+            lg.setLevel(lv)
+    from deploy.loader import onnx_weights_sha256
+
+    proto = program.model_proto
+    meta = dict(meta, weights_sha256=onnx_weights_sha256(proto))
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = ONNX_META_KEY, json.dumps(meta, sort_keys=True)
+    proto.doc_string = meta["signature"]
+    onnx.checker.check_model(proto)
+    tmp = path.with_name(path.name + ".tmp")
+    onnx.save_model(proto, str(tmp))
+    tmp.replace(path)
+    return path
+
+
+def random_observations(policy: nn.Module, n: int, seed: int) -> np.ndarray:
+    """float32 (n, D) around the policy's own normalisation: mean + 3·std·N(0, 1)."""
+    rng = np.random.default_rng(seed)
+    mean = policy.obs_mean.detach().cpu().numpy()
+    std = policy.obs_std.detach().cpu().numpy()
+    return (mean + 3.0 * std * rng.standard_normal((n, mean.shape[0]))).astype(np.float32)
+
+
+def range_scale(gain_ranges: dict[str, list[float]]) -> np.ndarray:
+    """(4,) divisors that put every gain column on the action's scale: k_att and k_rep by
+    their range span, cos θ and sin θ by 1."""
+    return np.array([gain_ranges["k_att"][1] - gain_ranges["k_att"][0],
+                     gain_ranges["k_rep"][1] - gain_ranges["k_rep"][0], 1.0, 1.0])
+
+
+def parity(reference: np.ndarray, other: np.ndarray, gain_ranges: dict[str, list[float]]) -> dict[str, float]:
+    """Max abs differences of two (B, 4) gain arrays.
+
+    ``max_abs`` per column in physical units, and ``max_scaled`` with k_att and k_rep
+    divided by their range span — the bound the issue's 1e-5 applies to: k_rep ∈ [50, 300]
+    in float32 has a resolution (ulp) of 3.05e-5 above 256, so no float32 artefact can
+    promise 1e-5 *absolute* there; 1e-5 on the range-normalised gain is 1e-5 of the action.
+    """
+    d = np.abs(np.asarray(reference, np.float64) - np.asarray(other, np.float64))
+    cols = ("k_att", "k_rep", "cos_theta", "sin_theta")
+    out = {f"max_abs_{c}": float(d[:, i].max(initial=0.0)) for i, c in enumerate(cols)}
+    out["max_scaled"] = float((d / range_scale(gain_ranges)).max(initial=0.0))
+    return out
+
+
+@dataclass
+class ExportResult:
+    out_dir: Path
+    files: dict[str, Path]
+    manifest: dict[str, Any]
+    parity: dict[str, dict[str, float]] = field(default_factory=dict)
+
+
+def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[str, ...] = FORMATS,
+                  verify_samples: int = 10_000, seed: int = 0) -> ExportResult:
+    """Export a checkpoint (checked against the running layout first) into ``out_dir``.
+
+    Each artefact is re-loaded through :mod:`deploy.loader` and compared with the eager
+    policy on ``verify_samples`` random observations; a difference above
+    :data:`PARITY_TOL` (range-normalised) fails the export. Raises ``ArtifactError``.
+    """
+    from deploy.loader import ArtifactError, load_policy_artifact
+
+    unknown = [f for f in formats if f not in FORMATS]
+    if unknown or not formats:
+        raise ArtifactError(f"unknown export format(s) {unknown or formats} (one of {', '.join(FORMATS)})")
+    policy_path = Path(policy_path)
+    source = load_policy_artifact(policy_path)  # refuses a foreign layout before anything is written
+    if source.kind != "checkpoint":
+        raise ArtifactError(f"{policy_path}: export needs a .pt checkpoint, not a {source.kind} artefact")
+    policy = source.module
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    for fmt in formats:
+        meta = artifact_metadata(policy, source.metadata, fmt, policy_path)
+        try:
+            if fmt == "torchscript":
+                files[TS_NAME] = export_torchscript(policy, meta, out_dir / TS_NAME)
+            else:
+                files[ONNX_NAME] = export_onnx(policy, meta, out_dir / ONNX_NAME)
+        except RuntimeError as exc:
+            raise ArtifactError(f"{fmt} export failed: {str(exc).splitlines()[0][:200]}") from None
+        log.info("wrote %s", out_dir / (TS_NAME if fmt == "torchscript" else ONNX_NAME))
+    report: dict[str, dict[str, float]] = {}
+    if verify_samples > 0:
+        obs = random_observations(policy, verify_samples, seed)
+        ref = source.gains(obs)
+        for name, p in files.items():
+            got = load_policy_artifact(p, verify_manifest=False).gains(obs)
+            report[name] = parity(ref, got, meta["gain_ranges"])
+            if not report[name]["max_scaled"] <= PARITY_TOL:
+                raise ArtifactError(f"{name}: parity check failed vs the eager policy "
+                                    f"(max range-normalised diff {report[name]['max_scaled']:.3g} > {PARITY_TOL})")
+    common = {k: v for k, v in artifact_metadata(policy, source.metadata, "", policy_path).items() if k != "kind"}
+    manifest = {
+        "format": MANIFEST_FORMAT,
+        "files": {name: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for name, p in files.items()},
+        "metadata": common,
+        "parity": {"samples": verify_samples, "seed": seed, "tolerance_range_normalised": PARITY_TOL, **report},
+    }
+    tmp = out_dir / (MANIFEST_NAME + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    tmp.replace(out_dir / MANIFEST_NAME)
+    files[MANIFEST_NAME] = out_dir / MANIFEST_NAME
+    return ExportResult(out_dir, files, manifest, report)
