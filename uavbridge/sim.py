@@ -9,7 +9,7 @@ collision, out of bounds, or timeout (max_steps).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -20,9 +20,9 @@ from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
 from uavbridge.models.control import force_to_velocity, setpoint_to_command
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
-from uavbridge.models.sensor import perceive, scan_cm
-from uavbridge.models.world import (World, clearance, collided, out_of_bounds, stack_worlds,
-                                    step_obstacles, vehicle_pair_distance)
+from uavbridge.models.sensor import distances_to_cm, max_runs, perceive, scan_m_from_surface
+from uavbridge.models.world import (World, out_of_bounds, stack_worlds, step_obstacles, surface_distance,
+                                    vehicle_pair_distance)
 from uavbridge.scenario import Scenario
 
 
@@ -115,11 +115,23 @@ def run_episodes(
     trace = Trace() if record else None
     path = [] if record else None
     t = 0
+    # Surface distances of the current positions, computed once per step for the rows
+    # `sd_rows` and shared by this step's outcome checks and the next step's scan. A row
+    # that ended is frozen (state and world), so its last scan is kept, not recomputed.
+    ns = cfg.sensor.sectors
+    scan = np.zeros((b, v, ns), np.uint16)  # (B, V, 72)
+    rel = np.zeros((b, v, max_runs(cfg.sensor), 2))  # (B, V, K, 2)
+    mask = np.zeros((b, v, max_runs(cfg.sensor)), bool)
+    sd_rows = np.arange(b)
+    dist, normal = surface_distance(state[..., :2], world)
     while np.any(outcome == RUNNING):
         active = outcome == RUNNING
         pos = state[..., :2]
-        scan = scan_cm(pos, world, cfg.sensor)  # (B, V, 72)
-        rel, mask = perceive(scan, cfg.sensor)  # (B, V, K, 2)
+        if sd_rows.size:
+            sub = world if sd_rows.size == b else world.take(sd_rows)
+            d_m = scan_m_from_surface(pos[sd_rows], sub, cfg.sensor, dist, normal)
+            scan[sd_rows] = distances_to_cm(d_m)
+            rel[sd_rows], mask[sd_rows] = perceive(scan[sd_rows], cfg.sensor)
         ctx = LeaderContext(state[:, lead], goal, rel[:, lead], mask[:, lead])
         fo = controller.act(ctx)
         v_des = np.zeros((b, v, 2))
@@ -138,17 +150,23 @@ def run_episodes(
         if formation:
             new_state[follower_dead] = state[follower_dead] * np.array([1, 1, 1, 0])
         state = np.where(active[:, None, None], new_state, state)
-        world_next = step_obstacles(world, kin.dt_s)
-        world = World(*(np.where(active.reshape((b,) + (1,) * (a.ndim - 1)), an, a)
-                        for a, an in zip((world.centers_m, world.half_m, world.kind, world.vel_m_s, world.mask, world.arena_max_m),
-                                         (world_next.centers_m, world_next.half_m, world_next.kind, world_next.vel_m_s, world_next.mask, world_next.arena_max_m))))
+        world_next = step_obstacles(world, kin.dt_s)  # only centres and velocities change
+        world = replace(world, centers_m=np.where(active[:, None, None], world_next.centers_m, world.centers_m),
+                        vel_m_s=np.where(active[:, None, None], world_next.vel_m_s, world.vel_m_s))
         t += 1
         steps = np.where(active, steps + 1, steps)
         pos = state[..., :2]
         lp = pos[:, lead]
-        clear = clearance(pos, world, kin.vehicle_radius_m)
+        # clearance and collision (world.clearance / world.collided) on the shared distances
+        sd_rows = np.flatnonzero(active)
+        dist, normal = surface_distance(pos[sd_rows], world if sd_rows.size == b else world.take(sd_rows))
+        clear = np.full((b, v), np.inf)
+        hit = np.zeros((b, v), bool)
+        if dist.shape[-1]:
+            d_min = np.min(dist, axis=-1)
+            clear[sd_rows] = d_min - kin.vehicle_radius_m
+            hit[sd_rows] = d_min <= kin.vehicle_radius_m
         min_clear = np.where(active, np.minimum(min_clear, clear[:, lead]), min_clear)
-        hit = collided(pos, world, kin.vehicle_radius_m)
         oob = out_of_bounds(pos, world)
         arrived = np.linalg.norm(lp - goal, axis=-1) <= goal_r
         new = np.full(b, RUNNING)

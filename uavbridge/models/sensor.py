@@ -22,68 +22,97 @@ def sector_bearings_rad(sensor: SensorConfig) -> np.ndarray:
     return np.deg2rad(np.arange(sensor.sectors) * sensor.increment_deg)
 
 
-def _ray_hits(points_m: np.ndarray, angles: np.ndarray, world: World) -> np.ndarray:
-    """Distance along each ray to the first obstacle surface: (B, V, R); inf if none."""
-    u = np.stack([np.cos(angles), np.sin(angles)], axis=-1)  # (R, 2)
-    q = points_m[:, :, None, None, :] - world.centers_m[:, None, None, :, :]  # (B,V,1,M,2)
-    ux, uy = u[None, None, :, None, 0], u[None, None, :, None, 1]
-    qx, qy = q[..., 0], q[..., 1]
-    h = world.half_m[:, None, None, :]
-    # circle: |q + t u|^2 = h^2
-    b = qx * ux + qy * uy
-    cc = qx * qx + qy * qy - h * h
-    disc = b * b - cc
-    sq = np.sqrt(np.maximum(disc, 0.0))
-    t_c = -b - sq
-    t_c = np.where(cc <= 0, 0.0, np.where((disc >= 0) & (t_c >= 0), t_c, np.inf))
-    # square: slab method on the box [-h, h]^2 in the obstacle's frame
+def _ray_hits_pairs(q: np.ndarray, h: np.ndarray, is_sq: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Distance along each ray to one obstacle's surface, per (vehicle, obstacle) pair.
+
+    q (P, 2) vehicle − obstacle centre, h (P,) radius / half side, is_sq (P,) bool,
+    angles (R,). Returns (P, R), inf where the ray misses (t = 0 from inside).
+    """
+    ux, uy = np.cos(angles), np.sin(angles)
+    t = np.empty((q.shape[0], angles.shape[0]))
+    ci = np.flatnonzero(~is_sq)
+    if ci.size:  # circle: |q + t u|^2 = h^2
+        qx, qy, hc = q[ci, 0:1], q[ci, 1:2], h[ci, None]
+        b = qx * ux + qy * uy
+        cc = qx * qx + qy * qy - hc * hc
+        disc = b * b - cc
+        t_c = -b - np.sqrt(np.maximum(disc, 0.0))
+        t[ci] = np.where(cc <= 0, 0.0, np.where((disc >= 0) & (t_c >= 0), t_c, np.inf))
+    si = np.flatnonzero(is_sq)
+    if si.size:  # square: slab method on the box [-h, h]^2 in the obstacle's frame
+        qx, qy, hs = q[si, 0:1], q[si, 1:2], h[si, None]
+        lo_x, hi_x = _slab(qx, hs, ux)
+        lo_y, hi_y = _slab(qy, hs, uy)
+        t_in = np.maximum(np.maximum(lo_x, lo_y), 0.0)
+        t_out = np.minimum(hi_x, hi_y)
+        t[si] = np.where(t_out >= t_in, t_in, np.inf)
+    return t
+
+
+def _slab(qa: np.ndarray, h: np.ndarray, ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry/exit ray parameters of one slab |q_a + t u_a| <= h: (P, 1) x (R,) -> (P, R)."""
+    par = ua == 0  # a ray parallel to the slab: inside it -> (-inf, inf), outside -> empty
+    inside = np.abs(qa) <= h
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_x = np.where(ux != 0, 1.0 / ux, np.inf)
-        inv_y = np.where(uy != 0, 1.0 / uy, np.inf)
-        t1x, t2x = (-h - qx) * inv_x, (h - qx) * inv_x
-        t1y, t2y = (-h - qy) * inv_y, (h - qy) * inv_y
-        # a ray parallel to a slab: inside the slab -> (-inf, inf), outside -> empty
-        par_x = ux == 0
-        par_y = uy == 0
-        in_x = np.abs(qx) <= h
-        in_y = np.abs(qy) <= h
-        lo_x = np.where(par_x, np.where(in_x, -np.inf, np.inf), np.minimum(t1x, t2x))
-        hi_x = np.where(par_x, np.where(in_x, np.inf, -np.inf), np.maximum(t1x, t2x))
-        lo_y = np.where(par_y, np.where(in_y, -np.inf, np.inf), np.minimum(t1y, t2y))
-        hi_y = np.where(par_y, np.where(in_y, np.inf, -np.inf), np.maximum(t1y, t2y))
-    t_in = np.maximum(lo_x, lo_y)
-    t_out = np.minimum(hi_x, hi_y)
-    t_s = np.where((t_out >= np.maximum(t_in, 0.0)), np.maximum(t_in, 0.0), np.inf)
-    is_sq = (world.kind == SQUARE)[:, None, None, :]
-    t = np.where(is_sq, t_s, t_c)
-    t = np.where(world.mask[:, None, None, :], t, np.inf)
-    return np.min(t, axis=-1) if t.shape[-1] else np.full(t.shape[:-1], np.inf)
+        inv = np.where(par, np.inf, 1.0 / np.where(par, 1.0, ua))
+        t1, t2 = (-h - qa) * inv, (h - qa) * inv
+        lo = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+        hi = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    return lo, hi
 
 
 def scan_m(points_m: np.ndarray, world: World, sensor: SensorConfig) -> np.ndarray:
     """(B, V, 72) exact per-sector minimum distance in metres (inf when beyond R_sense)."""
+    dist, normal = surface_distance(points_m, world)
+    return scan_m_from_surface(points_m, world, sensor, dist, normal)
+
+
+def scan_m_from_surface(points_m: np.ndarray, world: World, sensor: SensorConfig,
+                        dist_m: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """:func:`scan_m` given ``surface_distance(points_m, world)`` (a caller that needs it
+    anyway, like the simulator, computes it once per step).
+
+    Only (vehicle, obstacle) pairs whose surface lies within R_sense can return anything
+    (a ray's hit is never nearer than the surface distance), so the rays are cast on those
+    pairs alone and reduced per vehicle; far obstacles cost one comparison.
+    """
     bsz, nv = points_m.shape[:2]
     ns = sensor.sectors
-    if world.centers_m.shape[1] == 0:
-        return np.full((bsz, nv, ns), np.inf)
-    inc = np.deg2rad(sensor.increment_deg)
-    edges = (np.arange(ns) - 0.5) * inc  # edge k is the lower edge of sector k
-    edge_t = _ray_hits(points_m, edges, world)  # (B,V,72)
-    dist, normal = surface_distance(points_m, world)  # (B,V,M)
-    bearing = np.arctan2(-normal[..., 1], -normal[..., 0])  # vehicle -> nearest point
-    sector = np.round(bearing / inc).astype(np.int64) % ns
-    onehot = sector[..., None] == np.arange(ns)  # (B,V,M,72)
-    binned = np.where(onehot, np.maximum(dist, 0.0)[..., None], np.inf).min(axis=-2)
-    best = np.minimum(binned, np.minimum(edge_t, np.roll(edge_t, -1, axis=-1)))
-    inside = np.any(dist <= 0.0, axis=-1, keepdims=True)
-    best = np.where(inside, 0.0, best)
-    return np.where(best <= sensor.range_m, best, np.inf)
+    m = world.centers_m.shape[1]
+    out = np.full((bsz * nv, ns), np.inf)
+    if m == 0:
+        return out.reshape(bsz, nv, ns)
+    d_flat = dist_m.reshape(bsz * nv, m)
+    n_idx, m_idx = np.nonzero(d_flat <= sensor.range_m + 1e-6)  # padding is +inf: never near
+    if n_idx.size:
+        b_idx = n_idx // nv
+        q = points_m.reshape(bsz * nv, 2)[n_idx] - world.centers_m[b_idx, m_idx]
+        inc = np.deg2rad(sensor.increment_deg)
+        edges = (np.arange(ns) - 0.5) * inc  # edge k is the lower edge of sector k
+        edge_t = _ray_hits_pairs(q, world.half_m[b_idx, m_idx], world.kind[b_idx, m_idx] == SQUARE, edges)
+        best = np.minimum(edge_t, np.roll(edge_t, -1, axis=-1))  # (P, 72): both edges of sector k
+        d = d_flat[n_idx, m_idx]
+        nrm = normal.reshape(bsz * nv, m, 2)[n_idx, m_idx]
+        bearing = np.arctan2(-nrm[:, 1], -nrm[:, 0])  # vehicle -> nearest point
+        sector = np.round(bearing / inc).astype(np.int64) % ns
+        p = np.arange(n_idx.size)
+        best[p, sector] = np.minimum(best[p, sector], np.maximum(d, 0.0))
+        starts = np.flatnonzero(np.concatenate(([True], n_idx[1:] != n_idx[:-1])))
+        out[n_idx[starts]] = np.minimum.reduceat(best, starts, axis=0)
+        out[n_idx[d <= 0.0]] = 0.0  # inside an obstacle: every sector reads 0
+    out = np.where(out <= sensor.range_m, out, np.inf)
+    return out.reshape(bsz, nv, ns)
 
 
 def scan_cm(points_m: np.ndarray, world: World, sensor: SensorConfig) -> np.ndarray:
     """(B, V, 72) uint16 OBSTACLE_DISTANCE distances: cm (floored), UINT16_MAX = no return."""
-    d = scan_m(points_m, world, sensor)
-    cm = np.where(np.isfinite(d), np.floor(np.where(np.isfinite(d), d, 0.0) * 100.0), UINT16_MAX)
+    return distances_to_cm(scan_m(points_m, world, sensor))
+
+
+def distances_to_cm(dist_m: np.ndarray) -> np.ndarray:
+    """Metres (inf = no return) -> OBSTACLE_DISTANCE uint16: cm floored, UINT16_MAX = no return."""
+    finite = np.isfinite(dist_m)
+    cm = np.where(finite, np.floor(np.where(finite, dist_m, 0.0) * 100.0), UINT16_MAX)
     return cm.astype(np.uint16)
 
 
@@ -112,8 +141,13 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     label = np.where(label < 0, last, label)  # sectors before the first start: wrapped run
     label = np.where(np.all(valid, axis=-1, keepdims=True), 0, label)
     big = np.iinfo(np.int64).max
-    key = np.where(valid, cm * 128 + np.arange(ns), big)
-    per_run = np.where(label[..., None] == np.arange(k), key[..., None], big).min(axis=-2)
+    key = cm * 128 + np.arange(ns)  # nearest first, then lowest sector
+    lead = cm.shape[:-1]
+    rows = int(np.prod(lead, dtype=np.int64))
+    slot = (np.arange(rows).reshape(lead + (1,)) * k + label)[valid]
+    per_run = np.full(rows * k, big)
+    np.minimum.at(per_run, slot, key[valid])
+    per_run = per_run.reshape(lead + (k,))
     mask = per_run < big
     sec = np.where(mask, per_run % 128, 0)
     d_m = np.where(mask, (per_run // 128) / 100.0, 0.0)
