@@ -93,8 +93,10 @@ class ApfConfig:
     #: CHOICE (force→command): leader speed at full field, m/s; below v_max so that
     #: followers can close formation gaps.
     v_cruise_m_s: float = 20.0
-    k_att_default: float = 1.0  # CHOICE: best fixed gains, tuned by `uavbridge eval`
-    k_rep_default: float = 150.0
+    #: CHOICE: best fixed gains of a 4 x 5 sweep over Table II (k_att 0.3/0.6/1.0/1.5 x k_rep
+    #: 50/100/150/225/300) with plain apf on `--generate train --count 100 --seed 1`: 73 % success.
+    k_att_default: float = 1.5
+    k_rep_default: float = 100.0
 
     def __post_init__(self) -> None:
         _require(0 < self.k_att_min < self.k_att_max, "need 0 < k_att_min < k_att_max")
