@@ -1,0 +1,117 @@
+"""`uavbridge sitl` (also ``python -m sim_sitl``): run the bundled MAVLink SITL swarm.
+
+Vehicle i (sysid i) sends to 127.0.0.1:<api-port-base + i> (connect an agent with
+``udpin:127.0.0.1:14541``) and to the GCS port 14550 (QGroundControl, MAVProxy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from sim_sitl.config import LOCKSTEP, REALTIME, SitlConfig
+from uavbridge.config import ConfigError
+from uavbridge.errors import UserError
+from uavbridge.mavlink.protocol import ARDUPILOT, PX4, load_key_file
+from uavbridge.scenario import ScenarioError, resolve
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="several", help="built-in name or JSON file (default: several)")
+    p.add_argument("-n", "--vehicles", type=int, default=6, help="number of vehicles (default 6)")
+    p.add_argument("--autopilot", choices=(PX4, ARDUPILOT), default=PX4, help="personality (default px4)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind and send to (default 127.0.0.1)")
+    p.add_argument("--api-port-base", type=int, default=14540, help="vehicle i sends to this + i (default 14540)")
+    p.add_argument("--gcs-port", type=int, default=14550, help="GCS port every vehicle sends to; 0 = none (default 14550)")
+    p.add_argument("--lockstep", action="store_true", help="lockstep clock (deterministic; see docs)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
+    p.add_argument("--lockstep-grace", type=float, default=1.0, metavar="S",
+                   help="lockstep: wall seconds to wait for an active vehicle's setpoint (default 1)")
+    p.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
+                   help="geodetic position of the world's NED origin (default PX4 SITL's Zurich home)")
+    p.add_argument("--signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing key (32 raw bytes, 64 hex digits or a passphrase)")
+    p.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
+                   help="print a JSON stats line to stderr every S seconds (0 = only at exit)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S", help="exit after S wall seconds (0 = run until Ctrl-C)")
+    p.add_argument("--ports-file", metavar="FILE", help="write the vehicles' ports as JSON once up")
+
+
+def config_from_args(args: argparse.Namespace) -> SitlConfig:
+    try:
+        lat, lon, alt = (float(x) for x in args.home.split(","))
+    except ValueError:
+        raise UserError(f"--home: expected LAT,LON,ALT, got {args.home!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise UserError("--home: latitude/longitude out of range")
+    key = None
+    if args.signing_key_file:
+        try:
+            key = load_key_file(args.signing_key_file)
+        except (OSError, ValueError) as exc:
+            raise UserError(f"--signing-key-file: {exc}") from None
+    try:
+        return SitlConfig(n_vehicles=args.vehicles, autopilot=args.autopilot, host=args.host,
+                          api_port_base=args.api_port_base, gcs_port=args.gcs_port or None,
+                          clock=LOCKSTEP if args.lockstep else REALTIME, speed=args.speed,
+                          lockstep_grace_s=args.lockstep_grace, home_lat_deg=lat, home_lon_deg=lon,
+                          home_alt_m=alt, signing_key=key)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    try:
+        scenarios = resolve(args.scenario)
+    except ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    if len(scenarios) != 1:
+        raise UserError(f"--scenario: {args.scenario} holds {len(scenarios)} scenarios; the SITL flies one")
+    try:
+        return asyncio.run(_serve(cfg, scenarios[0], args))
+    except OSError as exc:
+        raise UserError(f"cannot open a SITL socket: {exc.strerror or exc}") from None
+
+
+async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
+    from sim_sitl.server import SitlServer
+
+    server = SitlServer(cfg, scenario)
+    await server.start()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, server.stop)
+        except (NotImplementedError, RuntimeError):
+            pass
+    if args.ports_file:
+        ports = {"vehicles": [{"sysid": v.sysid, "api_port": server.api_port(v.sysid),
+                               "api_local_port": api.local_port,
+                               "gcs_local_port": gcs.local_port if gcs else None}
+                              for v, (api, gcs) in zip(server.vehicles, server.links)],
+                 "gcs_port": cfg.gcs_port}
+        Path(args.ports_file).write_text(json.dumps(ports))
+    tasks = []
+    if args.stats_interval > 0:
+        async def stats_loop() -> None:
+            while True:
+                await asyncio.sleep(args.stats_interval)
+                print("sitl stats " + json.dumps(server.stats(), sort_keys=True), file=sys.stderr, flush=True)
+        tasks.append(asyncio.create_task(stats_loop()))
+    if args.duration > 0:
+        loop.call_later(args.duration, server.stop)
+    try:
+        await server.run()
+    finally:
+        for t in tasks:
+            t.cancel()
+        print("sitl stats " + json.dumps(server.stats(), sort_keys=True), file=sys.stderr, flush=True)
+    return 0

@@ -1,0 +1,69 @@
+"""SITL configuration: one frozen dataclass, built once at the entry point."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from uavbridge.config import Config, ConfigError
+from uavbridge.mavlink.protocol import ARDUPILOT, PX4
+
+#: clock modes
+REALTIME, LOCKSTEP = "realtime", "lockstep"
+
+#: Default stream rates, Hz, per link kind (``api``: the onboard/API link a companion
+#: computer uses, like PX4's "onboard" MAVLink mode; ``gcs``: the ground-station link).
+#: Rates are in *simulated* time and served at most once per world step (Δt = 0.1 s, so
+#: 10 Hz is the ceiling). In lockstep the step-synchronous trio OBSTACLE_DISTANCE,
+#: ATTITUDE, LOCAL_POSITION_NED goes to the API link at every step whatever its rate.
+DEFAULT_RATES_HZ: dict[str, dict[str, float]] = {
+    "api": {"OBSTACLE_DISTANCE": 10.0, "ATTITUDE": 10.0, "LOCAL_POSITION_NED": 10.0,
+            "GLOBAL_POSITION_INT": 10.0, "POSITION_TARGET_LOCAL_NED": 10.0, "SYS_STATUS": 2.0,
+            "EXTENDED_SYS_STATE": 2.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5},
+    "gcs": {"OBSTACLE_DISTANCE": 2.0, "ATTITUDE": 5.0, "LOCAL_POSITION_NED": 5.0,
+            "GLOBAL_POSITION_INT": 5.0, "POSITION_TARGET_LOCAL_NED": 2.0, "SYS_STATUS": 1.0,
+            "EXTENDED_SYS_STATE": 1.0, "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.2},
+}
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    """Everything one SITL process needs. Ports: vehicle i (1..N) sends to
+    ``host:api_port_base + i`` and ``host:gcs_port``; ``None`` disables the GCS link."""
+
+    n_vehicles: int = 6
+    autopilot: str = PX4
+    host: str = "127.0.0.1"
+    api_port_base: int = 14540
+    gcs_port: int | None = 14550
+    clock: str = REALTIME
+    speed: float = 1.0  # sim seconds per wall second (realtime; lockstep outside setpoint control)
+    #: lockstep: longest wall-clock wait for an active vehicle's setpoint before stepping anyway
+    lockstep_grace_s: float = 1.0
+    home_lat_deg: float = 47.397742  # PX4 SITL's default home (Zurich)
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 488.0
+    climb_rate_m_s: float = 3.0  # vertical channel (not in the paper's 2-D model)
+    descent_rate_m_s: float = 1.5
+    signing_key: bytes | None = field(default=None, repr=False)
+    model: Config = field(default_factory=Config)
+    rates_hz: dict = field(default_factory=lambda: {k: dict(v) for k, v in DEFAULT_RATES_HZ.items()}, compare=False)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_vehicles <= 250:
+            raise ConfigError("n_vehicles must be in 1..250")
+        if self.autopilot not in (PX4, ARDUPILOT):
+            raise ConfigError(f"autopilot must be {PX4} or {ARDUPILOT}")
+        if self.clock not in (REALTIME, LOCKSTEP):
+            raise ConfigError(f"clock must be {REALTIME} or {LOCKSTEP}")
+        if not 0 < self.speed <= 1000:
+            raise ConfigError("speed must be in (0, 1000]")
+        if not 0 < self.lockstep_grace_s <= 60:
+            raise ConfigError("lockstep_grace_s must be in (0, 60]")
+        if not 0 <= self.api_port_base <= 65535 - self.n_vehicles:
+            raise ConfigError("api_port_base out of range")
+        if self.gcs_port is not None and not 0 < self.gcs_port <= 65535:
+            raise ConfigError("gcs_port out of range")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ConfigError("signing key must be 32 bytes")
+        if self.climb_rate_m_s <= 0 or self.descent_rate_m_s <= 0:
+            raise ConfigError("climb/descent rates must be > 0")

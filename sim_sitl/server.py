@@ -1,0 +1,668 @@
+"""The SITL swarm process: one shared world, N vehicles, MAVLink endpoints and the clock.
+
+Port convention (PX4 multi-vehicle SITL style): vehicle i (sysid i, component 1) owns two
+UDP sockets bound to ephemeral ports on ``host``; its API socket sends to
+``host:api_port_base + i`` (an agent listens there: ``udpin:127.0.0.1:14540+i``), its GCS
+socket to ``host:gcs_port`` (QGroundControl / MAVProxy see the whole swarm there).
+Replies and commands come back to the socket they were addressed to.
+
+Per world step k (Δt = 0.1 s, simulated time t = k·Δt, ``time_boot_ms = k·100``) the
+offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
+    scan(state_k, world_k) -> [sent: OBSTACLE_DISTANCE, ATTITUDE, LOCAL_POSITION_NED]
+    -> setpoint_to_command(state_k, setpoint) -> kinematics.step -> step_obstacles
+    -> collisions(state_{k+1}, world_{k+1}).
+
+Clock: ``realtime`` advances one step every Δt/speed wall seconds. ``lockstep`` advances
+step k only once every *active* vehicle (armed, airborne, in OFFBOARD/GUIDED with a live
+setpoint) has sent a SET_POSITION_TARGET_LOCAL_NED with ``time_boot_ms == k·100`` (or
+after ``lockstep_grace_s`` of wall time); with no active vehicle it runs free at ``speed``.
+HEARTBEAT comes from its own 1 Hz wall-clock timer in every mode. In lockstep the movers
+start with the first step a vehicle flies under setpoint control (arming and takeoff do not
+move the world), so controlled step k sees the offline simulator's world at step k.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from typing import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_sitl.config import LOCKSTEP, SitlConfig
+from sim_sitl.vehicle import ACCEPTED, AIR, DENIED, FORCE_MAGIC, UNSUPPORTED, Setpoint, Vehicle
+from uavbridge.config import UINT16_MAX
+from uavbridge.mavlink import protocol as P
+from uavbridge.models import kinematics as kin_mod
+from uavbridge.models.control import setpoint_to_command
+from uavbridge.models.sensor import scan_cm
+from uavbridge.models.world import World, collided, step_obstacles, vehicle_pair_distance
+from uavbridge.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+EARTH_RADIUS_M = 6378137.0
+#: messages a client may stream with SET_MESSAGE_INTERVAL, in send order within a step
+STREAM_ORDER = ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+                "POSITION_TARGET_LOCAL_NED", "SYS_STATUS", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
+                "HOME_POSITION")
+STREAM_IDS = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}"): n for n in STREAM_ORDER}
+LOCKSTEP_TRIO = ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED")
+#: SYS_STATUS sensor bits this SITL reports present, enabled and healthy
+SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+           | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink2.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+           | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+           | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY | mavlink2.MAV_SYS_STATUS_SENSOR_PROXIMITY)
+PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
+FRAMES_NED = (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_OFFSET_NED)
+FRAMES_BODY = (mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mavlink2.MAV_FRAME_BODY_FRD)
+
+
+def _f(x: float) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
+class _Proto(asyncio.DatagramProtocol):
+    def __init__(self, link: "VehicleLink") -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        self.link.on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self.link.tx_errors += 1  # nobody listening (ICMP port unreachable): fine
+
+
+class VehicleLink:
+    """One UDP MAVLink link of one vehicle (kind ``api`` or ``gcs``)."""
+
+    def __init__(self, server: "SitlServer", vehicle: Vehicle, kind: str, dest: tuple[str, int]) -> None:
+        self.server = server
+        self.vehicle = vehicle
+        self.kind = kind
+        self.dest = dest
+        self.transport: asyncio.DatagramTransport | None = None
+        self.rx = P.RxCounters()
+        self.tx_packets = 0
+        self.tx_errors = 0
+        self.reply_to: tuple[str, int] | None = None
+        self._burst: list[bytes] | None = None
+        self.mav = P.new_codec(self._write, vehicle.sysid, 1)
+        key = server.cfg.signing_key
+        if key is not None:
+            P.setup_signing(self.mav, key, allow_unsigned=lambda mid: mid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+                            link_id=1 if kind == "api" else 2)
+        dt = server.cfg.model.kin.dt_s
+        self.every_steps: dict[str, int] = {}
+        for name, hz in server.cfg.rates_hz[kind].items():
+            self.set_rate(name, hz, dt)
+
+    def set_rate(self, name: str, hz: float, dt_s: float) -> None:
+        """0 Hz (or less) disables; faster than 1/Δt is served once per step."""
+        self.every_steps[name] = 0 if hz <= 0 else max(1, int(round(1.0 / (hz * dt_s))))
+
+    async def start(self, host: str) -> None:
+        loop = asyncio.get_running_loop()
+        self.transport, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), local_addr=(host, 0))
+
+    @property
+    def local_port(self) -> int:
+        assert self.transport is not None
+        return self.transport.get_extra_info("sockname")[1]
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+    # ------------------------------------------------------------------ tx
+    def _write(self, buf: bytes) -> None:
+        if self._burst is not None:
+            self._burst.append(bytes(buf))
+        else:
+            self._sendto(bytes(buf))
+
+    def _sendto(self, data: bytes) -> None:
+        if self.transport is None or self.transport.is_closing():
+            return
+        self.transport.sendto(data, self.dest)
+        self.tx_packets += 1
+        if self.reply_to is not None and self.reply_to != self.dest:
+            self.transport.sendto(data, self.reply_to)
+
+    def begin_burst(self) -> None:
+        self._burst = []
+
+    def flush(self) -> None:
+        """Send the burst's frames in order, packed into datagrams of at most ~1400 bytes."""
+        frames, self._burst = self._burst or [], None
+        chunk = b""
+        for fr in frames:
+            if chunk and len(chunk) + len(fr) > 1400:
+                self._sendto(chunk)
+                chunk = b""
+            chunk += fr
+        if chunk:
+            self._sendto(chunk)
+
+    # ------------------------------------------------------------------ rx
+    def on_datagram(self, data: bytes, addr) -> None:
+        msgs = P.parse_datagram(self.mav, data, self.rx)
+        self.rx.rx_unsigned_rejected = self.mav.signing.reject_count
+        if msgs and tuple(addr[:2]) != self.dest:
+            self.reply_to = tuple(addr[:2])  # a client that does not listen on the convention port
+        for m in msgs:
+            try:
+                self.server.handle(self, m)
+            except Exception:  # a hostile field must never take the SITL down
+                self.rx.rx_bad_values += 1
+                log.debug("vehicle %d dropped %s", self.vehicle.sysid, m.get_type(), exc_info=True)
+
+
+class SitlServer:
+    """N vehicles in one world. ``await start()``, then ``await run()`` (until ``stop()``)."""
+
+    def __init__(self, cfg: SitlConfig, scenario: Scenario) -> None:
+        self.cfg = cfg
+        self.scenario = scenario
+        kin = cfg.model.kin
+        self.kin = kin
+        self.world: World = scenario.world()
+        n = cfg.n_vehicles
+        self.state = np.zeros((n, 4))
+        self.state[:, :2] = self._spawn_positions(scenario, n)
+        self.state[:, 2] = scenario.heading_rad
+        self.vehicles = [Vehicle(i + 1, cfg.autopilot, (float(self.state[i, 0]), float(self.state[i, 1])))
+                         for i in range(n)]
+        self.links: list[tuple[VehicleLink, VehicleLink | None]] = []
+        self.step_index = 0
+        self.scan = np.full((n, cfg.model.sensor.sectors), UINT16_MAX, np.uint16)
+        self.last_cmd = np.zeros((n, 2))
+        self._stop = asyncio.Event()
+        self._setpoint_event = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self._touching = np.zeros((n, n), bool)
+        self._movers_running = False
+        self.steps_done = 0
+        self.lockstep_timeouts = 0
+        self.started_wall = time.monotonic()
+        self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
+
+    # ------------------------------------------------------------------ setup
+    @staticmethod
+    def _spawn_positions(sc: Scenario, n: int) -> np.ndarray:
+        """Formation starts with the leader at the scenario start when N matches the
+        formation (as the offline simulator), else the start plus a 10 m grid."""
+        cc = sc.consensus()
+        if n == cc.n_uav:
+            starts = sc.formation_starts(cc)
+            starts[cc.leader_id - 1] = sc.start_m
+            return np.asarray(starts, float)
+        if n == 1:
+            return np.asarray([sc.start_m], float)
+        cols = int(math.ceil(math.sqrt(n)))
+        grid = np.array([[-(i // cols) * 10.0, (i % cols) * 10.0] for i in range(n)])
+        return np.asarray(sc.start_m, float) + grid
+
+    @property
+    def now_s(self) -> float:
+        return self.step_index * self.kin.dt_s
+
+    @property
+    def time_boot_ms(self) -> int:
+        return self.step_index * int(round(self.kin.dt_s * 1000))
+
+    def api_port(self, sysid: int) -> int:
+        return self.cfg.api_port_base + sysid
+
+    async def start(self) -> None:
+        host = self.cfg.host
+        for v in self.vehicles:
+            api = VehicleLink(self, v, "api", (host, self.api_port(v.sysid)))
+            await api.start(host)
+            gcs = None
+            if self.cfg.gcs_port is not None:
+                gcs = VehicleLink(self, v, "gcs", (host, self.cfg.gcs_port))
+                await gcs.start(host)
+            self.links.append((api, gcs))
+        self.scan = scan_cm(self.state[None, :, :2], self.world, self.cfg.model.sensor)[0]
+        self._tasks = [asyncio.create_task(self._heartbeat_loop(), name="sitl-heartbeat"),
+                       asyncio.create_task(self._physics_loop(), name="sitl-physics")]
+        log.info("SITL up: %d %s vehicles, %s clock, API ports %d.., GCS port %s", len(self.vehicles),
+                 self.cfg.autopilot, self.cfg.clock, self.api_port(1), self.cfg.gcs_port)
+
+    async def run(self) -> None:
+        """Until :meth:`stop` (or a task fails: its exception propagates)."""
+        stop = asyncio.create_task(self._stop.wait())
+        done, _ = await asyncio.wait([stop, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
+        for t in done:
+            if t is not stop and t.exception() is not None:
+                await self.close()
+                raise t.exception()  # type: ignore[misc]
+        stop.cancel()
+        await self.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def close(self) -> None:
+        for t in reversed(self._tasks):
+            t.cancel()
+        for t in reversed(self._tasks):
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):
+                pass
+        self._tasks = []
+        for api, gcs in reversed(self.links):
+            if gcs is not None:
+                gcs.close()
+            api.close()
+
+    async def __aenter__(self) -> "SitlServer":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    def all_links(self):
+        for api, gcs in self.links:
+            yield api
+            if gcs is not None:
+                yield gcs
+
+    def stats(self) -> dict:
+        """Robustness and activity counters, summed over vehicles and links."""
+        out: dict[str, int | float] = {}
+        for link in self.all_links():
+            for k, val in link.rx.as_dict().items():
+                out[k] = out.get(k, 0) + val
+            out["tx_packets"] = out.get("tx_packets", 0) + link.tx_packets
+        for v in self.vehicles:
+            for k, val in v.counters.items():
+                out[k] = out.get(k, 0) + val
+        out["steps"] = self.step_index
+        out["lockstep_timeouts"] = self.lockstep_timeouts
+        out["sim_time_s"] = round(self.now_s, 3)
+        return out
+
+    # ------------------------------------------------------------------ clock
+    async def _heartbeat_loop(self) -> None:
+        """1 Hz on its own wall-clock timer: never waits for physics or clients."""
+        nxt = time.monotonic()
+        while True:
+            for api, gcs in self.links:
+                for link in (api, gcs):
+                    if link is not None:
+                        self._send_heartbeat(link)
+            nxt += 1.0
+            delay = nxt - time.monotonic()
+            if delay < -1.0:
+                nxt = time.monotonic() + 1.0
+                delay = 1.0
+            await asyncio.sleep(max(0.0, delay))
+
+    def _active(self) -> list[Vehicle]:
+        return [v for v in self.vehicles if v.under_setpoint_control(self.now_s)]
+
+    def _lockstep_ready(self) -> bool:
+        want = self.time_boot_ms
+        return all(v.locked_step_ms == want for v in self._active())
+
+    async def _physics_loop(self) -> None:
+        cfg = self.cfg
+        period = self.kin.dt_s / cfg.speed
+        self._emit_step()
+        next_wall = time.monotonic() + period
+        while True:
+            if cfg.clock == LOCKSTEP and self._active():
+                if not self._lockstep_ready():
+                    self._setpoint_event.clear()
+                    try:
+                        await asyncio.wait_for(self._wait_lockstep(), cfg.lockstep_grace_s)
+                    except asyncio.TimeoutError:
+                        self.lockstep_timeouts += 1
+                else:
+                    await asyncio.sleep(0)
+                next_wall = time.monotonic() + period
+            else:
+                delay = next_wall - time.monotonic()
+                if delay < -0.5:  # fell far behind (loaded machine): do not burst-catch-up
+                    next_wall = time.monotonic()
+                    delay = 0.0
+                await asyncio.sleep(max(0.0, delay))
+                next_wall += period
+            self.step()
+            self._emit_step()
+            if self.on_step is not None:
+                self.on_step(self.step_index)
+
+    async def _wait_lockstep(self) -> None:
+        while not self._lockstep_ready():
+            self._setpoint_event.clear()
+            await self._setpoint_event.wait()
+
+    # ------------------------------------------------------------------ world step
+    def step(self) -> None:
+        """Advance the world one Δt, in the offline simulator's order."""
+        kin = self.kin
+        now = self.now_s
+        n = len(self.vehicles)
+        for v in self.vehicles:
+            v.check_failsafe(now)
+            v.check_auto_disarm(now)
+        any_active = bool(self._active())
+        vel = np.zeros((n, 2))
+        rate = np.zeros(n)
+        has_rate = np.zeros(n, bool)
+        flying = np.zeros(n, bool)
+        for i, v in enumerate(self.vehicles):
+            vv, wr = v.flown_velocity(float(self.state[i, 2]))
+            vel[i] = vv
+            if wr is not None:
+                rate[i] = wr
+                has_rate[i] = True
+            flying[i] = v.phase == AIR and not v.crashed
+        cmd_free = setpoint_to_command(self.state, vel, kin)
+        cmd_rate = setpoint_to_command(self.state, vel, kin, rate)
+        cmd = np.where(has_rate[:, None], cmd_rate, cmd_free)
+        arena_lo = self.world.arena_min_m[0]
+        arena_hi = self.world.arena_max_m[0]
+        new_state = kin_mod.step(self.state, cmd, kin, arena_lo, arena_hi)
+        still = ~flying
+        new_state[still] = self.state[still] * np.array([1.0, 1.0, 1.0, 0.0])
+        self.last_cmd = np.where(flying[:, None], cmd, 0.0)
+        self.state = new_state
+        if self.cfg.clock != LOCKSTEP or self._movers_running or any_active:
+            # lockstep: movers start with the first step under setpoint control, so step k
+            # of a controlled flight sees the offline simulator's world at step k
+            self._movers_running = True
+            self.world = step_obstacles(self.world, kin.dt_s)
+        for v in self.vehicles:
+            v.vertical_step(kin.dt_s, self.cfg.climb_rate_m_s, self.cfg.descent_rate_m_s, now + kin.dt_s)
+        self.step_index += 1
+        self.steps_done += 1
+        self._collisions()
+        self.scan = scan_cm(self.state[None, :, :2], self.world, self.cfg.model.sensor)[0]
+
+    def _collisions(self) -> None:
+        pos = self.state[None, :, :2]
+        air = np.array([v.airborne and not v.crashed for v in self.vehicles])
+        if not air.any():
+            self._touching[:] = False
+            return
+        hit = collided(pos, self.world, self.kin.vehicle_radius_m)[0]
+        touch = vehicle_pair_distance(pos)[0] <= 2 * self.kin.vehicle_radius_m
+        np.fill_diagonal(touch, False)
+        airborne_all = np.array([v.airborne for v in self.vehicles])
+        touch &= airborne_all[:, None] & airborne_all[None, :]
+        for i, v in enumerate(self.vehicles):
+            if not air[i]:
+                continue
+            other = [j + 1 for j in np.flatnonzero(touch[i] & ~self._touching[i])]
+            if hit[i]:
+                self._crash(i, "obstacle")
+            elif other:
+                self._crash(i, f"vehicle {other[0]}")
+        self._touching = touch
+
+    def _crash(self, i: int, what: str) -> None:
+        v = self.vehicles[i]
+        v.crashed = True
+        v.counters["collisions"] += 1
+        v.setpoint = None
+        self.state[i, 3] = 0.0
+        v.mode = P.HOLD_MODE[v.personality] if v.mode == v.offboard_mode else v.mode
+        v.text(mavlink2.MAV_SEVERITY_CRITICAL, f"Collision with {what}: stopped")
+        log.warning("vehicle %d collided with %s at step %d", v.sysid, what, self.step_index)
+
+    # ------------------------------------------------------------------ telemetry
+    def _emit_step(self) -> None:
+        k = self.step_index
+        lock = self.cfg.clock == LOCKSTEP
+        for i, (api, gcs) in enumerate(self.links):
+            for link in (api, gcs):
+                if link is None:
+                    continue
+                link.begin_burst()
+                v = link.vehicle
+                for name in STREAM_ORDER:
+                    every = link.every_steps.get(name, 0)
+                    forced = lock and link.kind == "api" and name in LOCKSTEP_TRIO
+                    if forced or (every and k % every == 0):
+                        if name == "POSITION_TARGET_LOCAL_NED" and not v.under_setpoint_control(self.now_s):
+                            continue
+                        self._send_stream(link, i, name)
+                self._flush_text(link, v)
+                link.flush()
+            self.vehicles[i].statustext.clear()
+
+    def _flush_text(self, link: VehicleLink, v: Vehicle) -> None:
+        for sev, text in v.statustext:
+            link.mav.statustext_send(sev, text.encode("ascii", "replace"))
+
+    def _geo(self, i: int) -> tuple[int, int, int, int]:
+        """(lat e7, lon e7, alt AMSL mm, relative alt mm) of vehicle row i."""
+        cfg = self.cfg
+        x, y = self.state[i, 0], self.state[i, 1]
+        lat = cfg.home_lat_deg + math.degrees(x / EARTH_RADIUS_M)
+        lon = cfg.home_lon_deg + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
+        down = self.vehicles[i].down_m
+        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((cfg.home_alt_m - down) * 1000)), int(round(-down * 1000))
+
+    def _send_stream(self, link: VehicleLink, i: int, name: str) -> None:
+        v = self.vehicles[i]
+        mav = link.mav
+        st = self.state[i]
+        ms = self.time_boot_ms & 0xFFFFFFFF
+        vel = kin_mod.velocity_ned(st)
+        sensor = self.cfg.model.sensor
+        if name == "OBSTACLE_DISTANCE":
+            mav.obstacle_distance_send(ms * 1000, mavlink2.MAV_DISTANCE_SENSOR_LASER,
+                                       [int(d) for d in self.scan[i]], 0, sensor.min_distance_cm,
+                                       sensor.max_distance_cm, float(sensor.increment_deg), 0.0,
+                                       mavlink2.MAV_FRAME_LOCAL_NED)
+        elif name == "ATTITUDE":
+            yaw = float(kin_mod.wrap_pi(st[2]))
+            mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, float(self.last_cmd[i, 1] * self.kin.k_omega))
+        elif name == "LOCAL_POSITION_NED":
+            vz = 0.0
+            mav.local_position_ned_send(ms, float(st[0]), float(st[1]), float(v.down_m), float(vel[0]), float(vel[1]), vz)
+        elif name == "GLOBAL_POSITION_INT":
+            lat, lon, alt, rel = self._geo(i)
+            hdg = int(round(math.degrees(st[2]) * 100)) % 36000
+            mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vel[0] * 100)), int(round(vel[1] * 100)), 0, hdg)
+        elif name == "POSITION_TARGET_LOCAL_NED":
+            vv, wr = v.flown_velocity(float(st[2]))
+            mask = P.TYPEMASK_VELOCITY_YAW_RATE if wr is not None else P.TYPEMASK_VELOCITY
+            mav.position_target_local_ned_send(ms, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0, 0.0, float(vv[0]),
+                                               float(vv[1]), 0.0, 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))
+        elif name == "SYS_STATUS":
+            health = SENSORS | (PREARM if v.prearm_ok() or v.armed else 0)
+            mav.sys_status_send(SENSORS | PREARM, SENSORS | PREARM, health, 100, 16200, 500, 90, 0, 0, 0, 0, 0, 0)
+        elif name == "EXTENDED_SYS_STATE":
+            mav.extended_sys_state_send(mavlink2.MAV_VTOL_STATE_UNDEFINED, v.landed_state())
+        elif name == "BATTERY_STATUS":
+            cells = [4050] * 4 + [UINT16_MAX] * 6
+            mav.battery_status_send(0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LIPO, 2500, cells,
+                                    500, -1, -1, 90)
+        elif name == "HOME_POSITION":
+            self._send_home(link, i)
+
+    def _send_home(self, link: VehicleLink, i: int) -> None:
+        v = self.vehicles[i]
+        hx, hy = v.home_xy_m
+        cfg = self.cfg
+        lat = cfg.home_lat_deg + math.degrees(hx / EARTH_RADIUS_M)
+        lon = cfg.home_lon_deg + math.degrees(hy / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
+        link.mav.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(cfg.home_alt_m * 1000)),
+                                    float(hx), float(hy), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                    (self.time_boot_ms * 1000) & 0xFFFFFFFFFFFFFFFF)
+
+    def _send_heartbeat(self, link: VehicleLink) -> None:
+        v = link.vehicle
+        link.mav.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, P.MAV_AUTOPILOT[v.personality], v.base_mode(),
+                                v.custom_mode(), v.system_status())
+
+    # ------------------------------------------------------------------ rx handling
+    def handle(self, link: VehicleLink, m) -> None:
+        t = m.get_type()
+        v = link.vehicle
+        if t == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_setpoint(link, v, m)
+        elif t == "COMMAND_LONG":
+            if m.target_system not in (0, v.sysid):
+                return
+            res = self._command(link, v, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7))
+            self._ack(link, m, res)
+        elif t == "COMMAND_INT":
+            if m.target_system not in (0, v.sysid):
+                return
+            res = self._command(link, v, m.command, (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z))
+            self._ack(link, m, res)
+        elif t == "SET_MODE":
+            if m.target_system != v.sysid:
+                return
+            cm = int(m.custom_mode)
+            if v.personality == P.PX4:
+                res = v.set_mode_custom(m.base_mode, (cm >> 16) & 0xFF, (cm >> 24) & 0xFF, self.now_s)
+            else:
+                res = v.set_mode_custom(m.base_mode, cm, 0, self.now_s)
+            link.mav.command_ack_send(mavlink2.MAVLINK_MSG_ID_SET_MODE, res, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+            self._wake_lockstep()
+        elif t == "PARAM_REQUEST_LIST":
+            if m.target_system in (0, v.sysid):
+                names = v.param_names()
+                for idx, name in enumerate(names):
+                    self._param_value(link, v, name, idx)
+        elif t == "PARAM_REQUEST_READ":
+            if m.target_system in (0, v.sysid):
+                names = v.param_names()
+                pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode("ascii", "replace")
+                if m.param_index >= 0:
+                    if m.param_index < len(names):
+                        self._param_value(link, v, names[m.param_index], m.param_index)
+                elif pid in v.params:
+                    self._param_value(link, v, pid, names.index(pid))
+        elif t == "PARAM_SET":
+            if m.target_system in (0, v.sysid):
+                pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode("ascii", "replace")
+                if pid in v.params:
+                    v.set_param(pid, float(m.param_value))
+                    self._param_value(link, v, pid, v.param_names().index(pid))
+        elif t == "TIMESYNC":
+            if m.tc1 == 0:
+                now_ns = int(time.monotonic() * 1e9)
+                link.mav.timesync_send(now_ns, m.ts1, m.get_srcSystem(), m.get_srcComponent())
+        elif t == "PING":
+            if m.target_system == 0:
+                link.mav.ping_send(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
+
+    def _param_value(self, link: VehicleLink, v: Vehicle, name: str, idx: int) -> None:
+        link.mav.param_value_send(name.encode("ascii"), float(v.params[name]), mavlink2.MAV_PARAM_TYPE_REAL32,
+                                  len(v.params), idx)
+
+    def _ack(self, link: VehicleLink, m, res: int) -> None:
+        link.mav.command_ack_send(m.command, res, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        v = link.vehicle
+        self._flush_text(link, v)
+        v.statustext.clear()
+        self._wake_lockstep()
+
+    def _wake_lockstep(self) -> None:
+        self._setpoint_event.set()
+
+    def _command(self, link: VehicleLink, v: Vehicle, cmd: int, p: tuple[float, ...]) -> int:
+        v.counters["commands"] += 1
+        now = self.now_s
+        fin = [_f(x) for x in p]
+        if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            if fin[0] is None:
+                return DENIED
+            force = fin[1] is not None and abs(fin[1] - FORCE_MAGIC) < 0.5
+            return v.arm(fin[0] > 0.5, force, now)
+        if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
+            return v.set_mode_custom(p[0], p[1], 0.0 if fin[2] is None else p[2], now)
+        if cmd == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            alt = p[6] if fin[6] is not None else math.nan
+            return v.takeoff(alt, now, self.cfg.home_alt_m, amsl=v.personality == P.PX4)
+        if cmd == mavlink2.MAV_CMD_NAV_LAND:
+            return v.land()
+        if cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if fin[0] is None or fin[1] is None:
+                return DENIED
+            name = STREAM_IDS.get(int(fin[0]))
+            if name is None:
+                return DENIED if int(fin[0]) != mavlink2.MAVLINK_MSG_ID_HEARTBEAT else ACCEPTED
+            us = fin[1]
+            if us == 0:
+                hz = self.cfg.rates_hz[link.kind].get(name, 0.0)
+            elif us < 0:
+                hz = 0.0
+            else:
+                hz = 1e6 / us
+            link.set_rate(name, hz, self.kin.dt_s)
+            return ACCEPTED
+        if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            if fin[0] is None:
+                return DENIED
+            return self._request_message(link, int(fin[0]))
+        if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return self._request_message(link, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        v.counters["commands_unsupported"] += 1
+        return UNSUPPORTED
+
+    def _request_message(self, link: VehicleLink, msg_id: int) -> int:
+        i = link.vehicle.sysid - 1
+        if msg_id == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            ver = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # 1.15.0 release
+            link.mav.autopilot_version_send(CAPABILITIES, ver, ver, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011,
+                                            1000 + link.vehicle.sysid, [0] * 18)
+            return ACCEPTED
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HOME_POSITION:
+            self._send_home(link, i)
+            return ACCEPTED
+        name = STREAM_IDS.get(msg_id)
+        if name is not None:
+            link.begin_burst()
+            self._send_stream(link, i, name)
+            link.flush()
+            return ACCEPTED
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
+            self._send_heartbeat(link)
+            return ACCEPTED
+        return DENIED
+
+    def _on_setpoint(self, link: VehicleLink, v: Vehicle, m) -> None:
+        if m.target_system != v.sysid:
+            v.counters["setpoints_ignored"] += 1
+            return
+        mask = int(m.type_mask)
+        vel_used = not mask & P.VELOCITY_IGNORE & ~P.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+        pos_ignored = (mask & P.POSITION_IGNORE) == P.POSITION_IGNORE
+        acc_ignored = (mask & P.ACCEL_IGNORE) == P.ACCEL_IGNORE
+        frame = int(m.coordinate_frame)
+        vx, vy = _f(m.vx), _f(m.vy)
+        if not (vel_used and pos_ignored and acc_ignored) or frame not in FRAMES_NED + FRAMES_BODY or vx is None or vy is None:
+            v.counters["setpoints_rejected"] += 1
+            return
+        yaw_rate = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else _f(m.yaw_rate)
+        yaw = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE else _f(m.yaw)
+        if (not mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE and yaw_rate is None) or \
+                (not mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE and yaw is None):
+            v.counters["setpoints_rejected"] += 1
+            return
+        sp = Setpoint((vx, vy), frame in FRAMES_BODY, yaw_rate, yaw, int(m.time_boot_ms))
+        lock_ms = self.time_boot_ms if self.cfg.clock == LOCKSTEP else None
+        v.on_setpoint(sp, self.now_s, lock_ms)
+        if lock_ms is not None and v.locked_step_ms == lock_ms:
+            self._wake_lockstep()

@@ -1,0 +1,311 @@
+"""One simulated flight stack: modes, arming, takeoff/land phases, setpoints, failsafe,
+parameters and the personality differences. No I/O and no physics: the server feeds it
+messages and the world step, it answers MAV_RESULTs and queues STATUSTEXTs.
+
+Personalities (``px4`` | ``ardupilot``):
+
+* PX4: modes by custom main/sub mode; OFFBOARD is refused unless a setpoint stream is
+  alive (a setpoint within ``OFFBOARD_STREAM_ALIVE_S``); setpoints fly only in OFFBOARD;
+  offboard loss (no setpoint for COM_OF_LOSS_T, default 1.0 s) -> Hold. Takeoff param7
+  is AMSL (NaN -> MIS_TAKEOFF_ALT); after takeoff the vehicle holds.
+* ArduCopter: GUIDED 4, LOITER 5, BRAKE 17, LAND 9; setpoints outside GUIDED are ignored
+  (counted); no setpoint for GUID_TIMEOUT (default 3 s) -> stop, stay in GUIDED. Takeoff
+  needs GUIDED; param7 is relative altitude.
+
+Times are simulated seconds (``now_s``), so failsafes are deterministic in lockstep.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from uavbridge.mavlink import protocol as P
+
+ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
+TEMP_REJECTED = mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = mavlink2.MAV_RESULT_DENIED
+UNSUPPORTED = mavlink2.MAV_RESULT_UNSUPPORTED
+FAILED = mavlink2.MAV_RESULT_FAILED
+
+GROUND, TAKEOFF, AIR, LANDING = "ground", "takeoff", "air", "landing"
+#: a setpoint this recent counts as a live stream for PX4's OFFBOARD entry check
+OFFBOARD_STREAM_ALIVE_S = 0.5
+FORCE_MAGIC = 21196.0
+
+#: personality -> {param name: default}; all REAL32 on the wire
+PARAMS: dict[str, dict[str, float]] = {
+    P.PX4: {"COM_OF_LOSS_T": 1.0, "MIS_TAKEOFF_ALT": 2.5, "MPC_XY_VEL_MAX": 30.0, "MPC_Z_VEL_MAX_UP": 3.0,
+            "MPC_LAND_SPEED": 1.5, "COM_DISARM_PRFLT": 10.0, "MAV_SYS_ID": 1.0},
+    P.ARDUPILOT: {"GUID_TIMEOUT": 3.0, "PILOT_TKOFF_ALT": 250.0, "WPNAV_SPEED": 3000.0, "PILOT_SPEED_UP": 300.0,
+                  "LAND_SPEED": 150.0, "DISARM_DELAY": 10.0, "SYSID_THISMAV": 1.0},
+}
+_LOSS_PARAM = {P.PX4: "COM_OF_LOSS_T", P.ARDUPILOT: "GUID_TIMEOUT"}
+_DISARM_PARAM = {P.PX4: "COM_DISARM_PRFLT", P.ARDUPILOT: "DISARM_DELAY"}
+_INITIAL_MODE = {P.PX4: "hold", P.ARDUPILOT: "stabilize"}
+
+
+@dataclass
+class Setpoint:
+    """A velocity setpoint as received (frame still unresolved)."""
+
+    vel_m_s: tuple[float, float]  # in ``frame`` (NED, or body forward/right)
+    body: bool  # BODY_NED / BODY_OFFSET_NED: rotate by the current heading
+    yaw_rate_rad_s: float | None  # used when the mask asks for it
+    yaw_rad: float | None  # absolute yaw target (VELOCITY_YAW mask)
+    stamp_ms: int
+
+
+def _finite(*v: float) -> bool:
+    return all(math.isfinite(x) for x in v)
+
+
+class Vehicle:
+    """Flight-stack state of vehicle ``sysid`` (1-based)."""
+
+    def __init__(self, sysid: int, personality: str, home_xy_m: tuple[float, float]) -> None:
+        self.sysid = sysid
+        self.personality = personality
+        self.params = dict(PARAMS[personality])
+        self.params["MAV_SYS_ID" if personality == P.PX4 else "SYSID_THISMAV"] = float(sysid)
+        self.mode = _INITIAL_MODE[personality]
+        self.armed = False
+        self.phase = GROUND
+        self.down_m = 0.0
+        self.takeoff_alt_m = 0.0
+        self.crashed = False
+        self.home_xy_m = home_xy_m
+        self.setpoint: Setpoint | None = None
+        self.last_setpoint_s = -math.inf
+        self.failsafe = False  # setpoint loss latched until a fresh setpoint
+        self.ground_since_s = 0.0
+        self.locked_step_ms: int | None = None  # lockstep: stamp already accepted for this step
+        self.statustext: list[tuple[int, str]] = []
+        self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_rejected": 0,
+                         "commands": 0, "commands_unsupported": 0, "failsafes": 0, "collisions": 0}
+
+    # ------------------------------------------------------------------ derived state
+    @property
+    def airborne(self) -> bool:
+        return self.phase != GROUND
+
+    @property
+    def offboard_mode(self) -> str:
+        return P.OFFBOARD_MODE[self.personality]
+
+    def under_setpoint_control(self, now_s: float) -> bool:
+        """Armed, in the air, in OFFBOARD/GUIDED and flying a live setpoint (lockstep's
+        "active")."""
+        return (self.armed and self.phase == AIR and not self.crashed and self.mode == self.offboard_mode
+                and self.setpoint is not None and not self.failsafe)
+
+    def custom_mode(self) -> int:
+        return P.MODES[self.personality][self.mode]
+
+    def base_mode(self) -> int:
+        m = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode in ("offboard", "guided", "hold", "loiter", "brake", "takeoff", "land", "rtl"):
+            m |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            m |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        return m
+
+    def system_status(self) -> int:
+        if self.crashed:
+            return mavlink2.MAV_STATE_CRITICAL
+        return mavlink2.MAV_STATE_ACTIVE if self.armed else mavlink2.MAV_STATE_STANDBY
+
+    def landed_state(self) -> int:
+        return {GROUND: mavlink2.MAV_LANDED_STATE_ON_GROUND, TAKEOFF: mavlink2.MAV_LANDED_STATE_TAKEOFF,
+                AIR: mavlink2.MAV_LANDED_STATE_IN_AIR, LANDING: mavlink2.MAV_LANDED_STATE_LANDING}[self.phase]
+
+    def prearm_ok(self) -> bool:
+        return not self.crashed and self.phase == GROUND
+
+    def text(self, severity: int, msg: str) -> None:
+        self.statustext.append((severity, msg[:50]))
+
+    # ------------------------------------------------------------------ modes
+    def set_mode_by_name(self, name: str, now_s: float) -> int:
+        if name not in P.MODES[self.personality]:
+            return DENIED
+        if name == self.mode:
+            return ACCEPTED
+        if self.personality == P.PX4 and name == "offboard":
+            if self.setpoint is None or now_s - self.last_setpoint_s > OFFBOARD_STREAM_ALIVE_S:
+                self.text(mavlink2.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
+                return TEMP_REJECTED
+        if name == "land":
+            return self.land()
+        if name == "takeoff":
+            return self.takeoff(math.nan, now_s)
+        if name in ("hold", "brake", "loiter", "offboard", "guided", "posctl", "stabilize", "althold", "poshold"):
+            self.mode = name
+            self.failsafe = False
+            if name == self.offboard_mode and self.personality == P.ARDUPILOT:
+                self.setpoint = None  # ArduPilot: GUIDED starts with a hold until setpoints arrive
+            return ACCEPTED
+        return DENIED  # modes this SITL does not fly (mission, rtl, acro, ...)
+
+    def set_mode_custom(self, base_mode: float, custom_main: float, custom_sub: float, now_s: float) -> int:
+        """MAV_CMD_DO_SET_MODE / SET_MODE: PX4 main+sub, ArduPilot mode number in main."""
+        if not _finite(base_mode, custom_main, custom_sub):
+            return DENIED
+        if not int(base_mode) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return DENIED
+        main, sub = int(custom_main), int(custom_sub)
+        if self.personality == P.PX4:
+            cm = P.px4_custom_mode(main, sub if main == P.PX4_MAIN_AUTO else 0)
+        else:
+            cm = main
+        name = P.mode_name(self.personality, cm)
+        if name.startswith("unknown"):
+            return DENIED
+        return self.set_mode_by_name(name, now_s)
+
+    # ------------------------------------------------------------------ arming / phases
+    def arm(self, arm: bool, force: bool, now_s: float) -> int:
+        if arm:
+            if self.armed:
+                return ACCEPTED
+            if not self.prearm_ok() and not force:
+                self.text(mavlink2.MAV_SEVERITY_CRITICAL, "Arming denied: pre-arm checks failed")
+                return DENIED
+            self.armed = True
+            self.ground_since_s = now_s
+            self.text(mavlink2.MAV_SEVERITY_INFO, "Armed")
+            return ACCEPTED
+        if not self.armed:
+            return ACCEPTED
+        if self.airborne and not force:
+            self.text(mavlink2.MAV_SEVERITY_WARNING, "Disarming denied: in air")
+            return DENIED
+        self.disarm()
+        return ACCEPTED
+
+    def disarm(self) -> None:
+        self.armed = False
+        self.phase = GROUND
+        self.down_m = 0.0
+        self.setpoint = None
+        self.text(mavlink2.MAV_SEVERITY_INFO, "Disarmed")
+
+    def takeoff(self, alt_m: float, now_s: float, home_alt_m: float = 0.0, amsl: bool = False) -> int:
+        if not self.armed:
+            return DENIED
+        if self.personality == P.ARDUPILOT and self.mode != "guided":
+            return FAILED
+        if self.airborne:
+            return ACCEPTED if self.personality == P.PX4 else FAILED
+        if not math.isfinite(alt_m):
+            alt_m = (self.params["MIS_TAKEOFF_ALT"] if self.personality == P.PX4
+                     else self.params["PILOT_TKOFF_ALT"] / 100.0)
+        elif amsl:
+            alt_m = alt_m - home_alt_m
+        if not 0.5 <= alt_m <= 500.0:
+            return DENIED
+        self.takeoff_alt_m = float(alt_m)
+        self.phase = TAKEOFF
+        if self.personality == P.PX4:
+            self.mode = "takeoff"
+        self.text(mavlink2.MAV_SEVERITY_INFO, f"Takeoff to {alt_m:.1f} m")
+        return ACCEPTED
+
+    def land(self) -> int:
+        if not self.armed:
+            return ACCEPTED if self.phase == GROUND else DENIED
+        self.mode = "land"
+        self.setpoint = None
+        if self.phase == GROUND:
+            return ACCEPTED
+        self.phase = LANDING
+        self.text(mavlink2.MAV_SEVERITY_INFO, "Landing")
+        return ACCEPTED
+
+    # ------------------------------------------------------------------ setpoints
+    def on_setpoint(self, sp: Setpoint, now_s: float, lockstep_step_ms: int | None) -> bool:
+        """A SET_POSITION_TARGET_LOCAL_NED that passed the frame/mask checks. Returns True
+        if it is now the flown setpoint."""
+        if self.personality == P.ARDUPILOT and self.mode != "guided":
+            self.counters["setpoints_ignored"] += 1
+            return False
+        self.counters["setpoints"] += 1
+        self.last_setpoint_s = now_s
+        if self.failsafe:
+            self.failsafe = False
+        if lockstep_step_ms is not None:
+            if self.locked_step_ms == lockstep_step_ms and sp.stamp_ms != lockstep_step_ms:
+                return False  # this step's setpoint is already fixed; a re-send only refreshes
+            if sp.stamp_ms == lockstep_step_ms:
+                self.locked_step_ms = lockstep_step_ms
+        self.setpoint = sp
+        return True
+
+    def check_failsafe(self, now_s: float) -> None:
+        if not (self.armed and self.phase == AIR and self.mode == self.offboard_mode) or self.failsafe:
+            return
+        if self.setpoint is None:
+            return
+        timeout = self.params[_LOSS_PARAM[self.personality]]
+        if now_s - self.last_setpoint_s > timeout:
+            self.failsafe = True
+            self.counters["failsafes"] += 1
+            if self.personality == P.PX4:
+                self.mode = "hold"
+                self.setpoint = None
+                self.text(mavlink2.MAV_SEVERITY_WARNING, "Failsafe: offboard lost, holding")
+            else:
+                self.text(mavlink2.MAV_SEVERITY_WARNING, "Failsafe: guided timeout, stopping")
+
+    def check_auto_disarm(self, now_s: float) -> None:
+        if self.armed and self.phase == GROUND and now_s - self.ground_since_s > self.params[_DISARM_PARAM[self.personality]]:
+            self.disarm()
+            self.text(mavlink2.MAV_SEVERITY_INFO, "Auto-disarmed on ground")
+
+    def flown_velocity(self, heading_rad: float) -> tuple[np.ndarray, float | None]:
+        """(NED velocity setpoint (2,), yaw rate or None) this step; zero velocity and zero
+        yaw rate when not under setpoint control (Hold, Brake, failsafe, collision)."""
+        sp = self.setpoint
+        if (sp is None or self.failsafe or self.crashed or self.phase != AIR
+                or self.mode != self.offboard_mode):
+            return np.zeros(2), 0.0
+        v = np.asarray(sp.vel_m_s, float)
+        if sp.body:
+            c, s = math.cos(heading_rad), math.sin(heading_rad)
+            v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+        if sp.yaw_rate_rad_s is not None:
+            return v, sp.yaw_rate_rad_s
+        if sp.yaw_rad is not None:
+            err = (sp.yaw_rad - heading_rad + math.pi) % (2 * math.pi) - math.pi
+            return v, 4.0 * err  # clipped to Ω_max by setpoint_to_command
+        return v, None
+
+    # ------------------------------------------------------------------ vertical channel
+    def vertical_step(self, dt_s: float, climb_m_s: float, descent_m_s: float, now_s: float) -> None:
+        if self.phase == TAKEOFF:
+            self.down_m = max(-self.takeoff_alt_m, self.down_m - climb_m_s * dt_s)
+            if -self.down_m >= self.takeoff_alt_m - 1e-9:
+                self.phase = AIR
+                if self.personality == P.PX4 and self.mode == "takeoff":
+                    self.mode = "hold"
+        elif self.phase == LANDING:
+            self.down_m = min(0.0, self.down_m + descent_m_s * dt_s)
+            if self.down_m >= 0.0:
+                self.text(mavlink2.MAV_SEVERITY_INFO, "Landed")
+                self.disarm()
+                self.ground_since_s = now_s
+
+    # ------------------------------------------------------------------ params
+    def param_names(self) -> list[str]:
+        return list(self.params)
+
+    def set_param(self, name: str, value: float) -> bool:
+        if name not in self.params or not math.isfinite(value):
+            return False
+        if value < 0 and name not in ():
+            return False
+        self.params[name] = float(value)
+        return True

@@ -1,0 +1,71 @@
+"""Shared fixtures for the SITL / MAVLink link tests: free loopback ports and a SITL
+factory that cleans up after itself."""
+
+from __future__ import annotations
+
+import contextlib
+import random
+import socket
+
+import pytest
+
+from sim_sitl.config import SitlConfig
+from sim_sitl.server import SitlServer
+from uavbridge.scenario import Obstacle, Scenario
+
+
+def free_udp_port() -> int:
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_port_block(n: int) -> int:
+    """A base port B such that B+1..B+n are free UDP ports on loopback right now."""
+    for _ in range(200):
+        base = random.randint(20000, 60000 - n)
+        socks = []
+        try:
+            for p in range(base + 1, base + n + 1):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port block")
+
+
+def open_scenario(**kw) -> Scenario:
+    """An obstacle-free 600 m arena, start in the middle (nothing to hit in the legs)."""
+    base = dict(name="test-open", arena_m=(600.0, 600.0), start_m=(300.0, 300.0), goal_m=(550.0, 550.0),
+                start_heading_rad=0.0)
+    base.update(kw)
+    return Scenario(**base)
+
+
+def wall_scenario() -> Scenario:
+    """One circle 30 m north of the start (for collision and OBSTACLE_DISTANCE tests)."""
+    return open_scenario(obstacles=(Obstacle("circle", (330.0, 300.0), 10.0),))
+
+
+@pytest.fixture
+async def sitl_factory():
+    """``await make(n=1, **SitlConfig kwargs, scenario=...) -> SitlServer`` (ports free)."""
+    servers: list[SitlServer] = []
+
+    async def make(n: int = 1, scenario: Scenario | None = None, **kw) -> SitlServer:
+        kw.setdefault("api_port_base", free_port_block(n))
+        kw.setdefault("gcs_port", free_udp_port())
+        cfg = SitlConfig(n_vehicles=n, **kw)
+        srv = SitlServer(cfg, scenario or open_scenario())
+        await srv.start()
+        servers.append(srv)
+        return srv
+
+    yield make
+    for s in reversed(servers):
+        await s.close()

@@ -1,0 +1,90 @@
+"""Lockstep: a client that answers every LOCAL_POSITION_NED with a setpoint stamped with
+its time_boot_ms flies the SITL deterministically and reproduces the offline simulator
+(same scan, same command, same step) up to the float32 rounding of the wire format."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from uavbridge.config import DEFAULT
+from uavbridge.leader import ApfController, LeaderContext
+from uavbridge.mavlink.link import MavlinkLink, Telemetry
+from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
+from uavbridge.models.metrics import SUCCESS
+from uavbridge.models.sensor import perceive
+from uavbridge.scenario import builtin
+from uavbridge.sim import run_episodes
+
+pytestmark = pytest.mark.timeout(200)
+
+
+def _leader_setpoint(tel: Telemetry, scan_cm: np.ndarray, goal: np.ndarray, ctl) -> tuple[tuple[float, float], float]:
+    """The offline simulator's leader pipeline, fed from MAVLink (a minimal agent)."""
+    cfg = DEFAULT
+    state = np.array([[tel.pos_ned_m[0], tel.pos_ned_m[1], tel.heading_rad, tel.speed_m_s]])
+    rel, mask = perceive(scan_cm[None], cfg.sensor)
+    fo = ctl.act(LeaderContext(state, goal[None], rel, mask))
+    v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
+    cmd = setpoint_to_command(state, v_des, cfg.kin)
+    vel, omega = command_to_setpoint(state, cmd, cfg.kin)
+    return (float(vel[0, 0]), float(vel[0, 1])), float(omega[0])
+
+
+async def _fly_lockstep(sitl_factory, scenario, autopilot: str, steps: int) -> np.ndarray:
+    """Controlled positions (steps, 2) recorded by the SITL, one per world step."""
+    srv = await sitl_factory(1, scenario=scenario, autopilot=autopilot, clock="lockstep", speed=10.0,
+                             lockstep_grace_s=2.0)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", stale_s=5.0)
+    ctl = ApfController(DEFAULT, DEFAULT.apf.k_att_default, DEFAULT.apf.k_rep_default)
+    goal = np.asarray(scenario.goal_m, float)
+    path: list[np.ndarray] = []
+    controlled = asyncio.Event()
+
+    def on_step(_k: int) -> None:
+        if srv.vehicles[0].under_setpoint_control(srv.now_s) or path:
+            path.append(srv.state[0, :2].copy())
+            if len(path) >= steps:
+                controlled.set()
+
+    srv.on_step = on_step
+
+    async def agent() -> None:
+        last = -1
+        while True:
+            tel = await link.next_telemetry(newer_than_ms=last, timeout_s=10)
+            last = tel.time_boot_ms
+            if link.latest_scan is None or -tel.down_m < 4.5:
+                continue
+            vel, omega = _leader_setpoint(tel, link.latest_scan.distances_cm, goal, ctl)
+            await link.send_velocity_setpoint(vel, omega, time_boot_ms=tel.time_boot_ms)
+
+    try:
+        await link.wait_heartbeat(5)
+        await link.arm()
+        await link.takeoff(5.0)
+        task = asyncio.create_task(agent())
+        await link.start_offboard()
+        await asyncio.wait_for(controlled.wait(), 150)
+        task.cancel()
+        assert srv.lockstep_timeouts == 0, "a step waited past the grace: the client was not the clock"
+    finally:
+        await link.close()
+    return np.asarray(path[:steps])
+
+
+@pytest.mark.expensive
+async def test_lockstep_reproduces_offline_simulator(sitl_factory):
+    sc = builtin("several")  # static and moving obstacles
+    steps = 150
+    off = run_episodes([sc], ApfController(DEFAULT, DEFAULT.apf.k_att_default, DEFAULT.apf.k_rep_default),
+                       DEFAULT, record=True)
+    ref = off.leader_path[:, 0]  # (T, 2) position after each step
+    assert len(ref) >= steps
+    got = await _fly_lockstep(sitl_factory, sc, "px4", steps)
+    err = np.linalg.norm(got - ref[:steps], axis=-1)
+    print("max err", err.max(), "path len", np.linalg.norm(got[-1] - got[0]))
+    assert err.max() < 0.05, f"lockstep diverged from the offline simulator: max {err.max():.4f} m"
+    assert np.linalg.norm(got[-1] - got[0]) > 100  # it really flew

@@ -1,0 +1,501 @@
+"""The bridge's asyncio MAVLink link to one vehicle (contract: docs in link_api).
+
+pymavlink's generated codec only (``parse_buffer`` + a file-like writer), UDP through
+``loop.create_datagram_endpoint``; nothing here blocks the event loop.
+
+* ``udpin:HOST:PORT`` listens (the vehicle sends to us, PX4 API-port style; replies go to
+  the last sender); ``udpout:HOST:PORT`` and ``udp:HOST:PORT`` send to HOST:PORT from an
+  ephemeral port (NB: mavutil reads ``udp:`` as listen; this link follows its contract).
+* A setpoint streamer re-sends the latest velocity + yaw-rate setpoint at ``stream_hz``;
+  a watchdog replaces it with a zero-velocity hold when it was not refreshed for
+  ``stale_s``. Re-sent setpoints keep the ``time_boot_ms`` stamp they were made for, so
+  in lockstep they never answer a step they were not computed for.
+* Link loss (no HEARTBEAT for ``link_timeout_s``) is counted; with ``udpin`` the next
+  datagram from any address re-establishes the link (``stats["reconnects"]``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import AsyncIterator
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from uavbridge.mavlink import protocol as P
+
+log = logging.getLogger(__name__)
+
+
+class LinkError(RuntimeError):
+    """A command was refused or timed out; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """Latest LOCAL_POSITION_NED + ATTITUDE (+ HEARTBEAT) snapshot."""
+
+    time_boot_ms: int  # of the LOCAL_POSITION_NED sample (lockstep step stamp)
+    pos_ned_m: tuple[float, float]
+    down_m: float  # LOCAL_POSITION_NED.z (negative = up)
+    vel_ned_m_s: tuple[float, float]
+    heading_rad: float  # ATTITUDE.yaw mapped to [0, 2π)
+    speed_m_s: float  # |(vx, vy)|
+    armed: bool
+    mode: str
+
+
+@dataclass(frozen=True)
+class ObstacleScan:
+    """One OBSTACLE_DISTANCE."""
+
+    time_usec: int
+    distances_cm: np.ndarray  # (72,) uint16
+    increment_deg: float
+    angle_offset_deg: float
+    min_distance_cm: int
+    max_distance_cm: int
+    frame: int
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """("in"|"out", host, port) of ``udpin:H:P`` / ``udpout:H:P`` / ``udp:H:P``."""
+    try:
+        scheme, host, port_s = url.split(":")
+        port = int(port_s)
+    except ValueError:
+        raise ValueError(f"bad MAVLink URL {url!r} (expected udpin:HOST:PORT or udpout:HOST:PORT)") from None
+    if scheme not in ("udpin", "udpout", "udp") or not 0 <= port <= 65535:
+        raise ValueError(f"bad MAVLink URL {url!r} (expected udpin:HOST:PORT or udpout:HOST:PORT)")
+    return ("in" if scheme == "udpin" else "out"), host, port
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, link: "MavlinkLink") -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        self.link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.
+        self.link._stats["tx_errors"] += 1
+
+
+class MavlinkLink:
+    """Asyncio MAVLink link to one vehicle. Build with :meth:`open`."""
+
+    def __init__(self, *, source_system: int, source_component: int, target_system: int | None,
+                 signing_key: bytes | None, stream_hz: float, stale_s: float, link_timeout_s: float) -> None:
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self.target_component = 1
+        self.stream_hz = stream_hz
+        self.stale_s = stale_s
+        self.link_timeout_s = link_timeout_s
+        self.autopilot: str = P.PX4
+        self.latest: Telemetry | None = None
+        self.latest_scan: ObstacleScan | None = None
+        self.armed = False
+        self.mode = "unknown"
+        self.system_status = 0
+        self.amsl_offset_m: float | None = None  # GLOBAL_POSITION_INT alt - relative_alt
+        self.landed_state = 0
+        self._rx = P.RxCounters()
+        self._stats = {"tx_packets": 0, "tx_errors": 0, "reconnects": 0, "link_lost": 0,
+                       "setpoints_sent": 0, "watchdog_holds": 0, "acks": 0}
+        self._mode_dir = "out"
+        self._remote: tuple[str, int] | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._mav = P.new_codec(self._send_bytes, source_system, source_component)
+        if signing_key is not None:
+            # a signed link rejects unsigned input, as the vehicle does
+            P.setup_signing(self._mav, signing_key, sign_outgoing=True)
+        self._hb_event = asyncio.Event()
+        self._tel_event = asyncio.Event()
+        self._tel_seq = 0
+        self._yaw = 0.0
+        self._acks: dict[int, asyncio.Future] = {}
+        self._last_hb_mono = 0.0
+        self._lost = False
+        self._sp: tuple[float, float, float, int] | None = None  # vn, ve, yaw_rate, stamp
+        self._sp_mono = 0.0
+        self._sp_watchdog = False
+        self._tasks: list[asyncio.Task] = []
+        self._closed = False
+        self._boot_mono = time.monotonic()
+
+    # ------------------------------------------------------------------ lifecycle
+    @classmethod
+    async def open(cls, url: str, *, source_system: int = 245, source_component: int = 191,
+                   target_system: int | None = None, signing_key: bytes | None = None,
+                   stream_hz: float = 20.0, stale_s: float = 0.5, link_timeout_s: float = 3.0) -> "MavlinkLink":
+        direction, host, port = parse_url(url)
+        self = cls(source_system=source_system, source_component=source_component, target_system=target_system,
+                   signing_key=signing_key, stream_hz=stream_hz, stale_s=stale_s, link_timeout_s=link_timeout_s)
+        self._mode_dir = direction
+        loop = asyncio.get_running_loop()
+        if direction == "in":
+            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=(host, port))
+        else:
+            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
+            self._remote = (host, port)
+        self._transport = transport  # type: ignore[assignment]
+        self._tasks = [asyncio.create_task(self._gcs_heartbeat(), name="link-heartbeat"),
+                       asyncio.create_task(self._streamer(), name="link-setpoint-streamer"),
+                       asyncio.create_task(self._liveness(), name="link-liveness")]
+        return self
+
+    @property
+    def local_port(self) -> int:
+        assert self._transport is not None
+        return self._transport.get_extra_info("sockname")[1]
+
+    async def close(self) -> None:
+        """Stop the tasks (reverse order of start), then the socket. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for t in reversed(self._tasks):
+            t.cancel()
+        for t in reversed(self._tasks):
+            try:
+                await t
+            except asyncio.CancelledError:
+                pass
+        for fut in self._acks.values():
+            if not fut.done():
+                fut.cancel()
+        if self._transport is not None:
+            self._transport.close()
+        self._tel_event.set()
+
+    async def __aenter__(self) -> "MavlinkLink":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    @property
+    def stats(self) -> dict[str, int]:
+        s = self._rx.as_dict()
+        s.update(self._stats)
+        s["rx_unsigned_rejected"] = self._mav.signing.reject_count
+        return s
+
+    # ------------------------------------------------------------------ I/O
+    def _send_bytes(self, buf: bytes) -> None:
+        if self._transport is None or self._remote is None or self._closed:
+            return
+        self._transport.sendto(buf, self._remote)
+        self._stats["tx_packets"] += 1
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        before = self._rx.rx_packets
+        msgs = P.parse_datagram(self._mav, data, self._rx)
+        self._rx.rx_unsigned_rejected = self._mav.signing.reject_count
+        if not msgs:
+            return
+        if self._mode_dir == "in" and self._rx.rx_packets > before:
+            if self._remote != tuple(addr[:2]):
+                if self._remote is not None:
+                    self._stats["reconnects"] += 1
+                self._remote = tuple(addr[:2])  # type: ignore[assignment]
+        for m in msgs:
+            try:
+                self._handle(m)
+            except Exception:  # a hostile value must never kill the receive path
+                self._rx.rx_bad_values += 1
+                log.debug("dropped %s", m.get_type(), exc_info=True)
+
+    def _handle(self, m) -> None:
+        t = m.get_type()
+        src = m.get_srcSystem()
+        if self.target_system is not None and src != self.target_system:
+            return
+        if t == "HEARTBEAT":
+            if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+                return  # another GCS
+            if self.target_system is None:
+                self.target_system = src
+            self.target_component = m.get_srcComponent()
+            ap = P.personality_of(m.autopilot)
+            if ap is not None:
+                self.autopilot = ap
+            self.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.mode = P.mode_name(self.autopilot, m.custom_mode)
+            self.system_status = m.system_status
+            self._last_hb_mono = time.monotonic()
+            if self._lost:
+                self._lost = False
+                self._stats["reconnects"] += 1
+                log.info("link to system %s back", src)
+            self._hb_event.set()
+        elif t == "LOCAL_POSITION_NED":
+            vals = (m.x, m.y, m.z, m.vx, m.vy)
+            if not P.finite(*vals):
+                self._rx.rx_bad_values += 1
+                return
+            yaw = self._yaw
+            self.latest = Telemetry(
+                time_boot_ms=int(m.time_boot_ms), pos_ned_m=(float(m.x), float(m.y)), down_m=float(m.z),
+                vel_ned_m_s=(float(m.vx), float(m.vy)), heading_rad=yaw, speed_m_s=math.hypot(m.vx, m.vy),
+                armed=self.armed, mode=self.mode)
+            self._tel_seq += 1
+            ev, self._tel_event = self._tel_event, asyncio.Event()
+            ev.set()
+        elif t == "ATTITUDE":
+            if P.finite(m.yaw):
+                self._yaw = float(m.yaw) % (2 * math.pi)
+            else:
+                self._rx.rx_bad_values += 1
+        elif t == "OBSTACLE_DISTANCE":
+            self.latest_scan = ObstacleScan(
+                time_usec=int(m.time_usec), distances_cm=np.asarray(m.distances, dtype=np.uint16),
+                increment_deg=float(m.increment_f or m.increment), angle_offset_deg=float(m.angle_offset),
+                min_distance_cm=int(m.min_distance), max_distance_cm=int(m.max_distance), frame=int(m.frame))
+        elif t == "COMMAND_ACK":
+            self._stats["acks"] += 1
+            fut = self._acks.get(m.command)
+            if fut is not None and not fut.done():
+                if m.result == mavlink2.MAV_RESULT_IN_PROGRESS:
+                    return
+                fut.set_result(m.result)
+        elif t == "GLOBAL_POSITION_INT":
+            self.amsl_offset_m = (m.alt - m.relative_alt) / 1000.0
+        elif t == "EXTENDED_SYS_STATE":
+            self.landed_state = m.landed_state
+
+
+    # ------------------------------------------------------------------ background tasks
+    async def _gcs_heartbeat(self) -> None:
+        """1 Hz GCS heartbeat (vehicles use it for their own GCS-link-loss checks)."""
+        while True:
+            self._mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     mavlink2.MAV_STATE_ACTIVE)
+            await asyncio.sleep(1.0)
+
+    async def _liveness(self) -> None:
+        while True:
+            await asyncio.sleep(0.25)
+            if self._last_hb_mono and not self._lost and time.monotonic() - self._last_hb_mono > self.link_timeout_s:
+                self._lost = True
+                self._hb_event.clear()
+                self._stats["link_lost"] += 1
+                log.warning("link to system %s lost (no HEARTBEAT for %.1f s)", self.target_system, self.link_timeout_s)
+
+    async def _streamer(self) -> None:
+        period = 1.0 / self.stream_hz
+        while True:
+            await asyncio.sleep(period)
+            if self._sp is None:
+                continue
+            vn, ve, wr, stamp = self._sp
+            if time.monotonic() - self._sp_mono > self.stale_s:
+                if not self._sp_watchdog:
+                    self._sp_watchdog = True
+                    self._stats["watchdog_holds"] += 1
+                    log.warning("setpoint stale for %.2f s: streaming a zero-velocity hold", self.stale_s)
+                vn, ve, wr = 0.0, 0.0, 0.0
+            self._send_setpoint(vn, ve, wr, stamp)
+
+    # ------------------------------------------------------------------ setpoints
+    def _time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._boot_mono) * 1000) & 0xFFFFFFFF
+
+    def _send_setpoint(self, vn: float, ve: float, yaw_rate: float, stamp_ms: int) -> None:
+        if self.target_system is None:
+            return
+        self._mav.set_position_target_local_ned_send(
+            stamp_ms & 0xFFFFFFFF, self.target_system, self.target_component, mavlink2.MAV_FRAME_LOCAL_NED,
+            P.TYPEMASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate)
+        self._stats["setpoints_sent"] += 1
+
+    def set_velocity_setpoint(self, vel_ned_m_s: tuple[float, float], yaw_rate_rad_s: float,
+                              time_boot_ms: int | None = None) -> None:
+        """Latest wins; the streamer re-sends it at ``stream_hz``."""
+        vn, ve = float(vel_ned_m_s[0]), float(vel_ned_m_s[1])
+        wr = float(yaw_rate_rad_s)
+        if not P.finite(vn, ve, wr):
+            raise ValueError(f"non-finite setpoint {vel_ned_m_s}, {yaw_rate_rad_s}")
+        stamp = self._time_boot_ms() if time_boot_ms is None else int(time_boot_ms)
+        self._sp = (vn, ve, wr, stamp)
+        self._sp_mono = time.monotonic()
+        if self._sp_watchdog:
+            self._sp_watchdog = False
+            log.info("setpoints fresh again")
+
+    async def send_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s, time_boot_ms: int) -> None:
+        """Send NOW, stamped with the telemetry ``time_boot_ms`` it answers (lockstep)."""
+        self.set_velocity_setpoint(vel_ned_m_s, yaw_rate_rad_s, time_boot_ms)
+        vn, ve, wr, stamp = self._sp  # type: ignore[misc]
+        self._send_setpoint(vn, ve, wr, stamp)
+
+    def clear_setpoint(self) -> None:
+        """Stop streaming setpoints (the vehicle's own failsafe takes over)."""
+        self._sp = None
+
+    # ------------------------------------------------------------------ commands
+    async def wait_heartbeat(self, timeout_s: float = 10.0) -> int:
+        try:
+            await asyncio.wait_for(self._hb_event.wait(), timeout_s)
+        except asyncio.TimeoutError:
+            raise LinkError(f"no HEARTBEAT within {timeout_s} s") from None
+        assert self.target_system is not None
+        return self.target_system
+
+    async def command_long(self, command: int, params: tuple[float, ...] = (), *, timeout_s: float = 5.0,
+                           retry_s: float = 0.5) -> int:
+        """COMMAND_LONG with retransmission until a final COMMAND_ACK; returns MAV_RESULT."""
+        if self.target_system is None:
+            await self.wait_heartbeat(timeout_s)
+        p = (list(params) + [0.0] * 7)[:7]
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        self._acks[command] = fut
+        deadline = time.monotonic() + timeout_s
+        try:
+            confirmation = 0
+            while True:
+                self._mav.command_long_send(self.target_system, self.target_component, command, confirmation, *p)
+                confirmation = min(confirmation + 1, 255)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkError(f"no COMMAND_ACK for command {command} within {timeout_s} s")
+                try:
+                    return await asyncio.wait_for(asyncio.shield(fut), min(retry_s, left))
+                except asyncio.TimeoutError:
+                    continue
+        finally:
+            if self._acks.get(command) is fut:
+                del self._acks[command]
+
+    async def _command_ok(self, command: int, params: tuple[float, ...], what: str, timeout_s: float) -> None:
+        res = await self.command_long(command, params, timeout_s=timeout_s)
+        if res != mavlink2.MAV_RESULT_ACCEPTED:
+            name = mavlink2.enums["MAV_RESULT"][res].name if res in mavlink2.enums["MAV_RESULT"] else str(res)
+            raise LinkError(f"{what} refused: {name}")
+
+    async def _wait_for(self, pred, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                raise LinkError(f"timed out after {timeout_s} s waiting for {what}")
+            await asyncio.sleep(0.02)
+
+    async def request_rates(self, rates_hz: dict[int, float]) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL per message id (rate 0 = stop)."""
+        for msg_id, hz in rates_hz.items():
+            interval_us = -1.0 if hz <= 0 else 1e6 / hz
+            await self._command_ok(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us),
+                                   f"SET_MESSAGE_INTERVAL({msg_id})", 5.0)
+
+    async def set_mode(self, name: str, timeout_s: float = 5.0) -> None:
+        """MAV_CMD_DO_SET_MODE to a named mode of this personality; waits for HEARTBEAT."""
+        table = P.MODES[self.autopilot]
+        if name not in table:
+            raise LinkError(f"mode {name!r} unknown to {self.autopilot}")
+        cm = table[name]
+        if self.autopilot == P.PX4:
+            params = (float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((cm >> 16) & 0xFF), float((cm >> 24) & 0xFF))
+        else:
+            params = (float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(cm))
+        await self._command_ok(mavlink2.MAV_CMD_DO_SET_MODE, params, f"mode {name}", timeout_s)
+        await self._wait_for(lambda: self.mode == name, timeout_s, f"mode {name}")
+
+    async def arm(self, timeout_s: float = 5.0) -> None:
+        await self._command_ok(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", timeout_s)
+        await self._wait_for(lambda: self.armed, timeout_s, "armed")
+
+    async def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
+        await self._command_ok(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else 0.0),
+                               "disarming", timeout_s)
+        await self._wait_for(lambda: not self.armed, timeout_s, "disarmed")
+
+    def _altitude_m(self) -> float:
+        return -self.latest.down_m if self.latest is not None else 0.0
+
+    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
+        """Climb to ``alt_m`` above home; returns when within 0.3 m of it."""
+        if self.autopilot == P.ARDUPILOT:
+            if self.mode != "guided":
+                await self.set_mode("guided")
+            param7 = float(alt_m)  # ArduCopter: relative altitude
+        else:
+            if self.amsl_offset_m is None:
+                await self._wait_for(lambda: self.amsl_offset_m is not None, 5.0, "GLOBAL_POSITION_INT")
+            param7 = float(alt_m) + float(self.amsl_offset_m)  # PX4: AMSL
+        await self._command_ok(mavlink2.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, param7),
+                               "takeoff", min(timeout_s, 5.0))
+        await self._wait_for(lambda: self._altitude_m() >= alt_m - 0.3, timeout_s, f"altitude {alt_m} m")
+
+    async def start_offboard(self, timeout_s: float = 5.0) -> None:
+        """PX4: stream the current setpoint first (PX4 refuses OFFBOARD otherwise), then
+        OFFBOARD. ArduPilot: GUIDED (setpoints are only accepted there)."""
+        if self._sp is None:
+            self.set_velocity_setpoint((0.0, 0.0), 0.0)
+        elif time.monotonic() - self._sp_mono > self.stale_s:
+            self._sp_mono = time.monotonic()  # starting offboard refreshes an idle hold setpoint
+        if self.autopilot == P.PX4:
+            vn, ve, wr, stamp = self._sp  # type: ignore[misc]
+            for _ in range(3):
+                self._send_setpoint(vn, ve, wr, stamp)
+                await asyncio.sleep(1.0 / self.stream_hz)
+        await self.set_mode(P.OFFBOARD_MODE[self.autopilot], timeout_s)
+
+    async def hold(self) -> None:
+        """PX4 Hold / ArduPilot BRAKE; the setpoint stream stops."""
+        self.clear_setpoint()
+        await self.set_mode(P.HOLD_MODE[self.autopilot])
+
+    async def land(self, timeout_s: float = 60.0) -> None:
+        """MAV_CMD_NAV_LAND; returns when landed and disarmed."""
+        self.clear_setpoint()
+        await self._command_ok(mavlink2.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan),
+                               "land", min(timeout_s, 5.0))
+        await self._wait_for(lambda: not self.armed, timeout_s, "landed and disarmed")
+
+    # ------------------------------------------------------------------ telemetry
+    async def _wait_new(self, seq: int, timeout_s: float) -> None:
+        """Wait until a LOCAL_POSITION_NED newer than sample number ``seq`` arrived."""
+        deadline = time.monotonic() + timeout_s
+        while self._tel_seq <= seq and not self._closed:
+            ev = self._tel_event
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LinkError(f"no new LOCAL_POSITION_NED within {timeout_s} s")
+            try:
+                await asyncio.wait_for(ev.wait(), left)
+            except asyncio.TimeoutError:
+                raise LinkError(f"no new LOCAL_POSITION_NED within {timeout_s} s") from None
+        if self._closed:
+            raise LinkError("link closed")
+
+    async def next_telemetry(self, newer_than_ms: int | None = None, timeout_s: float = 5.0) -> Telemetry:
+        """The next LOCAL_POSITION_NED sample; with ``newer_than_ms``, the first (possibly
+        already received) sample stamped after it."""
+        deadline = time.monotonic() + timeout_s
+        if newer_than_ms is not None and self.latest is not None and self.latest.time_boot_ms > newer_than_ms:
+            return self.latest
+        while True:
+            await self._wait_new(self._tel_seq, max(0.0, deadline - time.monotonic()))
+            t = self.latest
+            assert t is not None
+            if newer_than_ms is None or t.time_boot_ms > newer_than_ms:
+                return t
+
+    async def telemetry_stream(self) -> AsyncIterator[Telemetry]:
+        """Every new LOCAL_POSITION_NED (a slow consumer sees the latest; none twice).
+        Ends when the link closes."""
+        seq = self._tel_seq
+        while not self._closed:
+            try:
+                await self._wait_new(seq, 1e9)
+            except LinkError:
+                return
+            seq = self._tel_seq
+            assert self.latest is not None
+            yield self.latest

@@ -1,0 +1,244 @@
+"""MAVLink protocol constants and datagram codec helpers shared by the link and the SITL.
+
+Pure protocol knowledge: named type-mask flags, the flight-mode encodings of the two
+personalities (PX4 custom main/sub modes, ArduCopter mode numbers), and a datagram parser
+that turns one UDP payload into decoded messages plus drop counters, never raising.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+# ----------------------------------------------------------------------------- type mask
+# SET_POSITION_TARGET_LOCAL_NED.type_mask: a set bit means "ignore this field"
+# (MAVLink common.xml POSITION_TARGET_TYPEMASK).
+POSITION_TARGET_TYPEMASK_X_IGNORE = 1
+POSITION_TARGET_TYPEMASK_Y_IGNORE = 2
+POSITION_TARGET_TYPEMASK_Z_IGNORE = 4
+POSITION_TARGET_TYPEMASK_VX_IGNORE = 8
+POSITION_TARGET_TYPEMASK_VY_IGNORE = 16
+POSITION_TARGET_TYPEMASK_VZ_IGNORE = 32
+POSITION_TARGET_TYPEMASK_AX_IGNORE = 64
+POSITION_TARGET_TYPEMASK_AY_IGNORE = 128
+POSITION_TARGET_TYPEMASK_AZ_IGNORE = 256
+POSITION_TARGET_TYPEMASK_FORCE_SET = 512
+POSITION_TARGET_TYPEMASK_YAW_IGNORE = 1024
+POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE = 2048
+
+POSITION_IGNORE = (POSITION_TARGET_TYPEMASK_X_IGNORE | POSITION_TARGET_TYPEMASK_Y_IGNORE
+                   | POSITION_TARGET_TYPEMASK_Z_IGNORE)
+VELOCITY_IGNORE = (POSITION_TARGET_TYPEMASK_VX_IGNORE | POSITION_TARGET_TYPEMASK_VY_IGNORE
+                   | POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+ACCEL_IGNORE = (POSITION_TARGET_TYPEMASK_AX_IGNORE | POSITION_TARGET_TYPEMASK_AY_IGNORE
+                | POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+
+#: Velocity + yaw rate (ArduPilot "Copter guided mode commands": use velocity and yaw
+#: rate, ignore position, acceleration and yaw) = 0x05C7.
+TYPEMASK_VELOCITY_YAW_RATE = POSITION_IGNORE | ACCEL_IGNORE | POSITION_TARGET_TYPEMASK_YAW_IGNORE
+#: Velocity only (yaw and yaw rate ignored) = 0x0DC7.
+TYPEMASK_VELOCITY = TYPEMASK_VELOCITY_YAW_RATE | POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+#: Velocity + absolute yaw (MAVSDK's VelocityNedYaw) = 0x09C7.
+TYPEMASK_VELOCITY_YAW = POSITION_IGNORE | ACCEL_IGNORE | POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+# ----------------------------------------------------------------------------- personalities
+PX4 = "px4"
+ARDUPILOT = "ardupilot"
+
+# PX4 custom mode: main mode in bits 16..23, sub mode in bits 24..31 (px4_custom_mode.h).
+PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO = 1, 2, 3, 4
+PX4_MAIN_ACRO, PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED = 5, 6, 7
+PX4_SUB_AUTO_READY, PX4_SUB_AUTO_TAKEOFF, PX4_SUB_AUTO_LOITER = 1, 2, 3
+PX4_SUB_AUTO_MISSION, PX4_SUB_AUTO_RTL, PX4_SUB_AUTO_LAND = 4, 5, 6
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+#: mode name -> PX4 custom_mode
+PX4_MODES: dict[str, int] = {
+    "manual": px4_custom_mode(PX4_MAIN_MANUAL),
+    "altctl": px4_custom_mode(PX4_MAIN_ALTCTL),
+    "posctl": px4_custom_mode(PX4_MAIN_POSCTL),
+    "offboard": px4_custom_mode(PX4_MAIN_OFFBOARD),
+    "stabilized": px4_custom_mode(PX4_MAIN_STABILIZED),
+    "acro": px4_custom_mode(PX4_MAIN_ACRO),
+    "ready": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_READY),
+    "takeoff": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF),
+    "hold": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+    "mission": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION),
+    "rtl": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
+    "land": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
+}
+
+#: mode name -> ArduCopter mode number (ArduCopter/mode.h)
+ARDUPILOT_MODES: dict[str, int] = {
+    "stabilize": 0, "acro": 1, "althold": 2, "auto": 3, "guided": 4, "loiter": 5,
+    "rtl": 6, "land": 9, "poshold": 16, "brake": 17,
+}
+
+MODES: dict[str, dict[str, int]] = {PX4: PX4_MODES, ARDUPILOT: ARDUPILOT_MODES}
+#: the mode a setpoint-controlled vehicle flies in, and where it holds
+OFFBOARD_MODE = {PX4: "offboard", ARDUPILOT: "guided"}
+HOLD_MODE = {PX4: "hold", ARDUPILOT: "brake"}
+
+MAV_AUTOPILOT = {PX4: mavlink2.MAV_AUTOPILOT_PX4, ARDUPILOT: mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA}
+
+
+def personality_of(autopilot_enum: int) -> str | None:
+    for name, val in MAV_AUTOPILOT.items():
+        if val == autopilot_enum:
+            return name
+    return None
+
+
+def mode_name(personality: str, custom_mode: int) -> str:
+    """Mode name of a HEARTBEAT custom_mode ("unknown(N)" if not in the table)."""
+    table = MODES.get(personality, {})
+    if personality == PX4:
+        main = (custom_mode >> 16) & 0xFF
+        sub = (custom_mode >> 24) & 0xFF
+        if main != PX4_MAIN_AUTO:
+            custom_mode = px4_custom_mode(main)  # sub mode only matters for AUTO
+        else:
+            custom_mode = px4_custom_mode(main, sub)
+    for name, val in table.items():
+        if val == custom_mode:
+            return name
+    return f"unknown({custom_mode})"
+
+
+# ----------------------------------------------------------------------------- codec helpers
+class CallbackWriter:
+    """File-like object for ``MAVLink(file=...)``: ``write(buf)`` calls ``send(bytes)``."""
+
+    def __init__(self, send: Callable[[bytes], None]) -> None:
+        self._send = send
+
+    def write(self, buf: bytes) -> None:
+        self._send(bytes(buf))
+
+
+def new_codec(send: Callable[[bytes], None], source_system: int, source_component: int) -> mavlink2.MAVLink:
+    mav = mavlink2.MAVLink(CallbackWriter(send), srcSystem=source_system, srcComponent=source_component)
+    mav.robust_parsing = True
+    return mav
+
+
+def setup_signing(mav: mavlink2.MAVLink, key: bytes, *, sign_outgoing: bool = True,
+                  allow_unsigned: Callable[[int], bool] | None = None, link_id: int = 0,
+                  timestamp_10us: int | None = None) -> None:
+    """MAVLink 2 signing on a codec: 32-byte key; unsigned messages accepted only where
+    ``allow_unsigned(msgid)`` says so (default: none)."""
+    if len(key) != 32:
+        raise ValueError("a MAVLink 2 signing key is 32 bytes")
+    import time
+
+    mav.signing.secret_key = bytes(key)
+    mav.signing.sign_outgoing = sign_outgoing
+    mav.signing.link_id = link_id
+    # signing timestamp: 10 µs units since 2015-01-01 (MAVLink signing spec)
+    if timestamp_10us is None:
+        timestamp_10us = int((time.time() - 1420070400) * 100_000)
+    mav.signing.timestamp = timestamp_10us
+    mav.signing.allow_unsigned_callback = (
+        (lambda _m, msgid: bool(allow_unsigned(msgid))) if allow_unsigned else (lambda _m, _id: False))
+
+
+def load_key_file(path: str) -> bytes:
+    """A signing key file: 32 raw bytes, or 64 hex digits, or any text (SHA-256 of it,
+    like MAVProxy's ``signing setup PASSPHRASE``)."""
+    import hashlib
+
+    data = open(path, "rb").read()
+    if len(data) == 32:
+        return data
+    text = data.strip()
+    try:
+        if len(text) == 64:
+            return bytes.fromhex(text.decode("ascii"))
+    except (ValueError, UnicodeDecodeError):
+        pass
+    if not text:
+        raise ValueError(f"{path}: empty signing key file")
+    return hashlib.sha256(text).digest()
+
+
+@dataclass
+class RxCounters:
+    """Receive-side robustness counters of one codec (monotonic)."""
+
+    rx_datagrams: int = 0
+    rx_packets: int = 0
+    rx_bad_crc: int = 0
+    rx_bad_frames: int = 0  # bad length / incompat flags / undecodable
+    rx_garbage_bytes: int = 0  # bytes skipped before a frame marker
+    rx_truncated: int = 0  # datagrams ending inside a frame
+    rx_oversized: int = 0  # datagrams longer than any MAVLink frame could be
+    rx_unknown_msgid: int = 0
+    rx_unsigned_rejected: int = 0
+    rx_bad_values: int = 0  # decoded frames whose fields were non-finite / out of range
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+#: largest MAVLink 2 frame: 10 header + 255 payload + 2 CRC + 13 signature
+MAX_FRAME_BYTES = 280
+#: largest datagram accepted (several frames may share one)
+MAX_DATAGRAM_BYTES = 8192
+
+
+def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> list:
+    """Decode every complete frame in one UDP payload; count and drop the rest.
+
+    Each datagram is parsed on its own (a frame never spans datagrams on UDP), so a
+    truncated frame cannot corrupt the next datagram. Never raises.
+    """
+    counters.rx_datagrams += 1
+    if len(data) > MAX_DATAGRAM_BYTES:
+        counters.rx_oversized += 1
+        return []
+    out = []
+    try:
+        msgs = mav.parse_buffer(data) or []
+    except Exception:  # robust_parsing makes this rare; never let bytes kill a loop
+        msgs = []
+        counters.rx_bad_frames += 1
+    for m in msgs:
+        mid = m.get_msgId() if hasattr(m, "get_msgId") else None
+        if isinstance(m, mavlink2.MAVLink_bad_data):
+            reason = str(getattr(m, "reason", ""))
+            if "prefix" in reason:
+                counters.rx_garbage_bytes += len(m.data)
+            elif "CRC" in reason:
+                counters.rx_bad_crc += 1
+            elif "signature" in reason:
+                counters.rx_unsigned_rejected += 1
+            else:
+                counters.rx_bad_frames += 1
+            continue
+        if isinstance(m, mavlink2.MAVLink_unknown) or mid is None or mid < 0:
+            counters.rx_unknown_msgid += 1
+            continue
+        counters.rx_packets += 1
+        out.append(m)
+    if mav.buf_len() > 0:  # a frame was cut short at the end of the datagram
+        counters.rx_truncated += 1
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    return out
+
+
+def finite(*values: float) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+__all__ = [n for n in dir() if n.isupper() or n in (
+    "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "new_codec", "setup_signing",
+    "load_key_file", "RxCounters", "parse_datagram", "finite")]
