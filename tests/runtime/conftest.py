@@ -1,0 +1,218 @@
+"""Shared fixtures of the runtime tests: a loopback Zenoh bus, and an in-memory fake of
+the SITL + MAVLink link (the link contract's API and lockstep protocol, no sockets) so
+the agents' logic is tested apart from the real SITL."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from uavbridge.config import Config
+from uavbridge.models import kinematics as kin_mod
+from uavbridge.models.control import setpoint_to_command
+from uavbridge.models.sensor import scan_cm
+from uavbridge.models.world import step_obstacles
+from uavbridge.runtime.bus import Bus, BusConfig
+from uavbridge.scenario import Scenario
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def bus_config(request) -> BusConfig:
+    return BusConfig(swarm=f"t{abs(hash(request.node.nodeid)) % 10**8}")
+
+
+@pytest.fixture
+async def bus(bus_config):
+    async with Bus(bus_config) as b:
+        yield b
+
+
+# ------------------------------------------------------------------- fake SITL + link
+@dataclass(frozen=True)
+class FakeTelemetry:
+    time_boot_ms: int
+    pos_ned_m: tuple[float, float]
+    down_m: float
+    vel_ned_m_s: tuple[float, float]
+    heading_rad: float
+    speed_m_s: float
+    armed: bool
+    mode: str
+
+
+@dataclass(frozen=True)
+class FakeScan:
+    time_usec: int
+    distances_cm: np.ndarray
+    increment_deg: float = 5.0
+    angle_offset_deg: float = 0.0
+    min_distance_cm: int = 1
+    max_distance_cm: int = 6000
+    frame: int = 1
+
+
+class FakeLink:
+    """The contract's MavlinkLink, in memory, attached to one FakeSitl vehicle."""
+
+    def __init__(self, sitl: "FakeSitl", row: int):
+        self.sitl, self.row = sitl, row
+        self.latest = None
+        self.latest_scan = None
+        self.stats = {"rx_packets": 0, "tx_packets": 0}
+        self._queue: asyncio.Queue = asyncio.Queue()
+        self.setpoint = ((0.0, 0.0), 0.0, None)
+        self.closed = False
+
+    # what the SITL calls
+    def deliver(self, scan, tel) -> None:
+        self._queue.put_nowait((scan, tel))
+
+    async def wait_heartbeat(self, timeout_s: float = 10.0) -> int:
+        return self.row + 1
+
+    async def arm(self, timeout_s: float = 5.0) -> None:
+        self.sitl.armed[self.row] = True
+
+    async def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
+        self.sitl.armed[self.row] = False
+
+    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
+        self.sitl.mode[self.row] = "takeoff"
+        await self.sitl.wait_steps(3)
+        self.sitl.mode[self.row] = "hold"
+
+    async def start_offboard(self, timeout_s: float = 5.0) -> None:
+        self.sitl.mode[self.row] = "offboard"
+
+    async def hold(self) -> None:
+        self.sitl.mode[self.row] = "hold"
+
+    async def land(self, timeout_s: float = 60.0) -> None:
+        self.sitl.mode[self.row] = "land"
+        await self.sitl.wait_steps(2)
+        self.sitl.armed[self.row] = False
+        self.sitl.landed[self.row] = True
+
+    def set_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s) -> None:
+        self.setpoint = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), None)
+
+    async def send_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s, time_boot_ms: int) -> None:
+        self.stats["tx_packets"] += 1
+        self.setpoint = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), int(time_boot_ms))
+        self.sitl.answered()
+
+    async def telemetry_stream(self):
+        while True:
+            scan, tel = await self._queue.get()
+            self.latest_scan, self.latest = scan, tel
+            self.stats["rx_packets"] += 2
+            yield tel
+
+    async def close(self) -> None:
+        self.closed = True
+
+
+class FakeSitl:
+    """N vehicles of one scenario, stepped in lockstep: step k's scan + telemetry go out,
+    the world advances once every vehicle in offboard has answered with a setpoint
+    stamped k. Obstacles stay frozen until the first vehicle is under setpoint control."""
+
+    def __init__(self, sc: Scenario, cfg: Config, formation: bool = True):
+        self.sc, self.cfg = sc, cfg
+        cc = sc.consensus(cfg.consensus)
+        if formation:
+            starts = sc.formation_starts(cc)
+            starts[cc.leader_id - 1] = sc.start_m
+        else:
+            starts = np.array([sc.start_m])
+        n = len(starts)
+        self.state = np.zeros((n, 4))
+        self.state[:, :2] = starts
+        self.state[:, 2] = sc.heading_rad
+        self.world = sc.world()
+        self.links = [FakeLink(self, i) for i in range(n)]
+        self.armed = [False] * n
+        self.mode = ["hold"] * n
+        self.landed = [False] * n
+        self.k = 0
+        self.flying_started = False
+        self._answer = asyncio.Event()
+        self._step_event = asyncio.Event()
+        self.path: list[np.ndarray] = []
+
+    def answered(self) -> None:
+        self._answer.set()
+
+    async def wait_steps(self, n: int) -> None:
+        target = self.k + n
+        while self.k < target:
+            self._step_event.clear()
+            await self._step_event.wait()
+
+    async def run(self, grace_s: float = 2.0) -> None:
+        kin = self.cfg.kin
+        lo, hi = self.world.arena_min_m[0], self.world.arena_max_m[0]
+        while True:
+            stamp = self.k * 100
+            scans = scan_cm(self.state[None, :, :2], self.world, self.cfg.sensor)[0]
+            vel = kin_mod.velocity_ned(self.state)
+            for i, link in enumerate(self.links):
+                link.deliver(FakeScan(stamp * 1000, scans[i]), FakeTelemetry(
+                    stamp, (float(self.state[i, 0]), float(self.state[i, 1])), -10.0,
+                    (float(vel[i, 0]), float(vel[i, 1])), float(self.state[i, 2]), float(self.state[i, 3]),
+                    self.armed[i], self.mode[i]))
+            active = [i for i in range(len(self.links)) if self.armed[i] and self.mode[i] == "offboard"]
+            deadline = asyncio.get_running_loop().time() + grace_s
+            while active and any(self.links[i].setpoint[2] != stamp for i in active):
+                self._answer.clear()
+                left = deadline - asyncio.get_running_loop().time()
+                if left <= 0:
+                    break
+                try:
+                    await asyncio.wait_for(self._answer.wait(), left)
+                except TimeoutError:
+                    break
+            if not active:
+                await asyncio.sleep(0.002)
+            cmd = np.zeros((len(self.links), 2))
+            for i in active:
+                v, w, _ = self.links[i].setpoint
+                cmd[i] = setpoint_to_command(self.state[i], np.array(v), kin, np.array(w))
+            new = kin_mod.step(self.state, cmd, kin, lo, hi)
+            for i in range(len(self.links)):
+                if i in active:
+                    self.state[i] = new[i]
+                else:
+                    self.state[i, 3] = 0.0
+            if active:
+                self.flying_started = True
+            if self.flying_started:
+                self.world = step_obstacles(self.world, kin.dt_s)
+            self.path.append(self.state[:, :2].copy())
+            self.k += 1
+            self._step_event.set()
+
+
+@pytest.fixture
+def fake_sitl():
+    """Factory: make(scenario, cfg) -> FakeSitl whose run task is cancelled at teardown."""
+    tasks = []
+
+    def make(sc: Scenario, cfg: Config, formation: bool = True) -> FakeSitl:
+        sitl = FakeSitl(sc, cfg, formation)
+        tasks.append(asyncio.get_running_loop().create_task(sitl.run()))
+        return sitl
+
+    yield make
+    for t in tasks:
+        t.cancel()

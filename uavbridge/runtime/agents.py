@@ -1,0 +1,594 @@
+"""Onboard agents: a leader and followers, each owning one vehicle through its MAVLink link.
+
+An agent knows what an onboard computer knows: its own telemetry and range sensor
+(LOCAL_POSITION_NED + ATTITUDE + OBSTACLE_DISTANCE over MAVLink), the mission (goal,
+geofence, formation offsets and topology) and what it hears from its neighbours over Zenoh.
+It never reads the simulator's world.
+
+The decisions are pure functions of those inputs (:class:`LeaderCore`, :class:`FollowerCore`),
+built only from the shared models, in the offline simulator's order:
+
+* leader: scan -> ``perceive`` -> injected ``LeaderController`` -> ``force_to_velocity``
+  -> ``setpoint_to_command`` -> ``command_to_setpoint`` -> velocity + yaw-rate setpoint;
+* follower: eq 21 (``consensus_accel``) on its topology neighbours from their estimates at
+  the control instant + ``obstacle_accel`` from its own scan + ``separation_accel`` from
+  every vehicle heard -> ``follower_accel`` -> ``accel_to_velocity`` ->
+  ``setpoint_to_command`` -> ``command_to_setpoint``.
+
+:class:`Agent` is the asyncio shell: it publishes its state on every LOCAL_POSITION_NED,
+feeds the samples it hears through fault injection, sequence checks and the estimators,
+and runs the lifecycle (heartbeat, arm, takeoff, offboard, fly, hold, land, disarm).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from uavbridge.config import Config, ConsensusConfig
+from uavbridge.leader import LeaderContext, LeaderController
+from uavbridge.models import consensus as cons
+from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
+from uavbridge.models.kinematics import velocity_ned
+from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, OUTCOME_NAMES
+from uavbridge.models.sensor import perceive
+from uavbridge.models.world import empty_world, out_of_bounds
+from uavbridge.runtime.bus import Bus, VehiclePublisher
+from uavbridge.runtime.estimator import KfConfig, make_estimator
+from uavbridge.runtime.faults import FaultConfig, FaultInjector
+from uavbridge.runtime.wire import Flags, SequenceGate, StateSample, WireError
+from uavbridge.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+LEADER, FOLLOWER = "leader", "follower"
+
+
+# ---------------------------------------------------------------------------- mission
+@dataclass(frozen=True)
+class Mission:
+    """What every onboard computer is told before the flight (not the world)."""
+
+    goal_m: tuple[float, float]
+    goal_radius_m: float
+    max_steps: int
+    arena_max_m: tuple[float, float]  # geofence [north extent, east extent], m
+    consensus: ConsensusConfig
+    takeoff_alt_m: float = 10.0
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, cfg: Config, takeoff_alt_m: float = 10.0) -> "Mission":
+        return cls(tuple(map(float, sc.goal_m)), float(sc.goal_radius_m), int(sc.max_steps),
+                   tuple(map(float, sc.arena_max_m)), sc.consensus(cfg.consensus), takeoff_alt_m)
+
+    def role_of(self, uav_id: int) -> str:
+        return LEADER if uav_id == self.consensus.leader_id else FOLLOWER
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One control step: the setpoint sent and what produced it."""
+
+    vel_ned_m_s: tuple[float, float]
+    yaw_rate_rad_s: float
+    cmd: tuple[float, float]  # [a_c, ω_c] the setpoint reproduces
+    gains: tuple[float, float, float] = (math.nan, math.nan, math.nan)  # k_att, k_rep, θ
+
+
+def state_from_telemetry(tel: Any) -> np.ndarray:
+    """(4,) unicycle state [north_m, east_m, heading_rad, speed_m_s] from a Telemetry."""
+    return np.array([tel.pos_ned_m[0], tel.pos_ned_m[1], tel.heading_rad, tel.speed_m_s], float)
+
+
+class ScanLayoutError(ValueError):
+    pass
+
+
+def scan_distances_cm(scan: Any, cfg: Config) -> np.ndarray:
+    """(72,) distances in the sensor model's layout (sector k at k·increment, NED frame).
+
+    A scan with another increment or offset cannot be perceived by the shared model.
+    """
+    s = cfg.sensor
+    d = np.asarray(scan.distances_cm)
+    if d.shape != (s.sectors,) or abs(float(scan.increment_deg) - s.increment_deg) > 1e-6 \
+            or abs(float(scan.angle_offset_deg)) > 1e-6:
+        raise ScanLayoutError(f"OBSTACLE_DISTANCE layout {d.shape}, {scan.increment_deg}°, "
+                              f"offset {scan.angle_offset_deg}° is not the sensor model's")
+    return d
+
+
+def scan_clearance_m(dist_cm: np.ndarray, cfg: Config) -> float:
+    """Nearest obstacle surface minus the vehicle radius, from a scan (inf when none)."""
+    valid = dist_cm[dist_cm <= cfg.sensor.max_distance_cm]
+    if valid.size == 0:
+        return math.inf
+    return float(valid.min()) / 100.0 - cfg.kin.vehicle_radius_m
+
+
+def onboard_outcome(state: np.ndarray, dist_cm: np.ndarray, steps: int, mission: Mission, cfg: Config) -> int:
+    """The leader's own verdict after ``steps`` steps, in the offline simulator's priority
+    (collision > success > out of bounds > timeout). Collision: a range return closer than
+    the vehicle's radius; out of bounds: on the geofence (eq 9's clip)."""
+    pos = state[None, None, :2]
+    out = RUNNING
+    if steps >= mission.max_steps:
+        out = TIMEOUT
+    if out_of_bounds(pos, empty_world(1, mission.arena_max_m))[0, 0]:
+        out = OUT_OF_BOUNDS
+    if math.dist(state[:2], mission.goal_m) <= mission.goal_radius_m:
+        out = SUCCESS
+    valid = dist_cm[dist_cm <= cfg.sensor.max_distance_cm]
+    if valid.size and float(valid.min()) < cfg.kin.vehicle_radius_m * 100.0:
+        out = COLLISION
+    return out
+
+
+# ---------------------------------------------------------------------------- pure cores
+class LeaderCore:
+    """The leader's decision from its own state and scan (B = 1 through the shared models)."""
+
+    def __init__(self, cfg: Config, mission: Mission, controller: LeaderController):
+        self.cfg = cfg
+        self.mission = mission
+        self.controller = controller
+        self.goal = np.array([mission.goal_m], float)
+        controller.reset(1)
+
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray) -> Decision:
+        cfg = self.cfg
+        st = state[None, :]
+        rel, mask = perceive(dist_cm[None, :], cfg.sensor)
+        fo = self.controller.act(LeaderContext(st, self.goal, rel, mask))
+        v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
+        cmd = setpoint_to_command(st, v_des, cfg.kin)
+        vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
+        g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
+        return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
+                        (float(cmd[0, 0]), float(cmd[0, 1])), g)
+
+
+class FollowerCore:
+    """eq 21 + own obstacle repulsion + separation, for one follower (0-based row = id − 1)."""
+
+    def __init__(self, cfg: Config, mission: Mission, uav_id: int):
+        self.cfg = cfg
+        self.cc = mission.consensus
+        self.uav_id = uav_id
+        self.topo = cons.Topology.from_config(self.cc)
+        self.row = uav_id - 1
+        self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
+
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray,
+               heard: dict[int, tuple[np.ndarray, np.ndarray]]) -> Decision:
+        """``heard``: uav id -> (pos (2,), vel (2,)) estimates at the control instant."""
+        cfg, cc, topo = self.cfg, self.cc, self.topo
+        st = state[None, :]
+        p_i = st[0, :2]
+        v_i = velocity_ned(st)[0]
+        nb = [(j, w) for j, w in self.neighbours if (j + 1) in heard]
+        if nb:
+            p_j = np.array([heard[j + 1][0] for j, _ in nb])
+            v_j = np.array([heard[j + 1][1] for j, _ in nb])
+            off_j = topo.offsets_m[[j for j, _ in nb]]
+            w = np.array([w for _, w in nb])
+            u = cons.consensus_accel(p_i, v_i, topo.offsets_m[self.row], p_j, v_j, off_j, w, cc.k_p, cc.k_v)
+        else:
+            u = np.zeros(2)
+        rel, mask = perceive(dist_cm[None, :], cfg.sensor)
+        u = u + cons.obstacle_accel(rel, mask, cc)[0]
+        others = [heard[k][0] for k in sorted(heard) if k != self.uav_id]
+        if others:
+            po = np.array(others)
+            u = u + cons.separation_accel(p_i, po, np.ones(len(others), bool), cc, cfg.kin)
+        u = cons.follower_accel(u, 0.0, 0.0, cc)
+        v_des = cons.accel_to_velocity(v_i[None], u[None], cfg.kin)
+        cmd = setpoint_to_command(st, v_des, cfg.kin)
+        vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
+        return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
+                        (float(cmd[0, 0]), float(cmd[0, 1])))
+
+
+# ---------------------------------------------------------------------------- the link we need
+class Link(Protocol):
+    """The part of ``uavbridge.mavlink.link.MavlinkLink`` an agent uses (see link_api)."""
+
+    latest: Any
+    latest_scan: Any
+    stats: dict
+
+    async def wait_heartbeat(self, timeout_s: float = 10.0) -> int: ...
+    async def arm(self, timeout_s: float = 5.0) -> None: ...
+    async def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None: ...
+    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None: ...
+    async def start_offboard(self, timeout_s: float = 5.0) -> None: ...
+    async def hold(self) -> None: ...
+    async def land(self, timeout_s: float = 60.0) -> None: ...
+    def set_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s) -> None: ...
+    async def send_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s, time_boot_ms: int) -> None: ...
+    def telemetry_stream(self): ...
+    async def close(self) -> None: ...
+
+
+# ---------------------------------------------------------------------------- agent shell
+@dataclass(frozen=True)
+class AgentConfig:
+    uav_id: int
+    mission: Mission
+    cfg: Config = Config()
+    use_kf: bool = True
+    kf: KfConfig = KfConfig()
+    faults: FaultConfig = FaultConfig()
+    #: lockstep: followers wait (up to sync_timeout_s of wall time) until every present
+    #: vehicle's sample for this step has arrived, so the flight is deterministic
+    lockstep: bool = False
+    sync_timeout_s: float = 0.5
+    stale_ms: int = 1000
+    #: wait for every present agent to be airborne before switching to offboard
+    start_barrier_s: float = 30.0
+    expected_ids: tuple[int, ...] = ()
+
+    @property
+    def role(self) -> str:
+        return self.mission.role_of(self.uav_id)
+
+
+@dataclass
+class FlightLog:
+    """Per-step record of one vehicle (lists of equal length, one row per control step)."""
+
+    stamp_ms: list[int] = field(default_factory=list)
+    pos_m: list[tuple[float, float]] = field(default_factory=list)
+    heading_rad: list[float] = field(default_factory=list)
+    speed_m_s: list[float] = field(default_factory=list)
+    cmd: list[tuple[float, float]] = field(default_factory=list)
+    gains: list[tuple[float, float, float]] = field(default_factory=list)
+    clearance_m: list[float] = field(default_factory=list)
+    heard: list[dict[int, tuple[float, float]]] = field(default_factory=list)  # neighbour estimates
+
+    def to_json(self) -> dict:
+        return {"stamp_ms": self.stamp_ms, "pos_m": self.pos_m, "heading_rad": self.heading_rad,
+                "speed_m_s": self.speed_m_s, "cmd": self.cmd,
+                "gains": [[None if math.isnan(x) else x for x in g] for g in self.gains],
+                "clearance_m": [None if math.isinf(c) else c for c in self.clearance_m]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "FlightLog":
+        f = cls()
+        f.stamp_ms = list(d["stamp_ms"])
+        f.pos_m = [tuple(p) for p in d["pos_m"]]
+        f.heading_rad = list(d["heading_rad"])
+        f.speed_m_s = list(d["speed_m_s"])
+        f.cmd = [tuple(c) for c in d["cmd"]]
+        f.gains = [tuple(math.nan if x is None else x for x in g) for g in d["gains"]]
+        f.clearance_m = [math.inf if c is None else c for c in d["clearance_m"]]
+        return f
+
+
+@dataclass
+class AgentResult:
+    uav_id: int
+    role: str
+    outcome: str  # leader: success|collision|out_of_bounds|timeout|stopped; follower: its end
+    steps: int
+    log: FlightLog
+    drops: dict[str, int]
+    link_stats: dict[str, int]
+    tick_latency_us: list[float]
+    sync_timeouts: int
+    landed: bool
+    error: str | None = None
+
+    def to_json(self) -> dict:
+        return {"uav_id": self.uav_id, "role": self.role, "outcome": self.outcome, "steps": self.steps,
+                "drops": self.drops, "link_stats": self.link_stats, "sync_timeouts": self.sync_timeouts,
+                "landed": self.landed, "error": self.error, "log": self.log.to_json(),
+                "tick_latency_us": self.tick_latency_us}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "AgentResult":
+        return cls(d["uav_id"], d["role"], d["outcome"], d["steps"], FlightLog.from_json(d["log"]),
+                   d["drops"], d["link_stats"], d.get("tick_latency_us", []), d["sync_timeouts"],
+                   d["landed"], d.get("error"))
+
+
+class Agent:
+    """One vehicle's onboard agent. ``await agent.run(stop)`` flies the whole lifecycle.
+
+    Construct with the link and the bus (injected: tests pass fakes); a leader needs the
+    ``LeaderController`` (the CLI builds it: APF, apf-escape or a policy's ``.gains``).
+    """
+
+    def __init__(self, ac: AgentConfig, link: Link, bus: Bus, controller: LeaderController | None = None):
+        self.ac = ac
+        self.link = link
+        self.bus = bus
+        self.cfg = ac.cfg
+        self.mission = ac.mission
+        self.role = ac.role
+        if self.role == LEADER:
+            if controller is None:
+                raise ValueError("the leader agent needs a LeaderController")
+            self.core: LeaderCore | FollowerCore = LeaderCore(ac.cfg, ac.mission, controller)
+        else:
+            self.core = FollowerCore(ac.cfg, ac.mission, ac.uav_id)
+        self.gate = SequenceGate(ac.stale_ms)
+        self.faults = FaultInjector(ac.faults, salt=ac.uav_id)
+        self.estimators: dict[int, Any] = {}
+        self.latest_heard: dict[int, StateSample] = {}
+        self.heard_stamp: dict[int, int] = {}  # newest stamp heard per sender (before faults)
+        self.laggards: set[int] = set()
+        self.heard_ever: set[int] = set()
+        self.heard_flags: dict[int, tuple[int, Flags]] = {}
+        self.drops: collections.Counter[str] = collections.Counter()
+        self.log = FlightLog()
+        self.tick_latency_us: list[float] = []
+        self.bus_latency_us: list[float] = []
+        self.sync_timeouts = 0
+        self.flying = False  # setpoint control on
+        self.done = asyncio.Event()  # the flight is over (for this agent)
+        self.outcome = "running"
+        self.steps = 0
+        self.k0_ms: int | None = None
+        self.now_ms = 0
+        self.flags = Flags.LEADER if self.role == LEADER else Flags(0)
+        self.ready_ids: set[int] = set()
+        self.leader_done: StateSample | None = None
+        self.pub: VehiclePublisher | None = None
+        self._heard_event = asyncio.Event()
+        self._scan_error_logged = False
+
+    # -- inbound: Zenoh samples -----------------------------------------------------
+    def on_sample(self, s: StateSample, recv_ns: int) -> None:
+        if s.sender_id == self.ac.uav_id:
+            return
+        self.heard_ever.add(s.sender_id)
+        self.heard_flags[s.sender_id] = (s.stamp_ms, s.flags)
+        self.heard_stamp[s.sender_id] = max(self.heard_stamp.get(s.sender_id, -1), s.stamp_ms)
+        self.laggards.discard(s.sender_id)
+        if s.flags & Flags.READY:
+            self.ready_ids.add(s.sender_id)
+        if s.flags & Flags.LEADER and s.flags & Flags.DONE:
+            self.leader_done = s
+        self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
+        self._heard_event.set()
+        if not self.faults.admit(s):
+            self.drops["injected_loss"] += 1
+            return
+        if self.faults.delay_ms > 0:
+            self.faults.push(s)
+        else:
+            self._accept(s)
+
+    def _accept(self, s: StateSample) -> None:
+        try:
+            self.gate.accept(s, self.now_ms if self.flying else None)
+        except WireError as exc:
+            self.drops[exc.reason] += 1
+            return
+        est = self.estimators.get(s.sender_id)
+        if est is None:
+            est = self.estimators[s.sender_id] = make_estimator(self.ac.use_kf, self.ac.kf)
+        est.update(s)
+        self.latest_heard[s.sender_id] = s
+
+    def on_presence(self, uav_id: int, present: bool) -> None:
+        if not present and uav_id != self.ac.uav_id:
+            log.info("uav %d: uav %d left", self.ac.uav_id, uav_id)
+            self.estimators.pop(uav_id, None)
+            self.latest_heard.pop(uav_id, None)
+            self.gate.forget(uav_id)
+            self.heard_stamp.pop(uav_id, None)
+            self._heard_event.set()
+
+    async def _sync(self, stamp_ms: int) -> None:
+        """Lockstep: wait until every present vehicle's sample for ``stamp_ms`` was heard."""
+        deadline = time.monotonic() + self.ac.sync_timeout_s
+        while True:
+            waiting = [i for i in self.bus.present if i != self.ac.uav_id and i not in self.laggards
+                       and self.heard_stamp.get(i, -1) < stamp_ms]
+            if not waiting:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.sync_timeouts += 1
+                self.laggards.update(waiting)
+                log.debug("uav %d: no step-%d sample from %s", self.ac.uav_id, stamp_ms, waiting)
+                return
+            self._heard_event.clear()
+            try:
+                await asyncio.wait_for(self._heard_event.wait(), left)
+            except TimeoutError:
+                pass
+
+    # -- outbound ----------------------------------------------------------------------------
+    def _publish(self, tel: Any, clearance_m: float) -> None:
+        if self.pub is None:
+            return
+        state = state_from_telemetry(tel)
+        vel = velocity_ned(state)
+        flags = self.flags
+        if tel.armed:
+            flags |= Flags.ARMED
+        if tel.mode == "offboard" or tel.mode == "guided":
+            flags |= Flags.OFFBOARD
+        self.pub.put(StateSample(self.ac.uav_id, self.pub.next_seq(), int(tel.time_boot_ms),
+                                 time.time_ns() // 1000, (float(state[0]), float(state[1])),
+                                 (float(vel[0]), float(vel[1])), float(state[2]), float(state[3]),
+                                 clearance_m, flags))
+
+    # -- control -------------------------------------------------------------------------
+    async def _on_telemetry(self, tel: Any) -> None:
+        self.now_ms = int(tel.time_boot_ms)
+        scan = self.link.latest_scan
+        dist_cm = None
+        clearance = math.inf
+        if scan is not None:
+            try:
+                dist_cm = scan_distances_cm(scan, self.cfg)
+                clearance = scan_clearance_m(dist_cm, self.cfg)
+            except ScanLayoutError as exc:
+                if not self._scan_error_logged:
+                    log.error("uav %d: %s; holding", self.ac.uav_id, exc)
+                    self._scan_error_logged = True
+        self._publish(tel, clearance)
+        if not self.flying or self.done.is_set():
+            return
+        if dist_cm is None:
+            self.link.set_velocity_setpoint((0.0, 0.0), 0.0)  # no sensor: do not move
+            return
+        in_offboard = tel.mode in ("offboard", "guided")
+        if self.k0_ms is None:
+            if in_offboard and self.ac.lockstep:
+                # a common first step: the first one at which every present vehicle is
+                # under setpoint control (all agents decide on the same samples)
+                await self._sync(self.now_ms)
+                others = [i for i in self.bus.present if i != self.ac.uav_id]
+                in_offboard = all(self.heard_flags.get(i, (-1, Flags(0)))[0] == self.now_ms
+                                  and self.heard_flags[i][1] & Flags.OFFBOARD for i in others)
+            if not in_offboard:
+                await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
+                return
+            self.k0_ms = self.now_ms
+        elif not in_offboard:  # the vehicle left setpoint control (crash, failsafe, pilot)
+            self._finish(f"left_offboard:{tel.mode}", self.steps, ok=False)
+            return
+        steps = int(round((self.now_ms - self.k0_ms) / (self.cfg.kin.dt_s * 1000)))
+        state = state_from_telemetry(tel)
+        if self.role == LEADER:
+            if steps > 0:
+                out = onboard_outcome(state, dist_cm, steps, self.mission, self.cfg)
+                if out != RUNNING:
+                    self._finish(OUTCOME_NAMES[out], steps, ok=out == SUCCESS)
+                    return
+            t0 = time.perf_counter_ns()
+            dec = self.core.decide(state, dist_cm)
+            heard_log = {}
+        else:
+            if self.leader_done is not None:
+                ok = not (self.leader_done.flags & Flags.FAILED)
+                self._finish("leader_done" if ok else "leader_failed", steps, ok=ok)
+                return
+            if self.mission.consensus.leader_id in self.heard_ever and \
+                    self.mission.consensus.leader_id not in self.bus.present:
+                self._finish("leader_lost", steps, ok=False)
+                return
+            if steps >= self.mission.max_steps + 50:
+                self._finish("timeout", steps, ok=False)
+                return
+            if self.ac.lockstep:
+                await self._sync(self.now_ms)
+            t0 = time.perf_counter_ns()
+            for s in self.faults.release(self.now_ms):
+                self._accept(s)
+            t_s = self.now_ms / 1000.0
+            heard = {i: est.predict_to(t_s) for i, est in self.estimators.items() if est.t_s is not None}
+            dec = self.core.decide(state, dist_cm, heard)
+            heard_log = {i: (float(p[0]), float(p[1])) for i, (p, _v) in heard.items()}
+        await self.link.send_velocity_setpoint(dec.vel_ned_m_s, dec.yaw_rate_rad_s, self.now_ms)
+        self.tick_latency_us.append((time.perf_counter_ns() - t0) / 1000.0)
+        self.steps = steps
+        lg = self.log
+        lg.stamp_ms.append(self.now_ms)
+        lg.pos_m.append((float(state[0]), float(state[1])))
+        lg.heading_rad.append(float(state[2]))
+        lg.speed_m_s.append(float(state[3]))
+        lg.cmd.append(dec.cmd)
+        lg.gains.append(dec.gains)
+        lg.clearance_m.append(clearance)
+        lg.heard.append(heard_log)
+
+    def _finish(self, outcome: str, steps: int, ok: bool) -> None:
+        self.outcome = outcome
+        self.steps = steps
+        self.flags |= Flags.DONE
+        if not ok:
+            self.flags |= Flags.FAILED
+        self.link.set_velocity_setpoint((0.0, 0.0), 0.0)
+        self.done.set()
+        log.info("uav %d (%s): %s after %d steps", self.ac.uav_id, self.role, outcome, steps)
+
+    def stop(self, reason: str = "stopped") -> None:
+        """Ctrl-C / SIGTERM: end the flight now (the lifecycle then lands)."""
+        if not self.done.is_set():
+            self._finish(reason, self.steps, ok=False)
+
+    # -- lifecycle ----------------------------------------------------------------------
+    async def _telemetry_loop(self) -> None:
+        async for tel in self.link.telemetry_stream():
+            await self._on_telemetry(tel)
+
+    async def _wait_start(self) -> None:
+        """Every expected (else present) agent airborne and ready, or the barrier times out."""
+        deadline = time.monotonic() + self.ac.start_barrier_s
+        while not self.done.is_set():
+            want = set(self.ac.expected_ids or self.bus.present) - {self.ac.uav_id}
+            if want <= self.ready_ids:
+                return
+            if time.monotonic() > deadline:
+                log.warning("uav %d: starting without %s", self.ac.uav_id, sorted(want - self.ready_ids))
+                return
+            await asyncio.sleep(0.02)
+
+    async def run(self, stop: asyncio.Event | None = None) -> AgentResult:
+        error = None
+        landed = False
+        self.pub = self.bus.declare_vehicle(self.ac.uav_id)
+        self.bus.add_state_listener(self.on_sample)
+        self.bus.add_presence_listener(self.on_presence)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tele = tg.create_task(self._telemetry_loop())
+                watcher = tg.create_task(self._watch_stop(stop)) if stop is not None else None
+                try:
+                    landed = await self._lifecycle()
+                finally:
+                    tele.cancel()
+                    if watcher is not None:
+                        watcher.cancel()
+        except* Exception as eg:
+            error = "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
+            log.error("uav %d: %s", self.ac.uav_id, error)
+        finally:
+            self.bus.remove_state_listener(self.on_sample)
+            self.pub.close()
+        return AgentResult(self.ac.uav_id, self.role, self.outcome, self.steps, self.log, dict(self.drops),
+                           dict(getattr(self.link, "stats", {}) or {}), self.tick_latency_us,
+                           self.sync_timeouts, landed, error)
+
+    async def _watch_stop(self, stop: asyncio.Event) -> None:
+        await stop.wait()
+        self.stop()
+
+    async def _lifecycle(self) -> bool:
+        """heartbeat -> arm -> takeoff -> (all ready) -> offboard -> fly -> hold -> land."""
+        link = self.link
+        await link.wait_heartbeat()
+        if self.done.is_set():
+            return False
+        await link.arm()
+        try:
+            await link.takeoff(self.mission.takeoff_alt_m)
+            self.flags |= Flags.READY
+            await self._wait_start()
+            if not self.done.is_set():
+                link.set_velocity_setpoint((0.0, 0.0), 0.0)
+                self.flying = True
+                await link.start_offboard()
+                await self.done.wait()
+        finally:
+            self.flying = False
+            try:
+                link.set_velocity_setpoint((0.0, 0.0), 0.0)
+                await link.hold()
+            except Exception as exc:
+                log.warning("uav %d: hold failed: %s", self.ac.uav_id, exc)
+            await link.land()  # returns when landed and disarmed
+        return True
