@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,6 +93,18 @@ def check_layout(path: Path, meta: dict[str, Any], obs_dim: int) -> None:
     if obs_dim != cur.dim:
         raise ArtifactError(f"{path}: takes {obs_dim}-wide observations but layout {version!r} is {cur.dim} wide; "
                             "refusing to fly it")
+
+
+def _check_zip(path: Path) -> None:
+    """.pt and .ts files are zip archives whose members carry CRC-32s; torch does not check
+    them on load, so a flipped weight byte would load silently. Check them here."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except Exception as exc:  # BadZipFile, OSError, EOFError, UnicodeDecodeError, struct.error, ...
+        raise ArtifactError(f"{path}: truncated or corrupted archive ({_one_line(exc)})") from None
+    if bad is not None:
+        raise ArtifactError(f"{path}: corrupted archive (CRC mismatch in {bad})")
 
 
 def _check_manifest(path: Path) -> None:
@@ -204,6 +217,8 @@ def load_policy_artifact(path: str | Path, verify_manifest: bool = True, onnx_th
         raise ArtifactError(f"{path}: no such policy file")
     if verify_manifest:
         _check_manifest(path)
+    if kind != "onnx":
+        _check_zip(path)
     if kind == "checkpoint":
         meta, dim, module, run = _load_checkpoint(path)
     elif kind == "torchscript":

@@ -1,0 +1,99 @@
+"""Export round trip of each artefact: files, manifest, metadata, the documented signature."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from deploy.export import (ARTIFACT_FORMAT, FORMATS, MANIFEST_FORMAT, ONNX_META_KEY, export_policy, quiet_jit,
+                           sha256_file)
+from deploy.loader import load_policy_artifact
+
+
+
+def test_export_writes_every_artefact_and_a_manifest_with_their_sha256(exported):
+    manifest = json.loads(exported.manifest.read_text())
+    assert manifest["format"] == MANIFEST_FORMAT
+    assert set(manifest["files"]) == {"leader.ts", "leader.onnx"}
+    for name, entry in manifest["files"].items():
+        path = exported.out / name
+        assert entry["sha256"] == sha256_file(path)
+        assert entry["bytes"] == path.stat().st_size
+    assert not list(exported.out.glob("*.tmp")) and not list(exported.out.glob("*.data"))
+
+
+@pytest.mark.parametrize("name", ["ts", "onnx", "checkpoint"])
+def test_round_trip_metadata_and_layout(exported, layout, name):
+    path = getattr(exported, name)
+    pol = load_policy_artifact(path)
+    assert pol.kind == {"ts": "torchscript", "onnx": "onnx", "checkpoint": "checkpoint"}[name]
+    assert pol.layout_version == layout.version
+    assert pol.layout_hash == layout.hash
+    assert pol.obs_dim == layout.dim
+    if name != "checkpoint":
+        meta = pol.metadata
+        assert meta["format"] == ARTIFACT_FORMAT
+        assert meta["action_ranges"] == {"k_att": [0.3, 1.5], "k_rep": [50.0, 300.0]}
+        assert meta["training"] == {"seed": 7, "env_steps": 1234, "train_wall_s": 5.5, "command": "pytest"}
+        assert meta["code_commit"] == "0" * 40
+        assert meta["source_policy"]["sha256"] == sha256_file(exported.checkpoint)
+        assert f"float32[B, {layout.dim}]" in meta["signature"]
+
+
+@pytest.mark.parametrize("batch", [1, 7, 300])
+def test_every_artefact_takes_any_batch_and_returns_physical_gains(exported, layout, random_obs, batch):
+    obs = random_obs(layout.dim, batch, seed=batch)
+    ref = load_policy_artifact(exported.checkpoint).gains(obs)
+    for path in (exported.ts, exported.onnx):
+        got = load_policy_artifact(path).gains(obs)
+        assert got.shape == (batch, 4) and got.dtype == np.float32
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    assert np.all((ref[:, 0] >= 0.3 - 1e-6) & (ref[:, 0] <= 1.5 + 1e-6))
+    assert np.all((ref[:, 1] >= 50.0 - 1e-4) & (ref[:, 1] <= 300.0 + 1e-4))
+    np.testing.assert_allclose(np.hypot(ref[:, 2], ref[:, 3]), 1.0, atol=1e-6)
+
+
+def test_torchscript_is_frozen_and_carries_metadata_as_extra_files(exported, layout):
+    extra = {"metadata.json": ""}
+    with quiet_jit():
+        mod = torch.jit.load(str(exported.ts), _extra_files=extra)
+    assert json.loads(extra["metadata.json"])["obs_layout_hash"] == layout.hash
+    assert not list(mod.parameters())  # frozen: weights are constants
+    with pytest.raises(Exception, match="obs must be float32"):
+        mod(torch.zeros(1, layout.dim + 1))
+
+
+def test_onnx_has_a_dynamic_batch_axis_and_metadata(exported, layout):
+    model = onnx.load(str(exported.onnx))
+    (inp,) = model.graph.input
+    dims = inp.type.tensor_type.shape.dim
+    assert dims[0].dim_param and not dims[0].dim_value  # symbolic batch
+    assert dims[1].dim_value == layout.dim
+    props = {p.key: p.value for p in model.metadata_props}
+    assert json.loads(props[ONNX_META_KEY])["obs_layout_version"] == layout.version
+
+
+def test_export_of_one_format_only(make_checkpoint, tmp_path):
+    res = export_policy(make_checkpoint(), tmp_path / "ts-only", formats=("torchscript",), verify_samples=100)
+    assert sorted(p.name for p in (tmp_path / "ts-only").iterdir()) == ["leader.ts", "manifest.json"]
+    assert list(res.manifest["files"]) == ["leader.ts"]
+    assert FORMATS == ("torchscript", "onnx")
+
+
+def test_cli_export_and_its_one_line_errors(make_checkpoint, tmp_path, capsys):
+    from uavbridge.cli import main
+
+    ckpt = make_checkpoint()
+    assert main(["export", "--policy", str(ckpt), "--out", str(tmp_path / "cli"), "--verify-samples", "200", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert json.loads(out.strip().splitlines()[-1])["files"]["leader.onnx"]["sha256"] == sha256_file(tmp_path / "cli" / "leader.onnx")
+    for argv, needle in [(["--policy", str(tmp_path / "missing.pt")], "no such policy file"),
+                         (["--policy", str(tmp_path / "cli" / "leader.ts")], "needs a .pt checkpoint"),
+                         (["--policy", str(ckpt), "--format", "tflite"], "unknown export format")]:
+        assert main(["export", *argv, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1 and "Traceback" not in err
