@@ -191,7 +191,9 @@ class SitlServer:
         self._tasks: list[asyncio.Task] = []
         self._touching = np.zeros((n, n), bool)
         self._movers_running = False
+        self._hb_state: dict[int, tuple] = {}
         self.steps_done = 0
+        self.heartbeats_sent = 0  # by the 1 Hz timer
         self.lockstep_timeouts = 0
         self.started_wall = time.monotonic()
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
@@ -304,6 +306,7 @@ class SitlServer:
                 for link in (api, gcs):
                     if link is not None:
                         self._send_heartbeat(link)
+                        self.heartbeats_sent += 1
             nxt += 1.0
             delay = nxt - time.monotonic()
             if delay < -1.0:
@@ -445,6 +448,17 @@ class SitlServer:
                 self._flush_text(link, v)
                 link.flush()
             self.vehicles[i].statustext.clear()
+            self._heartbeat_if_changed(self.vehicles[i])
+
+    def _heartbeat_if_changed(self, v: Vehicle) -> None:
+        """An extra HEARTBEAT right after an arming or mode change (the 1 Hz timer runs
+        regardless), so clients see the new state without waiting up to a second."""
+        key = (v.armed, v.mode, v.system_status())
+        if self._hb_state.get(v.sysid) != key:
+            self._hb_state[v.sysid] = key
+            for link in self.links[v.sysid - 1]:
+                if link is not None:
+                    self._send_heartbeat(link)
 
     def _flush_text(self, link: VehicleLink, v: Vehicle) -> None:
         for sev, text in v.statustext:
@@ -538,6 +552,7 @@ class SitlServer:
             else:
                 res = v.set_mode_custom(m.base_mode, cm, 0, self.now_s)
             link.mav.command_ack_send(mavlink2.MAVLINK_MSG_ID_SET_MODE, res, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+            self._heartbeat_if_changed(v)
             self._wake_lockstep()
         elif t == "PARAM_REQUEST_LIST":
             if m.target_system in (0, v.sysid):
@@ -576,6 +591,7 @@ class SitlServer:
         v = link.vehicle
         self._flush_text(link, v)
         v.statustext.clear()
+        self._heartbeat_if_changed(v)
         self._wake_lockstep()
 
     def _wake_lockstep(self) -> None:

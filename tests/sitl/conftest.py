@@ -3,53 +3,12 @@ factory that cleans up after itself."""
 
 from __future__ import annotations
 
-import contextlib
-import random
-import socket
-
 import pytest
+from sitl_helpers import free_port_block, free_udp_port, open_scenario
 
 from sim_sitl.config import SitlConfig
 from sim_sitl.server import SitlServer
-from uavbridge.scenario import Obstacle, Scenario
-
-
-def free_udp_port() -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_block(n: int) -> int:
-    """A base port B such that B+1..B+n are free UDP ports on loopback right now."""
-    for _ in range(200):
-        base = random.randint(20000, 60000 - n)
-        socks = []
-        try:
-            for p in range(base + 1, base + n + 1):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
-
-
-def open_scenario(**kw) -> Scenario:
-    """An obstacle-free 600 m arena, start in the middle (nothing to hit in the legs)."""
-    base = dict(name="test-open", arena_m=(600.0, 600.0), start_m=(300.0, 300.0), goal_m=(550.0, 550.0),
-                start_heading_rad=0.0)
-    base.update(kw)
-    return Scenario(**base)
-
-
-def wall_scenario() -> Scenario:
-    """One circle 30 m north of the start (for collision and OBSTACLE_DISTANCE tests)."""
-    return open_scenario(obstacles=(Obstacle("circle", (330.0, 300.0), 10.0),))
+from uavbridge.scenario import Scenario
 
 
 @pytest.fixture
@@ -69,3 +28,39 @@ async def sitl_factory():
     yield make
     for s in reversed(servers):
         await s.close()
+
+
+@pytest.fixture
+def sitl_process(tmp_path):
+    """``start(*cli_args) -> (Popen, ports dict)``: the real `python -m sim_sitl` entry
+    point in a subprocess; terminated (then killed) at teardown."""
+    import json
+    import subprocess
+    import sys
+    import time
+
+    procs: list[subprocess.Popen] = []
+
+    def start(*args: str, timeout_s: float = 20.0):
+        ports_file = tmp_path / f"ports{len(procs)}.json"
+        with open(tmp_path / f"sitl{len(procs)}.log", "wb") as log:
+            p = subprocess.Popen([sys.executable, "-m", "sim_sitl", "--ports-file", str(ports_file), *args],
+                                 stdout=log, stderr=subprocess.STDOUT)
+        procs.append(p)
+        deadline = time.monotonic() + timeout_s
+        while not ports_file.exists():
+            if p.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"SITL did not start: {(tmp_path / f'sitl{len(procs) - 1}.log').read_text()}")
+            time.sleep(0.05)
+        time.sleep(0.05)
+        return p, json.loads(ports_file.read_text())
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()

@@ -1,0 +1,87 @@
+"""MAVSDK (the native `mavsdk` 4.x binding, C++ core in-process) flies a vehicle of each
+personality of the real `python -m sim_sitl` entry point: telemetry + health, arm,
+takeoff, offboard NED and body velocity legs, land."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from sitl_helpers import free_port_block
+
+mavsdk = pytest.importorskip("mavsdk", minversion="4.0")  # a declared dev dependency
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed, VelocityNedYaw  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
+
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(150)]
+
+HOME = (47.397742, 8.545594, 488.0)
+
+
+async def _until(get, pred, timeout_s: float, what: str):
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        val = await get()
+        if pred(val):
+            return val
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError(f"timed out waiting for {what}: last {val}")
+        await asyncio.sleep(0.1)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_mavsdk_flies_both_personalities(sitl_process, autopilot):
+    base = free_port_block(1)
+    _proc, ports = sitl_process("-n", "1", "--autopilot", autopilot, "--api-port-base", str(base),
+                                "--gcs-port", "0", "--scenario", "open", "--home", "%f,%f,%f" % HOME)
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{base + 1}")
+        system = await sdk.first_autopilot(timeout_s=10.0)
+        assert system is not None, "MAVSDK saw no autopilot"
+        assert await system.get_system_id() == 1
+        tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+
+        health = await _until(tel.health, lambda h: h.is_armable and h.is_global_position_ok, 10, "health")
+        assert health.is_local_position_ok and health.is_gyrometer_calibration_ok
+        pos = await _until(tel.position, lambda p: not math.isnan(p.latitude_deg), 10, "position")
+        # the "open" built-in scenario starts a few hundred metres from the NED origin
+        assert abs(pos.latitude_deg - HOME[0]) < 0.01 and abs(pos.longitude_deg - HOME[1]) < 0.01
+        assert pos.absolute_altitude_m == pytest.approx(HOME[2], abs=0.5)
+
+        await act.arm()
+        await _until(tel.armed, bool, 5, "armed")
+        await act.set_takeoff_altitude(5.0)
+        await act.takeoff()
+        await _until(tel.position, lambda p: p.relative_altitude_m > 4.7, 15, "takeoff altitude")
+        await _until(tel.in_air, bool, 5, "in air")
+
+        await off.set_velocity_ned(VelocityNedYaw(5.0, 0.0, 0.0, 0.0))
+        await off.start()
+        await _until(tel.flight_mode, lambda m: m == FlightMode.OFFBOARD, 5, "offboard mode")
+        # the vehicle starts heading for the scenario goal (north-east): it turns north
+        await _until(tel.velocity_ned, lambda v: abs(v.north_m_s - 5.0) < 0.2 and abs(v.east_m_s) < 0.2, 8,
+                     "north 5 m/s")
+        assert (await tel.heading()).heading_deg == pytest.approx(0.0, abs=3.0) or \
+            (await tel.heading()).heading_deg == pytest.approx(360.0, abs=3.0)
+
+        # body leg: 4 m/s forward while yawing at 30 deg/s -> heading sweeps to the east
+        h0 = (await tel.heading()).heading_deg
+        await off.set_velocity_body(VelocityBodyYawspeed(4.0, 0.0, 0.0, 30.0))
+        await asyncio.sleep(3.0)
+        h1 = (await tel.heading()).heading_deg
+        turned = (h1 - h0) % 360.0
+        assert 60.0 < turned < 120.0, f"heading {h0} -> {h1}"
+        vel = await tel.velocity_ned()
+        assert math.hypot(vel.north_m_s, vel.east_m_s) == pytest.approx(4.0, abs=0.3)
+        await off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+        await asyncio.sleep(1.0)
+        await off.stop()
+
+        await act.land()
+        await _until(tel.armed, lambda a: not a, 20, "disarmed after landing")
+        await _until(tel.landed_state, lambda s: s == LandedState.ON_GROUND, 5, "on ground")
