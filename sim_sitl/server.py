@@ -577,7 +577,7 @@ class SitlServer:
         elif t == "TIMESYNC":
             if m.tc1 == 0:
                 now_ns = int(time.monotonic() * 1e9)
-                link.mav.timesync_send(now_ns, m.ts1, m.get_srcSystem(), m.get_srcComponent())
+                link.mav.timesync_send(now_ns, m.ts1)
         elif t == "PING":
             if m.target_system == 0:
                 link.mav.ping_send(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
