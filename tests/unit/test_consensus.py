@@ -1,0 +1,162 @@
+"""Consensus for followers (eqs 17-21), formation RMSE (eq 32) and formation convergence."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from uavbridge.config import DEFAULT, ConsensusConfig
+from uavbridge.leader import ApfController, FieldOutput
+from uavbridge.models import consensus as cons
+from uavbridge.models import kinematics as km
+from uavbridge.models.control import setpoint_to_command
+from uavbridge.models.metrics import formation_rmse
+from uavbridge.scenario import parse_scenario
+from uavbridge.sim import run_episodes
+
+CC = DEFAULT.consensus  # k_p 0.6, k_v 1.4, UAV 5 leads
+KIN = DEFAULT.kin
+
+
+def test_eq21_hand_values():
+    # follower at (0, 0) moving (1, 0), offset (−10, 0); the leader (offset 0) at (5, 0) moving (2, 0);
+    # a follower neighbour at (0, 10) moving (1, 1), offset (−10, 10). k_p = 0.6, k_v = 1.4:
+    # leader term: −[0.6·((0 − 5) − (−10 − 0)) + 1.4·(1 − 2)] = −[3 − 1.4] = −1.6 (north)
+    # follower term: position error (0, −10) − (0, −10) = 0; −1.4·(0, −1) = (0, 1.4)
+    u = cons.consensus_accel(np.array([0.0, 0.0]), np.array([1.0, 0.0]), np.array([-10.0, 0.0]),
+                             np.array([[5.0, 0.0], [0.0, 10.0]]), np.array([[2.0, 0.0], [1.0, 1.0]]),
+                             np.array([[0.0, 0.0], [-10.0, 10.0]]), np.array([1.0, 1.0]), 0.6, 1.4)
+    assert u == pytest.approx([-1.6, 1.4], abs=1e-12)
+    # a weight of 0 (padding) contributes nothing
+    u0 = cons.consensus_accel(np.zeros(2), np.zeros(2), np.zeros(2), np.array([[9.0, 9.0]]), np.array([[3.0, 3.0]]),
+                              np.zeros((1, 2)), np.array([0.0]), 0.6, 1.4)
+    assert u0 == pytest.approx([0.0, 0.0])
+
+
+def test_topology_of_the_default_formation():
+    topo = cons.Topology.from_config(CC)
+    assert topo.leader == 4
+    # UAV 4 (row 3): hears the leader (row 4) and its follower edges 1–4, 4–6
+    assert sorted(topo.neighbours_of(3)) == [(0, 1.0), (4, 1.0), (5, 1.0)]
+    assert sorted(topo.neighbours_of(1)) == [(0, 1.0), (2, 1.0), (4, 1.0)]  # UAV 2: leader, 1, 3
+    assert topo.neighbours_of(4) == []  # the leader follows nobody
+    assert len(topo.edges) == 5 + 5 and {tuple(e) for e in topo.edges[:5]} == {(4, 0), (4, 1), (4, 2), (4, 3), (4, 5)}
+
+
+def test_swarm_consensus_equals_the_edge_form_row_by_row():
+    topo = cons.Topology.from_config(CC)
+    rng = np.random.default_rng(2)
+    pos, vel = rng.uniform(0, 100, (6, 2)), rng.uniform(-5, 5, (6, 2))
+    u = cons.swarm_consensus(pos, vel, topo, CC)
+    assert (u[4] == 0).all()
+    off = topo.offsets_m
+    for i in (0, 1, 2, 3, 5):
+        exp = np.zeros(2)
+        for j, w in topo.neighbours_of(i):
+            exp -= w * (CC.k_p * ((pos[i] - pos[j]) - (off[i] - off[j])) + CC.k_v * (vel[i] - vel[j]))
+        assert u[i] == pytest.approx(exp, abs=1e-12)
+
+
+def test_formation_at_rest_in_place_needs_no_acceleration():
+    topo = cons.Topology.from_config(CC)
+    pos = np.array([300.0, 300.0]) + topo.offsets_m
+    assert np.abs(cons.swarm_consensus(pos, np.zeros((6, 2)), topo, CC)).max() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_eq32_rmse_hand_value():
+    offsets = np.array([[0.0, 0.0], [-10.0, 0.0], [0.0, 10.0]])
+    edges = np.array([[0, 1], [0, 2]])
+    pos = np.array([[0.0, 0.0], [-10.0, 0.0], [0.0, 13.0]])  # edge (0, 2) is 3 m off
+    assert formation_rmse(pos, offsets, edges) == pytest.approx(np.sqrt(9.0 / 2))
+    assert formation_rmse(pos[None].repeat(2, 0) + 50.0, offsets, edges) == pytest.approx([np.sqrt(4.5)] * 2)
+
+
+def test_follower_obstacle_and_separation_terms():
+    # obstacle point 5 m east, ρ0_f = 25: ρ̃ = 0.2 -> 3·(5 − 1)/0.04 = 300 m/s² pushing west
+    a = cons.obstacle_accel(np.array([[0.0, 5.0]]), np.array([True]), CC)
+    assert a == pytest.approx([0.0, -300.0])
+    assert cons.obstacle_accel(np.array([[0.0, 30.0]]), np.array([True]), CC) == pytest.approx([0.0, 0.0])
+    # another vehicle 6 m north: gap 4 m, ρ0 = 8: ρ̃ = 0.5 -> 5·(2 − 1)/0.25 = 20 m/s², pushing south
+    s = cons.separation_accel(np.zeros(2), np.array([[6.0, 0.0], [0.0, 20.0]]), np.array([True, True]), CC, KIN)
+    assert s == pytest.approx([-20.0, 0.0])
+    assert cons.follower_accel(np.array([30.0, 40.0]), 0.0, 0.0, CC) == pytest.approx([6.0, 8.0])  # |u| <= 10
+    assert cons.accel_to_velocity(np.array([29.0, 0.0]), np.array([20.0, 0.0]), KIN) == pytest.approx([30.0, 0.0])
+
+
+# ----------------------------------------------------------------------------- convergence
+
+class Hover:
+    """A leader controller with no field: the leader stays where it starts."""
+
+    name = "hover"
+
+    def reset(self, batch: int, rows=None) -> None:
+        pass
+
+    def act(self, ctx) -> FieldOutput:
+        z = np.zeros((ctx.state.shape[0], 2))
+        b = np.zeros(ctx.state.shape[0])
+        return FieldOutput(z, z, z, b, b, b)
+
+
+FREE = {"name": "free", "arena": {"width": 600, "height": 600}, "start": [100, 300], "goal": [550, 300],
+        "start_heading": 0.0, "obstacles": [], "max_steps": 120}
+
+
+def steps_to_converge(rmse: np.ndarray, tol_m: float = 1.0) -> int:
+    """First step from which the RMSE stays below tol_m."""
+    above = np.flatnonzero(rmse >= tol_m)
+    return int(above[-1]) + 2 if above.size else 0
+
+
+def test_consensus_gathers_the_paper_start_around_a_hovering_leader(cfg):
+    sc = parse_scenario(FREE)
+    res = run_episodes([sc], Hover(), cfg, formation=True, record=True)
+    rmse = res.trace.arrays()["rmse"][:, 0]
+    assert rmse[0] > 10.0  # followers start at 1.5·δ_i0: a real formation error
+    assert steps_to_converge(rmse) <= 60
+    assert res.inter_vehicle_collisions[0] == 0
+
+
+def test_consensus_with_a_leader_flying_straight_at_constant_speed(cfg):
+    """Models directly: the leader cruises north at 20 m/s; followers start at 1.5·δ_i0 at the
+    leader's speed (eq 21 + separation -> v + uΔt -> [a_c, ω_c] -> kinematics)."""
+    topo = cons.Topology.from_config(CC)
+    start = np.array([100.0, 300.0])
+    st = np.zeros((1, 6, 4))
+    st[0, :, :2] = start + 1.5 * topo.offsets_m
+    st[0, :, 3] = 20.0
+    others_mask = ~np.eye(6, dtype=bool)[None]
+    rmse = []
+    for _ in range(100):
+        pos, vel = st[..., :2], km.velocity_ned(st)
+        u = cons.swarm_consensus(pos, vel, topo, CC)
+        u = u + cons.separation_accel(pos, pos[:, None].repeat(6, axis=1), others_mask, CC, KIN)
+        v_des = cons.accel_to_velocity(vel, cons.follower_accel(u, 0.0, 0.0, CC), KIN)
+        cmd = setpoint_to_command(st, v_des, KIN)
+        cmd[:, topo.leader] = 0.0  # constant speed, straight
+        st = km.step(st, cmd, KIN, (0.0, 0.0), (1e4, 1e4))
+        rmse.append(formation_rmse(st[..., :2], topo.offsets_m, topo.edges)[0])
+    assert st[0, topo.leader, 3] == 20.0 and st[0, topo.leader, 1] == 300.0
+    assert steps_to_converge(np.array(rmse)) <= 60
+
+
+def test_formation_follows_a_leader_that_accelerates_from_rest(cfg):
+    """The paper's start (all at 0 m/s) behind an apf leader: the formation builds while the
+    leader accelerates to cruise, then holds; nobody touches."""
+    sc = parse_scenario(dict(FREE, max_steps=200))
+    res = run_episodes([sc], ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default), cfg,
+                       formation=True, record=True)
+    rmse = res.trace.arrays()["rmse"][:, 0]
+    assert steps_to_converge(rmse) <= 100 and rmse[100:].max() < 1.0
+    assert res.inter_vehicle_collisions[0] == 0 and res.follower_collisions[0] == 0
+
+
+def test_stiffer_gains_from_the_scenario_converge_faster(cfg):
+    fast = dict(FREE, formation={"k_p": 1.0, "k_v": 1.4})
+    r_def = run_episodes([parse_scenario(FREE)], Hover(), cfg, formation=True, record=True)
+    r_fast = run_episodes([parse_scenario(fast)], Hover(), cfg, formation=True, record=True)
+    assert steps_to_converge(r_fast.trace.arrays()["rmse"][:, 0]) < steps_to_converge(r_def.trace.arrays()["rmse"][:, 0])
+    assert replace(ConsensusConfig(), k_p=1.0).k_p == parse_scenario(fast).consensus().k_p
