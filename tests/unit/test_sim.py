@@ -1,0 +1,113 @@
+"""Offline simulator: the plain-APF deadlock, apf-escape, and the batched loop against a
+naive one-episode-at-a-time loop written from the public model functions."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from uavbridge.evaluation import evaluate, evaluate_results
+from uavbridge.leader import ApfController, EscapeController, LeaderContext, StagnationDetector
+from uavbridge.models.control import force_to_velocity, setpoint_to_command
+from uavbridge.models.kinematics import step
+from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
+from uavbridge.models.sensor import perceive, scan_cm
+from uavbridge.models.world import collided, out_of_bounds, step_obstacles
+from uavbridge.scenario import builtin, generate
+from uavbridge.sim import run_episodes, summarize
+
+GAINS = [(0.3, 50.0), (0.3, 300.0), (1.5, 50.0), (1.5, 300.0), None]  # Table II corners + the defaults
+
+
+def test_plain_apf_deadlocks_on_symmetric_trap(cfg):
+    """Fig. 18: attraction and the two obstacles' repulsion cancel on the symmetry axis; the
+    leader stalls short of the goal for every Table II gain corner."""
+    sc = builtin("symmetric-trap")
+    for gains in GAINS:
+        k_att, k_rep = gains or (cfg.apf.k_att_default, cfg.apf.k_rep_default)
+        res = run_episodes([sc], ApfController(cfg, k_att, k_rep), cfg, record=True)
+        tr = res.trace.arrays()
+        pos, speed = tr["pos"][:, 0, 0], tr["speed"][:, 0, 0]
+        assert res.outcome[0] == TIMEOUT and res.steps[0] == sc.max_steps, gains
+        assert np.linalg.norm(pos[-1] - np.asarray(sc.goal_m)) > 100.0
+        assert pos[-1][0] < 300.0  # stopped in front of the gap between the obstacles
+        assert speed[-100:].mean() < 0.5 and np.ptp(pos[-100:], axis=0).max() < 1.0
+        assert res.min_clearance_m[0] > 0.0
+
+
+def test_apf_escape_gets_out_of_the_trap(cfg):
+    sc = builtin("symmetric-trap")
+    for gains in GAINS:
+        k_att, k_rep = gains or (cfg.apf.k_att_default, cfg.apf.k_rep_default)
+        res = run_episodes([sc], EscapeController(cfg, k_att, k_rep), cfg)
+        assert res.outcome[0] == SUCCESS and res.steps[0] < sc.max_steps, gains
+
+
+def test_stagnation_detector_window():
+    det = StagnationDetector(window=3, min_progress_m=1.0)
+    det.reset(2)
+    stuck = [det.update(np.array([[0.0, 0.0], [float(k), 0.0]])) for k in range(6)]
+    assert [s.tolist() for s in stuck] == [[False, False]] * 3 + [[True, False]] * 3
+
+
+def naive(sc, controller, cfg):
+    """One episode, step by step, from the public functions (the reference per-step order)."""
+    world = sc.world()
+    state = np.array([[[sc.start_m[0], sc.start_m[1], sc.heading_rad, 0.0]]])
+    goal = np.array([sc.goal_m])
+    controller.reset(1)
+    path = []
+    for n in range(1, sc.max_steps + 1):
+        rel, mask = perceive(scan_cm(state[..., :2], world, cfg.sensor), cfg.sensor)
+        fo = controller.act(LeaderContext(state[:, 0], goal, rel[:, 0], mask[:, 0]))
+        v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)[:, None, :]
+        cmd = setpoint_to_command(state, v_des, cfg.kin)
+        state = step(state, cmd, cfg.kin, world.arena_min_m[:, None], world.arena_max_m[:, None])
+        world = step_obstacles(world, cfg.kin.dt_s)
+        p = state[:, :, :2]
+        path.append(p[0, 0])
+        if collided(p, world, cfg.kin.vehicle_radius_m)[0, 0]:
+            return COLLISION, n, np.array(path)
+        if np.linalg.norm(p[0, 0] - goal[0]) <= sc.goal_radius_m:
+            return SUCCESS, n, np.array(path)
+        if out_of_bounds(p, world)[0, 0]:
+            return OUT_OF_BOUNDS, n, np.array(path)
+    return TIMEOUT, sc.max_steps, np.array(path)
+
+
+@pytest.mark.parametrize("make", [lambda c: ApfController(c, 1.0, 150.0), lambda c: EscapeController(c, 0.6, 225.0)])
+def test_batched_episodes_match_one_at_a_time(cfg, make):
+    """Episodes of different lengths (and movers) in one batch fly exactly as alone."""
+    scs = [replace(s, max_steps=300) for s in generate("dynamic", 5, 2)]
+    scs += [builtin("symmetric-trap"), replace(builtin("open"), max_steps=250)]
+    res = run_episodes(scs, make(cfg), cfg, record=True)
+    assert len(set(res.steps.tolist())) > 1  # the batch really has episodes ending at different steps
+    for i, sc in enumerate(scs):
+        outcome, n, path = naive(sc, make(cfg), cfg)
+        assert (res.outcome[i], res.steps[i]) == (outcome, n), sc.name
+        np.testing.assert_allclose(res.leader_path[:n, i], path, rtol=0, atol=1e-9)
+        assert np.all(res.leader_path[n:, i] == path[-1])  # frozen after its end
+
+
+def test_evaluate_in_small_batches_equals_one_batch(cfg):
+    scs = generate("validation", 10, 4)
+    ctl = ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)
+    whole = run_episodes(scs, ctl, cfg)
+    parts = evaluate_results(scs, ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default), cfg, batch=3)
+    assert np.array_equal(whole.outcome, parts.outcome) and np.array_equal(whole.steps, parts.steps)
+    assert np.array_equal(whole.min_clearance_m, parts.min_clearance_m)
+    s = summarize(whole)
+    assert s["episodes"] == 10 and s["success"] + s["collision"] + s["out_of_bounds"] + s["timeout"] == pytest.approx(1)
+    assert set(s["per_scenario"]) == {sc.name for sc in scs}
+    assert evaluate(scs, ApfController(cfg, 1.0, 150.0), cfg)["episodes"] == 10
+
+
+def test_formation_batch_runs_and_reports(cfg):
+    scs = generate("validation", 4, 5, formation=True)
+    res = run_episodes(scs, EscapeController(cfg, 1.0, 150.0), cfg, formation=True)
+    assert res.final_rmse_m.shape == (4,) and np.all(res.max_rmse_m >= 0)
+    assert np.all(res.outcome != RUNNING)
+    s = summarize(res)
+    assert {"mean_final_rmse_m", "max_rmse_m", "inter_vehicle_collisions", "follower_obstacle_collisions"} <= set(s)
