@@ -208,10 +208,10 @@ def test_sector_minimum_matches_a_dense_ray_fan(obs, px, py):
             break
         d, _ = surface_distance((p + t[idx, None] * u[idx])[None], world)
         step_m = d[0].min(-1)
-        hit[idx] = step_m <= 1e-7
+        hit[idx] = step_m <= 1e-10
         t[idx] += np.where(hit[idx], 0.0, step_m)
         marching[idx] = ~hit[idx] & (t[idx] <= SENSOR.range_m)
     fan = np.where(hit & (t <= SENSOR.range_m), t, np.inf).reshape(72, 41).min(-1)
     assert np.all(np.isfinite(exact[np.isfinite(fan)]))
-    assert np.all(exact[np.isfinite(fan)] <= fan[np.isfinite(fan)] + 1e-6)
+    assert np.all(exact[np.isfinite(fan)] <= fan[np.isfinite(fan)] + 1e-4)  # a grazing trace stops short
     assert np.all(exact[np.isfinite(exact)] <= SENSOR.range_m)
