@@ -11,9 +11,10 @@ s_t). B is dynamic. Artefacts written by :func:`export_policy` into one folder:
 
 - ``leader.ts``   TorchScript (``torch.jit.script`` of :class:`LeaderGains`, frozen,
   ``torch.jit.optimize_for_inference``); metadata as ``_extra_files["metadata.json"]``.
-- ``leader.onnx`` ONNX (``torch.onnx.export(dynamo=True)``, the exporter that works in
-  torch 2.13; weights inside the file, dynamic batch axis ``batch``); the same metadata
-  JSON in the model's ``metadata_props["uavbridge"]``.
+- ``leader.onnx`` ONNX (``torch.onnx.export(dynamo=True)``: the torch.export-based
+  exporter; torch 2.13's legacy TorchScript-based one still runs but is deprecated and
+  traces the input-shape check as a constant); weights inside the file, dynamic batch
+  axis ``batch``; the same metadata JSON in the model's ``metadata_props["uavbridge"]``.
 - ``manifest.json`` SHA-256 and size of each file, plus the metadata and parity figures.
 
 PyTorch 2.13 marks TorchScript deprecated and warns on every ``torch.jit`` call; the
