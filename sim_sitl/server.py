@@ -13,9 +13,12 @@ offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
     -> collisions(state_{k+1}, world_{k+1}).
 
 Clock: ``realtime`` advances one step every Δt/speed wall seconds. ``lockstep`` advances
-step k only once every *active* vehicle (armed, airborne, in OFFBOARD/GUIDED with a live
-setpoint) has sent a SET_POSITION_TARGET_LOCAL_NED with ``time_boot_ms == k·100`` (or
-after ``lockstep_grace_s`` of wall time); with no active vehicle it runs free at ``speed``.
+step k only once every vehicle that was *active* (armed, airborne, in OFFBOARD/GUIDED with
+a live setpoint) when step k's telemetry went out has sent a SET_POSITION_TARGET_LOCAL_NED
+with ``time_boot_ms == k·100`` (or after ``lockstep_grace_s`` of wall time); a vehicle
+entering setpoint control flies its latest setpoint for that step and gates from the next
+one. With no active vehicle it runs free at ``speed``. Within a step the first setpoint
+stamped k·100 is the one flown (later re-sends with other stamps only refresh liveness).
 HEARTBEAT comes from its own 1 Hz wall-clock timer in every mode. In lockstep the movers
 start with the first step a vehicle flies under setpoint control (arming and takeoff do not
 move the world), so controlled step k sees the offline simulator's world at step k.
@@ -192,6 +195,10 @@ class SitlServer:
         self._touching = np.zeros((n, n), bool)
         self._movers_running = False
         self._hb_state: dict[int, tuple] = {}
+        self._gate: set[int] = set()
+        self._values_step = -1
+        self._values: list[tuple] = []
+        self._scan_lists: list[list[int]] = []  # lockstep: vehicles active when this step's telemetry went out
         self.steps_done = 0
         self.heartbeats_sent = 0  # by the 1 Hz timer
         self.lockstep_timeouts = 0
@@ -268,6 +275,7 @@ class SitlServer:
             if gcs is not None:
                 gcs.close()
             api.close()
+        await asyncio.sleep(0)  # the loop releases the sockets
 
     async def __aenter__(self) -> "SitlServer":
         await self.start()
@@ -318,8 +326,10 @@ class SitlServer:
         return [v for v in self.vehicles if v.under_setpoint_control(self.now_s)]
 
     def _lockstep_ready(self) -> bool:
+        """Every vehicle that was active when step k's telemetry went out (and still is)
+        has answered it. A vehicle entering setpoint control mid-step first blocks step k+1."""
         want = self.time_boot_ms
-        return all(v.locked_step_ms == want for v in self._active())
+        return all(v.locked_step_ms == want for v in self._active() if v.sysid in self._gate)
 
     async def _physics_loop(self) -> None:
         cfg = self.cfg
@@ -327,7 +337,7 @@ class SitlServer:
         self._emit_step()
         next_wall = time.monotonic() + period
         while True:
-            if cfg.clock == LOCKSTEP and self._active():
+            if cfg.clock == LOCKSTEP and self._gate and self._active():
                 if not self._lockstep_ready():
                     self._setpoint_event.clear()
                     try:
@@ -375,9 +385,13 @@ class SitlServer:
                 rate[i] = wr
                 has_rate[i] = True
             flying[i] = v.phase == AIR and not v.crashed
-        cmd_free = setpoint_to_command(self.state, vel, kin)
-        cmd_rate = setpoint_to_command(self.state, vel, kin, rate)
-        cmd = np.where(has_rate[:, None], cmd_rate, cmd_free)
+        if has_rate.all():
+            cmd = setpoint_to_command(self.state, vel, kin, rate)
+        elif not has_rate.any():
+            cmd = setpoint_to_command(self.state, vel, kin)
+        else:
+            cmd = np.where(has_rate[:, None], setpoint_to_command(self.state, vel, kin, rate),
+                           setpoint_to_command(self.state, vel, kin))
         arena_lo = self.world.arena_min_m[0]
         arena_hi = self.world.arena_max_m[0]
         new_state = kin_mod.step(self.state, cmd, kin, arena_lo, arena_hi)
@@ -432,6 +446,7 @@ class SitlServer:
     def _emit_step(self) -> None:
         k = self.step_index
         lock = self.cfg.clock == LOCKSTEP
+        self._gate = {v.sysid for v in self._active()}
         for i, (api, gcs) in enumerate(self.links):
             for link in (api, gcs):
                 if link is None:
@@ -467,36 +482,46 @@ class SitlServer:
     def _geo(self, i: int) -> tuple[int, int, int, int]:
         """(lat e7, lon e7, alt AMSL mm, relative alt mm) of vehicle row i."""
         cfg = self.cfg
-        x, y = self.state[i, 0], self.state[i, 1]
+        x, y = self._step_values()[i][:2]
         lat = cfg.home_lat_deg + math.degrees(x / EARTH_RADIUS_M)
         lon = cfg.home_lon_deg + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
         down = self.vehicles[i].down_m
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((cfg.home_alt_m - down) * 1000)), int(round(-down * 1000))
 
+    def _step_values(self) -> list[tuple]:
+        """Per vehicle, the floats every stream of this step needs (computed once per step):
+        (x, y, heading, vn, ve, yaw_wrapped, yaw_rate)."""
+        if self._values_step != self.step_index:
+            st = self.state
+            vel = kin_mod.velocity_ned(st)
+            yaw = kin_mod.wrap_pi(st[:, 2])
+            rate = self.last_cmd[:, 1] * self.kin.k_omega
+            self._values = list(zip(st[:, 0].tolist(), st[:, 1].tolist(), st[:, 2].tolist(), vel[:, 0].tolist(),
+                                    vel[:, 1].tolist(), yaw.tolist(), rate.tolist()))
+            self._scan_lists = self.scan.tolist()
+            self._values_step = self.step_index
+        return self._values
+
     def _send_stream(self, link: VehicleLink, i: int, name: str) -> None:
         v = self.vehicles[i]
         mav = link.mav
-        st = self.state[i]
+        x, y, hdg, vn, ve, yaw, rate = self._step_values()[i]
         ms = self.time_boot_ms & 0xFFFFFFFF
-        vel = kin_mod.velocity_ned(st)
-        sensor = self.cfg.model.sensor
         if name == "OBSTACLE_DISTANCE":
-            mav.obstacle_distance_send(ms * 1000, mavlink2.MAV_DISTANCE_SENSOR_LASER,
-                                       [int(d) for d in self.scan[i]], 0, sensor.min_distance_cm,
-                                       sensor.max_distance_cm, float(sensor.increment_deg), 0.0,
-                                       mavlink2.MAV_FRAME_LOCAL_NED)
+            sensor = self.cfg.model.sensor
+            mav.obstacle_distance_send(ms * 1000, mavlink2.MAV_DISTANCE_SENSOR_LASER, self._scan_lists[i], 0,
+                                       sensor.min_distance_cm, sensor.max_distance_cm, float(sensor.increment_deg),
+                                       0.0, mavlink2.MAV_FRAME_LOCAL_NED)
         elif name == "ATTITUDE":
-            yaw = float(kin_mod.wrap_pi(st[2]))
-            mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, float(self.last_cmd[i, 1] * self.kin.k_omega))
+            mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, rate)
         elif name == "LOCAL_POSITION_NED":
-            vz = 0.0
-            mav.local_position_ned_send(ms, float(st[0]), float(st[1]), float(v.down_m), float(vel[0]), float(vel[1]), vz)
+            mav.local_position_ned_send(ms, x, y, v.down_m, vn, ve, 0.0)
         elif name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo(i)
-            hdg = int(round(math.degrees(st[2]) * 100)) % 36000
-            mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vel[0] * 100)), int(round(vel[1] * 100)), 0, hdg)
+            mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vn * 100)), int(round(ve * 100)), 0,
+                                         int(round(math.degrees(hdg) * 100)) % 36000)
         elif name == "POSITION_TARGET_LOCAL_NED":
-            vv, wr = v.flown_velocity(float(st[2]))
+            vv, wr = v.flown_velocity(hdg)
             mask = P.TYPEMASK_VELOCITY_YAW_RATE if wr is not None else P.TYPEMASK_VELOCITY
             mav.position_target_local_ned_send(ms, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0, 0.0, float(vv[0]),
                                                float(vv[1]), 0.0, 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))

@@ -5,19 +5,22 @@ messages and the world step, it answers MAV_RESULTs and queues STATUSTEXTs.
 Personalities (``px4`` | ``ardupilot``):
 
 * PX4: modes by custom main/sub mode; OFFBOARD is refused unless a setpoint stream is
-  alive (a setpoint within ``OFFBOARD_STREAM_ALIVE_S``); setpoints fly only in OFFBOARD;
+  alive (a setpoint within ``OFFBOARD_STREAM_ALIVE_S`` of simulated or wall time, so a
+  2 Hz+ stream qualifies at any ``--speed``); setpoints fly only in OFFBOARD;
   offboard loss (no setpoint for COM_OF_LOSS_T, default 1.0 s) -> Hold. Takeoff param7
   is AMSL (NaN -> MIS_TAKEOFF_ALT); after takeoff the vehicle holds.
 * ArduCopter: GUIDED 4, LOITER 5, BRAKE 17, LAND 9; setpoints outside GUIDED are ignored
   (counted); no setpoint for GUID_TIMEOUT (default 3 s) -> stop, stay in GUIDED. Takeoff
   needs GUIDED; param7 is relative altitude.
 
-Times are simulated seconds (``now_s``), so failsafes are deterministic in lockstep.
+Times are simulated seconds (``now_s``), so failsafes are deterministic in lockstep (in
+realtime at ``--speed X`` a client must stream faster than X / timeout).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +83,7 @@ class Vehicle:
         self.home_xy_m = home_xy_m
         self.setpoint: Setpoint | None = None
         self.last_setpoint_s = -math.inf
+        self.last_setpoint_wall = -math.inf
         self.failsafe = False  # setpoint loss latched until a fresh setpoint
         self.ground_since_s = 0.0
         self.locked_step_ms: int | None = None  # lockstep: stamp already accepted for this step
@@ -135,7 +139,9 @@ class Vehicle:
         if name == self.mode:
             return ACCEPTED
         if self.personality == P.PX4 and name == "offboard":
-            if self.setpoint is None or now_s - self.last_setpoint_s > OFFBOARD_STREAM_ALIVE_S:
+            alive = (now_s - self.last_setpoint_s <= OFFBOARD_STREAM_ALIVE_S
+                     or time.monotonic() - self.last_setpoint_wall <= OFFBOARD_STREAM_ALIVE_S)
+            if self.setpoint is None or not alive:
                 self.text(mavlink2.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
                 return TEMP_REJECTED
         if name == "land":
@@ -234,6 +240,7 @@ class Vehicle:
             return False
         self.counters["setpoints"] += 1
         self.last_setpoint_s = now_s
+        self.last_setpoint_wall = time.monotonic()
         if self.failsafe:
             self.failsafe = False
         if lockstep_step_ms is not None:

@@ -91,6 +91,14 @@ class RawClient:
     def close(self) -> None:
         self.transport.close()
 
+    async def aclose(self) -> None:
+        """Close and let the loop release the port."""
+        import asyncio
+
+        self.transport.close()
+        await asyncio.sleep(0)
+        await asyncio.sleep(0)
+
     def of_type(self, name: str, since: float = 0.0) -> list:
         return [m for t, m in self.msgs if m.get_type() == name and t >= since]
 

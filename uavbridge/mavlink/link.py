@@ -172,6 +172,7 @@ class MavlinkLink:
                 fut.cancel()
         if self._transport is not None:
             self._transport.close()
+            await asyncio.sleep(0)  # let the loop release the socket before we return
         self._tel_event.set()
 
     async def __aenter__(self) -> "MavlinkLink":

@@ -153,8 +153,9 @@ def load_key_file(path: str) -> bytes:
     """A signing key file: 32 raw bytes, or 64 hex digits, or any text (SHA-256 of it,
     like MAVProxy's ``signing setup PASSPHRASE``)."""
     import hashlib
+    from pathlib import Path
 
-    data = open(path, "rb").read()
+    data = Path(path).read_bytes()
     if len(data) == 32:
         return data
     text = data.strip()

@@ -1,0 +1,186 @@
+"""The bridge's link: signing both ways, reconnect after link loss, the setpoint
+streamer's stale watchdog, clean shutdown, URL handling, lockstep stamping."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_helpers import RawClient, free_port_block
+from uavbridge.mavlink.link import LinkError, MavlinkLink, parse_url
+from uavbridge.mavlink.protocol import load_key_file
+
+pytestmark = pytest.mark.timeout(60)
+M = mavlink2
+
+
+def test_parse_url():
+    assert parse_url("udpin:127.0.0.1:14541") == ("in", "127.0.0.1", 14541)
+    assert parse_url("udpout:127.0.0.1:5") == ("out", "127.0.0.1", 5)
+    assert parse_url("udp:10.0.0.2:14550") == ("out", "10.0.0.2", 14550)
+    for bad in ("tcp:1.2.3.4:5", "udpin:127.0.0.1", "udpin:127.0.0.1:99999", "udpin:h:p"):
+        with pytest.raises(ValueError):
+            parse_url(bad)
+
+
+def test_key_file_formats(tmp_path):
+    raw = os.urandom(32)
+    (tmp_path / "raw").write_bytes(raw)
+    (tmp_path / "hex").write_text(raw.hex() + "\n")
+    (tmp_path / "pass").write_text("correct horse battery staple\n")
+    assert load_key_file(str(tmp_path / "raw")) == raw
+    assert load_key_file(str(tmp_path / "hex")) == raw
+    k = load_key_file(str(tmp_path / "pass"))
+    assert len(k) == 32 and k != raw
+    (tmp_path / "empty").write_text("")
+    with pytest.raises(ValueError):
+        load_key_file(str(tmp_path / "empty"))
+
+
+async def test_signed_link_flies_and_unsigned_is_rejected(sitl_factory):
+    key = os.urandom(32)
+    srv = await sitl_factory(1, signing_key=key, speed=4.0)
+    v = srv.vehicles[0]
+    api = srv.links[0][0]
+
+    # an unsigned client: it hears the vehicle but its commands and setpoints are dropped
+    cl = await RawClient.open(srv.api_port(1))
+    await cl.wait("HEARTBEAT")
+    assert all(m._signed is False for m in cl.of_type("HEARTBEAT"))  # it cannot check them
+    cl.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    cl.mav.set_position_target_local_ned_send(0, 1, 1, 1, 0x05C7, 0, 0, 0, 5, 0, 0, 0, 0, 0, 0, 0)
+    await asyncio.sleep(0.5)
+    assert not v.armed and v.counters["setpoints"] == 0
+    assert api.rx.rx_unsigned_rejected >= 2
+    assert not [m for m in cl.of_type("COMMAND_ACK")]
+    await cl.aclose()
+
+    # a client with the wrong key is rejected too
+    bad = await RawClient.open(srv.api_port(1), signing_key=os.urandom(32))
+    for _ in range(50):
+        if bad.peer is not None:
+            break
+        await asyncio.sleep(0.05)
+    assert bad.peer is not None and not bad.of_type("HEARTBEAT")  # it cannot verify the vehicle either
+    assert bad.rx.rx_unsigned_rejected > 0 or bad.mav.signing.reject_count > 0
+    before = api.rx.rx_unsigned_rejected
+    bad.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    await asyncio.sleep(0.5)
+    assert not v.armed and api.rx.rx_unsigned_rejected > before
+    await bad.aclose()
+
+    # the bridge signs, and checks the vehicle's signatures
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", signing_key=key)
+    try:
+        await link.wait_heartbeat(5)
+        await link.arm()
+        await link.takeoff(3.0)
+        assert v.armed and v.airborne
+        assert link.stats["rx_unsigned_rejected"] == 0
+    finally:
+        await link.close()
+
+    # and an unsigned vehicle cannot talk to a signing link
+    srv2 = await sitl_factory(1)
+    link2 = await MavlinkLink.open(f"udpin:127.0.0.1:{srv2.api_port(1)}", signing_key=key)
+    try:
+        with pytest.raises(LinkError):
+            await link2.wait_heartbeat(1.5)
+        assert link2.stats["rx_unsigned_rejected"] > 0
+    finally:
+        await link2.close()
+
+
+async def test_reconnect_after_link_loss(sitl_factory):
+    base = free_port_block(1)
+    srv = await sitl_factory(1, api_port_base=base)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{base + 1}", link_timeout_s=1.0)
+    try:
+        await link.wait_heartbeat(5)
+        await srv.close()  # the vehicle goes away
+        await asyncio.sleep(1.8)
+        assert link.stats["link_lost"] == 1
+        with pytest.raises(LinkError):
+            await link.wait_heartbeat(0.2)
+        srv2 = await sitl_factory(1, api_port_base=base)  # comes back from another socket
+        assert await link.wait_heartbeat(5) == 1
+        assert link.stats["reconnects"] >= 1
+        t = await link.next_telemetry(timeout_s=3)
+        assert t.pos_ned_m == pytest.approx(tuple(srv2.state[0, :2]), abs=1e-3)
+        await link.arm()  # commands reach the new vehicle
+        assert srv2.vehicles[0].armed
+    finally:
+        await link.close()
+
+
+async def test_streamer_watchdog_sends_hold_when_stale(sitl_factory):
+    srv = await sitl_factory(1, speed=4.0)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", stale_s=0.4, stream_hz=20.0)
+    v = srv.vehicles[0]
+    try:
+        await link.wait_heartbeat(5)
+        await link.arm()
+        await link.takeoff(3.0)
+        link.set_velocity_setpoint((8.0, 0.0), 0.0)
+        await link.start_offboard()
+        await asyncio.sleep(0.2)
+        assert v.setpoint is not None and v.setpoint.vel_m_s[0] == pytest.approx(8.0)
+        await asyncio.sleep(0.8)  # the controller went quiet: the streamer now sends zeros
+        assert link.stats["watchdog_holds"] == 1
+        assert v.setpoint.vel_m_s == (0.0, 0.0)
+        assert v.mode == "offboard" and not v.failsafe  # the stream itself stays alive
+        await asyncio.sleep(0.5)
+        assert srv.state[0, 3] < 0.5
+        link.set_velocity_setpoint((4.0, 0.0), 0.0)  # fresh again
+        await asyncio.sleep(0.15)
+        assert v.setpoint.vel_m_s[0] == pytest.approx(4.0)
+        assert link.stats["watchdog_holds"] == 1
+        with pytest.raises(ValueError):
+            link.set_velocity_setpoint((math.nan, 0.0), 0.0)
+    finally:
+        await link.close()
+
+
+async def test_hold_and_lockstep_stamp(sitl_factory):
+    srv = await sitl_factory(1, clock="lockstep", speed=10.0)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", stale_s=5.0)
+    try:
+        await link.wait_heartbeat(5)
+        await link.arm()
+        await link.takeoff(3.0)
+        await link.start_offboard()
+        t = link.latest
+        for _ in range(5):  # answering each sample releases exactly one step
+            await link.send_velocity_setpoint((3.0, 0.0), 0.0, time_boot_ms=t.time_boot_ms)
+            t2 = await link.next_telemetry(newer_than_ms=t.time_boot_ms)
+            assert t2.time_boot_ms == t.time_boot_ms + 100
+            assert srv.vehicles[0].locked_step_ms == t.time_boot_ms
+            t = t2
+        await link.hold()
+        assert link.mode == "hold" and srv.vehicles[0].mode == "hold"
+        assert srv.lockstep_timeouts == 0
+    finally:
+        await link.close()
+
+
+async def test_clean_shutdown(sitl_factory):
+    srv = await sitl_factory(1)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}")
+    await link.wait_heartbeat(5)
+    stream = link.telemetry_stream()
+    first = await asyncio.wait_for(stream.__anext__(), 3)
+    assert first.time_boot_ms >= 0
+    waiter = asyncio.create_task(link.next_telemetry(timeout_s=30))
+    await asyncio.sleep(0)
+    await link.close()
+    await link.close()  # idempotent
+    with pytest.raises(LinkError):
+        await waiter
+    with pytest.raises(StopAsyncIteration):
+        await asyncio.wait_for(stream.__anext__(), 2)
+    assert not [t for t in asyncio.all_tasks() if t.get_name().startswith("link-")]
+    assert link._transport.is_closing()
