@@ -11,6 +11,7 @@ import torch
 
 from deploy.export import (ARTIFACT_FORMAT, FORMATS, MANIFEST_FORMAT, ONNX_META_KEY, export_policy, quiet_jit,
                            sha256_file)
+from deploy.layout import current_layout, known_versions
 from deploy.loader import load_policy_artifact
 
 
@@ -97,3 +98,47 @@ def test_cli_export_and_its_one_line_errors(make_checkpoint, tmp_path, capsys):
         assert main(["export", *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err
         assert needle in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("version", known_versions())
+def test_round_trip_for_every_layout_of_the_running_code(version, tmp_path, random_obs):
+    """paper21/1 gives the issue's Tensor[B, 21] signature; every layout exports alike."""
+    from policies.checkpoint import save_policy
+    from policies.networks import LeaderPolicy
+
+    lay = current_layout(version)
+    torch.manual_seed(1)
+    ckpt = save_policy(tmp_path / "leader.pt", LeaderPolicy(lay.dim).eval(),
+                       {"obs_layout_version": lay.version, "obs_layout_hash": lay.hash})
+    res = export_policy(ckpt, tmp_path / "out", verify_samples=500)
+    assert res.manifest["metadata"]["signature"].startswith(f"forward(obs: float32[B, {lay.dim}]) -> float32[B, 4]")
+    obs = random_obs(lay.dim, 64, seed=2)
+    ref = load_policy_artifact(ckpt).gains(obs)
+    for name in ("leader.ts", "leader.onnx"):
+        pol = load_policy_artifact(tmp_path / "out" / name)
+        assert pol.layout_version == version and pol.obs_dim == lay.dim
+        np.testing.assert_allclose(pol.gains(obs), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_quiet_jit_hides_only_the_torchscript_deprecation(exported, tmp_path):
+    import warnings
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        load_policy_artifact(exported.ts).gains(np.zeros((2, load_policy_artifact(exported.ts).obs_dim), np.float32))
+        with quiet_jit():
+            warnings.warn("something else", DeprecationWarning)
+    messages = [str(w.message) for w in seen]
+    assert not any("torch.jit" in m for m in messages), messages
+    assert "something else" in messages
+
+
+def test_bench_export_smoke(exported, cpp_program, capsys):
+    from uavbridge.cli import main
+
+    assert main(["bench", "export", "--policy", str(exported.checkpoint), "--calls", "300", "--rounds", "2",
+                 "--cpp-build", str(cpp_program.parent), "--json"]) == 0
+    fig = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(fig["latency"]) >= {"eager", "torchscript", "torchscript (C++)", "onnx"}
+    assert all(v["median_us"] > 0 for v in fig["latency"].values())
+    assert fig["speedup_vs_eager"]["eager"] == 1.0 and fig["artefact_bytes"]["onnx"] > 0
