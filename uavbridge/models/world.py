@@ -76,31 +76,43 @@ def surface_distance(points_m: np.ndarray, world: World) -> tuple[np.ndarray, np
     normal (B, V, M, 2), the unit vector from the obstacle's nearest surface point toward
     the point (eq 19's n_ik).
     """
-    q = points_m[:, :, None, :] - world.centers_m[:, None, :, :]  # (B,V,M,2)
-    h = world.half_m[:, None, :]
-    # circles
-    r = np.hypot(q[..., 0], q[..., 1])
-    safe_r = np.where(r > 1e-12, r, 1.0)
-    n_circ = np.where((r > 1e-12)[..., None], q / safe_r[..., None], np.array([1.0, 0.0]))
-    d_circ = r - h
-    # squares (axis-aligned boxes of half side h)
-    aq = np.abs(q)
-    dxy = aq - h[..., None]
-    outside = np.maximum(dxy, 0.0)
-    out_norm = np.hypot(outside[..., 0], outside[..., 1])
-    inside_d = np.max(dxy, axis=-1)
-    d_sq = np.where(out_norm > 0, out_norm, inside_d)
-    sgn = np.where(q >= 0, 1.0, -1.0)
-    safe_o = np.where(out_norm > 0, out_norm, 1.0)
-    n_out = sgn * outside / safe_o[..., None]
-    x_major = dxy[..., 0] >= dxy[..., 1]
-    n_in = np.where(x_major[..., None], sgn * np.array([1.0, 0.0]), sgn * np.array([0.0, 1.0]))
-    n_sq = np.where((out_norm > 0)[..., None], n_out, n_in)
-    is_sq = (world.kind == SQUARE)[:, None, :]
-    dist = np.where(is_sq, d_sq, d_circ)
-    normal = np.where(is_sq[..., None], n_sq, n_circ)
+    qx = points_m[:, :, None, 0] - world.centers_m[:, None, :, 0]  # (B,V,M)
+    qy = points_m[:, :, None, 1] - world.centers_m[:, None, :, 1]
+    shape = qx.shape
+    h = np.broadcast_to(world.half_m[:, None, :], shape)
+    is_sq = np.broadcast_to((world.kind == SQUARE)[:, None, :], shape)
+    dist, nx, ny = np.empty(shape), np.empty(shape), np.empty(shape)
+    # each shape's formula on its own entries only (padding is a unit circle, masked below)
+    for sel, fn in ((~is_sq, _circle_sd), (is_sq, _square_sd)):
+        if sel.all():
+            dist[...], nx[...], ny[...] = fn(qx, qy, h)
+        elif sel.any():
+            dist[sel], nx[sel], ny[sel] = fn(qx[sel], qy[sel], h[sel])
     dist = np.where(world.mask[:, None, :], dist, np.inf)
-    return dist, normal
+    return dist, np.stack([nx, ny], axis=-1)
+
+
+def _circle_sd(qx: np.ndarray, qy: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Signed distance and outward normal of circles of radius h at offsets q (centre -> point)."""
+    r = np.hypot(qx, qy)
+    ok = r > 1e-12
+    safe = np.where(ok, r, 1.0)
+    return r - h, np.where(ok, qx / safe, 1.0), np.where(ok, qy / safe, 0.0)  # at the centre: north
+
+
+def _square_sd(qx: np.ndarray, qy: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Signed distance and outward normal of axis-aligned squares of half side h."""
+    ax, ay = np.abs(qx) - h, np.abs(qy) - h
+    ox, oy = np.maximum(ax, 0.0), np.maximum(ay, 0.0)
+    out = np.hypot(ox, oy)
+    outside = out > 0
+    d = np.where(outside, out, np.maximum(ax, ay))
+    sx, sy = np.where(qx >= 0, 1.0, -1.0), np.where(qy >= 0, 1.0, -1.0)
+    safe = np.where(outside, out, 1.0)
+    x_major = ax >= ay  # inside: the nearest face is the one of the larger (less negative) axis gap
+    nx = np.where(outside, sx * ox / safe, np.where(x_major, sx * 1.0, sx * 0.0))
+    ny = np.where(outside, sy * oy / safe, np.where(x_major, sy * 0.0, sy * 1.0))
+    return d, nx, ny
 
 
 def step_obstacles(world: World, dt_s: float) -> World:
