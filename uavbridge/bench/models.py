@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=3, help="timed repetitions; the best is reported (default 3)")
     p.add_argument("--core", type=int, default=None, help="CPU core to pin to (default: the lowest allowed)")
     p.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    p.add_argument("--k-att", type=float, default=None, help="apf k_att (default: the configured fixed gain)")
+    p.add_argument("--k-rep", type=float, default=None, help="apf k_rep (default: the configured fixed gain)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
 
 
@@ -100,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
     if core not in allowed:
         raise UserError(f"--core {core}: not one of this process's cores {allowed}")
     cfg = DEFAULT
+    k_att = cfg.apf.k_att_default if args.k_att is None else args.k_att
+    k_rep = cfg.apf.k_rep_default if args.k_rep is None else args.k_rep
+    cfg = replace(cfg, apf=replace(cfg.apf, k_att_default=k_att, k_rep_default=k_rep))
     scs = _worlds(max(args.batch, args.single), args.obstacles, args.steps, args.seed)
     batched, singles = scs[:args.batch], scs[:args.single]
     os.sched_setaffinity(0, {core})
@@ -112,8 +117,8 @@ def run(args: argparse.Namespace) -> int:
         os.sched_setaffinity(0, set(allowed))
     ratio = best_b[0] / best_1[0]
     met = best_b[0] >= TARGET_VEHICLE_STEPS_S
-    print(f"core models, pinned to core {core}; {args.obstacles} obstacles per world, {args.steps} steps per episode "
-          f"(scan + perception + APF + command + kinematics + movers + outcome checks; run_episodes)")
+    print(f"core models, pinned to core {core}; {args.obstacles} obstacles per world, {args.steps} steps per episode, "
+          f"apf k_att {k_att:g} k_rep {k_rep:g} (scan + perception + APF + command + kinematics + movers + outcome checks; run_episodes)")
     print(f"  batch of {args.batch:4d}: {best_b[0]:10,.0f} vehicle-steps/s  ({best_b[1]} vehicle-steps in {best_b[2]:.2f} s)")
     print(f"  batch of    1: {best_1[0]:10,.0f} vehicle-steps/s  ({best_1[1]} vehicle-steps in {best_1[2]:.2f} s, "
           f"{args.single} worlds one at a time)")
