@@ -35,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay", type=int, default=200_000)
     p.add_argument("--expl-noise", type=float, default=0.1)
     p.add_argument("--eval-every", type=int, default=100_000, help="env steps between selection-set evaluations")
+    p.add_argument("--selection-count", type=int, default=96, help="held-out scenarios flown at each evaluation")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
     p.add_argument("--ship", metavar="FILE", help="copy the best policy (.pt + .json) here at the end")
     p.add_argument("--no-progress", action="store_true")
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         tc = TrainConfig(layout=layout, n_envs=args.envs, total_env_steps=args.steps,
                          time_limit_s=args.time_limit_min * 60.0, env_steps_per_update=args.steps_per_update,
                          seed=args.seed, device=args.device, eval_every=args.eval_every,
-                         checkpoint_every=args.eval_every, td3=td3)
+                         checkpoint_every=args.eval_every, selection_count=args.selection_count, td3=td3)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     bar = tqdm(total=args.steps, unit="step", file=sys.stderr, disable=args.no_progress, smoothing=0.05)

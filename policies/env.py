@@ -217,7 +217,7 @@ class LeaderEnv(gym.Env):
         self.scenarios = list(scenarios)
         self._vec = VecLeaderEnv(list_sampler(self.scenarios), 1, cfg, layout, reward_cfg, 0, max_obstacles)
         d = self._vec.obs_dim
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(d,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(d,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

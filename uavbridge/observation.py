@@ -229,6 +229,7 @@ def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray
     points; prev_action (B, 4) previous physical gains [k_att, k_rep, cos θ, sin θ];
     arena_max_m (B, 2) or (2,) [X north extent, Y east extent]; memory: the batch's
     :class:`ObsMemory` after this step's :meth:`ObsMemory.push` (None: memory entries 0).
+    Every entry lies in [-1, 1] by construction (the final clip only guards rounding).
     """
     lay = get_layout(layout_version)
     state = np.asarray(state, dtype=float)
@@ -274,7 +275,7 @@ def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray
         out[:, 19] = memory.step / ms
         out[:, 20] = np.clip(memory.progress_m / (kin.v_max_m_s * kin.dt_s), -1.0, 1.0)
     if lay.version == "paper21/1":
-        return out.astype(np.float32)
+        return np.clip(out, -1.0, 1.0).astype(np.float32)
     # ext/1 ------------------------------------------------------------------------------
     i = 21
     if memory is not None:
@@ -306,7 +307,7 @@ def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray
     out[:, i + 1] = 1.0 - np.minimum((arena[:, 0] - pos[:, 0]) / r_sense, 1.0)
     out[:, i + 2] = 1.0 - np.minimum(pos[:, 1] / r_sense, 1.0)
     out[:, i + 3] = 1.0 - np.minimum((arena[:, 1] - pos[:, 1]) / r_sense, 1.0)
-    return out.astype(np.float32)
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
 __all__ = ["LAYOUTS", "DEFAULT_LAYOUT", "ObsLayout", "ObsEntry", "ObsMemory", "build_observation",
