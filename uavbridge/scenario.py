@@ -209,7 +209,7 @@ def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
         for n, label in enumerate(("start", "goal")):
             k = int(np.argmin(d[0, n]))
             if d[0, n, k] <= radius:
-                raise ScenarioError(f"{src}: {label}: {list(pts[0, n])} is inside obstacles[{k}]")
+                raise ScenarioError(f"{src}: {label}: {pts[0, n].tolist()} is inside obstacles[{k}]")
     if formation is not None:
         _check_formation(src, sc)
     return sc
@@ -230,12 +230,47 @@ def _check_formation(src: str, sc: Scenario) -> None:
     for key in ("k_p", "k_v"):
         if key in f:
             _num(src, f"formation.{key}", f[key], positive=True)
+    # UAV ids are integers (a float id such as 2.5 would pass the range checks and crash later)
+    if "leader_id" in f:
+        _int_id(src, "formation.leader_id", f["leader_id"])
+    if "observes_leader" in f:
+        if not isinstance(f["observes_leader"], list):
+            raise ScenarioError(f"{src}: formation.observes_leader: expected a list of UAV ids")
+        for k, i in enumerate(f["observes_leader"]):
+            _int_id(src, f"formation.observes_leader[{k}]", i)
+    if "edges" in f:
+        if not isinstance(f["edges"], list):
+            raise ScenarioError(f"{src}: formation.edges: expected a list of [i, j] UAV id pairs")
+        for k, e in enumerate(f["edges"]):
+            if not isinstance(e, list) or len(e) != 2:
+                raise ScenarioError(f"{src}: formation.edges[{k}]: expected [i, j], got {json.dumps(e)[:40]}")
+            for i in e:
+                _int_id(src, f"formation.edges[{k}]", i)
     try:
         cc = sc.consensus()
     except (ValueError, TypeError) as exc:
         raise ScenarioError(f"{src}: formation: {exc}") from None
-    if "starts" in f and len(f["starts"]) != cc.n_uav:
-        raise ScenarioError(f"{src}: formation.starts: expected {cc.n_uav} positions, got {len(f['starts'])}")
+    if "starts" in f:
+        if len(f["starts"]) != cc.n_uav:
+            raise ScenarioError(f"{src}: formation.starts: expected {cc.n_uav} positions, got {len(f['starts'])}")
+        h, w = sc.arena_m[1], sc.arena_m[0]
+        starts = np.asarray(f["starts"], float)
+        for k, p in enumerate(starts):
+            if not (0 < p[0] < h and 0 < p[1] < w):
+                raise ScenarioError(f"{src}: formation.starts[{k}]: {p.tolist()} is outside the arena")
+        if sc.obstacles:
+            d, _ = surface_distance(starts[None], sc.world())
+            radius = KinematicsConfig().vehicle_radius_m
+            for k in range(len(starts)):
+                m = int(np.argmin(d[0, k]))
+                if d[0, k, m] <= radius:
+                    raise ScenarioError(f"{src}: formation.starts[{k}]: {starts[k].tolist()} is inside obstacles[{m}]")
+
+
+def _int_id(src: str, where: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ScenarioError(f"{src}: {where}: expected an integer UAV id, got {json.dumps(v)[:40]}")
+    return v
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -78,6 +78,14 @@ def test_good_file_loads(tmp_path):
     (variant(formation={"starts": [[1, 2]]}), "formation.starts"),
     (variant(formation={"offsets": [[0, 0], [1]]}), "formation.offsets[1]"),
     (variant(formation={"leader_id": 9}), "formation"),
+    (variant(formation={"leader_id": 2.5}), "formation.leader_id"),
+    (variant(formation={"leader_id": True}), "formation.leader_id"),
+    (variant(formation={"observes_leader": [1.0, 2.0]}), "formation.observes_leader[0]"),
+    (variant(formation={"edges": [[1, 2.5]]}), "formation.edges[0]"),
+    (variant(formation={"edges": [[1]]}), "formation.edges[0]"),
+    (variant(formation={"edges": "ab"}), "formation.edges"),
+    (variant(formation={"starts": [[-50, 0]] * 6}), "formation.starts[0]"),
+    (variant(formation={"starts": [[50, 50], [300, 280]] + [[50, 50]] * 4}), "formation.starts[1]"),  # in the circle
     (variant(formation=[1, 2]), "formation"),
     (variant(name=""), "name"),
     ([1, 2], "top level"),
@@ -90,6 +98,7 @@ def test_bad_files_give_one_line_naming_file_and_field(tmp_path, data, field):
     msg = str(exc.value)
     assert "\n" not in msg
     assert msg.startswith(f"{p}: {field}"), msg
+    assert "np." not in msg  # plain numbers, not numpy reprs
 
 
 @pytest.mark.parametrize("text, field", [
