@@ -194,3 +194,14 @@ def test_generated_formation_scenarios_keep_the_wedge_clear():
 def test_generator_rejects_an_unknown_set():
     with pytest.raises(ScenarioError, match="unknown set"):
         generate("nonsense", 3, 0)
+
+
+def test_cli_generated_sets_keep_the_wedge_clear_for_formation_runs():
+    import argparse
+
+    from uavbridge.commands.common import scenarios_from_args
+
+    ns = argparse.Namespace(generate="validation", count=4, seed=0, scenario=None)
+    assert scenarios_from_args(ns) == generate("validation", 4, 0)
+    ns.formation = True
+    assert scenarios_from_args(ns) == generate("validation", 4, 0, formation=True)

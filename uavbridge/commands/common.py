@@ -26,7 +26,8 @@ def scenarios_from_args(args: argparse.Namespace) -> list[Scenario]:
         if args.generate:
             if args.count <= 0:
                 raise UserError("--count must be > 0")
-            return generate(args.generate, args.count, args.seed)
+            # a formation run keeps the start area clear for the six-UAV wedge (generator's option)
+            return generate(args.generate, args.count, args.seed, formation=bool(getattr(args, "formation", False)))
         if not args.scenario:
             raise UserError("give --scenario NAME|FILE|DIR or --generate SET")
         return resolve(args.scenario)
