@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from unit_worlds import make_world
+from unit_worlds import PROPERTY, make_world
 
 from uavbridge.config import DEFAULT
 from uavbridge.leader import ApfController, LeaderContext, field_force
@@ -63,11 +63,13 @@ def test_deflection_map(a3, a4, theta):
     assert float(deflection_angle(a3, a4)) == pytest.approx(theta, abs=1e-12)
 
 
+@PROPERTY
 @given(phi=st.floats(-math.pi + 1e-6, math.pi - 1e-6))
 def test_deflection_is_half_the_polar_angle_on_the_unit_circle(phi):
     assert float(deflection_angle(math.cos(phi), math.sin(phi))) == pytest.approx(phi / 2, abs=1e-9)
 
 
+@PROPERTY
 @given(a3=st.floats(-1, 1), a4=st.floats(-1, 1))
 def test_deflection_stays_within_a_quarter_turn(a3, a4):
     assert abs(float(deflection_angle(a3, a4))) <= math.pi / 2 + 1e-12
@@ -83,6 +85,7 @@ def test_rotation_is_clockwise_in_ned():
 vec = st.tuples(st.floats(-60, 60), st.floats(-60, 60))
 
 
+@PROPERTY
 @given(pts=st.lists(vec, min_size=1, max_size=6), k_rep=st.floats(50, 300), theta=st.floats(-math.pi / 2, math.pi / 2))
 def test_deflection_preserves_magnitude(pts, k_rep, theta):
     rel = np.array(pts)
@@ -93,12 +96,14 @@ def test_deflection_preserves_magnitude(pts, k_rep, theta):
     assert np.dot(f0, f1) == pytest.approx(math.cos(theta) * np.dot(f0, f0), rel=1e-9, abs=1e-6)
 
 
+@PROPERTY
 @given(d=st.floats(50.0 + 1e-9, 1e4), ang=st.floats(0, 2 * math.pi), k_rep=st.floats(50, 300))
 def test_repulsion_is_zero_beyond_rho0(d, ang, k_rep):
     rel = np.array([[d * math.cos(ang), d * math.sin(ang)]])
     assert np.all(repulsive(rel, np.array([True]), k_rep, 0.0, APF) == 0.0)
 
 
+@PROPERTY
 @given(d=st.floats(0.05, 49.9), ang=st.floats(0, 2 * math.pi), k_rep=st.floats(50, 300))
 def test_repulsion_from_a_point_points_straight_away(d, ang, k_rep):
     rel = np.array([[d * math.cos(ang), d * math.sin(ang)]])
@@ -108,6 +113,7 @@ def test_repulsion_from_a_point_points_straight_away(d, ang, k_rep):
     assert cos == pytest.approx(1.0, abs=1e-9)
 
 
+@PROPERTY
 @given(shape=st.sampled_from(["circle", "square"]), ang=st.floats(0, 2 * math.pi), gap=st.floats(1.0, 48.0),
        size=st.floats(2.0, 30.0), k_rep=st.floats(50, 300))
 def test_repulsion_from_a_sensed_obstacle_points_away_from_its_surface(shape, ang, gap, size, k_rep):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
+from unit_worlds import PROPERTY
 
 from uavbridge.config import DEFAULT
 from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
@@ -50,6 +51,7 @@ def test_setpoint_with_yaw_rate_uses_it():
     assert setpoint_to_command(st0, sp, KIN, yaw_rate_rad_s=np.array(9.0))[1] == pytest.approx(2.0)
 
 
+@PROPERTY
 @given(psi=st.floats(0, 2 * math.pi), v=st.floats(0, 30), a=st.floats(-10, 10), w=st.floats(-2, 2))
 def test_command_to_setpoint_then_setpoint_to_command_is_the_same_command(psi, v, a, w):
     v_next = v + KIN.k_a * a

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from unit_worlds import PROPERTY
 
 from uavbridge.models.kinematics import body_velocity, clip_command, step, velocity_ned, wrap_pi
 from uavbridge.models.world import empty_world, out_of_bounds
@@ -55,6 +56,7 @@ def test_eq6_ned_position_uses_new_speed_and_heading(cfg):
     assert s[1] == pytest.approx(200.0 + 1.05 * 0.5055333412, abs=1e-9)
 
 
+@PROPERTY
 @given(psi=st.floats(0, 2 * math.pi), v=st.floats(0, 30), a=st.floats(-10, 10), w=st.floats(-2, 2))
 def test_eq7_no_lateral_slip(psi, v, a, w):
     from uavbridge.config import DEFAULT
@@ -69,6 +71,7 @@ def test_eq7_no_lateral_slip(psi, v, a, w):
     assert body_velocity(s1)[1] == 0.0 and body_velocity(s1)[0] == s1[3]
 
 
+@PROPERTY
 @given(psi=st.floats(0, 2 * math.pi), v=st.floats(0, 30), a=st.floats(-1e3, 1e3), w=st.floats(-1e3, 1e3))
 def test_eq8_speed_and_turn_rate_bounds(psi, v, a, w):
     from uavbridge.config import DEFAULT

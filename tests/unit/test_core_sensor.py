@@ -14,7 +14,7 @@ from uavbridge.models.sensor import (distances_to_cm, max_runs, nearest_obstacle
                                      sector_bearings_rad)
 from uavbridge.models.world import stack_worlds, surface_distance
 
-from unit_worlds import make_world
+from unit_worlds import PROPERTY, make_world
 
 SENSOR = DEFAULT.sensor
 NO = UINT16_MAX
@@ -164,6 +164,7 @@ def _nearest_point(shape, c, h, p):
     return np.clip(p, c - h, c + h)
 
 
+@PROPERTY
 @given(obs=st.lists(obstacle, min_size=1, max_size=3), px=st.floats(150, 450), py=st.floats(150, 450))
 def test_sensor_never_reports_beyond_range_nor_misses_an_obstacle(obs, px, py):
     p = np.array([px, py])
@@ -186,7 +187,7 @@ def test_sensor_never_reports_beyond_range_nor_misses_an_obstacle(obs, px, py):
         assert scan[k] != NO and scan[k] / 100.0 <= d + 0.01
 
 
-@settings(max_examples=40)
+@settings(PROPERTY, max_examples=40)
 @given(obs=st.lists(obstacle, min_size=1, max_size=3), px=st.floats(150, 450), py=st.floats(150, 450))
 def test_sector_minimum_matches_a_dense_ray_fan(obs, px, py):
     """Brute force: 41 rays across each sector, each sphere-traced on the exact signed

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import HealthCheck, settings
 
 from uavbridge.models.world import CIRCLE, SQUARE, World
+
+#: hypothesis settings of the unit property tests, applied per test (not a global profile,
+#: which would change other folders' property tests in the same session). The fixtures
+#: they use are immutable (a frozen config, a pure factory).
+PROPERTY = settings(deadline=None, max_examples=150,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 
 def make_world(obstacles: list, arena_m: tuple[float, float] = (600.0, 600.0),
