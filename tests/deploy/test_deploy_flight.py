@@ -5,6 +5,9 @@ move an episode across a knife edge (e.g. success at step 542 vs a timeout). The
 therefore measures which scenarios are knife edges — those whose outcome changes when the
 eager policy's gains are nudged by one float32 ulp (three nudges) — and requires every
 artefact to reproduce the eager outcome on every other scenario, with few knife edges.
+
+All variants fly in ONE batched offline-simulator run (the validation set repeated once per
+variant; rows are independent), which costs far less than one run per variant.
 """
 
 from __future__ import annotations
@@ -20,23 +23,31 @@ from uavbridge.scenario import generate
 from uavbridge.sim import run_episodes
 
 
-def fly(gains_fn, layout_version: str, scenarios) -> np.ndarray:
-    return run_episodes(scenarios, PolicyController(gains_fn, DEFAULT, layout_version), DEFAULT).outcome
-
-
 def nudged(fn, mode: str, seed: int = 0):
+    """``fn``'s gains moved by one float32 ulp: all up, all down, or each at random."""
     rng = np.random.default_rng(seed)
 
     def g(obs: np.ndarray) -> np.ndarray:
         out = fn(obs)
+        up, down = np.nextafter(out, np.float32(np.inf)), np.nextafter(out, np.float32(-np.inf))
         if mode == "up":
-            return np.nextafter(out, np.float32(np.inf))
+            return up
         if mode == "down":
-            return np.nextafter(out, np.float32(-np.inf))
-        return np.where(rng.random(out.shape) < 0.5, np.nextafter(out, np.float32(np.inf)),
-                        np.nextafter(out, np.float32(-np.inf))).astype(np.float32)
+            return down
+        return np.where(rng.random(out.shape) < 0.5, up, down).astype(np.float32)
 
     return g
+
+
+def fly_variants(fns: list, layout_version: str, scenarios) -> np.ndarray:
+    """(len(fns), len(scenarios)) outcome codes, every variant in one batched run."""
+    n = len(scenarios)
+
+    def blockwise(obs: np.ndarray) -> np.ndarray:
+        return np.concatenate([f(obs[i * n:(i + 1) * n]) for i, f in enumerate(fns)])
+
+    res = run_episodes(scenarios * len(fns), PolicyController(blockwise, DEFAULT, layout_version), DEFAULT)
+    return res.outcome.reshape(len(fns), n)
 
 
 @pytest.mark.expensive
@@ -44,17 +55,16 @@ def test_validation_outcomes_agree_for_every_artefact(exported, shipped_exported
     art = shipped_exported or exported
     scenarios = generate("validation", 200, seed=0)
     eager = load_policy_artifact(art.checkpoint)
-    ref = fly(eager.gains, eager.layout_version, scenarios)
-    knife = np.zeros(len(scenarios), bool)
-    for mode, seed in (("up", 0), ("down", 0), ("random", 1)):
-        knife |= fly(nudged(eager.gains, mode, seed), eager.layout_version, scenarios) != ref
+    arts = {p.name: load_policy_artifact(p) for p in (art.ts, art.onnx)}
+    fns = [eager.gains, nudged(eager.gains, "up"), nudged(eager.gains, "down"), nudged(eager.gains, "random", 1)]
+    out = fly_variants(fns + [a.gains for a in arts.values()], eager.layout_version, scenarios)
+    ref = out[0]
+    knife = np.any(out[1:len(fns)] != ref, axis=0)
     assert knife.sum() <= 10, f"{knife.sum()} knife-edge scenarios: the comparison would say little"
-    for path in (art.ts, art.onnx):
-        pol = load_policy_artifact(path)
-        got = fly(pol.gains, pol.layout_version, scenarios)
+    for name, got in zip(arts, out[len(fns):]):
         differ = np.flatnonzero(got != ref)
         unexplained = differ[~knife[differ]]
-        assert unexplained.size == 0, (f"{path.name}: outcome differs from eager on non-knife-edge scenarios "
+        assert unexplained.size == 0, (f"{name}: outcome differs from eager on non-knife-edge scenarios "
                                        f"{unexplained.tolist()} (eager {ref[unexplained].tolist()}, got {got[unexplained].tolist()})")
         for code in (SUCCESS, COLLISION):
             assert abs(int(np.sum(got == code)) - int(np.sum(ref == code))) <= int(knife.sum())
