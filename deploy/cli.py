@@ -45,8 +45,9 @@ def run(args: argparse.Namespace) -> int:
         line = f"  {name:12s} {entry['bytes'] / 1024:8.1f} KiB  sha256 {entry['sha256'][:16]}"
         if name in res.parity:
             pr = res.parity[name]
-            line += (f"  parity vs eager on {args.verify_samples}: {pr['max_scaled']:.2e} range-normalised "
-                     f"(<= {PARITY_TOL:g}), k_rep {pr['max_abs_k_rep']:.2e} abs")
+            line += (f"  parity vs eager on {args.verify_samples}: max diff {pr['max_scaled']:.2e} "
+                     f"(range-normalised; {pr['max_ratio']:.2f}x the bound {PARITY_TOL:g}"
+                     f"{', wider on %d ill-conditioned rows' % pr['ill_conditioned'] if pr['ill_conditioned'] else ''})")
         print(line)
     print(f"  {'manifest.json':12s} written")
     if args.json:

@@ -55,6 +55,8 @@ SIGNATURE = ("forward(obs: float32[B, {dim}]) -> float32[B, 4] = (k_att, k_rep, 
              "obs in the layout {version}, normalisation and action->gain mapping inside, B dynamic")
 #: the parity bound of the issue, on the range-normalised gains (see :func:`parity`)
 PARITY_TOL = 1e-5
+#: float32 ulps of 1 that the deflection direction may differ by, over |(1 + ã3, ã4)|
+CONDITION_ULPS = 4
 
 
 @contextlib.contextmanager
@@ -192,18 +194,42 @@ def range_scale(gain_ranges: dict[str, list[float]]) -> np.ndarray:
                      gain_ranges["k_rep"][1] - gain_ranges["k_rep"][0], 1.0, 1.0])
 
 
-def parity(reference: np.ndarray, other: np.ndarray, gain_ranges: dict[str, list[float]]) -> dict[str, float]:
-    """Max abs differences of two (B, 4) gain arrays.
+def deflection_norm(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
+    """(B,) |(1 + ã3, ã4)| of the eager policy's actions: how well float32 can resolve the
+    deflection direction (cos θ, sin θ) = (1 + ã3, ã4) / |(1 + ã3, ã4)| at each observation."""
+    with torch.no_grad():
+        a = policy(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))).clamp(-1.0, 1.0).double().numpy()
+    return np.hypot(1.0 + a[:, 2], a[:, 3])
 
-    ``max_abs`` per column in physical units, and ``max_scaled`` with k_att and k_rep
-    divided by their range span — the bound the issue's 1e-5 applies to: k_rep ∈ [50, 300]
-    in float32 has a resolution (ulp) of 3.05e-5 above 256, so no float32 artefact can
-    promise 1e-5 *absolute* there; 1e-5 on the range-normalised gain is 1e-5 of the action.
+
+def parity(reference: np.ndarray, other: np.ndarray, gain_ranges: dict[str, list[float]],
+           deflection: np.ndarray | None = None) -> dict[str, float]:
+    """Compare two (B, 4) gain arrays against the issue's 1e-5 bound.
+
+    ``max_abs_*``: per column, physical units. ``max_scaled``: k_att and k_rep divided by
+    their range span (k_rep ∈ [50, 300] in float32 has a resolution of 3.05e-5 above 256, so
+    1e-5 *absolute* is below float32's own rounding there; 1e-5 of the range is 1e-5 of the
+    action), cos θ and sin θ as they are. ``max_ratio``: ``max_scaled`` over the per-entry
+    bound ``PARITY_TOL + CONDITION_ULPS·eps32 / |(1 + ã3, ã4)|`` for cos θ and sin θ (just
+    PARITY_TOL for the gains): where the action saturates at ã3 → -1 the direction comes from
+    the cancellation 1 + ã3 and even the eager float32 result is only that accurate (pass
+    ``deflection`` = :func:`deflection_norm`; without it every row is taken as well
+    conditioned). ``ill_conditioned``: rows whose bound exceeds 1.1·PARITY_TOL;
+    ``max_scaled_well_conditioned``: ``max_scaled`` over the others. Pass: max_ratio <= 1.
     """
     d = np.abs(np.asarray(reference, np.float64) - np.asarray(other, np.float64))
     cols = ("k_att", "k_rep", "cos_theta", "sin_theta")
     out = {f"max_abs_{c}": float(d[:, i].max(initial=0.0)) for i, c in enumerate(cols)}
-    out["max_scaled"] = float((d / range_scale(gain_ranges)).max(initial=0.0))
+    scaled = d / range_scale(gain_ranges)
+    out["max_scaled"] = float(scaled.max(initial=0.0))
+    n = np.ones(d.shape[0]) if deflection is None else np.maximum(np.asarray(deflection, np.float64), 1e-12)
+    extra = CONDITION_ULPS * float(np.finfo(np.float32).eps) / n
+    bound = np.full(d.shape, PARITY_TOL)
+    bound[:, 2:] += extra[:, None]
+    out["max_ratio"] = float((scaled / bound).max(initial=0.0))
+    well = PARITY_TOL + extra <= 1.1 * PARITY_TOL
+    out["ill_conditioned"] = int(np.sum(~well))
+    out["max_scaled_well_conditioned"] = float(scaled[well].max(initial=0.0))
     return out
 
 
@@ -220,8 +246,8 @@ def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[s
     """Export a checkpoint (checked against the running layout first) into ``out_dir``.
 
     Each artefact is re-loaded through :mod:`deploy.loader` and compared with the eager
-    policy on ``verify_samples`` random observations; a difference above
-    :data:`PARITY_TOL` (range-normalised) fails the export. Raises ``ArtifactError``.
+    policy on ``verify_samples`` random observations; a difference above the bound of
+    :func:`parity` fails the export. Raises ``ArtifactError``.
     """
     from deploy.loader import ArtifactError, load_policy_artifact
 
@@ -250,12 +276,13 @@ def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[s
     if verify_samples > 0:
         obs = random_observations(policy, verify_samples, seed)
         ref = source.gains(obs)
+        norm = deflection_norm(policy, obs)
         for name, p in files.items():
             got = load_policy_artifact(p, verify_manifest=False).gains(obs)
-            report[name] = parity(ref, got, meta["gain_ranges"])
-            if not report[name]["max_scaled"] <= PARITY_TOL:
-                raise ArtifactError(f"{name}: parity check failed vs the eager policy "
-                                    f"(max range-normalised diff {report[name]['max_scaled']:.3g} > {PARITY_TOL})")
+            report[name] = parity(ref, got, meta["gain_ranges"], norm)
+            if not report[name]["max_ratio"] <= 1.0:
+                raise ArtifactError(f"{name}: parity check failed vs the eager policy (max diff "
+                                    f"{report[name]['max_ratio']:.3g}x the bound of {PARITY_TOL:g})")
     common = {k: v for k, v in artifact_metadata(policy, source.metadata, "", policy_path).items() if k != "kind"}
     manifest = {
         "format": MANIFEST_FORMAT,

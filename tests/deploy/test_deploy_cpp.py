@@ -8,7 +8,7 @@ import subprocess
 
 import numpy as np
 
-from deploy.export import PARITY_TOL, parity
+from deploy.export import PARITY_TOL, deflection_norm, parity
 from deploy.loader import load_policy_artifact
 
 RANGES = {"k_att": [0.3, 1.5], "k_rep": [50.0, 300.0]}
@@ -33,10 +33,11 @@ def test_cpp_output_matches_python(cpp_program, exported, layout, random_obs):
     ts = load_policy_artifact(exported.ts)
     rows = np.concatenate([ts.gains(obs[i:i + 1]) for i in range(len(obs))])
     # same libtorch, but thread count and executor warm-up pick kernels: equal to rounding only
-    assert parity(rows, got, RANGES)["max_scaled"] <= PARITY_TOL
-    eager = load_policy_artifact(exported.checkpoint).gains(obs)
-    p = parity(eager, got, RANGES)
-    assert p["max_scaled"] <= PARITY_TOL and p["max_abs_cos_theta"] <= PARITY_TOL and p["max_abs_sin_theta"] <= PARITY_TOL
+    eager_pol = load_policy_artifact(exported.checkpoint)
+    n = deflection_norm(eager_pol.module, obs)
+    assert parity(rows, got, RANGES, n)["max_ratio"] <= 1.0
+    p = parity(eager_pol.gains(obs), got, RANGES, n)
+    assert p["max_ratio"] <= 1.0 and p["max_scaled_well_conditioned"] <= PARITY_TOL
 
 
 def test_cpp_refuses_bad_input_with_one_line(cpp_program, exported, layout, tmp_path):
