@@ -142,11 +142,10 @@ def export_torchscript(policy: nn.Module, meta: dict[str, Any], path: str | Path
 def export_onnx(policy: nn.Module, meta: dict[str, Any], path: str | Path) -> Path:
     """ONNX of :class:`LeaderGains` with a dynamic batch axis, weights inside the file."""
     try:
-        import onnx  # noqa: F401  (needed by the exporter and for the metadata below)
-        import onnxscript  # noqa: F401
+        import onnx
+        import onnxscript  # noqa: F401  (torch.onnx's dynamo exporter needs it)
     except ImportError:
         raise RuntimeError("ONNX export needs the 'onnx' extra (onnx, onnxscript): pip install 'uavbridge[onnx]'") from None
-    import onnx
 
     path = Path(path)
     module = LeaderGains(policy, int(policy.obs_dim)).eval()
