@@ -130,9 +130,14 @@ class ConsensusConfig:
 
     n_uav: int = 6
     leader_id: int = 5  # Fig. 4: UAV No. 5 is the leader
-    k_p: float = 0.6  # eqs 18/20 position gain. CHOICE (paper gives no value)
+    k_p: float = 0.8  # eqs 18/20 position gain. CHOICE (paper gives no value)
     k_v: float = 1.4  # eqs 18/20 velocity gain. CHOICE
-    #: δ_i0 per UAV id (1-based), NED m. CHOICE: a wedge opening behind the leader.
+    #: CHOICE: "mission" = δ_i0 below are in the mission frame (x along the start→goal
+    #: bearing, y to its right) and a scenario rotates them into NED once, at load time (a
+    #: fixed δ, as eq 18 needs, that keeps the wedge behind the leader whatever the
+    #: direction of flight); "ned" = taken as NED as they stand.
+    offsets_frame: str = "mission"
+    #: δ_i0 per UAV id (1-based), m. CHOICE: a wedge opening behind the leader.
     offsets_ned_m: tuple[tuple[float, float], ...] = (
         (-30.0, -30.0),  # UAV 1
         (-30.0, 0.0),  # UAV 2
@@ -147,13 +152,34 @@ class ConsensusConfig:
     follower_edges: tuple[tuple[int, int], ...] = ((1, 4), (4, 6), (6, 3), (1, 2), (2, 3))
     #: CHOICE: followers' own obstacle repulsion, eq-19 form evaluated as an acceleration
     #: (m/s^2) on ρ̃ = ρ/ρ0_f: |u_avd| = k_rep_f (1/ρ̃ − 1)/ρ̃².
-    k_rep_follower: float = 3.0
+    k_rep_follower: float = 5.0
     rho0_follower_m: float = 25.0
     #: CHOICE: inter-vehicle separation, same form on disc-to-disc distance, m/s^2 and m.
-    separation_range_m: float = 8.0
-    k_sep: float = 5.0
+    separation_range_m: float = 12.0
+    k_sep: float = 8.0
     #: CHOICE: cap on a follower's acceleration command |u_i|, m/s^2 (= a_max).
     u_max_m_s2: float = 10.0
+    #: CHOICE (§II.A "prioritise obstacle avoidance"): the formation terms (eqs 18+20) are
+    #: norm-limited to this before the avoidance terms are added, so avoidance always wins.
+    u_form_max_m_s2: float = 8.0
+    #: CHOICE: damping of the approach speed toward a perceived obstacle point within
+    #: ρ0_f (1/s): −k·(1 − ρ/ρ0_f)·max(0, v·r̂)·r̂. A second-order vehicle needs it to brake.
+    k_damp_obstacle: float = 2.5
+    #: CHOICE: the same damping on the closing speed toward another vehicle within range.
+    k_damp_separation: float = 1.5
+    #: CHOICE: below this speed a follower turns toward u instead of banking (Ω = u_n / v).
+    v_turn_min_m_s: float = 2.0
+    #: CHOICE: the leader keeps clear of the vehicles it hears too: its field gains
+    #: scale x separation_accel (m/s^2 -> field units; 100 makes 10 m/s^2 equal the 1000 limit).
+    leader_separation_scale: float = 100.0
+    #: CHOICE: followers' speed cap (m/s): v_cruise + 5, so they close gaps but can still brake.
+    v_follower_max_m_s: float = 25.0
+    #: CHOICE: look-ahead (s) of the follower's repulsion: eq 19 is evaluated on
+    #: ρ − T·(closing speed), so a fast approach is repelled earlier.
+    lookahead_s: float = 1.5
+    #: CHOICE: the follower's avoidance is turned by this angle (rad) toward the side its
+    #: formation pull leans to, so a follower never stalls head-on behind an obstacle.
+    avoid_deflection_rad: float = 0.6
 
     def __post_init__(self) -> None:
         _require(self.n_uav >= 1, "n_uav must be >= 1")
@@ -164,6 +190,7 @@ class ConsensusConfig:
         for i, j in self.follower_edges:
             _require(i != j and {i, j} <= ids - {self.leader_id}, f"bad follower edge ({i}, {j})")
         _require(self.k_p > 0 and self.k_v > 0, "k_p, k_v must be > 0")
+        _require(self.offsets_frame in ("mission", "ned"), "offsets_frame must be 'mission' or 'ned'")
 
     @property
     def follower_ids(self) -> tuple[int, ...]:

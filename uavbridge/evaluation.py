@@ -14,7 +14,7 @@ from uavbridge.sim import EpisodeResults, run_episodes, summarize
 
 def _topology_key(sc: Scenario, cfg: Config) -> tuple:
     c = sc.consensus(cfg.consensus)
-    return (c.n_uav, c.leader_id, c.offsets_ned_m, c.observes_leader, c.follower_edges)
+    return (c.n_uav, c.leader_id, c.observes_leader, c.follower_edges)  # offsets may differ per row
 
 
 def evaluate_results(scenarios: list[Scenario], controller: LeaderController, cfg: Config, formation: bool = False,

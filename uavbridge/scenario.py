@@ -94,7 +94,17 @@ class Scenario:
             kw["observes_leader"] = tuple(f["observes_leader"])
         if "edges" in f:
             kw["follower_edges"] = tuple(tuple(e) for e in f["edges"])
-        return replace(base, **kw) if kw else base
+        if "offsets_frame" in f:
+            kw["offsets_frame"] = f["offsets_frame"]
+        cc = replace(base, **kw) if kw else base
+        if cc.offsets_frame == "mission":
+            # rotate the mission-frame wedge into NED by the start→goal bearing, once
+            d = np.subtract(self.goal_m, self.start_m)
+            b = math.atan2(d[1], d[0])
+            c, s = math.cos(b), math.sin(b)
+            ned = tuple((round(c * x - s * y, 9), round(s * x + c * y, 9)) for x, y in cc.offsets_ned_m)
+            cc = replace(cc, offsets_ned_m=ned, offsets_frame="ned")
+        return cc
 
     def formation_starts(self, cc: ConsensusConfig) -> np.ndarray:
         """(N, 2) initial positions: given, or start + 1.5·δ_i0 (an initial formation error)."""
@@ -217,7 +227,7 @@ def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
 
 def _check_formation(src: str, sc: Scenario) -> None:
     f = sc.formation or {}
-    known = {"offsets", "starts", "leader_id", "k_p", "k_v", "observes_leader", "edges"}
+    known = {"offsets", "starts", "leader_id", "k_p", "k_v", "observes_leader", "edges", "offsets_frame"}
     extra = sorted(set(f) - known)
     if extra:
         raise ScenarioError(f"{src}: formation.{extra[0]}: unknown key")
@@ -348,8 +358,9 @@ def _one(rng: np.random.Generator, name: str, n_obs: tuple[int, int], moving_fra
             break
     keep_out = [(start, 90.0 if formation else 40.0), (goal, 35.0)]
     if formation:
-        for off in cc.offsets_ned_m:
-            keep_out.append((start + 1.5 * np.asarray(off), 30.0))
+        probe = Scenario(name=name, arena_m=(size, size), start_m=tuple(start), goal_m=tuple(goal))
+        for p0 in probe.formation_starts(probe.consensus(cc)):
+            keep_out.append((p0, 30.0))
     obstacles: list[Obstacle] = []
     n = int(rng.integers(n_obs[0], n_obs[1] + 1))
     tries = 0

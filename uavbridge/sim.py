@@ -98,16 +98,18 @@ def run_episodes(
 
     if formation:
         ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
-        if len({(c.n_uav, c.leader_id, c.offsets_ned_m, c.observes_leader, c.follower_edges) for c in ccs}) != 1:
+        if len({(c.n_uav, c.leader_id, c.observes_leader, c.follower_edges) for c in ccs}) != 1:
             raise ValueError("a formation batch needs one topology for all scenarios")
         cc = ccs[0]
         topo = cons.Topology.from_config(cc)
+        off = np.array([c.offsets_ned_m for c in ccs], float)  # (B, V, 2): each mission's δ_i0
         followers = np.array([i for i in range(v) if i != lead])
         follower_dead = np.zeros((b, v), bool)
         max_rmse = np.zeros(b)
         final_rmse = np.zeros(b)
         iv_coll = np.zeros(b, int)
         touching = np.zeros((b, v, v), bool)
+        omask = ~np.eye(v, dtype=bool)[None].repeat(b, axis=0)  # every other vehicle is heard
 
     outcome = np.full(b, RUNNING)
     steps = np.zeros(b, int)
@@ -135,17 +137,18 @@ def run_episodes(
         ctx = LeaderContext(state[:, lead], goal, rel[:, lead], mask[:, lead])
         fo = controller.act(ctx)
         v_des = np.zeros((b, v, 2))
-        v_des[:, lead] = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
+        force = fo.force
         if formation:
             vel = kin_mod.velocity_ned(state)
-            u = cons.swarm_consensus(pos, vel, topo, cc)
-            u += cons.obstacle_accel(rel, mask, cc)
-            others = pos[:, None, :, :].repeat(v, axis=1)  # (B, V, V, 2)
-            omask = ~np.eye(v, dtype=bool)[None].repeat(b, axis=0)
-            u += cons.separation_accel(pos, others, omask, cc, kin)
-            u = cons.follower_accel(u, 0.0, 0.0, cc)
-            v_des[:, followers] = cons.accel_to_velocity(vel, u, kin)[:, followers]
+            force = force + cons.leader_separation_force(state[:, lead], pos, vel, omask[:, lead], cc, kin)
+        v_des[:, lead] = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
         cmd = setpoint_to_command(state, v_des, kin)
+        if formation:
+            _u, cmd_f = cons.follower_control(
+                state, pos[:, topo.nbr], vel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
+                rel, mask, pos[:, None, :, :].repeat(v, axis=1), vel[:, None, :, :].repeat(v, axis=1),
+                omask, cc, kin)
+            cmd[:, followers] = cmd_f[:, followers]
         new_state = kin_mod.step(state, cmd, kin, arena_lo, arena_hi)
         if formation:
             new_state[follower_dead] = state[follower_dead] * np.array([1, 1, 1, 0])
@@ -177,7 +180,7 @@ def run_episodes(
         if formation:
             follower_dead |= hit & active[:, None]
             follower_dead[:, lead] = False
-            rm = formation_rmse(pos, topo.offsets_m, topo.edges)
+            rm = formation_rmse(pos, off, topo.edges)
             max_rmse = np.where(active & (t > 50), np.maximum(max_rmse, rm), max_rmse)
             final_rmse = np.where(active, rm, final_rmse)
             now_touch = vehicle_pair_distance(pos) <= 2 * kin.vehicle_radius_m
@@ -188,7 +191,7 @@ def run_episodes(
             trace.pos.append(pos.copy())
             trace.cmd.append(cmd.copy())
             trace.speed.append(state[..., 3].copy())
-            trace.rmse.append(formation_rmse(pos, topo.offsets_m, topo.edges) if formation else np.zeros(b))
+            trace.rmse.append(formation_rmse(pos, off, topo.edges) if formation else np.zeros(b))
             trace.gains.append(np.stack([fo.k_att * np.ones(b), fo.k_rep * np.ones(b), fo.theta * np.ones(b)], -1))
             trace.obstacles.append(world.centers_m.copy())
             path.append(lp.copy())

@@ -16,7 +16,7 @@ from uavbridge.models.metrics import formation_rmse
 from uavbridge.scenario import parse_scenario
 from uavbridge.sim import run_episodes
 
-CC = DEFAULT.consensus  # k_p 0.6, k_v 1.4, UAV 5 leads
+CC = DEFAULT.consensus  # UAV 5 leads
 KIN = DEFAULT.kin
 
 
@@ -74,6 +74,7 @@ def test_eq32_rmse_hand_value():
 
 
 def test_follower_obstacle_and_separation_terms():
+    CC = replace(DEFAULT.consensus, k_rep_follower=3.0, rho0_follower_m=25.0, separation_range_m=8.0, k_sep=5.0)
     # obstacle point 5 m east, ρ0_f = 25: ρ̃ = 0.2 -> 3·(5 − 1)/0.04 = 300 m/s² pushing west
     a = cons.obstacle_accel(np.array([[0.0, 5.0]]), np.array([True]), CC)
     assert a == pytest.approx([0.0, -300.0])
@@ -130,12 +131,12 @@ def test_consensus_with_a_leader_flying_straight_at_constant_speed(cfg):
     st[0, :, 3] = 20.0
     others_mask = ~np.eye(6, dtype=bool)[None]
     rmse = []
+    no_obstacle = np.zeros((1, 6, 1, 2)), np.zeros((1, 6, 1), bool)
     for _ in range(100):
         pos, vel = st[..., :2], km.velocity_ned(st)
-        u = cons.swarm_consensus(pos, vel, topo, CC)
-        u = u + cons.separation_accel(pos, pos[:, None].repeat(6, axis=1), others_mask, CC, KIN)
-        v_des = cons.accel_to_velocity(vel, cons.follower_accel(u, 0.0, 0.0, CC), KIN)
-        cmd = setpoint_to_command(st, v_des, KIN)
+        _u, cmd = cons.follower_control(st, pos[:, topo.nbr], vel[:, topo.nbr], topo.offsets_m[topo.nbr], topo.weight,
+                                        topo.offsets_m, *no_obstacle, pos[:, None].repeat(6, axis=1),
+                                        vel[:, None].repeat(6, axis=1), others_mask, CC, KIN)
         cmd[:, topo.leader] = 0.0  # constant speed, straight
         st = km.step(st, cmd, KIN, (0.0, 0.0), (1e4, 1e4))
         rmse.append(formation_rmse(st[..., :2], topo.offsets_m, topo.edges)[0])
@@ -160,3 +161,60 @@ def test_stiffer_gains_from_the_scenario_converge_faster(cfg):
     r_fast = run_episodes([parse_scenario(fast)], Hover(), cfg, formation=True, record=True)
     assert steps_to_converge(r_fast.trace.arrays()["rmse"][:, 0]) < steps_to_converge(r_def.trace.arrays()["rmse"][:, 0])
     assert replace(ConsensusConfig(), k_p=1.0).k_p == parse_scenario(fast).consensus().k_p
+
+
+# ----------------------------------------------------------------------------- follower safety layer
+
+def test_accel_to_command_is_the_exact_unicycle_split():
+    # heading east (ψ = π/2) at 10 m/s; u = (3, 4) NED: along-track = u·(0, 1) = 4,
+    # cross-track = u·(−1, 0) = −3 -> Ω = −3/10 = −0.3 rad/s (turn toward north, anticlockwise)
+    st = np.array([0.0, 0.0, np.pi / 2, 10.0])
+    cmd = cons.accel_to_command(st, np.array([3.0, 4.0]), KIN, 2.0)
+    assert cmd == pytest.approx([4.0, -0.3])
+    # below v_turn_min: turn toward u at k_ψ·error, no thrust while pointing away
+    slow = np.array([0.0, 0.0, 0.0, 0.0])
+    cmd = cons.accel_to_command(slow, np.array([0.0, -5.0]), KIN, 2.0)  # u due west, error −π/2
+    assert cmd[1] == pytest.approx(-min(KIN.k_heading * np.pi / 2, KIN.omega_max_rad_s))
+    assert cmd[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_approach_damping_only_brakes_closing_motion():
+    rel = np.array([[10.0, 0.0]])  # point 10 m north, range 20: weight k·(1 − 0.5)
+    closing = cons.approach_damping(rel, np.array([True]), np.array([[4.0, 3.0]]), 20.0, 2.0)
+    assert closing == pytest.approx([-2.0 * 0.5 * 4.0, 0.0])  # only the 4 m/s toward it
+    opening = cons.approach_damping(rel, np.array([True]), np.array([[-4.0, 3.0]]), 20.0, 2.0)
+    assert opening == pytest.approx([0.0, 0.0])
+    far = cons.approach_damping(np.array([[30.0, 0.0]]), np.array([True]), np.array([[4.0, 0.0]]), 20.0, 2.0)
+    assert far == pytest.approx([0.0, 0.0])
+
+
+def test_lookahead_repels_a_fast_approach_earlier():
+    cc = replace(DEFAULT.consensus, lookahead_s=1.0, k_rep_follower=3.0, rho0_follower_m=25.0)
+    rel, m = np.array([[30.0, 0.0]]), np.array([True])
+    assert cons.obstacle_accel(rel, m, cc) == pytest.approx([0.0, 0.0])  # beyond ρ0 at rest
+    # closing at 10 m/s: ρ_eff = 30 − 10 = 20 -> ρ̃ = 0.8 -> 3·0.25/0.64 = 1.171875 pushing south
+    a = cons.obstacle_accel(rel, m, cc, np.array([10.0, 0.0]))
+    assert a == pytest.approx([-1.171875, 0.0])
+
+
+def test_follower_speed_cap_and_leader_separation():
+    st = np.zeros((1, 4))
+    st[0, 3] = DEFAULT.consensus.v_follower_max_m_s
+    z2, zm = np.zeros((1, 1, 2)), np.zeros((1, 1), bool)
+    _u, cmd = cons.follower_control(st, np.array([[[500.0, 0.0]]]), z2, z2, np.ones((1, 1)), np.zeros((1, 2)),
+                                    z2, zm, z2, z2, zm, CC, KIN)
+    assert cmd[0, 0] <= 1e-9  # far behind its slot, yet it does not accelerate past the cap
+    # the leader is pushed away from a follower 5 m ahead of it on its path
+    lead = np.array([[0.0, 0.0, 0.0, 10.0]])
+    f = cons.leader_separation_force(lead, np.array([[[5.0, 0.0]]]), np.zeros((1, 1, 2)), np.ones((1, 1), bool), CC, KIN)
+    assert f[0, 0] < -100.0 and abs(f[0, 1]) < 1e-9
+
+
+def test_mission_frame_offsets_rotate_with_the_start_goal_bearing():
+    east = parse_scenario(dict(FREE, start=[300, 100], goal=[300, 550]))  # bearing π/2 (east)
+    cc = east.consensus()
+    # mission-frame (−30, −30) (behind, left) becomes NED (30, −30) when flying east
+    assert cc.offsets_ned_m[0] == pytest.approx((30.0, -30.0))
+    assert parse_scenario(FREE).consensus().offsets_ned_m == DEFAULT.consensus.offsets_ned_m  # north: unchanged
+    ned = parse_scenario(dict(FREE, start=[300, 100], goal=[300, 550], formation={"offsets_frame": "ned"}))
+    assert ned.consensus().offsets_ned_m == DEFAULT.consensus.offsets_ned_m

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavbridge.config import ConsensusConfig, KinematicsConfig
-from uavbridge.models.apf import clip_norm, repulsive_magnitude
+from uavbridge.models.apf import clip_norm, repulsive_magnitude, rotate, tangent_side
+from uavbridge.models.kinematics import clip_command
 
 
 @dataclass(frozen=True)
@@ -77,21 +78,35 @@ def swarm_consensus(pos_m: np.ndarray, vel_m_s: np.ndarray, topo: Topology, cc: 
     return u
 
 
-def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig) -> np.ndarray:
-    """A follower's own eq-19 repulsion from its perceived points, as m/s^2 (..., 2)."""
+def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None) -> np.ndarray:
+    """A follower's own eq-19 repulsion from its perceived points, as m/s^2 (..., 2).
+
+    With its velocity (..., 2), eq 19 is evaluated on the look-ahead distance
+    ρ − T·max(0, v·r̂) (cc.lookahead_s), never below 5 % of ρ."""
     rho = np.linalg.norm(rel_m, axis=-1)
     safe = np.where(rho > 1e-9, rho, 1.0)
-    mag = repulsive_magnitude(rho, cc.k_rep_follower, cc.rho0_follower_m, 0.02)
+    rho_eff = rho
+    if vel_m_s is not None:
+        closing = np.maximum(0.0, np.sum(vel_m_s[..., None, :] * rel_m, axis=-1) / safe)
+        rho_eff = np.maximum(rho - cc.lookahead_s * closing, 0.05 * rho)
+    mag = repulsive_magnitude(rho_eff, cc.k_rep_follower, cc.rho0_follower_m, 0.02)
     mag = np.where(mask & (rho > 1e-9), mag, 0.0)
     return np.sum(mag[..., None] * (-rel_m / safe[..., None]), axis=-2)
 
 
-def separation_accel(p_i: np.ndarray, p_others: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig) -> np.ndarray:
-    """Inter-vehicle separation in eq-19 form on disc-to-disc distance: (..., 2)."""
+def separation_accel(p_i: np.ndarray, p_others: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
+                     rel_vel_m_s: np.ndarray | None = None) -> np.ndarray:
+    """Inter-vehicle separation in eq-19 form on disc-to-disc distance: (..., 2).
+
+    With the velocities relative to the others (..., L, 2), the gap is the look-ahead gap
+    minus T·(closing speed), as for obstacles."""
     rel = p_others - p_i[..., None, :]
     dist = np.linalg.norm(rel, axis=-1)
     gap = dist - 2.0 * kin.vehicle_radius_m
     safe = np.where(dist > 1e-9, dist, 1.0)
+    if rel_vel_m_s is not None:
+        closing = np.maximum(0.0, np.sum(rel_vel_m_s * rel, axis=-1) / safe)
+        gap = np.minimum(gap, np.maximum(gap - cc.lookahead_s * closing, 0.05 * gap))
     mag = repulsive_magnitude(np.maximum(gap, 0.0), cc.k_sep, cc.separation_range_m, 0.05)
     mag = np.where(mask & (dist > 1e-9), mag, 0.0)
     return np.sum(mag[..., None] * (-rel / safe[..., None]), axis=-2)
@@ -107,3 +122,82 @@ def follower_accel(
 def accel_to_velocity(vel_m_s: np.ndarray, u: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     """Second-order model's next velocity v + u·Δt, capped at v_max (the unicycle's target)."""
     return clip_norm(vel_m_s + u * kin.dt_s, kin.v_max_m_s)
+
+
+def approach_damping(rel_m: np.ndarray, mask: np.ndarray, rel_vel_m_s: np.ndarray, range_m: float, k: float) -> np.ndarray:
+    """−k (1 − ρ/range) max(0, v_rel·r̂) r̂ summed over points within range: (..., 2).
+
+    rel_m (..., K, 2) offsets to the points, rel_vel_m_s (..., K, 2) the vehicle's velocity
+    relative to each point (closing when along r̂)."""
+    rho = np.linalg.norm(rel_m, axis=-1)
+    safe = np.where(rho > 1e-9, rho, 1.0)
+    r_hat = rel_m / safe[..., None]
+    closing = np.maximum(0.0, np.sum(rel_vel_m_s * r_hat, axis=-1))
+    w = np.where(mask & (rho > 1e-9) & (rho < range_m), k * (1.0 - rho / range_m) * closing, 0.0)
+    return -np.sum(w[..., None] * r_hat, axis=-2)
+
+
+def accel_to_command(state: np.ndarray, u: np.ndarray, kin: KinematicsConfig, v_turn_min_m_s: float) -> np.ndarray:
+    """Exact unicycle realisation of a planar acceleration u (..., 2) -> [a_c, ω_c].
+
+    a_c = u·t̂ (along the heading), Ω = (u·n̂)/v (lateral acceleration by turning), with
+    t̂ = (cos ψ, sin ψ) and n̂ = (−sin ψ, cos ψ) (NED: positive Ω turns clockwise). Below
+    v_turn_min the heading servoes toward u and the speed grows only when aligned.
+    """
+    psi = state[..., 2]
+    v = state[..., 3]
+    c, s = np.cos(psi), np.sin(psi)
+    u_t = u[..., 0] * c + u[..., 1] * s
+    u_n = -u[..., 0] * s + u[..., 1] * c
+    fast = v >= v_turn_min_m_s
+    omega_fast = u_n / np.where(fast, v, 1.0)
+    un = np.linalg.norm(u, axis=-1)
+    err = np.where(un > 1e-9, np.arctan2(u_n, u_t), 0.0)
+    omega_slow = kin.k_heading * err
+    a_slow = un * np.maximum(0.0, np.cos(err)) - np.where(np.cos(err) < 0, v / kin.dt_s, 0.0)
+    omega = np.where(fast, omega_fast, omega_slow)
+    a_c = np.where(fast, u_t, a_slow)
+    cmd = np.stack([a_c, omega / kin.k_omega], axis=-1)
+    return clip_command(cmd, kin)
+
+
+def follower_control(
+    state_i: np.ndarray,
+    p_j: np.ndarray, v_j: np.ndarray, off_j: np.ndarray, w_ij: np.ndarray, off_i: np.ndarray,
+    rel_m: np.ndarray, mask: np.ndarray,
+    p_o: np.ndarray, v_o: np.ndarray, o_mask: np.ndarray,
+    cc: ConsensusConfig, kin: KinematicsConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A follower's whole control law: returns (u (..., 2) m/s^2, cmd (..., 2) [a_c, ω_c]).
+
+    state_i (..., 4) own state; p_j/v_j/off_j (..., J, 2) + w_ij (..., J) its topology
+    neighbours (leader: w = d_i, offset 0) and off_i (..., 2) its δ_i0; rel_m/mask (..., K)
+    its perceived obstacle points; p_o/v_o (..., L, 2) + o_mask every other vehicle heard.
+
+    u = clip(clip(eq 21, u_form_max) + F_avd + damping + separation + damping, u_max)
+    """
+    p_i = state_i[..., :2]
+    v_i = np.stack([state_i[..., 3] * np.cos(state_i[..., 2]), state_i[..., 3] * np.sin(state_i[..., 2])], axis=-1)
+    u_form = clip_norm(consensus_accel(p_i, v_i, off_i, p_j, v_j, off_j, w_ij, cc.k_p, cc.k_v), cc.u_form_max_m_s2)
+    u_avd = obstacle_accel(rel_m, mask, cc, v_i)
+    u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
+    u_avd = u_avd + approach_damping(rel_m, mask, np.broadcast_to(v_i[..., None, :], rel_m.shape),
+                                     cc.rho0_follower_m, cc.k_damp_obstacle)
+    u_sep = separation_accel(p_i, p_o, o_mask, cc, kin, v_i[..., None, :] - v_o)
+    rel_o = p_o - p_i[..., None, :]
+    u_sep = u_sep + approach_damping(rel_o, o_mask, v_i[..., None, :] - v_o,
+                                     cc.separation_range_m + 2.0 * kin.vehicle_radius_m, cc.k_damp_separation)
+    u = clip_norm(u_form + u_avd + u_sep, cc.u_max_m_s2)
+    cmd = accel_to_command(state_i, u, kin, cc.v_turn_min_m_s)
+    # speed cap: never accelerate past v_follower_max (eq 3's clip then holds it there)
+    cmd[..., 0] = np.minimum(cmd[..., 0], (cc.v_follower_max_m_s - state_i[..., 3]) / kin.k_a)
+    return u, cmd
+
+
+def leader_separation_force(state_l: np.ndarray, p_o: np.ndarray, v_o: np.ndarray, o_mask: np.ndarray,
+                            cc: ConsensusConfig, kin: KinematicsConfig) -> np.ndarray:
+    """The leader's own separation from the vehicles it hears, in field units (..., 2):
+    leader_separation_scale x separation_accel (with look-ahead on the closing speed)."""
+    p = state_l[..., :2]
+    v = np.stack([state_l[..., 3] * np.cos(state_l[..., 2]), state_l[..., 3] * np.sin(state_l[..., 2])], axis=-1)
+    return cc.leader_separation_scale * separation_accel(p, p_o, o_mask, cc, kin, v[..., None, :] - v_o)
