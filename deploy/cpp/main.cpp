@@ -3,6 +3,8 @@
 //   leader_policy MODEL.ts [--threads T]            CSV observations on stdin -> CSV gains on stdout
 //   leader_policy MODEL.ts --bench N [--threads T]  time N batch-1 calls, print one JSON line
 //   leader_policy MODEL.ts --metadata               print the embedded metadata JSON
+//   --layout-hash HEX   refuse (exit 3) a model trained for another observation layout: HEX is
+//                       the running observation builder's table hash (LAYOUTS[v].hash)
 //
 // Each stdin line is one observation: D comma-separated numbers (D = the layout width,
 // 21 for the paper's s_t); empty lines and lines starting with '#' are skipped. Each output
@@ -40,6 +42,16 @@ long json_int(const std::string& json, const std::string& key) {
   return std::strtol(json.c_str() + at + needle.size(), nullptr, 10);
 }
 
+// The string after "key": "..." in the same flat JSON ("" when absent; no escapes expected).
+std::string json_str(const std::string& json, const std::string& key) {
+  const std::string needle = "\"" + key + "\": \"";
+  const auto at = json.find(needle);
+  if (at == std::string::npos) return "";
+  const auto start = at + needle.size();
+  const auto end = json.find('"', start);
+  return end == std::string::npos ? "" : json.substr(start, end - start);
+}
+
 // Parse one CSV line into exactly `dim` floats; false on anything else.
 bool parse_row(const std::string& line, long dim, std::vector<float>& out) {
   out.clear();
@@ -66,11 +78,12 @@ double percentile(std::vector<double> v, double q) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  if (argc < 2) fail(2, "usage: leader_policy MODEL.ts [--bench N] [--threads T] [--metadata]");
+  if (argc < 2) fail(2, "usage: leader_policy MODEL.ts [--bench N] [--threads T] [--layout-hash HEX] [--metadata]");
   const std::string model_path = argv[1];
   long bench_n = 0;
   int threads = 1;
   bool show_meta = false;
+  std::string want_hash;
   for (int i = 2; i < argc; ++i) {
     const std::string a = argv[i];
     if (a == "--bench" && i + 1 < argc) {
@@ -79,6 +92,8 @@ int main(int argc, char** argv) {
     } else if (a == "--threads" && i + 1 < argc) {
       threads = static_cast<int>(std::strtol(argv[++i], nullptr, 10));
       if (threads <= 0) fail(2, "--threads needs a positive count");
+    } else if (a == "--layout-hash" && i + 1 < argc) {
+      want_hash = argv[++i];
     } else if (a == "--metadata") {
       show_meta = true;
     } else {
@@ -107,6 +122,13 @@ int main(int argc, char** argv) {
   }
   const long dim = json_int(meta, "obs_dim");
   if (dim <= 0) fail(3, model_path + ": carries no uavbridge metadata (obs_dim)");
+  if (!want_hash.empty()) {
+    const std::string have = json_str(meta, "obs_layout_hash");
+    if (have != want_hash) {
+      fail(3, model_path + ": observation layout " + json_str(meta, "obs_layout_version") + " hash " +
+                  have.substr(0, 12) + " differs from the expected " + want_hash.substr(0, 12) + "; refusing to fly it");
+    }
+  }
 
   c10::InferenceMode guard;
   std::vector<float> row(static_cast<size_t>(dim), 0.0f);

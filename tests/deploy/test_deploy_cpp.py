@@ -65,3 +65,12 @@ def test_cpp_metadata_and_bench_modes(cpp_program, exported, layout):
     fig = json.loads(res.stdout)
     assert fig["n"] == 300 and fig["threads"] == 1
     assert 0 < fig["median_us"] <= fig["p99_us"] and fig["load_ms"] > 0
+
+
+def test_cpp_refuses_another_layout_hash(cpp_program, exported, layout, random_obs):
+    row = to_csv(random_obs(layout.dim, 1, seed=22))
+    ok = run(cpp_program, exported.ts, "--layout-hash", layout.hash, stdin=row)
+    assert ok.returncode == 0 and len(ok.stdout.strip().split(",")) == 4
+    bad = run(cpp_program, exported.ts, "--layout-hash", "0" * 64, stdin=row)
+    assert bad.returncode == 3 and bad.stdout == ""
+    assert "refusing to fly it" in bad.stderr and bad.stderr.count("\n") == 1
