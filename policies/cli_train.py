@@ -14,6 +14,7 @@ from tqdm import tqdm
 from uavbridge.errors import UserError
 from uavbridge.observation import LAYOUTS, get_layout
 
+from policies.reward import RewardConfig
 from policies.td3 import TD3Config
 from policies.train import TrainConfig, command_line, train
 
@@ -36,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--expl-noise", type=float, default=0.1)
     p.add_argument("--eval-every", type=int, default=100_000, help="env steps between selection-set evaluations")
     p.add_argument("--selection-count", type=int, default=96, help="held-out scenarios flown at each evaluation")
+    p.add_argument("--reward", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a RewardConfig constant (policies/reward.py), repeatable")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt")
     p.add_argument("--ship", metavar="FILE", help="copy the best policy (.pt + .json) here at the end")
     p.add_argument("--no-progress", action="store_true")
@@ -57,7 +60,16 @@ def run(args: argparse.Namespace) -> int:
         td3 = replace(TD3Config(), gamma=args.gamma, actor_lr=args.lr, critic_lr=args.lr, warmup_steps=args.warmup,
                       batch_size=args.batch_size, replay_size=args.replay, hidden=args.hidden,
                       exploration_noise=args.expl_noise)
-        tc = TrainConfig(layout=layout, n_envs=args.envs, total_env_steps=args.steps,
+        rkw = {}
+        for item in args.reward:
+            name, _, value = item.partition("=")
+            if name not in RewardConfig.__dataclass_fields__ or not value:
+                raise UserError(f"--reward {item!r}: expected NAME=VALUE with NAME one of {', '.join(RewardConfig.__dataclass_fields__)}")
+            try:
+                rkw[name] = type(getattr(RewardConfig(), name))(float(value))
+            except ValueError:
+                raise UserError(f"--reward {item!r}: {value!r} is not a number") from None
+        tc = TrainConfig(reward=RewardConfig(**rkw), layout=layout, n_envs=args.envs, total_env_steps=args.steps,
                          time_limit_s=args.time_limit_min * 60.0, env_steps_per_update=args.steps_per_update,
                          seed=args.seed, device=args.device, eval_every=args.eval_every,
                          checkpoint_every=args.eval_every, selection_count=args.selection_count, td3=td3)
