@@ -344,6 +344,8 @@ class Agent:
         self.pub: VehiclePublisher | None = None
         self._heard_event = asyncio.Event()
         self._scan_error_logged = False
+        self._closing = False
+        self.error: str | None = None
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
@@ -523,7 +525,14 @@ class Agent:
     # -- lifecycle ----------------------------------------------------------------------
     async def _telemetry_loop(self) -> None:
         async for tel in self.link.telemetry_stream():
-            await self._on_telemetry(tel)
+            if self._closing:
+                return
+            try:
+                await self._on_telemetry(tel)
+            except Exception as exc:  # a control bug must not stop publishing or landing
+                log.exception("uav %d: control step failed", self.ac.uav_id)
+                self.error = f"control: {type(exc).__name__}: {exc}"
+                self.stop("error")
 
     async def _wait_start(self) -> None:
         """Every expected (else present) agent airborne and ready, or the barrier times out."""
@@ -538,30 +547,32 @@ class Agent:
             await asyncio.sleep(0.02)
 
     async def run(self, stop: asyncio.Event | None = None) -> AgentResult:
-        error = None
+        """The whole lifecycle; never raises (errors are in the result)."""
         landed = False
         self.pub = self.bus.declare_vehicle(self.ac.uav_id)
         self.bus.add_state_listener(self.on_sample)
         self.bus.add_presence_listener(self.on_presence)
+        helpers = [asyncio.create_task(self._telemetry_loop(), name=f"uav{self.ac.uav_id}-telemetry")]
+        if stop is not None:
+            helpers.append(asyncio.create_task(self._watch_stop(stop), name=f"uav{self.ac.uav_id}-stop"))
         try:
-            async with asyncio.TaskGroup() as tg:
-                tele = tg.create_task(self._telemetry_loop())
-                watcher = tg.create_task(self._watch_stop(stop)) if stop is not None else None
-                try:
-                    landed = await self._lifecycle()
-                finally:
-                    tele.cancel()
-                    if watcher is not None:
-                        watcher.cancel()
-        except* Exception as eg:
-            error = "; ".join(f"{type(e).__name__}: {e}" for e in eg.exceptions)
-            log.error("uav %d: %s", self.ac.uav_id, error)
+            landed = await self._lifecycle()
+        except Exception as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("uav %d: %s", self.ac.uav_id, self.error)
         finally:
+            # cooperative end first: a cancellation racing a wake-up can be lost in
+            # Python 3.11's wait_for, and the link's close ends its stream anyway
+            self._closing = True
+            for t in helpers:
+                t.cancel()
+            await asyncio.wait(helpers, timeout=1.0)
             self.bus.remove_state_listener(self.on_sample)
+            self.bus.remove_presence_listener(self.on_presence)
             self.pub.close()
         return AgentResult(self.ac.uav_id, self.role, self.outcome, self.steps, self.log, dict(self.drops),
                            dict(getattr(self.link, "stats", {}) or {}), self.tick_latency_us,
-                           self.sync_timeouts, landed, error)
+                           self.sync_timeouts, landed, self.error)
 
     async def _watch_stop(self, stop: asyncio.Event) -> None:
         await stop.wait()
@@ -590,5 +601,7 @@ class Agent:
                 await link.hold()
             except Exception as exc:
                 log.warning("uav %d: hold failed: %s", self.ac.uav_id, exc)
+            log.debug("uav %d: landing", self.ac.uav_id)
             await link.land()  # returns when landed and disarmed
+            log.debug("uav %d: landed and disarmed", self.ac.uav_id)
         return True

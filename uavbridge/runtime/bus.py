@@ -198,6 +198,10 @@ class Bus:
     def add_presence_listener(self, fn: PresenceListener) -> None:
         self._presence_listeners.append(fn)
 
+    def remove_presence_listener(self, fn: PresenceListener) -> None:
+        if fn in self._presence_listeners:
+            self._presence_listeners.remove(fn)
+
     # -- Zenoh threads: hand off only ---------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._closing:

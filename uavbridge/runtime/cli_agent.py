@@ -1,0 +1,97 @@
+"""`uavbridge agent --id N --role leader|follower --mavlink URL`: one onboard agent.
+
+Runs on the vehicle's companion computer (or as one process of ``uavbridge fly
+--processes``): its own MAVLink link, its own Zenoh session. Agents on separate machines
+find each other through Zenoh endpoints (``--zenoh-connect tcp/HOST:7447`` to a
+``zenohd`` router or a peer) or a full ``--zenoh-config FILE``. SIGTERM / Ctrl-C lands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+from pathlib import Path
+
+from uavbridge.config import Config
+from uavbridge.errors import UserError
+from uavbridge.runtime import cli_common as cc
+from uavbridge.runtime.agents import LEADER, Agent, AgentConfig, Mission
+from uavbridge.runtime.bus import Bus, BusError
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", type=int, required=True, help="UAV id = MAVLink system id (1..N)")
+    p.add_argument("--role", choices=("leader", "follower"), default=None,
+                   help="checked against the mission's leader id (default: from the mission)")
+    p.add_argument("--mavlink", required=True, metavar="URL",
+                   help="udpin:127.0.0.1:14541 (listen, PX4 API port) or udpout:HOST:PORT")
+    cc.add_mission_arguments(p, "symmetric-trap")
+    p.add_argument("--lockstep", action="store_true", help="the SITL runs lockstep: wait for every neighbour each step")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh listen endpoint (repeatable; default tcp/127.0.0.1:0)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable), e.g. a zenohd router")
+    p.add_argument("--expected", default=None, metavar="IDS", help="comma-separated ids to wait for before offboard")
+    p.add_argument("--result", metavar="FILE", help="write the agent's result (JSON) here")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = Config()
+    sc = cc.load_one_scenario(args.scenario)
+    mission = Mission.from_scenario(sc, cfg)
+    n = mission.consensus.n_uav
+    if not 1 <= args.id <= n:
+        raise UserError(f"--id {args.id}: the mission has UAVs 1..{n}")
+    role = mission.role_of(args.id)
+    if args.role is not None and args.role != role:
+        raise UserError(f"--role {args.role}: UAV {args.id} is the mission's {role}")
+    if not args.mavlink.startswith(("udpin:", "udpout:", "udp:")):
+        raise UserError(f"--mavlink {args.mavlink!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    expected = ()
+    if args.expected:
+        try:
+            expected = tuple(int(x) for x in args.expected.split(","))
+        except ValueError:
+            raise UserError("--expected: comma-separated integers") from None
+    controller = None
+    if role == LEADER:
+        controller = cc.build_controller(cc.resolve_controller_name(args), args, cfg, sc)
+    ac = AgentConfig(args.id, mission, cfg, use_kf=not args.no_kf, faults=cc.fault_config(args),
+                     lockstep=args.lockstep, expected_ids=expected)
+    bus_cfg = cc.bus_config(args, args.swarm or "default", tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)),
+                            tuple(args.zenoh_connect))
+    try:
+        result = asyncio.run(_run(ac, controller, bus_cfg, args.mavlink))
+    except BusError as exc:
+        raise UserError(str(exc)) from None
+    if args.result:
+        Path(args.result).write_text(json.dumps(result.to_json()))
+    log.info("uav %d: %s after %d steps, landed %s", args.id, result.outcome, result.steps, result.landed)
+    if result.error:
+        return 1
+    return 0 if result.landed and (role != LEADER or result.outcome == "success") else 1
+
+
+async def _run(ac: AgentConfig, controller, bus_cfg, url: str):
+    from uavbridge.mavlink.link import LinkError, MavlinkLink
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    async with Bus(bus_cfg) as bus:
+        try:
+            link = await MavlinkLink.open(url, target_system=ac.uav_id)
+        except (OSError, LinkError, ValueError) as exc:
+            raise UserError(f"--mavlink {url}: {exc}") from None
+        try:
+            return await Agent(ac, link, bus, controller).run(stop)
+        finally:
+            await link.close()
