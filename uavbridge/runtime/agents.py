@@ -132,22 +132,41 @@ def onboard_outcome(state: np.ndarray, dist_cm: np.ndarray, steps: int, mission:
 
 
 # ---------------------------------------------------------------------------- pure cores
-class LeaderCore:
-    """The leader's decision from its own state and scan (B = 1 through the shared models)."""
+Heard = dict[int, tuple[np.ndarray, np.ndarray]]  # uav id -> (pos (2,), vel (2,)) at the control instant
 
-    def __init__(self, cfg: Config, mission: Mission, controller: LeaderController):
+
+def _others(heard: Heard, self_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(p_o (L, 2), v_o (L, 2), mask (L,)) of every other vehicle heard."""
+    ids = [k for k in sorted(heard) if k != self_id]
+    if not ids:
+        return np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1, bool)
+    return (np.array([heard[k][0] for k in ids], float), np.array([heard[k][1] for k in ids], float),
+            np.ones(len(ids), bool))
+
+
+class LeaderCore:
+    """The leader's decision from its own state and scan and the vehicles it hears
+    (B = 1 through the shared models, as ``uavbridge.sim.run_episodes`` steps it)."""
+
+    def __init__(self, cfg: Config, mission: Mission, controller: LeaderController, uav_id: int | None = None):
         self.cfg = cfg
         self.mission = mission
+        self.cc = mission.consensus
+        self.uav_id = uav_id or self.cc.leader_id
         self.controller = controller
         self.goal = np.array([mission.goal_m], float)
         controller.reset(1)
 
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray) -> Decision:
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None) -> Decision:
         cfg = self.cfg
         st = state[None, :]
         rel, mask = perceive(dist_cm[None, :], cfg.sensor)
         fo = self.controller.act(LeaderContext(st, self.goal, rel, mask))
-        v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
+        force = fo.force
+        if heard:
+            p_o, v_o, o_mask = _others(heard, self.uav_id)
+            force = force + cons.leader_separation_force(st, p_o[None], v_o[None], o_mask[None], self.cc, cfg.kin)
+        v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
         cmd = setpoint_to_command(st, v_des, cfg.kin)
         vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
@@ -156,7 +175,8 @@ class LeaderCore:
 
 
 class FollowerCore:
-    """eq 21 + own obstacle repulsion + separation, for one follower (0-based row = id − 1)."""
+    """One follower's control law (``consensus.follower_control``: eq 21 on its topology
+    neighbours, own obstacle avoidance, separation from every vehicle heard)."""
 
     def __init__(self, cfg: Config, mission: Mission, uav_id: int):
         self.cfg = cfg
@@ -166,31 +186,22 @@ class FollowerCore:
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
 
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray,
-               heard: dict[int, tuple[np.ndarray, np.ndarray]]) -> Decision:
-        """``heard``: uav id -> (pos (2,), vel (2,)) estimates at the control instant."""
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard) -> Decision:
         cfg, cc, topo = self.cfg, self.cc, self.topo
         st = state[None, :]
-        p_i = st[0, :2]
-        v_i = velocity_ned(st)[0]
         nb = [(j, w) for j, w in self.neighbours if (j + 1) in heard]
         if nb:
-            p_j = np.array([heard[j + 1][0] for j, _ in nb])
-            v_j = np.array([heard[j + 1][1] for j, _ in nb])
+            p_j = np.array([heard[j + 1][0] for j, _ in nb], float)
+            v_j = np.array([heard[j + 1][1] for j, _ in nb], float)
             off_j = topo.offsets_m[[j for j, _ in nb]]
-            w = np.array([w for _, w in nb])
-            u = cons.consensus_accel(p_i, v_i, topo.offsets_m[self.row], p_j, v_j, off_j, w, cc.k_p, cc.k_v)
-        else:
-            u = np.zeros(2)
+            w = np.array([w for _, w in nb], float)
+        else:  # nobody heard: formation term zero (a self-edge of weight 0)
+            p_j, v_j = state[None, :2].astype(float), np.zeros((1, 2))
+            off_j, w = topo.offsets_m[[self.row]], np.zeros(1)
         rel, mask = perceive(dist_cm[None, :], cfg.sensor)
-        u = u + cons.obstacle_accel(rel, mask, cc)[0]
-        others = [heard[k][0] for k in sorted(heard) if k != self.uav_id]
-        if others:
-            po = np.array(others)
-            u = u + cons.separation_accel(p_i, po, np.ones(len(others), bool), cc, cfg.kin)
-        u = cons.follower_accel(u, 0.0, 0.0, cc)
-        v_des = cons.accel_to_velocity(v_i[None], u[None], cfg.kin)
-        cmd = setpoint_to_command(st, v_des, cfg.kin)
+        p_o, v_o, o_mask = _others(heard, self.uav_id)
+        _u, cmd = cons.follower_control(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
+                                        rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
         vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])))
@@ -470,9 +481,6 @@ class Agent:
                 if out != RUNNING:
                     self._finish(OUTCOME_NAMES[out], steps, ok=out == SUCCESS)
                     return
-            t0 = time.perf_counter_ns()
-            dec = self.core.decide(state, dist_cm)
-            heard_log = {}
         else:
             if self.leader_done is not None:
                 ok = not (self.leader_done.flags & Flags.FAILED)
@@ -485,15 +493,15 @@ class Agent:
             if steps >= self.mission.max_steps + 50:
                 self._finish("timeout", steps, ok=False)
                 return
-            if self.ac.lockstep:
-                await self._sync(self.now_ms)
-            t0 = time.perf_counter_ns()
-            for s in self.faults.release(self.now_ms):
-                self._accept(s)
-            t_s = self.now_ms / 1000.0
-            heard = {i: est.predict_to(t_s) for i, est in self.estimators.items() if est.t_s is not None}
-            dec = self.core.decide(state, dist_cm, heard)
-            heard_log = {i: (float(p[0]), float(p[1])) for i, (p, _v) in heard.items()}
+        if self.ac.lockstep:
+            await self._sync(self.now_ms)
+        t0 = time.perf_counter_ns()
+        for s in self.faults.release(self.now_ms):
+            self._accept(s)
+        t_s = self.now_ms / 1000.0
+        heard = {i: est.predict_to(t_s) for i, est in self.estimators.items() if est.t_s is not None}
+        dec = self.core.decide(state, dist_cm, heard)
+        heard_log = {i: (float(p[0]), float(p[1])) for i, (p, _v) in heard.items()}
         await self.link.send_velocity_setpoint(dec.vel_ned_m_s, dec.yaw_rate_rad_s, self.now_ms)
         self.tick_latency_us.append((time.perf_counter_ns() - t0) / 1000.0)
         self.steps = steps

@@ -48,6 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=None, metavar="X",
                    help="real time x X (without --lockstep); with --lockstep, the speed of takeoff/landing")
     p.add_argument("--plot", metavar="FILE", help="flight PNG (default LOG/flight.png)")
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG")
     p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
     p.add_argument("--processes", action="store_true", help="one agent per process (`uavbridge agent`), each with its own Zenoh session")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="SITL personality (default px4)")
@@ -229,7 +230,7 @@ async def _fly(args, cfg: Config, sc, mission: Mission, controller, name: str, f
     for i, r in results.items():
         (out_dir / f"agent_{i}.json").write_text(json.dumps(r.to_json()))
     plot = Path(args.plot) if args.plot else out_dir / "flight.png"
-    if er.trace is not None and er.trace.pos:
+    if er.trace is not None and er.trace.pos and not args.no_plot:
         from uavbridge.plotting import plot_flight
 
         summary["plots"] = plot_flight(sc, er, cfg, plot, title=f"{sc.name} (SITL, {name})")

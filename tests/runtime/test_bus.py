@@ -1,0 +1,84 @@
+"""The Zenoh bus on loopback: state exchange, drops counted, liveliness join/leave."""
+
+import asyncio
+import json
+
+import pytest
+
+from uavbridge.runtime.bus import Bus, BusConfig, BusError, state_key
+from uavbridge.runtime.wire import StateSample, encode
+
+
+def sample(uid, seq):
+    return StateSample(uid, seq, seq * 100, 0, (float(seq), 0.0), (1.0, 0.0), 0.0, 1.0)
+
+
+async def until(pred, timeout_s=5.0):
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not pred():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError("condition not reached")
+        await asyncio.sleep(0.01)
+
+
+async def test_state_exchange_and_malformed_counted(bus):
+    got = []
+    bus.add_state_listener(lambda s, ns: got.append(s))
+    pub = bus.declare_vehicle(4)
+    pub.put(sample(4, pub.next_seq()))
+    await until(lambda: got)
+    assert got[0].sender_id == 4 and got[0].seq == 1
+    bus.put_raw(4, b"garbage")
+    bus.put_raw(4, b"UB\x09" + bytes(61))
+    await until(lambda: bus.drops["malformed"] == 1 and bus.drops["unknown_version"] == 1)
+    bus.put_raw(2, encode(sample(4, 9)))  # key says 2, sample says 4: spoofed
+    await until(lambda: bus.drops["malformed"] == 2)
+    assert len(got) == 1
+    pub.close()
+
+
+async def test_two_sessions_see_each_other_join_and_leave(bus_config):
+    # session A listens on a known port; B connects to it (what `fly --processes` does)
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    a_cfg = BusConfig(swarm=bus_config.swarm, listen=(f"tcp/127.0.0.1:{port}",))
+    b_cfg = BusConfig(swarm=bus_config.swarm, connect=(f"tcp/127.0.0.1:{port}",))
+    async with Bus(a_cfg) as a, Bus(b_cfg) as b:
+        events = []
+        a.add_presence_listener(lambda uid, present: events.append((uid, present)))
+        heard = []
+        a.add_state_listener(lambda s, ns: heard.append(s.sender_id))
+        follower = b.declare_vehicle(3)
+        await until(lambda: 3 in a.present)
+        for k in range(1, 4):
+            follower.put(sample(3, k))
+        await until(lambda: heard)
+        follower.close()  # the follower leaves
+        await until(lambda: 3 not in a.present)
+        assert events == [(3, True), (3, False)]
+
+
+async def test_bad_zenoh_config_is_one_line(tmp_path):
+    bad = tmp_path / "z.json5"
+    bad.write_text("{ mode: 'peer', listen: { endpoints: 12 } ")
+    with pytest.raises(BusError) as ei:
+        async with Bus(BusConfig(zenoh_config_file=str(bad))):
+            pass
+    assert "\n" not in str(ei.value)
+    with pytest.raises(BusError):
+        async with Bus(BusConfig(zenoh_config_file=str(tmp_path / "missing.json5"))):
+            pass
+
+
+async def test_zenoh_config_file_is_used(tmp_path, bus_config):
+    f = tmp_path / "z.json5"
+    f.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+                             "listen": {"endpoints": ["tcp/127.0.0.1:0"]}}))
+    async with Bus(BusConfig(swarm=bus_config.swarm, zenoh_config_file=str(f))) as b:
+        got = []
+        b.add_state_listener(lambda s, ns: got.append(s))
+        p = b.declare_vehicle(1)
+        p.put(sample(1, 1))
+        await until(lambda: got)
