@@ -296,18 +296,21 @@ class AgentResult:
     sync_timeouts: int
     landed: bool
     error: str | None = None
+    fly_wall_s: float = 0.0  # wall time from the first to the last control step
+    bus_latency_us: list[float] = field(default_factory=list)  # receive - send wall clock, per sample
 
     def to_json(self) -> dict:
         return {"uav_id": self.uav_id, "role": self.role, "outcome": self.outcome, "steps": self.steps,
                 "drops": self.drops, "link_stats": self.link_stats, "sync_timeouts": self.sync_timeouts,
                 "landed": self.landed, "error": self.error, "log": self.log.to_json(),
-                "tick_latency_us": self.tick_latency_us}
+                "tick_latency_us": self.tick_latency_us, "fly_wall_s": self.fly_wall_s,
+                "bus_latency_us": self.bus_latency_us}
 
     @classmethod
     def from_json(cls, d: dict) -> "AgentResult":
         return cls(d["uav_id"], d["role"], d["outcome"], d["steps"], FlightLog.from_json(d["log"]),
                    d["drops"], d["link_stats"], d.get("tick_latency_us", []), d["sync_timeouts"],
-                   d["landed"], d.get("error"))
+                   d["landed"], d.get("error"), d.get("fly_wall_s", 0.0), d.get("bus_latency_us", []))
 
 
 class Agent:
@@ -357,6 +360,8 @@ class Agent:
         self._scan_error_logged = False
         self._closing = False
         self.error: str | None = None
+        self.first_tick_s: float | None = None
+        self.last_tick_s: float | None = None
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
@@ -470,18 +475,17 @@ class Agent:
                 await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
                 return
             self.k0_ms = self.now_ms
-        elif not in_offboard:  # the vehicle left setpoint control (crash, failsafe, pilot)
-            self._finish(f"left_offboard:{tel.mode}", self.steps, ok=False)
-            return
         steps = int(round((self.now_ms - self.k0_ms) / (self.cfg.kin.dt_s * 1000)))
         state = state_from_telemetry(tel)
-        if self.role == LEADER:
-            if steps > 0:
-                out = onboard_outcome(state, dist_cm, steps, self.mission, self.cfg)
-                if out != RUNNING:
-                    self._finish(OUTCOME_NAMES[out], steps, ok=out == SUCCESS)
-                    return
-        else:
+        if self.role == LEADER and steps > 0:
+            out = onboard_outcome(state, dist_cm, steps, self.mission, self.cfg)
+            if out != RUNNING:
+                self._finish(OUTCOME_NAMES[out], steps, ok=out == SUCCESS)
+                return
+        if not in_offboard:  # the vehicle left setpoint control (crash, failsafe, pilot)
+            self._finish(f"left_offboard:{tel.mode}", steps, ok=False)
+            return
+        if self.role != LEADER:
             if self.leader_done is not None:
                 ok = not (self.leader_done.flags & Flags.FAILED)
                 self._finish("leader_done" if ok else "leader_failed", steps, ok=ok)
@@ -504,6 +508,9 @@ class Agent:
         heard_log = {i: (float(p[0]), float(p[1])) for i, (p, _v) in heard.items()}
         await self.link.send_velocity_setpoint(dec.vel_ned_m_s, dec.yaw_rate_rad_s, self.now_ms)
         self.tick_latency_us.append((time.perf_counter_ns() - t0) / 1000.0)
+        if self.first_tick_s is None:
+            self.first_tick_s = time.monotonic()
+        self.last_tick_s = time.monotonic()
         self.steps = steps
         lg = self.log
         lg.stamp_ms.append(self.now_ms)
@@ -578,9 +585,10 @@ class Agent:
             self.bus.remove_state_listener(self.on_sample)
             self.bus.remove_presence_listener(self.on_presence)
             self.pub.close()
+        fly_wall = (self.last_tick_s - self.first_tick_s) if self.first_tick_s is not None else 0.0
         return AgentResult(self.ac.uav_id, self.role, self.outcome, self.steps, self.log, dict(self.drops),
                            dict(getattr(self.link, "stats", {}) or {}), self.tick_latency_us,
-                           self.sync_timeouts, landed, self.error)
+                           self.sync_timeouts, landed, self.error, fly_wall, self.bus_latency_us[-2000:])
 
     async def _watch_stop(self, stop: asyncio.Event) -> None:
         await stop.wait()

@@ -89,6 +89,25 @@ def free_port_block(n: int, tries: int = 200) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    summary = execute(args)
+    ok = summary["outcome"] == "success" and all(summary["landed"].values()) and not summary["errors"]
+    _print_summary(summary, sys.stderr)
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    return 0 if ok else 1
+
+
+def parse(flags: list[str]) -> argparse.Namespace:
+    """The arguments of `uavbridge fly FLAGS...` (benchmarks and tests fly through this)."""
+    from uavbridge.cli import _Parser
+
+    p = _Parser(prog="uavbridge fly")
+    add_arguments(p)
+    return p.parse_args(flags)
+
+
+def execute(args: argparse.Namespace) -> dict:
+    """Fly once; returns the summary (also written to LOG/summary.json)."""
     cfg = Config()
     sc = cc.load_one_scenario(args.scenario)
     faults = cc.fault_config(args)
@@ -109,11 +128,7 @@ def run(args: argparse.Namespace) -> int:
         summary = asyncio.run(_fly(args, cfg, sc, mission, controller, name, faults, lockstep, out_dir, bus_cfg))
     except BusError as exc:
         raise UserError(str(exc)) from None
-    ok = summary["outcome"] == "success" and all(summary["landed"].values()) and not summary["errors"]
-    _print_summary(summary, sys.stderr)
-    if args.json:
-        print(json.dumps(summary, sort_keys=True))
-    return 0 if ok else 1
+    return summary
 
 
 def _print_summary(s: dict, f) -> None:
@@ -129,6 +144,14 @@ def _print_summary(s: dict, f) -> None:
     for i, e in s["errors"].items():
         f.write(f"  uav {i}: {e}\n")
     f.flush()
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and its waited-for children (the SITL, agent processes)."""
+    import resource
+
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
 def sitl_command(sc_spec: str, n: int, base: int, gcs_port: int, lockstep: bool, speed: float,
@@ -186,6 +209,7 @@ def _install_signals(stop: asyncio.Event) -> list[int]:
 async def _fly(args, cfg: Config, sc, mission: Mission, controller, name: str, faults, lockstep: bool,
                out_dir: Path, bus_cfg) -> dict:
     t0 = time.monotonic()
+    cpu0 = _cpu_s()
     n = mission.consensus.n_uav
     stop = asyncio.Event()
     sigs = _install_signals(stop)
@@ -226,7 +250,8 @@ async def _fly(args, cfg: Config, sc, mission: Mission, controller, name: str, f
                     "kf": not args.no_kf, "inject_loss": faults.loss, "inject_delay_s": faults.delay_s,
                     "wall_s": time.monotonic() - t0, "flight_wall_s": wall, "log_dir": str(out_dir),
                     "tlogs": tlogs, "deployment": "processes" if args.processes else "one-process",
-                    "stopped": stop.is_set()})
+                    "stopped": stop.is_set(), "cpu_s": _cpu_s() - cpu0})
+    summary["cpu_fraction_of_one_core"] = summary["cpu_s"] / summary["wall_s"]
     for i, r in results.items():
         (out_dir / f"agent_{i}.json").write_text(json.dumps(r.to_json()))
     plot = Path(args.plot) if args.plot else out_dir / "flight.png"

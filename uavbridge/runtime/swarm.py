@@ -179,6 +179,14 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
         "sync_timeouts": sum(r.sync_timeouts for r in results.values()),
         "link_stats": {str(i): r.link_stats for i, r in sorted(results.items())},
     }
+    ticks = np.array([x for r in results.values() for x in r.tick_latency_us])
+    bus_lat = np.array([x for r in results.values() for x in r.bus_latency_us])
+    summary["tick_latency_us"] = ({"p50": float(np.percentile(ticks, 50)), "p99": float(np.percentile(ticks, 99)),
+                                   "max": float(ticks.max()), "n": int(ticks.size)} if ticks.size else None)
+    summary["bus_latency_us"] = ({"p50": float(np.percentile(bus_lat, 50)), "p99": float(np.percentile(bus_lat, 99)),
+                                  "n": int(bus_lat.size)} if bus_lat.size else None)
+    summary["fly_wall_s"] = lead.fly_wall_s
+    summary["steps_per_s"] = (lead.steps / lead.fly_wall_s) if lead.fly_wall_s > 0 else None
     if summary["min_clearance_m"] is not None and math.isinf(summary["min_clearance_m"]):
         summary["min_clearance_m"] = None
     code = {v: k for k, v in OUTCOME_NAMES.items()}.get(lead.outcome, 0)

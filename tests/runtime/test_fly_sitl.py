@@ -1,0 +1,94 @@
+"""End to end: `uavbridge fly --sitl` with the real SITL process, UDP MAVLink and Zenoh."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+
+def fly(tmp_path: Path, *flags: str, timeout_s: float = 120.0) -> tuple[subprocess.CompletedProcess, dict]:
+    out = tmp_path / "log"
+    cmd = [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status", *flags]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    return p, summary
+
+
+def check_outputs(summary: dict, n: int = 6) -> None:
+    assert set(summary["tlogs"]) == {str(i) for i in range(1, n + 1)}
+    for path in summary["tlogs"].values():
+        assert Path(path).stat().st_size > 1000
+        mlog = mavutil.mavlink_connection(path)
+        m = mlog.recv_match(type="LOCAL_POSITION_NED")
+        assert m is not None and m.get_srcSystem() in range(1, n + 1)
+        mlog.close()
+    for png in summary["plots"]:
+        assert Path(png).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("scenario", ["open", "several", "symmetric-trap"])
+def test_lockstep_flight_of_builtin_scenario(tmp_path, scenario):
+    p, s = fly(tmp_path, "--scenario", scenario, "--controller", "apf-escape", "--lockstep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert s["outcome"] == "success" and all(s["landed"].values()) and not s["errors"]
+    assert s["inter_vehicle_collisions"] == 0
+    assert s["sync_timeouts"] == 0
+    assert "flight: success" in p.stderr
+    check_outputs(s)
+
+
+def test_default_flight_is_quick(tmp_path):
+    t0 = time.monotonic()
+    p, s = fly(tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert time.monotonic() - t0 < 60
+    assert s["outcome"] == "success"
+
+
+def test_one_process_per_agent_flies_open(tmp_path):
+    p, s = fly(tmp_path, "--scenario", "open", "--controller", "apf-escape", "--lockstep", "--processes")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert s["deployment"] == "processes" and s["outcome"] == "success" and all(s["landed"].values())
+    check_outputs(s)
+
+
+def test_sigterm_lands_and_exits(tmp_path):
+    out = tmp_path / "log"
+    cmd = [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status",
+           "--scenario", "open", "--controller", "apf-escape", "--speed", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not (out / "sitl_ports.json").exists():
+            assert time.monotonic() < deadline and p.poll() is None, "the SITL never came up"
+            time.sleep(0.1)
+        time.sleep(6.0)  # airborne, in formation flight (the whole flight takes ~18 s at x2)
+        assert p.poll() is None
+        p.send_signal(signal.SIGTERM)
+        _out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 1  # stopped, not a success
+    s = json.loads((out / "summary.json").read_text())
+    assert s["stopped"] and s["outcome"] == "stopped" and all(s["landed"].values()), err[-2000:]
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("flags, msg", [
+    (["--inject-loss", "1.5"], "inject-loss"),
+    (["--scenario", "no-such-scenario"], "no-such-scenario"),
+    (["--speed", "-1"], "speed"),
+    (["--controller", "td3-apf", "--policy", "missing.onnx"], "missing.onnx"),
+])
+def test_bad_flags_are_one_line(tmp_path, flags, msg):
+    p, _ = fly(tmp_path, *flags, timeout_s=60)
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
+    assert len(lines) == 1 and msg in lines[0] and "Traceback" not in p.stderr

@@ -1,0 +1,148 @@
+"""`uavbridge bench runtime`: figures of the swarm runtime (issue 5's targets).
+
+1. real time (SITL at x2 = 20 Hz telemetry, and x1): per-tick agent latency (state in ->
+   setpoint out) p50/p99, Zenoh state-exchange latency, CPU of the whole swarm (this
+   process's agents + the SITL process) as a fraction of one core;
+2. Zenoh state exchange between two sessions over loopback TCP (median, p99);
+3. lockstep throughput (world steps/s, 6 vehicles), with the offline simulator's
+   steps/s for the same flight as the baseline measured in this run;
+4. `several` with 30 % sample loss + 150 ms delay, with and without the Kalman filter,
+   against the fault-free flight (max RMSE ratio, inter-vehicle collisions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from uavbridge.config import Config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="skip the x1 real-time flight")
+    p.add_argument("--controller", default="apf-escape", help="leader controller (default apf-escape)")
+    p.add_argument("--out", metavar="DIR", help="keep the flights' logs here")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON line")
+
+
+def _fly(flags: list[str], log_dir: Path) -> dict:
+    from uavbridge.runtime import cli_fly
+
+    return cli_fly.execute(cli_fly.parse(["--sitl", "--no-status", "--no-plot", "--log", str(log_dir), *flags]))
+
+
+async def _zenoh_pingpong(n: int = 2000, rate_hz: float = 200.0) -> dict:
+    """One session publishes, a second (connected over loopback TCP) receives."""
+    import socket
+
+    from uavbridge.runtime.bus import Bus, BusConfig
+    from uavbridge.runtime.wire import StateSample
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    swarm = f"bench{int(time.time())}"
+    lat = []
+    async with Bus(BusConfig(swarm, listen=(f"tcp/127.0.0.1:{port}",))) as a, \
+            Bus(BusConfig(swarm, connect=(f"tcp/127.0.0.1:{port}",))) as b:
+        b.add_state_listener(lambda smp, recv_ns: lat.append(recv_ns / 1000.0 - smp.sent_us))
+        pub = a.declare_vehicle(1)
+        deadline = time.monotonic() + 5
+        while 1 not in b.present and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
+        for k in range(1, n + 1):
+            pub.put(StateSample(1, k, k * 100, time.time_ns() // 1000, (0.0, 0.0), (0.0, 0.0), 0.0, 0.0))
+            await asyncio.sleep(1.0 / rate_hz)
+        await asyncio.sleep(0.2)
+        pub.close()
+    x = np.array(lat)
+    return {"samples": n, "received": int(x.size), "median_us": float(np.median(x)) if x.size else None,
+            "p99_us": float(np.percentile(x, 99)) if x.size else None}
+
+
+def _offline_steps_per_s(scenario: str, controller: str) -> float:
+    from uavbridge.runtime.cli_common import build_controller
+    from uavbridge.scenario import builtin
+    from uavbridge.sim import run_episodes
+
+    cfg = Config()
+    sc = builtin(scenario)
+    ns = argparse.Namespace(k_att=None, k_rep=None, policy=None)
+    ctl = build_controller(controller, ns, cfg, sc)
+    t0 = time.perf_counter()
+    r = run_episodes([sc], ctl, cfg, formation=True)
+    return float(r.steps[0]) / (time.perf_counter() - t0)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="uavbridge-bench-"))
+    c = ["--controller", args.controller]
+    fig: dict = {}
+
+    def say(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    say("runtime bench: real time x2 (20 Hz) on `open` ...")
+    s = _fly(["--scenario", "open", "--speed", "2", *c], out / "rt2")
+    fig["realtime_x2"] = {k: s[k] for k in ("tick_latency_us", "bus_latency_us", "cpu_fraction_of_one_core", "outcome")}
+    if not args.quick:
+        say("runtime bench: real time x1 (10 Hz) on `open` ...")
+        s = _fly(["--scenario", "open", "--speed", "1", *c], out / "rt1")
+        fig["realtime_x1"] = {k: s[k] for k in ("tick_latency_us", "bus_latency_us", "cpu_fraction_of_one_core", "outcome")}
+    say("runtime bench: Zenoh state exchange between two sessions ...")
+    fig["zenoh_two_sessions"] = asyncio.run(_zenoh_pingpong())
+    say("runtime bench: lockstep throughput on `several` ...")
+    s = _fly(["--scenario", "several", "--lockstep", *c], out / "lockstep")
+    off = _offline_steps_per_s("several", args.controller)
+    fig["lockstep"] = {"steps": s["steps"], "steps_per_s": s["steps_per_s"], "offline_steps_per_s": off,
+                       "ratio_to_offline": (s["steps_per_s"] or 0) / off, "outcome": s["outcome"],
+                       "tick_latency_us": s["tick_latency_us"]}
+    base = s
+    faults = {}
+    for name, extra in (("kf", []), ("no_kf", ["--no-kf"])):
+        say(f"runtime bench: `several`, 30 % loss + 150 ms delay, {name} ...")
+        f = _fly(["--scenario", "several", "--lockstep", "--inject-loss", "0.3", "--inject-delay", "0.15", *extra, *c],
+                 out / f"faults_{name}")
+        faults[name] = {"outcome": f["outcome"], "max_rmse_m": f["max_rmse_m"],
+                        "ratio_to_fault_free": (f["max_rmse_m"] or 0) / max(base["max_rmse_m"] or 1e-9, 1e-9),
+                        "inter_vehicle_collisions": f["inter_vehicle_collisions"],
+                        "follower_obstacle_collisions": f["follower_obstacle_collisions"]}
+    fig["faults"] = {"fault_free_max_rmse_m": base["max_rmse_m"], **faults}
+
+    rt = fig["realtime_x2"]
+    say("\n== uavbridge bench runtime ==")
+    if rt["tick_latency_us"]:
+        say(f"agent tick latency @20 Hz, 6 vehicles: p50 {rt['tick_latency_us']['p50'] / 1000:.2f} ms, "
+            f"p99 {rt['tick_latency_us']['p99'] / 1000:.2f} ms (target < 5 ms)")
+    for key in ("realtime_x2", "realtime_x1"):
+        if key in fig:
+            say(f"swarm CPU (SITL + agents) {key}: {100 * fig[key]['cpu_fraction_of_one_core']:.1f} % of one core "
+                f"(target < 30 % at x1)")
+    if rt["bus_latency_us"]:
+        say(f"Zenoh in-process state exchange: median {rt['bus_latency_us']['p50']:.0f} us, "
+            f"p99 {rt['bus_latency_us']['p99']:.0f} us")
+    z = fig["zenoh_two_sessions"]
+    if z["median_us"] is not None:
+        say(f"Zenoh two sessions over loopback TCP: median {z['median_us']:.0f} us, p99 {z['p99_us']:.0f} us "
+            f"({z['received']}/{z['samples']} received)")
+    ls = fig["lockstep"]
+    say(f"lockstep throughput, 6 vehicles: {ls['steps_per_s']:.0f} world steps/s (target >= 100); offline simulator "
+        f"{ls['offline_steps_per_s']:.0f} steps/s (ratio {ls['ratio_to_offline']:.2f})")
+    fz = fig["faults"]
+    for name in ("kf", "no_kf"):
+        f = fz[name]
+        say(f"30 % loss + 150 ms delay, {name}: {f['outcome']}, max RMSE {f['max_rmse_m']:.1f} m = "
+            f"{f['ratio_to_fault_free']:.2f} x fault-free ({fz['fault_free_max_rmse_m']:.1f} m), "
+            f"inter-vehicle collisions {f['inter_vehicle_collisions']}")
+    say(f"logs: {out}")
+    if args.json:
+        print(json.dumps(fig, sort_keys=True))
+    return 0
