@@ -91,11 +91,13 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
-async def _prepare(links, lockstep: bool = False) -> None:
-    for link in links:
+async def _prepare(links) -> None:
+    async def up(link) -> None:  # arm then take off at once: auto-disarm runs on simulated time
         await link.wait_heartbeat(10)
-    await asyncio.gather(*(link.arm() for link in links))
-    await asyncio.gather(*(link.takeoff(3.0, timeout_s=60) for link in links))
+        await link.arm()
+        await link.takeoff(3.0, timeout_s=60)
+
+    await asyncio.gather(*(up(link) for link in links))
 
 
 async def _realtime(n: int, seconds: float, sp_hz: float, bar: tqdm) -> dict:

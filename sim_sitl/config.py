@@ -39,6 +39,9 @@ class SitlConfig:
     speed: float = 1.0  # sim seconds per wall second (realtime; lockstep outside setpoint control)
     #: lockstep: longest wall-clock wait for an active vehicle's setpoint before stepping anyway
     lockstep_grace_s: float = 1.0
+    #: lockstep: longest wall-clock wait for the rest of the swarm to enter setpoint control
+    #: once the first vehicle did (the world does not step meanwhile)
+    lockstep_start_grace_s: float = 10.0
     home_lat_deg: float = 47.397742  # PX4 SITL's default home (Zurich)
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
@@ -59,6 +62,8 @@ class SitlConfig:
             raise ConfigError("speed must be in (0, 1000]")
         if not 0 < self.lockstep_grace_s <= 60:
             raise ConfigError("lockstep_grace_s must be in (0, 60]")
+        if not 0 <= self.lockstep_start_grace_s <= 600:
+            raise ConfigError("lockstep_start_grace_s must be in [0, 600]")
         if not 0 <= self.api_port_base <= 65535 - self.n_vehicles:
             raise ConfigError("api_port_base out of range")
         if self.gcs_port is not None and not 0 < self.gcs_port <= 65535:

@@ -19,6 +19,9 @@ with ``time_boot_ms == k·100`` (or after ``lockstep_grace_s`` of wall time); a 
 entering setpoint control flies its latest setpoint for that step and gates from the next
 one. With no active vehicle it runs free at ``speed``. Within a step the first setpoint
 stamped k·100 is the one flown (later re-sends with other stamps only refresh liveness).
+Swarm start: when the first vehicle comes under setpoint control, no step is taken until
+every other armed, airborne vehicle is under setpoint control too (or
+``lockstep_start_grace_s``), so the whole swarm's controlled flight starts at one step.
 HEARTBEAT comes from its own 1 Hz wall-clock timer in every mode. In lockstep the movers
 start with the first step a vehicle flies under setpoint control (arming and takeoff do not
 move the world), so controlled step k sees the offline simulator's world at step k.
@@ -196,6 +199,7 @@ class SitlServer:
         self._movers_running = False
         self._hb_state: dict[int, tuple] = {}
         self._gate: set[int] = set()
+        self._swarm_started = False
         self._values_step = -1
         self._values: list[tuple] = []
         self._scan_lists: list[list[int]] = []  # lockstep: vehicles active when this step's telemetry went out
@@ -337,12 +341,15 @@ class SitlServer:
         self._emit_step()
         next_wall = time.monotonic() + period
         while True:
+            if cfg.clock == LOCKSTEP and not self._swarm_started and self._active():
+                await self._swarm_barrier()
             if cfg.clock == LOCKSTEP and self._gate and self._active():
                 if not self._lockstep_ready():
                     self._setpoint_event.clear()
                     try:
-                        await asyncio.wait_for(self._wait_lockstep(), cfg.lockstep_grace_s)
-                    except asyncio.TimeoutError:
+                        async with asyncio.timeout(cfg.lockstep_grace_s):
+                            await self._wait_lockstep()
+                    except TimeoutError:
                         self.lockstep_timeouts += 1
                 else:
                     await asyncio.sleep(0)
@@ -358,6 +365,30 @@ class SitlServer:
             self._emit_step()
             if self.on_step is not None:
                 self.on_step(self.step_index)
+
+    def _hovering(self) -> list[Vehicle]:
+        """Armed, airborne vehicles not (yet) under setpoint control."""
+        return [v for v in self.vehicles if v.armed and v.airborne and not v.crashed and v.mode != "land"
+                and not v.under_setpoint_control(self.now_s)]
+
+    async def _swarm_barrier(self) -> None:
+        """Lockstep: when the first vehicle comes under setpoint control, the world waits
+        (no step) until every other armed, airborne vehicle is under setpoint control too
+        (or ``lockstep_start_grace_s``), so a swarm starts its controlled flight at one step.
+        The vehicles that are active then gate the current step."""
+        deadline = time.monotonic() + self.cfg.lockstep_start_grace_s
+        while self._hovering() and time.monotonic() < deadline:
+            self._setpoint_event.clear()
+            try:
+                async with asyncio.timeout(max(0.0, deadline - time.monotonic())):
+                    await self._setpoint_event.wait()
+            except TimeoutError:
+                break
+        if self._hovering():
+            log.warning("lockstep: %d vehicle(s) not under setpoint control after %.1f s; starting without them",
+                        len(self._hovering()), self.cfg.lockstep_start_grace_s)
+        self._swarm_started = True
+        self._gate = {v.sysid for v in self._active()}
 
     async def _wait_lockstep(self) -> None:
         while not self._lockstep_ready():

@@ -88,3 +88,69 @@ async def test_lockstep_reproduces_offline_simulator(sitl_factory):
     print("max err", err.max(), "path len", np.linalg.norm(got[-1] - got[0]))
     assert err.max() < 0.05, f"lockstep diverged from the offline simulator: max {err.max():.4f} m"
     assert np.linalg.norm(got[-1] - got[0]) > 100  # it really flew
+
+
+async def _swarm_run(sitl_factory, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Three vehicles, each answering every sample with a setpoint computed from its own
+    telemetry and scan; returns the SITL's states after `steps` controlled steps and the
+    stamps each agent answered."""
+    sc = builtin("several")
+    srv = await sitl_factory(3, scenario=sc, clock="lockstep", speed=10.0, lockstep_grace_s=5.0)
+    links = [await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(i)}", stale_s=30.0) for i in (1, 2, 3)]
+    heading = np.subtract(sc.goal_m, sc.start_m) / np.linalg.norm(np.subtract(sc.goal_m, sc.start_m))
+    states: list[np.ndarray] = []
+    srv.on_step = lambda k: states.append(srv.state.copy()) if any(
+        v.under_setpoint_control(srv.now_s) for v in srv.vehicles) or states else None
+    answered: list[list[int]] = [[], [], []]
+
+    async def agent(i: int, link: MavlinkLink) -> None:
+        last = -1
+        while True:
+            tel = await link.next_telemetry(newer_than_ms=last, timeout_s=20)
+            last = tel.time_boot_ms
+            near = int(np.min(link.latest_scan.distances_cm)) if link.latest_scan is not None else 65535
+            speed = 6.0 + i + (near % 7) * 0.1 + 0.01 * tel.pos_ned_m[0]  # depends on scan and state
+            vel = heading * speed  # parallel tracks: the grid-spawned vehicles never meet
+            answered[i].append(last)
+            await link.send_velocity_setpoint((float(vel[0]), float(vel[1])), 0.2 * (i - 1), time_boot_ms=last)
+
+    tasks = []
+    try:
+        async def up(link: MavlinkLink) -> None:  # arm, then take off at once (auto-disarm runs on sim time)
+            await link.wait_heartbeat(5)
+            await link.arm()
+            await link.takeoff(4.0)
+
+        await asyncio.gather(*(up(link) for link in links))
+        tasks = [asyncio.create_task(agent(i, link)) for i, link in enumerate(links)]
+        await asyncio.gather(*(link.start_offboard() for link in links))
+        t_end = asyncio.get_running_loop().time() + 60
+        async with asyncio.timeout(100):
+            while len(states) < steps:
+                await asyncio.sleep(0.01)
+            if asyncio.get_running_loop().time() > t_end:
+                raise AssertionError(f"only {len(states)} steps; modes {[v.mode for v in srv.vehicles]}, "
+                                     f"agents {[t.exception() if t.done() else 'running' for t in tasks]}, "
+                                     f"step {srv.step_index}, timeouts {srv.lockstep_timeouts}")
+        assert srv.lockstep_timeouts == 0
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for link in links:
+            await link.close()
+    return np.asarray(states[:steps]), np.asarray([a[-5:] for a in answered])
+
+
+@pytest.mark.expensive
+async def test_lockstep_swarm_is_deterministic(sitl_factory):
+    """Three agents started one after the other still begin controlled flight at one step
+    (the swarm barrier), and two runs are identical to the bit."""
+    a, sa = await _swarm_run(sitl_factory, 60)
+    b, sb = await _swarm_run(sitl_factory, 60)
+    assert np.array_equal(a, b), f"max diff {np.abs(a - b).max()}"
+    assert np.array_equal(sa - sa[:, :1], sb - sb[:, :1])  # absolute stamps depend on the free-run before
+    moved = np.linalg.norm(a[-1, :, :2] - a[0, :, :2], axis=-1)
+    assert moved.min() > 20  # every vehicle flew
+    first_move = [int(np.argmax(np.linalg.norm(a[:, i, :2] - a[0, i, :2], axis=-1) > 0)) for i in range(3)]
+    assert len(set(first_move)) == 1, f"vehicles started at steps {first_move}"

@@ -343,8 +343,9 @@ class MavlinkLink:
     # ------------------------------------------------------------------ commands
     async def wait_heartbeat(self, timeout_s: float = 10.0) -> int:
         try:
-            await asyncio.wait_for(self._hb_event.wait(), timeout_s)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(timeout_s):
+                await self._hb_event.wait()
+        except TimeoutError:
             raise LinkError(f"no HEARTBEAT within {timeout_s} s") from None
         assert self.target_system is not None
         return self.target_system
@@ -367,8 +368,9 @@ class MavlinkLink:
                 if left <= 0:
                     raise LinkError(f"no COMMAND_ACK for command {command} within {timeout_s} s")
                 try:
-                    return await asyncio.wait_for(asyncio.shield(fut), min(retry_s, left))
-                except asyncio.TimeoutError:
+                    async with asyncio.timeout(min(retry_s, left)):
+                        return await asyncio.shield(fut)
+                except TimeoutError:
                     continue
         finally:
             if self._acks.get(command) is fut:
@@ -469,8 +471,9 @@ class MavlinkLink:
             if left <= 0:
                 raise LinkError(f"no new LOCAL_POSITION_NED within {timeout_s} s")
             try:
-                await asyncio.wait_for(ev.wait(), left)
-            except asyncio.TimeoutError:
+                async with asyncio.timeout(left):  # (3.11's wait_for can swallow a cancel)
+                    await ev.wait()
+            except TimeoutError:
                 raise LinkError(f"no new LOCAL_POSITION_NED within {timeout_s} s") from None
         if self._closed:
             raise LinkError("link closed")
