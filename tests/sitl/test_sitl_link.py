@@ -184,3 +184,27 @@ async def test_clean_shutdown(sitl_factory):
         await asyncio.wait_for(stream.__anext__(), 2)
     assert not [t for t in asyncio.all_tasks() if t.get_name().startswith("link-")]
     assert link._transport.is_closing()
+
+
+async def test_request_rates_disarm_and_refusals(sitl_factory):
+    srv = await sitl_factory(1, speed=2.0)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}")
+    try:
+        await link.wait_heartbeat(5)
+        await link.request_rates({M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 2.0, M.MAVLINK_MSG_ID_BATTERY_STATUS: 0})
+        api = srv.links[0][0]
+        assert api.every_steps["LOCAL_POSITION_NED"] == 5 and api.every_steps["BATTERY_STATUS"] == 0
+        t0 = (await link.next_telemetry()).time_boot_ms
+        t1 = (await link.next_telemetry(newer_than_ms=t0)).time_boot_ms
+        assert t1 - t0 == 500  # 2 Hz in simulated time
+        with pytest.raises(LinkError, match="refused"):
+            await link.request_rates({424242: 1.0})
+        with pytest.raises(LinkError, match="refused"):
+            await link.takeoff(3.0)  # not armed
+        await link.arm()
+        await link.disarm()
+        assert not srv.vehicles[0].armed
+        with pytest.raises(LinkError, match="unknown"):
+            await link.set_mode("warp")
+    finally:
+        await link.close()
