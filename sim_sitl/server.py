@@ -30,7 +30,6 @@ move the world), so controlled step k sees the offline simulator's world at step
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import time

@@ -310,9 +310,7 @@ class Vehicle:
         return list(self.params)
 
     def set_param(self, name: str, value: float) -> bool:
-        if name not in self.params or not math.isfinite(value):
-            return False
-        if value < 0 and name not in ():
+        if name not in self.params or not math.isfinite(value) or value < 0:
             return False
         self.params[name] = float(value)
         return True

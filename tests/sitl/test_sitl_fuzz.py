@@ -9,7 +9,6 @@ import math
 import struct
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
@@ -18,7 +17,6 @@ from sim_sitl.config import SitlConfig
 from sim_sitl.server import SitlServer, VehicleLink
 from sitl_helpers import open_scenario
 from uavbridge.mavlink.link import MavlinkLink
-from uavbridge.mavlink.protocol import RxCounters, parse_datagram
 
 hostile_float = st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e-45, 0.0]),
                           st.floats(width=32, allow_nan=True, allow_infinity=True))

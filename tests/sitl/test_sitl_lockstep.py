@@ -13,7 +13,6 @@ from uavbridge.config import DEFAULT
 from uavbridge.leader import ApfController, LeaderContext
 from uavbridge.mavlink.link import MavlinkLink, Telemetry
 from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
-from uavbridge.models.metrics import SUCCESS
 from uavbridge.models.sensor import perceive
 from uavbridge.scenario import builtin
 from uavbridge.sim import run_episodes

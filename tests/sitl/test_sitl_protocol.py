@@ -16,7 +16,6 @@ from sim_sitl.config import DEFAULT_RATES_HZ
 from sitl_helpers import RawClient, open_scenario, wall_scenario
 from uavbridge.config import DEFAULT, UINT16_MAX
 from uavbridge.mavlink import protocol as P
-from uavbridge.mavlink.link import MavlinkLink
 from uavbridge.models.sensor import scan_cm
 
 pytestmark = pytest.mark.timeout(60)
