@@ -98,7 +98,11 @@ async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
                                "gcs_local_port": gcs.local_port if gcs else None}
                               for v, (api, gcs) in zip(server.vehicles, server.links)],
                  "gcs_port": cfg.gcs_port}
-        Path(args.ports_file).write_text(json.dumps(ports))
+        try:
+            Path(args.ports_file).write_text(json.dumps(ports))
+        except OSError as exc:
+            await server.close()
+            raise UserError(f"--ports-file: cannot write {args.ports_file}: {exc.strerror or exc}") from None
     tasks = []
     if args.stats_interval > 0:
         async def stats_loop() -> None:

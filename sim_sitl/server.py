@@ -4,7 +4,8 @@ Port convention (PX4 multi-vehicle SITL style): vehicle i (sysid i, component 1)
 UDP sockets bound to ephemeral ports on ``host``; its API socket sends to
 ``host:api_port_base + i`` (an agent listens there: ``udpin:127.0.0.1:14540+i``), its GCS
 socket to ``host:gcs_port`` (QGroundControl / MAVProxy see the whole swarm there).
-Replies and commands come back to the socket they were addressed to.
+Replies and commands come back to the socket they were addressed to; on the GCS port a
+message naming another vehicle's sysid is routed to that vehicle.
 
 Per world step k (Δt = 0.1 s, simulated time t = k·Δt, ``time_boot_ms = k·100``) the
 offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
@@ -586,6 +587,14 @@ class SitlServer:
     def handle(self, link: VehicleLink, m) -> None:
         t = m.get_type()
         v = link.vehicle
+        tgt = getattr(m, "target_system", 0)
+        if link.kind == "gcs" and isinstance(tgt, int) and tgt != v.sysid and 1 <= tgt <= len(self.vehicles):
+            # a ground station on one port answers whichever vehicle spoke last: route its
+            # message to the vehicle it names (like a MAVLink router)
+            other = self.links[tgt - 1][1]
+            if other is not None:
+                self.handle(other, m)
+            return
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(link, v, m)
         elif t == "COMMAND_LONG":

@@ -54,6 +54,13 @@ def test_bad_input_is_one_line(args, needle, tmp_path):
     assert "Traceback" not in r.stderr
 
 
+def test_unwritable_ports_file_is_one_line(tmp_path):
+    base = free_port_block(1)
+    r = _run("-m", "sim_sitl", "-n", "1", "--api-port-base", str(base), "--gcs-port", "0", "--duration", "0.5",
+             "--ports-file", str(tmp_path / "no" / "such" / "dir" / "ports.json"))
+    assert r.returncode == 2 and "--ports-file" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_bad_scenario_file_is_one_line(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")

@@ -482,6 +482,11 @@ async def test_swarm_ports_and_gcs_link(sitl_factory):
         gcs.peer = ("127.0.0.1", srv.links[1][1].local_port)
         assert await gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=2) == M.MAV_RESULT_ACCEPTED
         assert srv.vehicles[1].armed and not srv.vehicles[0].armed
+        # ... and through any vehicle's GCS socket: a message naming vehicle 3 reaches vehicle 3
+        since = asyncio.get_running_loop().time()
+        gcs.mav.command_long_send(3, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        ack = await gcs.wait("COMMAND_ACK", lambda m: m.command == 400 and m.get_srcSystem() == 3, since=since)
+        assert ack.result == M.MAV_RESULT_ACCEPTED and srv.vehicles[2].armed
     finally:
         for cl in clients:
             cl.close()
