@@ -9,7 +9,6 @@ the flight's first control stamp), so the offline reference starts from that wor
 
 import argparse
 import json
-import subprocess
 import sys
 from dataclasses import replace
 
@@ -20,7 +19,7 @@ from tqdm import tqdm
 from uavbridge.config import Config
 from uavbridge.models.metrics import OUTCOME_NAMES
 from uavbridge.models.world import step_obstacles
-from uavbridge.runtime import cli_common
+from uavbridge.runtime import cli_common, cli_fly
 from uavbridge.scenario import Obstacle, Scenario, generate
 from uavbridge.sim import run_episodes
 
@@ -49,28 +48,36 @@ def test_full_stack_matches_offline_simulator(tmp_path):
         f = tmp_path / f"{sc.name}.json"
         f.write_text(json.dumps(sc.to_json()))
         out = tmp_path / sc.name
-        p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--sitl", "--scenario", str(f), "--lockstep",
-                            "--controller", name, "--log", str(out), "--no-plot", "--no-status"],
-                           capture_output=True, text=True, timeout=120)
-        summary = json.loads((out / "summary.json").read_text())
-        assert all(summary["landed"].values()) and not summary["errors"], (sc.name, p.stderr[-1500:])
+        # the real entry point, in this process (the SITL is still its own process)
+        summary = cli_fly.execute(cli_fly.parse(["--sitl", "--scenario", str(f), "--lockstep", "--controller", name,
+                                                 "--log", str(out), "--no-plot", "--no-status"]))
+        assert all(summary["landed"].values()) and not summary["errors"], (sc.name, summary["errors"])
         leader = json.loads((out / f"agent_{sc.consensus(cfg.consensus).leader_id}.json").read_text())
         flights.append((summary, np.array(leader["log"]["pos_m"]), leader["log"]["stamp_ms"][0]))
     k0 = [int(round(stamp / (cfg.kin.dt_s * 1000))) for _s, _p, stamp in flights]
     ref_scs = [advanced(sc, k, cfg.kin.dt_s) for sc, k in zip(scs, k0)]
     ctl = cli_common.build_controller(name, ns, cfg, scs[0])
     off = run_episodes(ref_scs, ctl, cfg, formation=True, record=True)
-    same, devs = 0, []
+    same, devs, mismatches, extra_follower_hits = 0, [], [], []
     for b, (summary, lp, _stamp) in enumerate(flights):
         off_outcome = OUTCOME_NAMES[int(off.outcome[b])]
-        same += summary["outcome"] == off_outcome
+        if summary["outcome"] == off_outcome:
+            same += 1
+        else:
+            mismatches.append((scs[b].name, summary["outcome"], off_outcome))
         op = np.vstack([[scs[b].start_m], off.leader_path[: int(off.steps[b]), b]])
         k = min(len(lp), len(op))
         devs.append(float(np.mean(np.linalg.norm(lp[:k] - op[:k], axis=1))))
-        assert summary["inter_vehicle_collisions"] == 0, scs[b].name
-        if summary["outcome"] == "success":
-            assert summary["follower_obstacle_collisions"] == 0, scs[b].name
-    print(f"parity: {same}/{len(flights)} same outcome, mean leader deviation {np.mean(devs):.3f} m "
-          f"(max {np.max(devs):.3f} m)", file=sys.stderr)
+        # followers that hit obstacles where the leader succeeded, beyond the offline
+        # simulator's own (the generator can spawn a follower touching an obstacle)
+        if summary["outcome"] == "success" and summary["follower_obstacle_collisions"] > int(off.follower_collisions[b]):
+            extra_follower_hits.append(scs[b].name)
+    iv = sum(f[0]["inter_vehicle_collisions"] for f in flights)
+    offline_hits = [scs[b].name for b in range(len(scs)) if off.outcome[b] == 1 and off.follower_collisions[b] > 0]
+    print(f"\nparity ({name}): {same}/{len(flights)} same outcome {mismatches}; mean leader deviation "
+          f"{np.mean(devs):.3f} m (max {np.max(devs):.3f} m); inter-vehicle collisions {iv}; follower obstacle "
+          f"collisions beyond offline {extra_follower_hits}; offline's own {offline_hits}", file=sys.stderr)
     assert same >= 0.95 * len(flights)
     assert np.mean(devs) < 2.0
+    assert iv == 0
+    assert not extra_follower_hits

@@ -1,7 +1,21 @@
 """The onboard swarm runtime: agents flying MAVLink vehicles, talking over Zenoh.
 
-Modules: ``wire`` (binary state format), ``bus`` (Zenoh session, keys, liveliness),
-``estimator`` (per-neighbour Kalman filters), ``faults`` (loss/delay injection),
-``agents`` (leader and follower control loops), ``swarm`` (lifecycle), and the CLI
-shells ``cli_fly``, ``cli_agent`` and ``bench``.
+Modules: ``wire`` (binary state format), ``bus`` (Zenoh session, key expressions,
+liveliness), ``estimator`` (per-neighbour Kalman filters), ``faults`` (loss/delay
+injection), ``agents`` (leader and follower control loops), ``swarm`` (lifecycle of the
+in-process swarm, flight summary), ``tlog`` (per-vehicle .tlog), and the CLI shells
+``cli_fly`` (``uavbridge fly --sitl``), ``cli_agent`` (``uavbridge agent``) and ``bench``
+(``uavbridge bench runtime``).
+
+Agents on separate computers: run a Zenoh router (``zenohd``, default port 7447) on a
+host every computer reaches, and start each agent with a Zenoh client configuration, e.g.
+``router.json5`` = ``{mode: "client", connect: {endpoints: ["tcp/ROUTER_HOST:7447"]}}``::
+
+    uavbridge agent --id 5 --mavlink udpin:0.0.0.0:14545 --scenario mission.json \\
+        --swarm alpha --zenoh-config router.json5
+
+TLS / mTLS and access control are Zenoh's own settings in that same file
+(``transport.link.tls``, ``access_control``) with ``tls/`` endpoints. Without a file an
+agent is a peer on loopback with multicast scouting off (nothing leaves the machine);
+``--zenoh-connect tcp/HOST:PORT`` / ``--zenoh-listen`` add endpoints.
 """
