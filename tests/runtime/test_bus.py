@@ -28,9 +28,11 @@ async def test_state_exchange_and_malformed_counted(bus):
     pub.put(sample(4, pub.next_seq()))
     await until(lambda: got)
     assert got[0].sender_id == 4 and got[0].seq == 1
+    # one at a time: the bus keeps only the latest sample per key
     bus.put_raw(4, b"garbage")
+    await until(lambda: bus.drops["malformed"] == 1)
     bus.put_raw(4, b"UB\x09" + bytes(61))
-    await until(lambda: bus.drops["malformed"] == 1 and bus.drops["unknown_version"] == 1)
+    await until(lambda: bus.drops["unknown_version"] == 1)
     bus.put_raw(2, encode(sample(4, 9)))  # key says 2, sample says 4: spoofed
     await until(lambda: bus.drops["malformed"] == 2)
     assert len(got) == 1
@@ -82,3 +84,14 @@ async def test_zenoh_config_file_is_used(tmp_path, bus_config):
         p = b.declare_vehicle(1)
         p.put(sample(1, 1))
         await until(lambda: got)
+
+
+async def test_keep_latest_per_key(bus):
+    got = []
+    bus.add_state_listener(lambda s, ns: got.append(s.seq))
+    pub = bus.declare_vehicle(2)
+    for k in range(1, 201):  # a burst: the loop sees only what is newest when it drains
+        pub.put(sample(2, k))
+    await until(lambda: got and got[-1] == 200)
+    assert got == sorted(got) and len(got) <= 200
+    pub.close()
