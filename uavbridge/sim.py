@@ -18,7 +18,8 @@ from uavbridge.config import Config
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import force_to_velocity, setpoint_to_command
+from uavbridge.models.control import (command_to_setpoint, force_to_velocity, mavlink_setpoint,
+                                      mavlink_state_view, setpoint_to_command)
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
 from uavbridge.models.sensor import distances_to_cm, max_runs, perceive, scan_m_from_surface
 from uavbridge.models.world import (World, out_of_bounds, stack_worlds, step_obstacles, surface_distance,
@@ -82,8 +83,13 @@ def run_episodes(
     formation: bool = False,
     record: bool = False,
     progress: Callable[[int], None] | None = None,
+    mavlink_float32: bool = True,
 ) -> EpisodeResults:
-    """Fly every scenario to its end, batched. ``progress(n_done)`` is called as episodes end."""
+    """Fly every scenario to its end, batched. ``progress(n_done)`` is called as episodes end.
+
+    With ``mavlink_float32`` (the default) every controller sees its own vehicle as MAVLink
+    telemetry reports it (float32 fields) and its setpoint crosses as float32, exactly as the
+    agents fly the SITL; without it, controllers see the true float64 state."""
     b = len(scenarios)
     world: World = stack_worlds([sc.world() for sc in scenarios])
     state, lead = _initial_states(scenarios, formation, cfg)
@@ -134,21 +140,33 @@ def run_episodes(
             d_m = scan_m_from_surface(pos[sd_rows], sub, cfg.sensor, dist, normal)
             scan[sd_rows] = distances_to_cm(d_m)
             rel[sd_rows], mask[sd_rows] = perceive(scan[sd_rows], cfg.sensor)
-        ctx = LeaderContext(state[:, lead], goal, rel[:, lead], mask[:, lead])
+        # what each onboard computer knows of its own vehicle: MAVLink telemetry (float32)
+        view = mavlink_state_view(state) if mavlink_float32 else state
+        ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead])
         fo = controller.act(ctx)
         v_des = np.zeros((b, v, 2))
         force = fo.force
         if formation:
-            vel = kin_mod.velocity_ned(state)
-            force = force + cons.leader_separation_force(state[:, lead], pos, vel, omask[:, lead], cc, kin)
+            # what the others hear of each vehicle over Zenoh: its telemetry view (the wire
+            # format carries velocity as float32)
+            hpos = view[..., :2]
+            hvel = kin_mod.velocity_ned(view)
+            if mavlink_float32:
+                hvel = hvel.astype(np.float32).astype(float)
+            force = force + cons.leader_separation_force(view[:, lead], hpos, hvel, omask[:, lead], cc, kin)
         v_des[:, lead] = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
-        cmd = setpoint_to_command(state, v_des, kin)
+        cmd = setpoint_to_command(view, v_des, kin)
         if formation:
             _u, cmd_f = cons.follower_control(
-                state, pos[:, topo.nbr], vel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
-                rel, mask, pos[:, None, :, :].repeat(v, axis=1), vel[:, None, :, :].repeat(v, axis=1),
+                view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
+                rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
                 omask, cc, kin)
             cmd[:, followers] = cmd_f[:, followers]
+        if mavlink_float32:
+            # the velocity + yaw-rate setpoint crosses MAVLink as float32; the vehicle's inner
+            # loop (the SITL's) turns it back into [a_c, ω_c] against its true state
+            sp_vel, sp_rate = mavlink_setpoint(*command_to_setpoint(view, cmd, kin))
+            cmd = setpoint_to_command(state, sp_vel, kin, sp_rate)
         new_state = kin_mod.step(state, cmd, kin, arena_lo, arena_hi)
         if formation:
             new_state[follower_dead] = state[follower_dead] * np.array([1, 1, 1, 0])

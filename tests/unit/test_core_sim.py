@@ -82,7 +82,7 @@ def test_batched_episodes_match_one_at_a_time(cfg, make):
     """Episodes of different lengths (and movers) in one batch fly exactly as alone."""
     scs = [replace(s, max_steps=300) for s in generate("dynamic", 5, 2)]
     scs += [builtin("symmetric-trap"), replace(builtin("open"), max_steps=250)]
-    res = run_episodes(scs, make(cfg), cfg, record=True)
+    res = run_episodes(scs, make(cfg), cfg, record=True, mavlink_float32=False)  # naive() is float64
     assert len(set(res.steps.tolist())) > 1  # the batch really has episodes ending at different steps
     for i, sc in enumerate(scs):
         outcome, n, path = naive(sc, make(cfg), cfg)
@@ -111,3 +111,30 @@ def test_formation_batch_runs_and_reports(cfg):
     assert np.all(res.outcome != RUNNING)
     s = summarize(res)
     assert {"mean_final_rmse_m", "max_rmse_m", "inter_vehicle_collisions", "follower_obstacle_collisions"} <= set(s)
+
+
+def test_mavlink_view_rounds_like_the_wire():
+    from uavbridge.models.control import mavlink_setpoint, mavlink_state_view
+
+    st = np.array([[100.123456789, 200.987654321, 3.5 * np.pi / 2, 12.3456789]])
+    view = mavlink_state_view(st)
+    assert view[0, 0] == float(np.float32(100.123456789)) and view[0, 1] == float(np.float32(200.987654321))
+    yaw32 = float(np.float32(3.5 * np.pi / 2 - 2 * np.pi))  # ATTITUDE.yaw is in [−π, π)
+    assert view[0, 2] == pytest.approx(yaw32 % (2 * np.pi), abs=0) and 0 <= view[0, 2] < 2 * np.pi
+    vn, ve = np.float32(12.3456789 * np.cos(st[0, 2])), np.float32(12.3456789 * np.sin(st[0, 2]))
+    assert view[0, 3] == np.hypot(float(vn), float(ve))
+    assert abs(view[0, 0] - st[0, 0]) < 1e-5 and view[0, 0] != st[0, 0]
+    vel, rate = mavlink_setpoint(np.array([[1.1, 2.2]]), np.array([0.3]))
+    assert vel[0, 0] == float(np.float32(1.1)) and rate[0] == float(np.float32(0.3))
+
+
+def test_float32_link_changes_the_path_by_rounding_only(cfg):
+    """The MAVLink-precision flight (what the SITL flies) stays within centimetres of the
+    float64 one on a field-following flight and keeps its outcome."""
+    sc = builtin("open")
+    ctl = lambda: ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)  # noqa: E731
+    a = run_episodes([sc], ctl(), cfg, record=True)
+    b = run_episodes([sc], ctl(), cfg, record=True, mavlink_float32=False)
+    n = min(a.leader_path.shape[0], b.leader_path.shape[0])
+    dev = np.abs(a.leader_path[:n] - b.leader_path[:n]).max()
+    assert 0 < dev < 0.05 and a.outcome[0] == b.outcome[0]

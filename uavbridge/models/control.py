@@ -67,3 +67,28 @@ def command_to_setpoint(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfi
     psi_next = state[..., HEADING] + omega * kin.dt_s
     vel = np.stack([v_next * np.cos(psi_next), v_next * np.sin(psi_next)], axis=-1)
     return vel, omega
+
+
+def mavlink_state_view(state: np.ndarray) -> np.ndarray:
+    """The state an onboard computer reconstructs from MAVLink telemetry (float32 fields):
+    LOCAL_POSITION_NED x, y, vx, vy and ATTITUDE yaw (in [−π, π)) are float32 on the wire;
+    heading = yaw mod 2π, speed = |(vx, vy)|. The offline simulator feeds its controllers this
+    view so that it flies exactly what the agents fly against the SITL."""
+    state = np.asarray(state, dtype=float)
+    f32 = np.float32
+    out = np.empty_like(state)
+    out[..., 0] = state[..., 0].astype(f32)
+    out[..., 1] = state[..., 1].astype(f32)
+    yaw = wrap_pi(state[..., HEADING]).astype(f32).astype(float)
+    out[..., HEADING] = np.mod(yaw, 2.0 * np.pi)
+    v = state[..., SPEED]
+    vn = (v * np.cos(state[..., HEADING])).astype(f32).astype(float)
+    ve = (v * np.sin(state[..., HEADING])).astype(f32).astype(float)
+    out[..., SPEED] = np.hypot(vn, ve)
+    return out
+
+
+def mavlink_setpoint(vel_ned_m_s: np.ndarray, yaw_rate_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SET_POSITION_TARGET_LOCAL_NED carries vx, vy and yaw_rate as float32."""
+    return (np.asarray(vel_ned_m_s).astype(np.float32).astype(float),
+            np.asarray(yaw_rate_rad_s).astype(np.float32).astype(float))
