@@ -62,7 +62,19 @@ def make_controller(name: str, args: argparse.Namespace, cfg: Config) -> LeaderC
         return ApfController(cfg, k_att, k_rep)
     if name == "apf-escape":
         return EscapeController(cfg, k_att, k_rep)
-    # td3-apf: the CLI is the one place allowed to reach into policies/
+    # td3-apf: the CLI is the one place allowed to reach into policies/ and deploy/
+    if args.policy and str(args.policy).lower().endswith((".ts", ".onnx")):
+        try:
+            loader = importlib.import_module("deploy.loader")
+        except ModuleNotFoundError:
+            raise UserError("TorchScript/ONNX policies need deploy/ (missing in this build)") from None
+        try:
+            art = loader.load_policy_artifact(args.policy)
+        except loader.ArtifactError as exc:
+            raise UserError(str(exc)) from None
+        from uavbridge.policy_leader import PolicyController
+
+        return PolicyController(art.gains, cfg, art.layout_version)
     try:
         mod = importlib.import_module("policies.controller")
     except ModuleNotFoundError:
