@@ -5,6 +5,9 @@ deviation < 2 m, no inter-vehicle collision, no follower obstacle collision wher
 leader succeeds (beyond the offline simulator's own). One set of flights (module fixture),
 one test per claim so each failure says which claim broke.
 
+The reference set is exactly what `uavbridge eval --formation --generate validation` flies:
+``generate("validation", 50, 0, formation=True)`` (its keep-outs protect the formation's start
+slots) through ``run_episodes(..., formation=True)`` at MAVLink precision (the default).
 The SITL freezes its movers until the swarm's first controlled step (lockstep), so the
 offline reference starts from the scenario's own world.
 """
@@ -31,7 +34,7 @@ pytestmark = [pytest.mark.expensive, pytest.mark.timeout(900)]
 def parity(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("parity")
     cfg = Config()
-    scs = generate("validation", N_SCENARIOS, 0)
+    scs = generate("validation", N_SCENARIOS, 0, formation=True)
     ns = argparse.Namespace(controller=None, policy=None, k_att=None, k_rep=None)
     name = cli_common.resolve_controller_name(ns)
     flights = []

@@ -5,6 +5,13 @@ State x = [north_m, east_m, v_north_m_s, v_east_m_s]; each Zenoh sample measures
 constant-velocity model, and :meth:`NeighbourEstimator.predict_to` extrapolates to the
 follower's control instant without touching the filter. ``HoldEstimator`` (``--no-kf``)
 returns the last sample as is, for contrast.
+
+Parity rule: a sample stamped AT the control instant (age 0) is the neighbour's state as
+exactly as the wire carries it, so :meth:`NeighbourEstimator.predict_to` returns that raw
+sample, not the filter's posterior (which, with any measurement noise, is not the sample:
+the offline simulator hears the sample itself). The filter is used only to predict over an
+age > 0 (delayed or lost samples). Ages are in the vehicles' clock (``stamp_ms`` is
+LOCAL_POSITION_NED.time_boot_ms: sim time in lockstep).
 """
 
 from __future__ import annotations
@@ -56,11 +63,13 @@ class NeighbourEstimator:
         self.kf.H = np.eye(4)
         self.kf.R = np.diag([cfg.pos_std_m ** 2] * 2 + [cfg.vel_std_m_s ** 2] * 2)
         self.t_s: float | None = None
+        self.z = np.zeros(4)  # the last sample, as received
         self.updates = 0
 
     def update(self, sample: StateSample) -> None:
         z = np.array([*sample.pos_ned_m, *sample.vel_ned_m_s], float)
         t = sample.stamp_s
+        self.z = z
         if self.t_s is None:
             self.kf.x = z.copy()
             self.kf.P = self.kf.R.copy()
@@ -75,9 +84,12 @@ class NeighbourEstimator:
         self.updates += 1
 
     def predict_to(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(pos (2,), vel (2,)) extrapolated to ``t_s`` (never backwards, at most max_horizon)."""
+        """(pos (2,), vel (2,)) extrapolated to ``t_s`` (never backwards, at most max_horizon);
+        at age 0 the last sample itself (bit-exact, see the module docstring)."""
         assert self.t_s is not None, "no sample yet"
         dt = min(max(0.0, t_s - self.t_s), self.cfg.max_horizon_s)
+        if dt <= 0.0:
+            return self.z[:2].copy(), self.z[2:].copy()
         x = _transition(dt) @ self.kf.x
         return x[:2].copy(), x[2:].copy()
 
