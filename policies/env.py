@@ -154,7 +154,7 @@ class VecLeaderEnv:
         action = np.clip(np.asarray(action, dtype=float).reshape(self.n, 4), -1.0, 1.0)
         gains = gains_from_action(action, cfg)
         self.memory.record_gains(gains)
-        ctx = LeaderContext(self.state, self.goal, self.rel, self.mask)
+        ctx = LeaderContext(self.state, self.goal, self.rel, self.mask, self.arena)
         theta = np.arctan2(gains[:, 3], gains[:, 2])
         fo = field_force(ctx, gains[:, 0], gains[:, 1], theta, cfg.apf)
         v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)

@@ -95,6 +95,10 @@ class ApfConfig:
     v_cruise_m_s: float = 20.0
     #: CHOICE: best fixed gains of a 4 x 5 sweep over Table II (k_att 0.3/0.6/1.0/1.5 x k_rep
     #: 50/100/150/225/300) with plain apf on `--generate train --count 100 --seed 1`: 73 % success.
+    #: CHOICE (not in the paper): geofence repulsion from the arena walls of eq 9, eq-19
+    #: form within this range (m; 0 = off) and gain; the vehicle knows its geofence.
+    fence_range_m: float = 20.0
+    fence_gain: float = 100.0
     k_att_default: float = 1.5
     k_rep_default: float = 100.0
 

@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from uavbridge.config import ApfConfig, Config, EscapeConfig
-from uavbridge.models.apf import attractive, repulsive, tangent_side, tangential
+from uavbridge.models.apf import attractive, clip_norm, repulsive, repulsive_magnitude, tangent_side, tangential
 
 
 @dataclass
@@ -26,6 +26,8 @@ class LeaderContext:
     goal_m: np.ndarray
     rel_m: np.ndarray
     mask: np.ndarray
+    #: (B, 2) [north, east] extent of the arena (the geofence), when the vehicle knows it
+    arena_max_m: np.ndarray | None = None
 
     @property
     def pos_m(self) -> np.ndarray:
@@ -48,7 +50,21 @@ def field_force(ctx: LeaderContext, k_att: np.ndarray, k_rep: np.ndarray, theta:
     """F = F_att(k_att) + R(θ)·F_rep(k_rep) from perceived points (eq 19, Table II)."""
     f_att = attractive(ctx.pos_m, ctx.goal_m, k_att, apf)
     f_rep = repulsive(ctx.rel_m, ctx.mask, k_rep, theta, apf)
-    return FieldOutput(f_att + f_rep, f_att, f_rep, np.asarray(k_att, float), np.asarray(k_rep, float), np.asarray(theta, float))
+    force = f_att + f_rep
+    if ctx.arena_max_m is not None and apf.fence_range_m > 0:
+        force = force + fence_force(ctx.pos_m, ctx.arena_max_m, apf)
+    return FieldOutput(force, f_att, f_rep, np.asarray(k_att, float), np.asarray(k_rep, float), np.asarray(theta, float))
+
+
+def fence_force(pos_m: np.ndarray, arena_max_m: np.ndarray, apf: ApfConfig) -> np.ndarray:
+    """Geofence repulsion (not in the paper; eq 19's form) from the four arena walls of eq 9:
+    each wall within fence_range_m pushes inward with fence_gain·(1/ρ̃ − 1)/ρ̃², ρ̃ = d/range;
+    the sum is limited to the repulsion limit (Table II)."""
+    lo = pos_m  # distances to the south/west walls (x = 0, y = 0)
+    hi = np.asarray(arena_max_m, float) - pos_m  # to the north/east walls
+    push = (repulsive_magnitude(np.maximum(lo, 0.0), apf.fence_gain, apf.fence_range_m, apf.rho_floor)
+            - repulsive_magnitude(np.maximum(hi, 0.0), apf.fence_gain, apf.fence_range_m, apf.rho_floor))
+    return clip_norm(push, apf.f_rep_max)
 
 
 class LeaderController(Protocol):

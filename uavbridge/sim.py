@@ -142,7 +142,7 @@ def run_episodes(
             rel[sd_rows], mask[sd_rows] = perceive(scan[sd_rows], cfg.sensor)
         # what each onboard computer knows of its own vehicle: MAVLink telemetry (float32)
         view = mavlink_state_view(state) if mavlink_float32 else state
-        ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead])
+        ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead], world.arena_max_m)
         fo = controller.act(ctx)
         v_des = np.zeros((b, v, 2))
         force = fo.force

@@ -153,3 +153,18 @@ def test_clip_norm_tangent_side_and_tangential():
     assert tangent_side(f_rep, np.array([-50.0, 0.0])) == -1.0
     assert tangential(f_rep, -1.0) == pytest.approx([-1.0, 0.0])
     assert tangential(np.zeros(2), 1.0) == pytest.approx([0.0, 0.0])
+
+
+def test_geofence_pushes_inward_near_walls_only():
+    from uavbridge.config import ApfConfig
+    from uavbridge.leader import fence_force
+
+    apf = ApfConfig(fence_range_m=20.0, fence_gain=100.0)
+    arena = np.array([[600.0, 600.0]])
+    # 5 m from the south wall (x = 0): ρ̃ = 0.25 -> 100·(4 − 1)/0.0625 = 4800 -> limited to 1000, north
+    f = fence_force(np.array([[5.0, 300.0]]), arena, apf)
+    assert f[0] == pytest.approx([1000.0, 0.0])
+    # 10 m from the east wall: ρ̃ = 0.5 -> 100·1/0.25 = 400 pushing west
+    f = fence_force(np.array([[300.0, 590.0]]), arena, apf)
+    assert f[0] == pytest.approx([0.0, -400.0])
+    assert fence_force(np.array([[300.0, 300.0], [21.0, 579.0]]), np.repeat(arena, 2, 0), apf).ravel() == pytest.approx(np.zeros(4))
