@@ -23,9 +23,14 @@ stamped k·100 is the one flown (later re-sends with other stamps only refresh l
 Swarm start: when the first vehicle comes under setpoint control, no step is taken until
 every other armed, airborne vehicle is under setpoint control too (or
 ``lockstep_start_grace_s``), so the whole swarm's controlled flight starts at one step.
-HEARTBEAT comes from its own 1 Hz wall-clock timer in every mode. In lockstep the movers
-start with the first step a vehicle flies under setpoint control (arming and takeoff do not
-move the world), so controlled step k sees the offline simulator's world at step k.
+HEARTBEAT comes from its own 1 Hz wall-clock timer in every mode, plus one right after an
+arming or mode change, sent BEFORE that step's telemetry (so a client never reads a step's
+LOCAL_POSITION_NED with an older mode). In lockstep the movers start with the first step
+at which a vehicle flies a non-zero setpoint (velocity or yaw rate): arming, takeoff and the
+zero-velocity hold that agents send until they agree on their first controlled step do not
+move the world, so the swarm's first controlled step sees the offline simulator's world at
+step 0 whatever the agents' start-up timing (which step's telemetry first shows the whole
+swarm in OFFBOARD depends on when the mode changes landed).
 """
 
 from __future__ import annotations
@@ -404,7 +409,6 @@ class SitlServer:
         for v in self.vehicles:
             v.check_failsafe(now)
             v.check_auto_disarm(now)
-        any_active = bool(self._active())
         vel = np.zeros((n, 2))
         rate = np.zeros(n)
         has_rate = np.zeros(n, bool)
@@ -430,9 +434,11 @@ class SitlServer:
         new_state[still] = self.state[still] * np.array([1.0, 1.0, 1.0, 0.0])
         self.last_cmd = np.where(flying[:, None], cmd, 0.0)
         self.state = new_state
-        if self.cfg.clock != LOCKSTEP or self._movers_running or any_active:
-            # lockstep: movers start with the first step under setpoint control, so step k
-            # of a controlled flight sees the offline simulator's world at step k
+        moving = bool(np.any(vel[flying] != 0.0) or np.any(rate[flying] != 0.0))
+        if self.cfg.clock != LOCKSTEP or self._movers_running or moving:
+            # lockstep: movers start with the first step a vehicle flies a non-zero setpoint
+            # (module docstring), so the swarm's first controlled step sees the offline
+            # simulator's world at step 0
             self._movers_running = True
             self.world = step_obstacles(self.world, kin.dt_s)
         for v in self.vehicles:
@@ -479,6 +485,7 @@ class SitlServer:
         lock = self.cfg.clock == LOCKSTEP
         self._gate = {v.sysid for v in self._active()}
         for i, (api, gcs) in enumerate(self.links):
+            self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
             for link in (api, gcs):
                 if link is None:
                     continue
@@ -494,7 +501,6 @@ class SitlServer:
                 self._flush_text(link, v)
                 link.flush()
             self.vehicles[i].statustext.clear()
-            self._heartbeat_if_changed(self.vehicles[i])
 
     def _heartbeat_if_changed(self, v: Vehicle) -> None:
         """An extra HEARTBEAT right after an arming or mode change (the 1 Hz timer runs

@@ -9,7 +9,10 @@ The reference set is exactly what `uavbridge eval --formation --generate validat
 ``generate("validation", 50, 0, formation=True)`` (its keep-outs protect the formation's start
 slots) through ``run_episodes(..., formation=True)`` at MAVLink precision (the default).
 The SITL freezes its movers until the swarm's first controlled step (lockstep), so the
-offline reference starts from the scenario's own world.
+offline reference starts from the scenario's own world. Each scenario is flown offline on its
+own (a batch of one, as the leader agent evaluates its policy): the learned policy's torch
+forward pass is not batch-invariant (BLAS picks other kernels for other batch sizes), and the
+closed loop turns those ulps into metres, so a 50-row batch is a different reference.
 """
 
 import argparse
@@ -48,15 +51,15 @@ def parity(tmp_path_factory):
         assert all(summary["landed"].values()) and not summary["errors"], (sc.name, summary["errors"])
         leader = json.loads((out / f"agent_{sc.consensus(cfg.consensus).leader_id}.json").read_text())
         flights.append((summary, np.array(leader["log"]["pos_m"])))
-    off = run_episodes(scs, cli_common.build_controller(name, ns, cfg, scs[0]), cfg, formation=True, record=True)
     rows = []
-    for b, (summary, lp) in enumerate(flights):
-        op = np.vstack([[scs[b].start_m], off.leader_path[: int(off.steps[b]), b]])
+    for sc, (summary, lp) in zip(scs, flights):
+        off = run_episodes([sc], cli_common.build_controller(name, ns, cfg, sc), cfg, formation=True, record=True)
+        op = np.vstack([[sc.start_m], off.leader_path[: int(off.steps[0]), 0]])
         k = min(len(lp), len(op))
-        rows.append({"name": scs[b].name, "outcome": summary["outcome"], "offline": OUTCOME_NAMES[int(off.outcome[b])],
+        rows.append({"name": sc.name, "outcome": summary["outcome"], "offline": OUTCOME_NAMES[int(off.outcome[0])],
                      "dev_m": float(np.mean(np.linalg.norm(lp[:k] - op[:k], axis=1))),
                      "iv": summary["inter_vehicle_collisions"], "fhits": summary["follower_obstacle_collisions"],
-                     "fhits_offline": int(off.follower_collisions[b])})
+                     "fhits_offline": int(off.follower_collisions[0])})
     (tmp_path / "parity.json").write_text(json.dumps(rows, indent=1))
     devs = np.array([r["dev_m"] for r in rows])
     print(f"\nparity ({name}): {sum(r['outcome'] == r['offline'] for r in rows)}/{len(rows)} same outcome "
