@@ -377,7 +377,7 @@ class Agent:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
         self._heard_event.set()
-        if not self.faults.admit(s):
+        if not self.faults.admit(s, self.k0_ms or 0):
             self.drops["injected_loss"] += 1
             return
         if self.faults.delay_ms > 0:

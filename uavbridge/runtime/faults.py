@@ -1,10 +1,16 @@
 """Bus fault injection for tests and demos: sample loss and delivery delay.
 
 Applied by each receiving agent to the samples it hears (so in the one-process
-deployment every agent still has its own lossy link). Loss is Bernoulli(P) per sample
-from a seeded generator; delay holds a sample back until the receiver's vehicle clock
-has passed ``stamp + delay`` (in lockstep that is sim time, so the flight stays
-deterministic; in real time the vehicle clock runs with the wall clock).
+deployment every agent still has its own lossy link). Loss is Bernoulli(P) per sample,
+drawn from a generator seeded with (seed, receiver, sender, stamp_ms relative to the first
+controlled step): whether a sample is lost depends only on which sample of the flight it
+is, not on how many samples (take-off, hover) came before it, so a lockstep flight with
+faults is reproducible. Delay holds a sample back
+until the receiver's vehicle clock has passed ``stamp + delay``: the delay is injected in
+the vehicles' clock (``stamp_ms`` is LOCAL_POSITION_NED.time_boot_ms), which in lockstep is
+sim time (150 ms = 1.5 steps: a sample is used 2 steps after its stamp), so the flight stays
+deterministic; in real time the vehicle clock runs with the wall clock. A wall-clock delay
+would mean nothing in lockstep, where one step takes a few milliseconds of wall time.
 """
 
 from __future__ import annotations
@@ -39,12 +45,18 @@ class FaultInjector:
 
     def __init__(self, cfg: FaultConfig, salt: int = 0):
         self.cfg = cfg
-        self.rng = np.random.default_rng([cfg.seed, salt])
+        self.salt = salt  # the receiver's id
         self.queue: collections.deque[StateSample] = collections.deque()
         self.delay_ms = int(round(cfg.delay_s * 1000))
 
-    def admit(self, sample: StateSample) -> bool:
-        return not (self.cfg.loss > 0 and self.rng.random() < self.cfg.loss)
+    def admit(self, sample: StateSample, origin_ms: int = 0) -> bool:
+        """False: lost. ``origin_ms``: the swarm's first controlled step once known (the
+        draw is keyed by the stamp relative to it, so flights whose take-off took a
+        different number of steps lose the same samples of their controlled flight)."""
+        if self.cfg.loss <= 0:
+            return True
+        key = [self.cfg.seed, self.salt, sample.sender_id, (int(sample.stamp_ms) - int(origin_ms)) % (1 << 32)]
+        return not np.random.default_rng(key).random() < self.cfg.loss
 
     def push(self, sample: StateSample) -> None:
         self.queue.append(sample)
