@@ -42,3 +42,30 @@ def test_hold_estimator_does_not_extrapolate():
     h.update(s(0, (1.0, 2.0), (10.0, 0.0)))
     p, _ = h.predict_to(0.5)
     np.testing.assert_allclose(p, [1.0, 2.0])
+
+
+def test_kf_returns_the_raw_sample_at_age_zero_even_with_measurement_noise():
+    from uavbridge.runtime.estimator import KfConfig
+
+    kf = NeighbourEstimator(KfConfig(pos_std_m=5.0, vel_std_m_s=5.0))  # a posterior far from the samples
+    rng = np.random.default_rng(1)
+    for k in range(10):
+        pos, vel = rng.uniform(0, 500, 2), rng.uniform(-20, 20, 2)
+        kf.update(s(k, pos, vel))
+        p, v = kf.predict_to(k / 10)
+        assert p.tolist() == pos.tolist() and v.tolist() == vel.tolist()  # bit-exact: the offline simulator's input
+    p, _ = kf.predict_to(0.9 + 0.2)  # age > 0: the filter's prediction, not the held sample
+    assert p.tolist() != pos.tolist()
+
+
+def test_injected_loss_depends_only_on_which_sample_of_the_flight_it_is():
+    from uavbridge.runtime.faults import FaultConfig, FaultInjector
+
+    cfg = FaultConfig(loss=0.3, seed=4)
+    a, b = FaultInjector(cfg, salt=2), FaultInjector(cfg, salt=2)
+    for k in range(37):  # b heard a longer take-off first
+        b.admit(s(k, (0, 0), (0, 0)), 0)
+    ka = [a.admit(s(100 + k, (0, 0), (0, 0)), 10_000) for k in range(200)]
+    kb = [b.admit(s(150 + k, (0, 0), (0, 0)), 15_000) for k in range(200)]
+    assert ka == kb
+    assert 0.2 < 1 - np.mean(ka) < 0.4
