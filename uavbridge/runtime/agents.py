@@ -155,13 +155,14 @@ class LeaderCore:
         self.uav_id = uav_id or self.cc.leader_id
         self.controller = controller
         self.goal = np.array([mission.goal_m], float)
+        self.arena = np.array([mission.arena_max_m], float)  # the geofence (the mission's, as offline)
         controller.reset(1)
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None) -> Decision:
         cfg = self.cfg
         st = state[None, :]
         rel, mask = perceive(dist_cm[None, :], cfg.sensor)
-        fo = self.controller.act(LeaderContext(st, self.goal, rel, mask))
+        fo = self.controller.act(LeaderContext(st, self.goal, rel, mask, self.arena))
         force = fo.force
         if heard:
             p_o, v_o, o_mask = _others(heard, self.uav_id)
