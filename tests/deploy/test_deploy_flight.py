@@ -3,7 +3,9 @@
 Closed-loop flight amplifies rounding: over up to 800 steps a 1-ulp change of one gain can
 move an episode across a knife edge (e.g. success at step 542 vs a timeout). The test
 therefore measures which scenarios are knife edges — those whose outcome changes when the
-eager policy's gains are nudged by one float32 ulp (three nudges) — and requires every
+eager policy's gains are nudged by float32 ulps (one ulp up, down, at random; and twice at
+random by up to 16 ulps; twice by uniform noise of the parity bound's size: 1e-5 of each
+gain's range, 3e-5 on the direction) — and requires every
 artefact to reproduce the eager outcome on every other scenario, with few knife edges.
 
 All variants fly in ONE batched offline-simulator run (the validation set repeated once per
@@ -23,12 +25,19 @@ from uavbridge.scenario import generate
 from uavbridge.sim import run_episodes
 
 
-def nudged(fn, mode: str, seed: int = 0):
-    """``fn``'s gains moved by one float32 ulp: all up, all down, or each at random."""
+def nudged(fn, mode: str, seed: int = 0, ulps: int = 1):
+    """``fn``'s gains moved by float32 ulps: all up, all down (one ulp), or each at random by
+    up to ``ulps`` ulps either way (the size of an artefact's measured parity difference)."""
     rng = np.random.default_rng(seed)
 
     def g(obs: np.ndarray) -> np.ndarray:
         out = fn(obs)
+        if mode == "bound":  # uniform noise of the size the parity bound allows
+            tol = np.array([1e-5 * 1.2, 1e-5 * 250.0, 3e-5, 3e-5], np.float32)
+            return (out + rng.uniform(-1.0, 1.0, out.shape).astype(np.float32) * tol).astype(np.float32)
+        if mode == "random" and ulps > 1:
+            k = rng.integers(-ulps, ulps + 1, size=out.shape)
+            return (out + k * np.spacing(out)).astype(np.float32)
         up, down = np.nextafter(out, np.float32(np.inf)), np.nextafter(out, np.float32(-np.inf))
         if mode == "up":
             return up
@@ -56,11 +65,12 @@ def test_validation_outcomes_agree_for_every_artefact(exported, shipped_exported
     scenarios = generate("validation", 200, seed=0)
     eager = load_policy_artifact(art.checkpoint)
     arts = {p.name: load_policy_artifact(p) for p in (art.ts, art.onnx)}
-    fns = [eager.gains, nudged(eager.gains, "up"), nudged(eager.gains, "down"), nudged(eager.gains, "random", 1)]
+    fns = [eager.gains, nudged(eager.gains, "up"), nudged(eager.gains, "down"), nudged(eager.gains, "random", 1),
+           nudged(eager.gains, "random", 2, ulps=16), nudged(eager.gains, "bound", 3), nudged(eager.gains, "bound", 4)]
     out = fly_variants(fns + [a.gains for a in arts.values()], eager.layout_version, scenarios)
     ref = out[0]
     knife = np.any(out[1:len(fns)] != ref, axis=0)
-    assert knife.sum() <= 10, f"{knife.sum()} knife-edge scenarios: the comparison would say little"
+    assert knife.sum() <= 20, f"{knife.sum()} knife-edge scenarios: the comparison would say little"
     for name, got in zip(arts, out[len(fns):]):
         differ = np.flatnonzero(got != ref)
         unexplained = differ[~knife[differ]]
