@@ -87,19 +87,7 @@ def build_controller(name: str, args: argparse.Namespace, cfg: Config, sc: Scena
     if name != "td3-apf":
         ns = argparse.Namespace(k_att=args.k_att, k_rep=args.k_rep, policy=None)
         return make_controller(name, ns, cfg)
-    from uavbridge.policy_leader import PolicyController
-
     arena = (float(sc.arena_max_m[0]), float(sc.arena_max_m[1]))
-    if args.policy and Path(args.policy).suffix.lower() in (".ts", ".onnx"):
-        try:
-            loader = importlib.import_module("deploy.loader")
-        except ModuleNotFoundError:
-            raise UserError("TorchScript/ONNX policies need deploy/ (missing in this build)") from None
-        try:
-            lp = loader.load_policy_artifact(args.policy)
-        except loader.ArtifactError as exc:
-            raise UserError(str(exc)) from None
-        return PolicyController(lp.gains, cfg, lp.layout_version, arena_max_m=arena)
     if args.policy is None and _shipped_policy() is None:
         raise UserError("td3-apf: no shipped policy in this build; give --policy FILE")
     ctl = make_controller("td3-apf", argparse.Namespace(k_att=None, k_rep=None, policy=args.policy), cfg)
