@@ -20,8 +20,6 @@ import asyncio
 import json
 import math
 import os
-import random
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from uavbridge.errors import UserError
+from uavbridge.mavlink import ports
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,21 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _free_block(n: int) -> int:
-    for _ in range(200):
-        base = random.randint(20000, 60000 - n - 2)
-        socks = []
-        try:
-            for port in range(base + 1, base + n + 2):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise UserError("no free UDP port block on 127.0.0.1")
+    """Base B with B+1..B+n+1 free (n vehicles' API ports and one more for the GCS)."""
+    try:
+        return ports.free_port_block(n + 1)
+    except OSError as exc:
+        raise UserError(str(exc)) from None
 
 
 def _cpu_s(pid: int) -> float:

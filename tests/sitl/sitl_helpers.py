@@ -4,9 +4,9 @@ folder on sys.path)."""
 from __future__ import annotations
 
 import contextlib
-import random
 import socket
 
+from uavbridge.mavlink import ports
 from uavbridge.scenario import Obstacle, Scenario
 
 
@@ -18,21 +18,7 @@ def free_udp_port() -> int:
 
 def free_port_block(n: int) -> int:
     """A base port B such that B+1..B+n are free UDP ports on loopback right now."""
-    for _ in range(200):
-        base = random.randint(20000, 60000 - n)
-        socks = []
-        try:
-            for p in range(base + 1, base + n + 1):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
+    return ports.free_port_block(n)
 
 
 def open_scenario(**kw) -> Scenario:

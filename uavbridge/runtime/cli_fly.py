@@ -16,19 +16,18 @@ import asyncio
 import contextlib
 import json
 import logging
-import math
 import os
 import random
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 from uavbridge.config import Config
 from uavbridge.errors import UserError
+from uavbridge.mavlink import ports
 from uavbridge.runtime import cli_common as cc
 from uavbridge.runtime.agents import AgentConfig, AgentResult, FlightLog, Mission
 from uavbridge.runtime.bus import Bus, BusError
@@ -68,24 +67,12 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-def free_port_block(n: int, tries: int = 200) -> int:
+def free_port_block(n: int) -> int:
     """A base B such that UDP ports B+1..B+n are free on 127.0.0.1."""
-    rng = random.Random()
-    for _ in range(tries):
-        base = rng.randrange(20000, 60000 - n)
-        socks = []
-        try:
-            for i in range(1, n + 1):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise UserError("no free block of UDP ports on 127.0.0.1")
+    try:
+        return ports.free_port_block(n)
+    except OSError as exc:
+        raise UserError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -267,7 +254,6 @@ async def _fly_processes(args, mission: Mission, acs: list[AgentConfig], name: s
                          bus_cfg, stop: asyncio.Event, monitor: StatusMonitor, lockstep: bool, sc_file: Path):
     """One `uavbridge agent` process per vehicle; this process only watches the bus."""
     t0 = time.monotonic()
-    n = len(acs)
     hub = free_tcp_port()
     agent_ports = [free_tcp_port() for _ in acs]
     from dataclasses import replace
