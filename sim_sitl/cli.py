@@ -18,7 +18,7 @@ from sim_sitl.config import LOCKSTEP, REALTIME, SitlConfig
 from uavbridge.config import ConfigError
 from uavbridge.errors import UserError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4, load_key_file
-from uavbridge.scenario import ScenarioError, resolve
+from uavbridge.scenario import ScenarioError, resolve_one
 
 log = logging.getLogger(__name__)
 
@@ -70,13 +70,11 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     try:
-        scenarios = resolve(args.scenario)
+        scenario = resolve_one(args.scenario, "the SITL")
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
-    if len(scenarios) != 1:
-        raise UserError(f"--scenario: {args.scenario} holds {len(scenarios)} scenarios; the SITL flies one")
     try:
-        return asyncio.run(_serve(cfg, scenarios[0], args))
+        return asyncio.run(_serve(cfg, scenario, args))
     except OSError as exc:
         raise UserError(f"cannot open a SITL socket: {exc.strerror or exc}") from None
 

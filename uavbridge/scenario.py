@@ -323,6 +323,14 @@ def resolve(spec: str) -> list[Scenario]:
     return [builtin(spec)]
 
 
+def resolve_one(spec: str, purpose: str) -> Scenario:
+    """Exactly one scenario from ``spec`` (name or file); ScenarioError otherwise."""
+    scs = resolve(spec)
+    if len(scs) != 1:
+        raise ScenarioError(f"--scenario {spec}: holds {len(scs)} scenarios; {purpose} flies one")
+    return scs[0]
+
+
 # ----------------------------------------------------------------------------- generator
 
 _SALT = {"validation": 0x5A11D, "train": 0x7EA1, "dynamic": 0xD1A, "trap": 0x7AA9}

@@ -8,7 +8,7 @@ from uavbridge.commands.common import add_controller_arguments, make_controller,
 from uavbridge.config import DEFAULT
 from uavbridge.errors import UserError
 from uavbridge.plotting import plot_flight
-from uavbridge.scenario import ScenarioError, resolve
+from uavbridge.scenario import ScenarioError, resolve_one
 from uavbridge.sim import run_episodes
 from uavbridge.models.metrics import OUTCOME_NAMES
 
@@ -22,11 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        scs = resolve(args.scenario)
+        scs = [resolve_one(args.scenario, "plot")]
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
-    if len(scs) != 1:
-        raise UserError(f"--scenario {args.scenario}: plot flies one scenario, got {len(scs)}")
     names = controller_names(args)
     if len(names) != 1:
         raise UserError("--controller: plot takes one controller")

@@ -14,7 +14,7 @@ from uavbridge.errors import UserError
 from uavbridge.leader import LeaderController
 from uavbridge.runtime.bus import BusConfig
 from uavbridge.runtime.faults import FaultConfig
-from uavbridge.scenario import Scenario, ScenarioError, resolve
+from uavbridge.scenario import Scenario, ScenarioError, resolve_one
 
 log = logging.getLogger(__name__)
 
@@ -39,12 +39,9 @@ def add_mission_arguments(p: argparse.ArgumentParser, default_scenario: str | No
 
 def load_one_scenario(spec: str) -> Scenario:
     try:
-        scs = resolve(spec)
+        return resolve_one(spec, "a flight")
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
-    if len(scs) != 1:
-        raise UserError(f"--scenario {spec}: holds {len(scs)} scenarios; a flight flies one")
-    return scs[0]
 
 
 def fault_config(args: argparse.Namespace) -> FaultConfig:
