@@ -15,6 +15,8 @@ SUITES: dict[str, str] = {
     "runtime": "uavbridge.runtime.bench",  # agent tick latency, Zenoh latency, swarm CPU
     "train": "policies.bench",  # env-steps/s, gradient-steps/s
     "export": "deploy.bench",  # inference latency of each artefact
+    "faults": "uavbridge.runtime.fault_matrix",  # fault -> outcome table (issue 7)
+    "soak": "uavbridge.runtime.soak",  # long real-time flight loop: RSS, latency, state age
 }
 
 
