@@ -28,7 +28,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -363,6 +363,10 @@ class Agent:
         self.error: str | None = None
         self.first_tick_s: float | None = None
         self.last_tick_s: float | None = None
+        #: called after every logged control step with the row (crash-safe logs, soak)
+        self.step_listeners: list[Callable[[dict], None]] = []
+        #: called on lifecycle events: ``(event, detail)`` e.g. ("outcome", "success")
+        self.event_listeners: list[Callable[[str, str], None]] = []
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
@@ -522,6 +526,15 @@ class Agent:
         lg.gains.append(dec.gains)
         lg.clearance_m.append(clearance)
         lg.heard.append(heard_log)
+        if self.step_listeners:
+            ages = [self.now_ms - s.stamp_ms for s in self.latest_heard.values()]
+            row = {"uav_id": self.ac.uav_id, "step": steps, "stamp_ms": self.now_ms,
+                   "pos_m": lg.pos_m[-1], "heading_rad": lg.heading_rad[-1], "speed_m_s": lg.speed_m_s[-1],
+                   "cmd": dec.cmd, "gains": [None if math.isnan(x) else x for x in dec.gains],
+                   "clearance_m": None if math.isinf(clearance) else clearance,
+                   "tick_us": self.tick_latency_us[-1], "max_state_age_ms": max(ages) if ages else None}
+            for fn in list(self.step_listeners):
+                fn(row)
 
     def _finish(self, outcome: str, steps: int, ok: bool) -> None:
         self.outcome = outcome
@@ -532,6 +545,14 @@ class Agent:
         self.link.set_velocity_setpoint((0.0, 0.0), 0.0)
         self.done.set()
         log.info("uav %d (%s): %s after %d steps", self.ac.uav_id, self.role, outcome, steps)
+        self._event("outcome", outcome)
+
+    def _event(self, event: str, detail: str = "") -> None:
+        for fn in list(self.event_listeners):
+            try:
+                fn(event, detail)
+            except Exception:  # a log writer must never stop the flight
+                log.exception("uav %d: event listener failed", self.ac.uav_id)
 
     def stop(self, reason: str = "stopped") -> None:
         """Ctrl-C / SIGTERM: end the flight now (the lifecycle then lands)."""

@@ -102,20 +102,29 @@ async def run_swarm(
     bus_cfg: BusConfig = BusConfig(),
     stop: asyncio.Event | None = None,
     monitor: StatusMonitor | None = None,
+    bus: Bus | None = None,
+    on_agent: Callable[[Agent], None] | None = None,
 ) -> SwarmResult:
-    """Fly every agent of ``agent_configs`` in this process; returns their results."""
+    """Fly every agent of ``agent_configs`` in this process; returns their results.
+
+    ``bus``: an open bus to reuse (a soak keeps one Zenoh session over many flights);
+    ``on_agent``: called with each agent before it flies (attach log writers)."""
     t0 = time.monotonic()
     stop = stop or asyncio.Event()
     async with contextlib.AsyncExitStack() as stack:
-        bus = await stack.enter_async_context(Bus(bus_cfg))
+        if bus is None:
+            bus = await stack.enter_async_context(Bus(bus_cfg))
         if monitor is not None:
             bus.add_state_listener(monitor.on_sample)
+            stack.callback(bus.remove_state_listener, monitor.on_sample)
             stack.callback(monitor.close)
         agents = []
         for ac in agent_configs:
             link = await open_link(ac.uav_id)
             stack.push_async_callback(link.close)
             agents.append(Agent(ac, link, bus, controller if ac.role == LEADER else None))
+            if on_agent is not None:
+                on_agent(agents[-1])
         async with asyncio.TaskGroup() as tg:
             tasks = {a.ac.uav_id: tg.create_task(a.run(stop)) for a in agents}
         results = {i: t.result() for i, t in tasks.items()}
