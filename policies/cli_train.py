@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import json
 import shutil
 import sys
@@ -56,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
     for name in ("steps", "envs", "steps_per_update", "hidden", "batch_size", "replay"):
         if getattr(args, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0")
+    for name, lo, hi in (("lr", 0.0, 1.0), ("expl_noise", -1e-12, 10.0), ("time_limit_min", 0.0, 1e6)):
+        v = getattr(args, name, None)
+        if v is not None and not (lo < v <= hi):  # NaN fails every comparison
+            raise UserError(f"--{name.replace('_', '-')} must be in ({lo:g}, {hi:g}], got {v}")
     try:
         td3 = replace(TD3Config(), gamma=args.gamma, actor_lr=args.lr, critic_lr=args.lr, warmup_steps=args.warmup,
                       batch_size=args.batch_size, replay_size=args.replay, hidden=args.hidden,
@@ -69,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
                 rkw[name] = type(getattr(RewardConfig(), name))(float(value))
             except ValueError:
                 raise UserError(f"--reward {item!r}: {value!r} is not a number") from None
+            if not math.isfinite(float(value)):
+                raise UserError(f"--reward {item!r}: must be finite")
         tc = TrainConfig(reward=RewardConfig(**rkw), layout=layout, n_envs=args.envs, total_env_steps=args.steps,
                          time_limit_s=args.time_limit_min * 60.0, env_steps_per_update=args.steps_per_update,
                          seed=args.seed, device=args.device, eval_every=args.eval_every,

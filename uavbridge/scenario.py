@@ -135,20 +135,45 @@ class Scenario:
 
 # ----------------------------------------------------------------------------- loading
 
-def _num(src: str, where: str, v: Any, positive: bool = False) -> float:
+@dataclass(frozen=True)
+class Limits:
+    """CHOICE: bounds of a loadable scenario. Beyond them a file is refused by field, so an
+    absurd but well-typed value (an arena of 1e300 m, 10**30 steps, a mover at 1e300 m/s)
+    can never reach the models as inf/NaN or exhaust memory."""
+
+    max_extent_m: float = 100_000.0  # arena width/height, |offset|, obstacle size
+    max_speed_m_s: float = 100.0  # |obstacle velocity|
+    max_steps: int = 1_000_000
+    max_obstacles: int = 10_000
+    max_heading_rad: float = 64.0  # |start_heading| (about 10 turns)
+    max_gain: float = 100.0  # formation k_p, k_v
+    max_name_chars: int = 200
+    max_file_bytes: int = 16 * 1024 * 1024
+
+
+LIMITS = Limits()
+
+
+def _num(src: str, where: str, v: Any, positive: bool = False, max_abs: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ScenarioError(f"{src}: {where}: expected a number, got {json.dumps(v)[:40]}")
-    if not math.isfinite(v):
+    try:
+        x = float(v)
+    except OverflowError:
+        raise ScenarioError(f"{src}: {where}: number out of range") from None
+    if not math.isfinite(x):
         raise ScenarioError(f"{src}: {where}: must be finite, got {v}")
-    if positive and v <= 0:
+    if positive and x <= 0:
         raise ScenarioError(f"{src}: {where}: must be > 0, got {v}")
-    return float(v)
+    if max_abs is not None and abs(x) > max_abs:
+        raise ScenarioError(f"{src}: {where}: |{x:g}| exceeds the limit {max_abs:g}")
+    return x
 
 
-def _vec(src: str, where: str, v: Any) -> tuple[float, float]:
+def _vec(src: str, where: str, v: Any, max_abs: float | None = LIMITS.max_extent_m) -> tuple[float, float]:
     if not isinstance(v, list) or len(v) != 2:
         raise ScenarioError(f"{src}: {where}: expected [x, y], got {json.dumps(v)[:40]}")
-    return (_num(src, where, v[0]), _num(src, where, v[1]))
+    return (_num(src, where, v[0], max_abs=max_abs), _num(src, where, v[1], max_abs=max_abs))
 
 
 def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
@@ -164,22 +189,30 @@ def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
         raise ScenarioError(f"{src}: {extra[0]}: unknown key")
     if not isinstance(data["name"], str) or not data["name"]:
         raise ScenarioError(f"{src}: name: expected a non-empty string")
+    if len(data["name"]) > LIMITS.max_name_chars or not data["name"].isprintable():
+        raise ScenarioError(f"{src}: name: at most {LIMITS.max_name_chars} printable characters")
     arena = data["arena"]
     if not isinstance(arena, dict) or "width" not in arena or "height" not in arena:
         raise ScenarioError(f"{src}: arena: expected {{\"width\": w, \"height\": h}}")
-    w = _num(src, "arena.width", arena["width"], positive=True)
-    h = _num(src, "arena.height", arena["height"], positive=True)
+    w = _num(src, "arena.width", arena["width"], positive=True, max_abs=LIMITS.max_extent_m)
+    h = _num(src, "arena.height", arena["height"], positive=True, max_abs=LIMITS.max_extent_m)
+    extra = sorted(set(arena) - {"width", "height"})
+    if extra:
+        raise ScenarioError(f"{src}: arena.{extra[0]}: unknown key")
     start = _vec(src, "start", data["start"])
     goal = _vec(src, "goal", data["goal"])
     heading = None
     if "start_heading" in data:
-        heading = _num(src, "start_heading", data["start_heading"])
-    goal_radius = _num(src, "goal_radius", data.get("goal_radius", 10.0), positive=True)
+        heading = _num(src, "start_heading", data["start_heading"], max_abs=LIMITS.max_heading_rad)
+    goal_radius = _num(src, "goal_radius", data.get("goal_radius", 10.0), positive=True, max_abs=min(w, h))
     ms = data.get("max_steps", 800)
-    if isinstance(ms, bool) or not isinstance(ms, int) or ms <= 0:
-        raise ScenarioError(f"{src}: max_steps: expected a positive integer, got {json.dumps(ms)[:40]}")
+    if isinstance(ms, bool) or not isinstance(ms, int) or not 0 < ms <= LIMITS.max_steps:
+        raise ScenarioError(f"{src}: max_steps: expected an integer in 1..{LIMITS.max_steps}, "
+                            f"got {json.dumps(ms)[:40]}")
     if not isinstance(data["obstacles"], list):
         raise ScenarioError(f"{src}: obstacles: expected a list")
+    if len(data["obstacles"]) > LIMITS.max_obstacles:
+        raise ScenarioError(f"{src}: obstacles: {len(data['obstacles'])} obstacles, at most {LIMITS.max_obstacles}")
     obstacles = []
     for k, o in enumerate(data["obstacles"]):
         where = f"obstacles[{k}]"
@@ -197,8 +230,10 @@ def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
         if extra:
             raise ScenarioError(f"{src}: {where}.{extra[0]}: unknown key for a {shape}")
         center = _vec(src, f"{where}.center", o["center"])
-        size = _num(src, f"{where}.{size_key}", o[size_key], positive=True)
-        vel = _vec(src, f"{where}.velocity", o["velocity"]) if "velocity" in o else (0.0, 0.0)
+        size = _num(src, f"{where}.{size_key}", o[size_key], positive=True, max_abs=max(w, h))
+        vel = _vec(src, f"{where}.velocity", o["velocity"], LIMITS.max_speed_m_s) if "velocity" in o else (0.0, 0.0)
+        if math.hypot(*vel) > LIMITS.max_speed_m_s:
+            raise ScenarioError(f"{src}: {where}.velocity: faster than {LIMITS.max_speed_m_s:g} m/s")
         obstacles.append(Obstacle(shape, center, size, vel))
     formation = data.get("formation")
     if formation is not None and not isinstance(formation, dict):
@@ -235,11 +270,13 @@ def _check_formation(src: str, sc: Scenario) -> None:
         if key in f:
             if not isinstance(f[key], list) or not f[key]:
                 raise ScenarioError(f"{src}: formation.{key}: expected a list of [x, y]")
+            if len(f[key]) > 250:
+                raise ScenarioError(f"{src}: formation.{key}: at most 250 UAVs (MAVLink system ids)")
             for k, v in enumerate(f[key]):
-                _vec(src, f"formation.{key}[{k}]", v)
+                _vec(src, f"formation.{key}[{k}]", v, max(sc.arena_m))
     for key in ("k_p", "k_v"):
         if key in f:
-            _num(src, f"formation.{key}", f[key], positive=True)
+            _num(src, f"formation.{key}", f[key], positive=True, max_abs=LIMITS.max_gain)
     # UAV ids are integers (a float id such as 2.5 would pass the range checks and crash later)
     if "leader_id" in f:
         _int_id(src, "formation.leader_id", f["leader_id"])
@@ -287,16 +324,35 @@ def load_scenario(path: str | Path) -> Scenario:
     """Load one JSON scenario file (one-line ScenarioError on any problem)."""
     p = Path(path)
     try:
+        if p.stat().st_size > LIMITS.max_file_bytes:
+            raise ScenarioError(f"{p}: larger than {LIMITS.max_file_bytes // (1024 * 1024)} MiB")
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{p}: cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
         raise ScenarioError(f"{p}: not UTF-8 text") from None
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as exc:
         raise ScenarioError(f"{p}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except RecursionError:
+        raise ScenarioError(f"{p}: JSON nested too deeply") from None
+    except _DuplicateKey as exc:
+        raise ScenarioError(f"{p}: {exc.args[0]}: duplicate key") from None
     return parse_scenario(data, str(p))
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
 
 
 def builtin_names() -> list[str]:

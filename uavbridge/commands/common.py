@@ -48,6 +48,8 @@ def controller_names(args: argparse.Namespace) -> list[str]:
     for n in names:
         if n not in CONTROLLERS:
             raise UserError(f"--controller: unknown controller {n!r} (one of {', '.join(CONTROLLERS)})")
+    if getattr(args, "policy", None) and "td3-apf" not in names:
+        raise UserError(f"--policy {args.policy}: only td3-apf flies a policy (add -c td3-apf)")
     return names
 
 
