@@ -4,6 +4,11 @@ Runs on the vehicle's companion computer (or as one process of ``uavbridge fly
 --processes``): its own MAVLink link, its own Zenoh session. Agents on separate machines
 find each other through Zenoh endpoints (``--zenoh-connect tcp/HOST:7447`` to a
 ``zenohd`` router or a peer) or a full ``--zenoh-config FILE``. SIGTERM / Ctrl-C lands.
+
+Crash-safe logs: ``--tlog FILE`` records the MAVLink link in both directions, ``--jsonl
+FILE`` the per-step rows and lifecycle events; both are appended one record per write
+(an agent killed with SIGKILL leaves complete records; a restarted one appends).
+``--signing-key FILE`` signs the MAVLink link (the vehicle must have the same key).
 """
 
 from __future__ import annotations
@@ -18,9 +23,11 @@ from pathlib import Path
 
 from uavbridge.config import Config
 from uavbridge.errors import UserError
+from uavbridge.mavlink.protocol import load_key_file
 from uavbridge.runtime import cli_common as cc
 from uavbridge.runtime.agents import LEADER, Agent, AgentConfig, Mission
 from uavbridge.runtime.bus import Bus, BusError
+from uavbridge.runtime.tlog import JsonlWriter, TlogWriter, attach_agent_log
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Zenoh endpoint to connect to (repeatable), e.g. a zenohd router")
     p.add_argument("--expected", default=None, metavar="IDS", help="comma-separated ids to wait for before offboard")
     p.add_argument("--result", metavar="FILE", help="write the agent's result (JSON) here")
+    p.add_argument("--tlog", metavar="FILE", help="MAVLink log of this link, both directions (appended)")
+    p.add_argument("--jsonl", metavar="FILE", help="per-step rows and events, one JSON line each (appended)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,10 +77,22 @@ def run(args: argparse.Namespace) -> int:
                      lockstep=args.lockstep, expected_ids=expected)
     bus_cfg = cc.bus_config(args, args.swarm or "default", tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)),
                             tuple(args.zenoh_connect))
-    try:
-        result = asyncio.run(_run(ac, controller, bus_cfg, args.mavlink))
-    except BusError as exc:
-        raise UserError(str(exc)) from None
+    key = None
+    if args.signing_key:
+        try:
+            key = load_key_file(args.signing_key)
+        except (OSError, ValueError) as exc:
+            raise UserError(f"--signing-key {args.signing_key}: {getattr(exc, 'strerror', None) or exc}") from None
+    with contextlib.ExitStack() as files:
+        try:
+            tlog = files.enter_context(TlogWriter(args.tlog)) if args.tlog else None
+            jsonl = files.enter_context(JsonlWriter(args.jsonl)) if args.jsonl else None
+        except OSError as exc:
+            raise UserError(f"cannot write a log: {exc.filename}: {exc.strerror}") from None
+        try:
+            result = asyncio.run(_run(ac, controller, bus_cfg, args.mavlink, key, tlog, jsonl))
+        except BusError as exc:
+            raise UserError(str(exc)) from None
     if args.result:
         Path(args.result).write_text(json.dumps(result.to_json()))
     log.info("uav %d: %s after %d steps, landed %s", args.id, result.outcome, result.steps, result.landed)
@@ -78,7 +101,10 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result.landed and (role != LEADER or result.outcome == "success") else 1
 
 
-async def _run(ac: AgentConfig, controller, bus_cfg, url: str):
+async def _run(ac: AgentConfig, controller, bus_cfg, url: str, key: bytes | None = None,
+               tlog: TlogWriter | None = None, jsonl: JsonlWriter | None = None):
+    import inspect
+
     from uavbridge.mavlink.link import LinkError, MavlinkLink
 
     stop = asyncio.Event()
@@ -87,11 +113,20 @@ async def _run(ac: AgentConfig, controller, bus_cfg, url: str):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
     async with Bus(bus_cfg) as bus:
+        has_tap = "tap" in inspect.signature(MavlinkLink.open).parameters
+        kw = {"tap": tlog.tap} if tlog is not None and has_tap else {}
         try:
-            link = await MavlinkLink.open(url, target_system=ac.uav_id)
+            link = await MavlinkLink.open(url, target_system=ac.uav_id, signing_key=key, **kw)
         except (OSError, LinkError, ValueError) as exc:
             raise UserError(f"--mavlink {url}: {exc}") from None
+        if tlog is not None and not has_tap:
+            from uavbridge.runtime.cli_fly import _tap_fallback
+
+            _tap_fallback(link, tlog)
+        agent = Agent(ac, link, bus, controller)
+        if jsonl is not None:
+            attach_agent_log(agent, jsonl)
         try:
-            return await Agent(ac, link, bus, controller).run(stop)
+            return await agent.run(stop)
         finally:
             await link.close()
