@@ -131,6 +131,65 @@ def onboard_outcome(state: np.ndarray, dist_cm: np.ndarray, steps: int, mission:
     return out
 
 
+# ---------------------------------------------------------------------------- fault decisions
+#: HEARTBEAT system_status values (MAV_STATE) the agent acts on
+MAV_STATE_BOOT, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 1, 5, 6
+#: MAV_CMD_REQUEST_MESSAGE and the HEARTBEAT message id (ask the vehicle for its mode now)
+MAV_CMD_REQUEST_MESSAGE, MAVLINK_MSG_ID_HEARTBEAT = 512, 0
+OFFBOARD_MODES = ("offboard", "guided")
+
+LEADER_FRESH, LEADER_STALE, LEADER_LOST = "fresh", "stale", "lost"
+VEHICLE_OK, VEHICLE_CRASHED, VEHICLE_REBOOTED = "ok", "vehicle_crashed", "vehicle_rebooted"
+
+
+def state_age_ms(now_ms: int, stamp_ms: int | None) -> int | None:
+    """Age of a state stamped ``stamp_ms`` at the receiver's ``now_ms`` (vehicle clock);
+    None when there is no state."""
+    return None if stamp_ms is None else int(now_ms) - int(stamp_ms)
+
+
+def leader_state_usable(age_ms: int | None, stale_ms: int) -> bool:
+    """A follower may fly on the leader's state only when it has one no older than stale_ms."""
+    return age_ms is not None and age_ms <= stale_ms
+
+
+def leader_watch(age_ms: int | None, now_ms: int, unusable_since_ms: int | None, stale_ms: int,
+                 lost_ms: int) -> tuple[str, int | None]:
+    """(verdict, unusable since): ``fresh`` (fly), ``stale`` (hold zero velocity) or
+    ``lost`` (unusable for ``lost_ms``: give up, hold and land). ``unusable_since_ms`` is
+    the stamp at which the leader's state became unusable (None while usable)."""
+    if leader_state_usable(age_ms, stale_ms):
+        return LEADER_FRESH, None
+    since = int(now_ms) if unusable_since_ms is None else unusable_since_ms
+    return (LEADER_LOST if now_ms - since >= lost_ms else LEADER_STALE), since
+
+
+def fresh_ids(stamps_ms: dict[int, int], now_ms: int, stale_ms: int) -> set[int]:
+    """The vehicles whose latest state is no older than ``stale_ms`` (the ones used)."""
+    return {i for i, st in stamps_ms.items() if now_ms - st <= stale_ms}
+
+
+def vehicle_condition(armed: bool, system_status: int) -> str:
+    """``vehicle_crashed`` (HEARTBEAT CRITICAL/EMERGENCY), ``vehicle_rebooted`` (booting,
+    or disarmed while the agent flies it), else ``ok``."""
+    if system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY):
+        return VEHICLE_CRASHED
+    if system_status == MAV_STATE_BOOT or not armed:
+        return VEHICLE_REBOOTED
+    return VEHICLE_OK
+
+
+def already_flying(armed: bool, down_m: float | None, takeoff_alt_m: float) -> bool:
+    """An agent that starts while its vehicle is armed and airborne (the agent crashed and
+    was restarted) joins the running flight instead of arming and taking off."""
+    return bool(armed) and down_m is not None and -float(down_m) >= min(1.0, 0.5 * takeoff_alt_m)
+
+
+def telemetry_gap(prev_ms: int | None, now_ms: int, gap_ms: int) -> bool:
+    """Consecutive telemetry this far apart (vehicle clock): the link was out meanwhile."""
+    return prev_ms is not None and now_ms - prev_ms >= gap_ms
+
+
 # ---------------------------------------------------------------------------- pure cores
 Heard = dict[int, tuple[np.ndarray, np.ndarray]]  # uav id -> (pos (2,), vel (2,)) at the control instant
 
@@ -208,6 +267,13 @@ class FollowerCore:
                         (float(cmd[0, 0]), float(cmd[0, 1])))
 
 
+def hold_decision(state: np.ndarray, cfg: Config) -> Decision:
+    """Zero velocity, zero yaw rate (a follower with no usable leader state), and the
+    command the vehicle flies for it (``setpoint_to_command``: brake, keep heading)."""
+    cmd = setpoint_to_command(state[None, :], np.zeros((1, 2)), cfg.kin, np.zeros(1))
+    return Decision((0.0, 0.0), 0.0, (float(cmd[0, 0]), float(cmd[0, 1])))
+
+
 # ---------------------------------------------------------------------------- the link we need
 class Link(Protocol):
     """The part of ``uavbridge.mavlink.link.MavlinkLink`` an agent uses (see link_api)."""
@@ -246,6 +312,16 @@ class AgentConfig:
     #: wait for every present agent to be airborne before switching to offboard
     start_barrier_s: float = 30.0
     expected_ids: tuple[int, ...] = ()
+    #: a follower whose leader state was unusable (older than stale_ms, or the leader
+    #: left) this long, vehicle clock, gives up: holds and lands ("leader_lost")
+    leader_lost_s: float = 3.0
+    #: consecutive telemetry this far apart (vehicle clock) means the link was out: the
+    #: agent asks the vehicle for its mode and re-engages offboard after a failsafe
+    link_gap_ms: int = 1000
+    #: no telemetry for this long (wall clock) while flying: reported as "link_silent"
+    link_silent_s: float = 1.5
+    #: offboard re-engage attempts after a failsafe during a link outage
+    failsafe_retries: int = 3
 
     @property
     def role(self) -> str:
@@ -264,12 +340,17 @@ class FlightLog:
     gains: list[tuple[float, float, float]] = field(default_factory=list)
     clearance_m: list[float] = field(default_factory=list)
     heard: list[dict[int, tuple[float, float]]] = field(default_factory=list)  # neighbour estimates
+    #: follower: age of the leader state at the step (ms, vehicle clock; None: none held)
+    leader_age_ms: list[int | None] = field(default_factory=list)
+    #: the step was a zero-velocity hold (no usable leader state), not a control decision
+    holding: list[bool] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return {"stamp_ms": self.stamp_ms, "pos_m": self.pos_m, "heading_rad": self.heading_rad,
                 "speed_m_s": self.speed_m_s, "cmd": self.cmd,
                 "gains": [[None if math.isnan(x) else x for x in g] for g in self.gains],
-                "clearance_m": [None if math.isinf(c) else c for c in self.clearance_m]}
+                "clearance_m": [None if math.isinf(c) else c for c in self.clearance_m],
+                "leader_age_ms": self.leader_age_ms, "holding": self.holding}
 
     @classmethod
     def from_json(cls, d: dict) -> "FlightLog":
@@ -281,6 +362,8 @@ class FlightLog:
         f.cmd = [tuple(c) for c in d["cmd"]]
         f.gains = [tuple(math.nan if x is None else x for x in g) for g in d["gains"]]
         f.clearance_m = [math.inf if c is None else c for c in d["clearance_m"]]
+        f.leader_age_ms = list(d.get("leader_age_ms", [None] * len(f.stamp_ms)))
+        f.holding = [bool(h) for h in d.get("holding", [False] * len(f.stamp_ms))]
         return f
 
 
@@ -299,19 +382,23 @@ class AgentResult:
     error: str | None = None
     fly_wall_s: float = 0.0  # wall time from the first to the last control step
     bus_latency_us: list[float] = field(default_factory=list)  # receive - send wall clock, per sample
+    #: [[stamp_ms (vehicle clock), event, detail], ...] as emitted through Agent._event
+    events: list[list] = field(default_factory=list)
+    faults: dict[str, int] = field(default_factory=dict)  # injected: lost, jittered, held_back, duplicated
 
     def to_json(self) -> dict:
         return {"uav_id": self.uav_id, "role": self.role, "outcome": self.outcome, "steps": self.steps,
                 "drops": self.drops, "link_stats": self.link_stats, "sync_timeouts": self.sync_timeouts,
                 "landed": self.landed, "error": self.error, "log": self.log.to_json(),
                 "tick_latency_us": self.tick_latency_us, "fly_wall_s": self.fly_wall_s,
-                "bus_latency_us": self.bus_latency_us}
+                "bus_latency_us": self.bus_latency_us, "events": self.events, "faults": self.faults}
 
     @classmethod
     def from_json(cls, d: dict) -> "AgentResult":
         return cls(d["uav_id"], d["role"], d["outcome"], d["steps"], FlightLog.from_json(d["log"]),
                    d["drops"], d["link_stats"], d.get("tick_latency_us", []), d["sync_timeouts"],
-                   d["landed"], d.get("error"), d.get("fly_wall_s", 0.0), d.get("bus_latency_us", []))
+                   d["landed"], d.get("error"), d.get("fly_wall_s", 0.0), d.get("bus_latency_us", []),
+                   [list(e) for e in d.get("events", [])], dict(d.get("faults", {})))
 
 
 class Agent:
@@ -335,7 +422,7 @@ class Agent:
         else:
             self.core = FollowerCore(ac.cfg, ac.mission, ac.uav_id)
         self.gate = SequenceGate(ac.stale_ms)
-        self.faults = FaultInjector(ac.faults, salt=ac.uav_id)
+        self.faults = FaultInjector(ac.faults, salt=ac.uav_id, step_ms=int(round(ac.cfg.kin.dt_s * 1000)))
         self.estimators: dict[int, Any] = {}
         self.latest_heard: dict[int, StateSample] = {}
         self.heard_stamp: dict[int, int] = {}  # newest stamp heard per sender (before faults)
@@ -367,6 +454,16 @@ class Agent:
         self.step_listeners: list[Callable[[dict], None]] = []
         #: called on lifecycle events: ``(event, detail)`` e.g. ("outcome", "success")
         self.event_listeners: list[Callable[[str, str], None]] = []
+        self.events: list[list] = []  # [stamp_ms, event, detail], also in the result
+        # fault handling (see the module docstring's "Faults")
+        self._leader_unusable_since: int | None = None
+        self._stale_nbrs: set[int] = set()
+        self._last_tel_ms: int | None = None
+        self._last_tel_wall: float | None = None
+        self._silent_reported = False
+        self._recovering = False
+        self._recovery_task: asyncio.Task | None = None
+        self._rejoining = False
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
@@ -382,13 +479,15 @@ class Agent:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
         self._heard_event.set()
-        if not self.faults.admit(s, self.k0_ms or 0):
-            self.drops["injected_loss"] += 1
-            return
-        if self.faults.delay_ms > 0:
-            self.faults.push(s)
-        else:
+        if not self.faults.cfg.active:
             self._accept(s)
+            return
+        lost = self.faults.counts["lost"]
+        now = self.faults.offer(s, self.k0_ms or 0)
+        if self.faults.counts["lost"] != lost:
+            self.drops["injected_loss"] += 1
+        for x in now:
+            self._accept(x)
 
     def _accept(self, s: StateSample) -> None:
         try:
@@ -410,6 +509,10 @@ class Agent:
             self.gate.forget(uav_id)
             self.heard_stamp.pop(uav_id, None)
             self._heard_event.set()
+            if (self.flying and not self.done.is_set() and uav_id != self.mission.consensus.leader_id
+                    and uav_id not in self._stale_nbrs):
+                self._stale_nbrs.add(uav_id)
+                self._event("neighbour_lost", f"uav {uav_id} left")
 
     async def _sync(self, stamp_ms: int) -> None:
         """Lockstep: wait until every present vehicle's sample for ``stamp_ms`` was heard."""
@@ -450,6 +553,7 @@ class Agent:
     # -- control -------------------------------------------------------------------------
     async def _on_telemetry(self, tel: Any) -> None:
         self.now_ms = int(tel.time_boot_ms)
+        self._watch_link()
         scan = self.link.latest_scan
         dist_cm = None
         clearance = math.inf
@@ -467,9 +571,11 @@ class Agent:
         if dist_cm is None:
             self.link.set_velocity_setpoint((0.0, 0.0), 0.0)  # no sensor: do not move
             return
-        in_offboard = tel.mode in ("offboard", "guided")
+        in_offboard = tel.mode in OFFBOARD_MODES
         if self.k0_ms is None:
-            if in_offboard and self.ac.lockstep:
+            if self._vehicle_lost(tel, self.steps):
+                return
+            if in_offboard and self.ac.lockstep and not self._rejoining:
                 # a common first step: the first one at which every present vehicle is
                 # under setpoint control (all agents decide on the same samples)
                 await self._sync(self.now_ms)
@@ -487,17 +593,20 @@ class Agent:
             if out != RUNNING:
                 self._finish(OUTCOME_NAMES[out], steps, ok=out == SUCCESS)
                 return
-        if not in_offboard:  # the vehicle left setpoint control (crash, failsafe, pilot)
+        if self._vehicle_lost(tel, steps):
+            return
+        if not in_offboard:
+            if self._recovering:  # a failsafe during a link outage: re-engaging offboard
+                await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
+                return
+            # a healthy link saw the vehicle leave setpoint control: a pilot / GCS (or the
+            # vehicle's own failsafe) took over, and the agent respects it
             self._finish(f"left_offboard:{tel.mode}", steps, ok=False)
             return
         if self.role != LEADER:
             if self.leader_done is not None:
                 ok = not (self.leader_done.flags & Flags.FAILED)
                 self._finish("leader_done" if ok else "leader_failed", steps, ok=ok)
-                return
-            if self.mission.consensus.leader_id in self.heard_ever and \
-                    self.mission.consensus.leader_id not in self.bus.present:
-                self._finish("leader_lost", steps, ok=False)
                 return
             if steps >= self.mission.max_steps + 50:
                 self._finish("timeout", steps, ok=False)
@@ -507,9 +616,22 @@ class Agent:
         t0 = time.perf_counter_ns()
         for s in self.faults.release(self.now_ms):
             self._accept(s)
+        leader_age = None
+        holding = False
+        if self.role != LEADER:
+            lid = self.mission.consensus.leader_id
+            ls = self.latest_heard.get(lid)
+            leader_age = state_age_ms(self.now_ms, None if ls is None else ls.stamp_ms)
+            verdict = self._watch_leader(leader_age, lid)
+            if verdict == LEADER_LOST:
+                self._finish("leader_lost", steps, ok=False)
+                return
+            holding = verdict == LEADER_STALE
+        fresh = fresh_ids({i: s.stamp_ms for i, s in self.latest_heard.items()}, self.now_ms, self.ac.stale_ms)
+        self._watch_neighbours(fresh)
         t_s = self.now_ms / 1000.0
-        heard = {i: est.predict_to(t_s) for i, est in self.estimators.items() if est.t_s is not None}
-        dec = self.core.decide(state, dist_cm, heard)
+        heard = {i: est.predict_to(t_s) for i, est in self.estimators.items() if est.t_s is not None and i in fresh}
+        dec = hold_decision(state, self.cfg) if holding else self.core.decide(state, dist_cm, heard)
         heard_log = {i: (float(p[0]), float(p[1])) for i, (p, _v) in heard.items()}
         await self.link.send_velocity_setpoint(dec.vel_ned_m_s, dec.yaw_rate_rad_s, self.now_ms)
         self.tick_latency_us.append((time.perf_counter_ns() - t0) / 1000.0)
@@ -526,15 +648,134 @@ class Agent:
         lg.gains.append(dec.gains)
         lg.clearance_m.append(clearance)
         lg.heard.append(heard_log)
+        lg.leader_age_ms.append(leader_age)
+        lg.holding.append(holding)
         if self.step_listeners:
             ages = [self.now_ms - s.stamp_ms for s in self.latest_heard.values()]
             row = {"uav_id": self.ac.uav_id, "step": steps, "stamp_ms": self.now_ms,
                    "pos_m": lg.pos_m[-1], "heading_rad": lg.heading_rad[-1], "speed_m_s": lg.speed_m_s[-1],
                    "cmd": dec.cmd, "gains": [None if math.isnan(x) else x for x in dec.gains],
                    "clearance_m": None if math.isinf(clearance) else clearance,
-                   "tick_us": self.tick_latency_us[-1], "max_state_age_ms": max(ages) if ages else None}
+                   "tick_us": self.tick_latency_us[-1], "max_state_age_ms": max(ages) if ages else None,
+                   "leader_age_ms": leader_age, "holding": holding}
             for fn in list(self.step_listeners):
                 fn(row)
+
+    # -- faults ------------------------------------------------------------------------
+    def _watch_leader(self, age_ms: int | None, leader_id: int) -> str:
+        """Follower: the leader-state verdict of this step, with its events."""
+        was = self._leader_unusable_since
+        verdict, self._leader_unusable_since = leader_watch(
+            age_ms, self.now_ms, was, self.ac.stale_ms, int(round(self.ac.leader_lost_s * 1000)))
+        if was is None and verdict != LEADER_FRESH:
+            why = "left" if leader_id not in self.bus.present and leader_id in self.heard_ever else (
+                "never heard" if age_ms is None else f"{age_ms} ms old")
+            self._event("leader_stale", why)
+        elif was is not None and verdict == LEADER_FRESH:
+            self._event("leader_fresh", f"after {self.now_ms - was} ms")
+        if verdict == LEADER_LOST:
+            self._event("leader_lost", f"no usable leader state for {self.now_ms - self._leader_unusable_since} ms")
+        return verdict
+
+    def _watch_neighbours(self, fresh: set[int]) -> None:
+        lid = self.mission.consensus.leader_id
+        for i in sorted(set(self.estimators) - fresh - self._stale_nbrs):
+            if i != lid or self.role == LEADER:
+                self._stale_nbrs.add(i)
+                self._event("neighbour_lost", f"uav {i} {self.now_ms - self.latest_heard[i].stamp_ms} ms old")
+        for i in sorted(self._stale_nbrs & fresh):
+            self._stale_nbrs.discard(i)
+            self._event("neighbour_back", f"uav {i}")
+
+    def _vehicle_lost(self, tel: Any, steps: int) -> bool:
+        """A crash or a reboot ends this agent's flight (an outcome, never an exception)."""
+        cond = vehicle_condition(bool(tel.armed), int(getattr(self.link, "system_status", 0) or 0))
+        if cond == VEHICLE_OK:
+            return False
+        detail = self._last_status_text() or f"armed {bool(tel.armed)}, mode {tel.mode}"
+        self._event(cond, detail)
+        self._finish(cond, steps, ok=False)
+        return True
+
+    def _last_status_text(self) -> str:
+        texts = getattr(self.link, "status_texts", None)
+        if not texts:
+            return ""
+        try:
+            return str(texts[-1][2])
+        except (IndexError, TypeError):
+            return ""
+
+    def _watch_link(self) -> None:
+        """On every telemetry: a gap in the vehicle clock (or a silence the wall-clock
+        watchdog reported) means the link was out; then check the vehicle's mode and
+        re-engage offboard if its failsafe took over meanwhile."""
+        prev = self._last_tel_ms
+        self._last_tel_ms = self.now_ms
+        self._last_tel_wall = time.monotonic()
+        gap = telemetry_gap(prev, self.now_ms, self.ac.link_gap_ms)
+        if not (self.flying and not self.done.is_set() and (gap or self._silent_reported)):
+            self._silent_reported = False
+            return
+        if not self._silent_reported:
+            self._event("link_silent", f"no telemetry for {self.now_ms - (prev or 0)} ms (vehicle clock)")
+        self._silent_reported = False
+        self._event("link_back", f"after {self.now_ms - (prev or 0)} ms")
+        if not self._recovering:
+            self._recovering = True
+            self._recovery_task = asyncio.ensure_future(self._recover())
+
+    async def _link_watchdog(self) -> None:
+        """Wall clock: report a silent link while flying (the gap is only seen when it ends)."""
+        while True:
+            await asyncio.sleep(0.25)
+            last = self._last_tel_wall
+            if (self.flying and not self.done.is_set() and not self._silent_reported and last is not None
+                    and time.monotonic() - last > self.ac.link_silent_s):
+                self._silent_reported = True
+                self._event("link_silent", f"no telemetry for {time.monotonic() - last:.1f} s (wall clock)")
+
+    async def _fresh_mode(self) -> str:
+        """The vehicle's mode now: ask for a HEARTBEAT (the one announcing a failsafe may
+        have been lost in the outage); the latest known mode when that fails."""
+        link = self.link
+        ask = getattr(link, "command_long", None)
+        if ask is not None:
+            try:
+                await ask(MAV_CMD_REQUEST_MESSAGE, (float(MAVLINK_MSG_ID_HEARTBEAT),), timeout_s=2.0)
+            except Exception as exc:  # noqa: BLE001 - a refused request leaves the last known mode
+                log.info("uav %d: heartbeat request: %s", self.ac.uav_id, exc)
+        mode = getattr(link, "mode", None)
+        if mode is None and link.latest is not None:
+            mode = link.latest.mode
+        return str(mode)
+
+    async def _recover(self) -> None:
+        """After a link outage: if the vehicle left offboard meanwhile (its setpoint-loss
+        failsafe), re-engage it (bounded retries); if that fails, end the flight."""
+        try:
+            mode = await self._fresh_mode()
+            if mode in OFFBOARD_MODES or self.done.is_set():
+                return
+            self._event("failsafe", mode)
+            for attempt in range(1, self.ac.failsafe_retries + 1):
+                if self.done.is_set():
+                    return
+                try:
+                    self.link.set_velocity_setpoint((0.0, 0.0), 0.0)
+                    await self.link.start_offboard()
+                    self._event("failsafe_recovered", mode)
+                    return
+                except Exception as exc:  # noqa: BLE001 - retried, then an outcome
+                    log.warning("uav %d: re-engaging offboard (try %d): %s", self.ac.uav_id, attempt, exc)
+                    await asyncio.sleep(0.2)
+            self._finish(f"failsafe:{mode}", self.steps, ok=False)
+        except Exception as exc:  # noqa: BLE001 - never an unhandled exception in an agent
+            log.exception("uav %d: failsafe recovery failed", self.ac.uav_id)
+            self.error = f"recovery: {type(exc).__name__}: {exc}"
+            self.stop("error")
+        finally:
+            self._recovering = False
 
     def _finish(self, outcome: str, steps: int, ok: bool) -> None:
         self.outcome = outcome
@@ -548,6 +789,9 @@ class Agent:
         self._event("outcome", outcome)
 
     def _event(self, event: str, detail: str = "") -> None:
+        self.events.append([self.now_ms, event, detail])
+        if event != "outcome":
+            log.info("uav %d: %s %s", self.ac.uav_id, event, detail)
         for fn in list(self.event_listeners):
             try:
                 fn(event, detail)
@@ -589,7 +833,8 @@ class Agent:
         self.pub = self.bus.declare_vehicle(self.ac.uav_id)
         self.bus.add_state_listener(self.on_sample)
         self.bus.add_presence_listener(self.on_presence)
-        helpers = [asyncio.create_task(self._telemetry_loop(), name=f"uav{self.ac.uav_id}-telemetry")]
+        helpers = [asyncio.create_task(self._telemetry_loop(), name=f"uav{self.ac.uav_id}-telemetry"),
+                   asyncio.create_task(self._link_watchdog(), name=f"uav{self.ac.uav_id}-link-watchdog")]
         if stop is not None:
             helpers.append(asyncio.create_task(self._watch_stop(stop), name=f"uav{self.ac.uav_id}-stop"))
         try:
@@ -601,6 +846,8 @@ class Agent:
             # cooperative end first: a cancellation racing a wake-up can be lost in
             # Python 3.11's wait_for, and the link's close ends its stream anyway
             self._closing = True
+            if self._recovery_task is not None:
+                helpers.append(self._recovery_task)
             for t in helpers:
                 t.cancel()
             await asyncio.wait(helpers, timeout=1.0)
@@ -610,36 +857,71 @@ class Agent:
         fly_wall = (self.last_tick_s - self.first_tick_s) if self.first_tick_s is not None else 0.0
         return AgentResult(self.ac.uav_id, self.role, self.outcome, self.steps, self.log, dict(self.drops),
                            dict(getattr(self.link, "stats", {}) or {}), self.tick_latency_us,
-                           self.sync_timeouts, landed, self.error, fly_wall, self.bus_latency_us[-2000:])
+                           self.sync_timeouts, landed, self.error, fly_wall, self.bus_latency_us[-2000:],
+                           list(self.events), dict(self.faults.counts))
 
     async def _watch_stop(self, stop: asyncio.Event) -> None:
         await stop.wait()
         self.stop()
 
     async def _lifecycle(self) -> bool:
-        """heartbeat -> arm -> takeoff -> (all ready) -> offboard -> fly -> hold -> land."""
+        """heartbeat -> arm -> takeoff -> (all ready) -> offboard -> fly -> hold -> land.
+
+        An agent started while its vehicle is already armed and airborne (restarted after
+        it crashed) skips arm, takeoff and the start barrier and rejoins the flight; land
+        is skipped when the vehicle is already disarmed on the ground (rebooted)."""
         link = self.link
         await link.wait_heartbeat()
         if self.done.is_set():
             return False
-        await link.arm()
+        rejoin = await self._airborne_already()
+        if not rejoin:
+            await link.arm()
         try:
-            await link.takeoff(self.mission.takeoff_alt_m)
+            if not rejoin:
+                await link.takeoff(self.mission.takeoff_alt_m)
             self.flags |= Flags.READY
-            await self._wait_start()
+            if not rejoin:
+                await self._wait_start()
             if not self.done.is_set():
                 link.set_velocity_setpoint((0.0, 0.0), 0.0)
+                self._rejoining = rejoin
                 self.flying = True
                 await link.start_offboard()
+                if rejoin:
+                    self._event("rejoined", "")
                 await self.done.wait()
         finally:
             self.flying = False
-            try:
-                link.set_velocity_setpoint((0.0, 0.0), 0.0)
-                await link.hold()
-            except Exception as exc:
-                log.warning("uav %d: hold failed: %s", self.ac.uav_id, exc)
-            log.debug("uav %d: landing", self.ac.uav_id)
-            await link.land()  # returns when landed and disarmed
-            log.debug("uav %d: landed and disarmed", self.ac.uav_id)
+            if self._on_ground():
+                log.info("uav %d: vehicle disarmed on the ground: not landing", self.ac.uav_id)
+            else:
+                try:
+                    link.set_velocity_setpoint((0.0, 0.0), 0.0)
+                    await link.hold()
+                except Exception as exc:
+                    log.warning("uav %d: hold failed: %s", self.ac.uav_id, exc)
+                log.debug("uav %d: landing", self.ac.uav_id)
+                await link.land()  # returns when landed and disarmed
+                log.debug("uav %d: landed and disarmed", self.ac.uav_id)
         return True
+
+    def _armed(self) -> bool | None:
+        armed = getattr(self.link, "armed", None)
+        if armed is None and self.link.latest is not None:
+            armed = self.link.latest.armed
+        return None if armed is None else bool(armed)
+
+    def _on_ground(self) -> bool:
+        return self._armed() is False
+
+    async def _airborne_already(self, timeout_s: float = 3.0) -> bool:
+        """Armed (HEARTBEAT) and, from the first telemetry, above ground."""
+        if not getattr(self.link, "armed", False):
+            return False
+        deadline = time.monotonic() + timeout_s
+        while self.link.latest is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        tel = self.link.latest
+        return tel is not None and already_flying(bool(getattr(self.link, "armed", False)), getattr(tel, "down_m", None),
+                                                  self.mission.takeoff_alt_m)

@@ -32,6 +32,12 @@ def add_mission_arguments(p: argparse.ArgumentParser, default_scenario: str | No
     p.add_argument("--no-kf", action="store_true", help="followers use the last sample as is (no Kalman filter)")
     p.add_argument("--inject-loss", type=float, default=0.0, metavar="P", help="drop each received Zenoh sample with probability P")
     p.add_argument("--inject-delay", type=float, default=0.0, metavar="S", help="deliver received Zenoh samples S seconds late")
+    p.add_argument("--inject-jitter", type=float, default=0.0, metavar="S",
+                   help="plus a uniform extra delay in [0, S] seconds per received Zenoh sample")
+    p.add_argument("--inject-reorder", type=float, default=0.0, metavar="P",
+                   help="hold each received Zenoh sample back one step with probability P (arrives after its successor)")
+    p.add_argument("--inject-duplicate", type=float, default=0.0, metavar="P",
+                   help="deliver each received Zenoh sample twice with probability P")
     p.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injector (default 0)")
     p.add_argument("--swarm", default=None, help="swarm name in the Zenoh keys (default: a fresh one per flight)")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (endpoints, TLS, ACL)")
@@ -46,7 +52,8 @@ def load_one_scenario(spec: str) -> Scenario:
 
 def fault_config(args: argparse.Namespace) -> FaultConfig:
     try:
-        return FaultConfig(args.inject_loss, args.inject_delay, args.fault_seed)
+        return FaultConfig(args.inject_loss, args.inject_delay, args.fault_seed, jitter_s=args.inject_jitter,
+                           reorder=args.inject_reorder, duplicate=args.inject_duplicate)
     except ValueError as exc:
         raise UserError(str(exc)) from None
 
