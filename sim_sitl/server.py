@@ -31,6 +31,17 @@ zero-velocity hold that agents send until they agree on their first controlled s
 move the world, so the swarm's first controlled step sees the offline simulator's world at
 step 0 whatever the agents' start-up timing (which step's telemetry first shows the whole
 swarm in OFFBOARD depends on when the mode changes landed).
+A gated vehicle that misses a whole ``lockstep_grace_s`` is a straggler
+(``stats()["lockstep_stragglers"]``): it is not waited for again until it sends a setpoint
+newer than its last one (re-sends of an old setpoint do not count), so a dead agent costs
+one grace period, not one per step.
+
+Faults: a collision stops the vehicle (HEARTBEAT system_status MAV_STATE_CRITICAL,
+STATUSTEXT "Collision with ..."). MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1; refused
+while armed unless param6 = 20190226) or :meth:`SitlServer.restart_vehicle` reboots one
+vehicle: disarmed on the ground under where it was, default mode, MAV_STATE_BOOT for 1 s of
+sim time, STATUSTEXT "Rebooting". Signing (``SitlConfig.signing_key``): only HEARTBEAT may
+come unsigned; refusals are counted by cause (unsigned / bad signature / replay).
 """
 
 from __future__ import annotations
@@ -45,7 +56,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl.config import LOCKSTEP, SitlConfig
-from sim_sitl.vehicle import ACCEPTED, AIR, DENIED, FORCE_MAGIC, UNSUPPORTED, Setpoint, Vehicle
+from sim_sitl.vehicle import (ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Setpoint,
+                              Vehicle)
 from uavbridge.config import UINT16_MAX
 from uavbridge.mavlink import protocol as P
 from uavbridge.models import kinematics as kin_mod
@@ -165,9 +177,15 @@ class VehicleLink:
             self._sendto(chunk)
 
     # ------------------------------------------------------------------ rx
+    def reset_rates(self) -> None:
+        """The configured stream rates (a reboot forgets SET_MESSAGE_INTERVAL)."""
+        dt = self.server.cfg.model.kin.dt_s
+        self.every_steps = {}
+        for name, hz in self.server.cfg.rates_hz[self.kind].items():
+            self.set_rate(name, hz, dt)
+
     def on_datagram(self, data: bytes, addr) -> None:
         msgs = P.parse_datagram(self.mav, data, self.rx)
-        self.rx.rx_unsigned_rejected = self.mav.signing.reject_count
         if msgs and tuple(addr[:2]) != self.dest:
             self.reply_to = tuple(addr[:2])  # a client that does not listen on the convention port
         for m in msgs:
@@ -211,6 +229,10 @@ class SitlServer:
         self.steps_done = 0
         self.heartbeats_sent = 0  # by the 1 Hz timer
         self.lockstep_timeouts = 0
+        #: lockstep stragglers: sysid -> stamp of the last setpoint it sent before it missed
+        #: a whole grace period; not waited for until it sends a newer one
+        self._stragglers: dict[int, int] = {}
+        self.lockstep_stragglers = 0
         self.started_wall = time.monotonic()
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
 
@@ -311,6 +333,7 @@ class SitlServer:
                 out[k] = out.get(k, 0) + val
         out["steps"] = self.step_index
         out["lockstep_timeouts"] = self.lockstep_timeouts
+        out["lockstep_stragglers"] = self.lockstep_stragglers
         out["sim_time_s"] = round(self.now_s, 3)
         return out
 
@@ -356,6 +379,7 @@ class SitlServer:
                             await self._wait_lockstep()
                     except TimeoutError:
                         self.lockstep_timeouts += 1
+                        self._mark_stragglers()
                 else:
                     await asyncio.sleep(0)
                 next_wall = time.monotonic() + period
@@ -393,7 +417,21 @@ class SitlServer:
             log.warning("lockstep: %d vehicle(s) not under setpoint control after %.1f s; starting without them",
                         len(self._hovering()), self.cfg.lockstep_start_grace_s)
         self._swarm_started = True
-        self._gate = {v.sysid for v in self._active()}
+        self._gate = {v.sysid for v in self._active()} - set(self._stragglers)
+
+    def _mark_stragglers(self) -> None:
+        """After a whole grace period without its setpoint, a gated vehicle is no longer
+        waited for (a dead agent costs one grace period, not one per step) until it
+        sends a setpoint newer than the last one it sent."""
+        want = self.time_boot_ms
+        for v in self._active():
+            if v.sysid in self._gate and v.locked_step_ms != want:
+                last = v.setpoint.stamp_ms if v.setpoint is not None else -1
+                self._stragglers[v.sysid] = last
+                self.lockstep_stragglers += 1
+                self._gate.discard(v.sysid)
+                log.warning("lockstep: vehicle %d sent no setpoint for step %d within %.1f s: not waiting for it "
+                            "until it sends a new one", v.sysid, self.step_index, self.cfg.lockstep_grace_s)
 
     async def _wait_lockstep(self) -> None:
         while not self._lockstep_ready():
@@ -407,6 +445,7 @@ class SitlServer:
         now = self.now_s
         n = len(self.vehicles)
         for v in self.vehicles:
+            v.check_boot(now)
             v.check_failsafe(now)
             v.check_auto_disarm(now)
         vel = np.zeros((n, 2))
@@ -483,7 +522,7 @@ class SitlServer:
     def _emit_step(self) -> None:
         k = self.step_index
         lock = self.cfg.clock == LOCKSTEP
-        self._gate = {v.sysid for v in self._active()}
+        self._gate = {v.sysid for v in self._active()} - set(self._stragglers)
         for i, (api, gcs) in enumerate(self.links):
             self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
             for link in (api, gcs):
@@ -702,10 +741,53 @@ class SitlServer:
             if fin[0] is None:
                 return DENIED
             return self._request_message(link, int(fin[0]))
+        if cmd == mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            return self._reboot_command(v, fin)
         if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request_message(link, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         v.counters["commands_unsupported"] += 1
         return UNSUPPORTED
+
+    def _reboot_command(self, v: Vehicle, fin: list[float | None]) -> int:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: param1 0 = nothing for the autopilot, 1 =
+        reboot (2 shutdown, 3 bootloader: unsupported here). Refused while armed unless
+        param6 = REBOOT_SHUTDOWN_CONDITIONS_FORCE (PX4: DENIED, ArduPilot: FAILED)."""
+        action = fin[0]
+        if action is None or action != int(action):
+            return DENIED
+        if action == 0:
+            return ACCEPTED
+        if action != 1:
+            v.counters["commands_unsupported"] += 1
+            return UNSUPPORTED
+        if v.armed and fin[5] != REBOOT_FORCE_MAGIC:
+            v.text(mavlink2.MAV_SEVERITY_WARNING, "Reboot denied: armed (param6 forces)")
+            return DENIED if v.personality == P.PX4 else FAILED
+        self.restart_vehicle(v.sysid)
+        return ACCEPTED
+
+    def restart_vehicle(self, sysid: int) -> None:
+        """Reboot vehicle ``sysid`` now: its flight stack restarts (see
+        :meth:`Vehicle.reboot`), its body is put on the ground under its current
+        horizontal position, its stream rates return to the configured ones, and
+        lockstep no longer waits for it."""
+        if not 1 <= sysid <= len(self.vehicles):
+            raise ValueError(f"no vehicle {sysid} (1..{len(self.vehicles)})")
+        i = sysid - 1
+        v = self.vehicles[i]
+        was = "airborne" if v.airborne else "on the ground"
+        v.reboot(self.now_s)
+        self.state[i, 3] = 0.0
+        self.last_cmd[i] = 0.0
+        self._touching[i, :] = False
+        self._touching[:, i] = False
+        self._gate.discard(sysid)
+        self._stragglers.pop(sysid, None)
+        for link in self.links[i] if i < len(self.links) else ():
+            if link is not None:
+                link.reset_rates()
+        log.warning("vehicle %d rebooted (%s) at step %d", sysid, was, self.step_index)
+        self._wake_lockstep()
 
     def _request_message(self, link: VehicleLink, msg_id: int) -> int:
         i = link.vehicle.sysid - 1
@@ -750,5 +832,9 @@ class SitlServer:
         sp = Setpoint((vx, vy), frame in FRAMES_BODY, yaw_rate, yaw, int(m.time_boot_ms))
         lock_ms = self.time_boot_ms if self.cfg.clock == LOCKSTEP else None
         v.on_setpoint(sp, self.now_s, lock_ms)
+        last = self._stragglers.get(v.sysid)
+        if last is not None and sp.stamp_ms > last:
+            del self._stragglers[v.sysid]  # computing again: gated from the next step
+            log.info("lockstep: vehicle %d sends setpoints again", v.sysid)
         if lock_ms is not None and v.locked_step_ms == lock_ms:
             self._wake_lockstep()

@@ -38,6 +38,11 @@ GROUND, TAKEOFF, AIR, LANDING = "ground", "takeoff", "air", "landing"
 #: a setpoint this recent counts as a live stream for PX4's OFFBOARD entry check
 OFFBOARD_STREAM_ALIVE_S = 0.5
 FORCE_MAGIC = 21196.0
+#: MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param6 that forces a reboot while armed
+#: (MAVLink REBOOT_SHUTDOWN_CONDITIONS_FORCE; MAVProxy's ``reboot force`` sends it)
+REBOOT_FORCE_MAGIC = float(mavlink2.REBOOT_SHUTDOWN_CONDITIONS_FORCE)
+#: simulated seconds a rebooted vehicle reports MAV_STATE_BOOT (and refuses to arm)
+BOOT_S = 1.0
 
 #: personality -> {param name: default}; all REAL32 on the wire
 PARAMS: dict[str, dict[str, float]] = {
@@ -87,9 +92,11 @@ class Vehicle:
         self.failsafe = False  # setpoint loss latched until a fresh setpoint
         self.ground_since_s = 0.0
         self.locked_step_ms: int | None = None  # lockstep: stamp already accepted for this step
+        self.booting_until_s: float | None = None  # set by a reboot: MAV_STATE_BOOT until then
         self.statustext: list[tuple[int, str]] = []
         self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_rejected": 0,
-                         "commands": 0, "commands_unsupported": 0, "failsafes": 0, "collisions": 0}
+                         "commands": 0, "commands_unsupported": 0, "failsafes": 0, "collisions": 0,
+                         "reboots": 0}
 
     # ------------------------------------------------------------------ derived state
     @property
@@ -120,6 +127,8 @@ class Vehicle:
     def system_status(self) -> int:
         if self.crashed:
             return mavlink2.MAV_STATE_CRITICAL
+        if self.booting_until_s is not None:
+            return mavlink2.MAV_STATE_BOOT
         return mavlink2.MAV_STATE_ACTIVE if self.armed else mavlink2.MAV_STATE_STANDBY
 
     def landed_state(self) -> int:
@@ -127,7 +136,33 @@ class Vehicle:
                 AIR: mavlink2.MAV_LANDED_STATE_IN_AIR, LANDING: mavlink2.MAV_LANDED_STATE_LANDING}[self.phase]
 
     def prearm_ok(self) -> bool:
-        return not self.crashed and self.phase == GROUND
+        return not self.crashed and self.phase == GROUND and self.booting_until_s is None
+
+    # ------------------------------------------------------------------ reboot
+    def reboot(self, now_s: float) -> None:
+        """Restart the flight stack: disarmed, on the ground, default mode, setpoint,
+        failsafe and crash cleared, MAV_STATE_BOOT for :data:`BOOT_S`. Parameters are
+        kept (they live in flash); the server puts the body on the ground."""
+        self.mode = _INITIAL_MODE[self.personality]
+        self.armed = False
+        self.phase = GROUND
+        self.down_m = 0.0
+        self.takeoff_alt_m = 0.0
+        self.crashed = False
+        self.setpoint = None
+        self.last_setpoint_s = -math.inf
+        self.last_setpoint_wall = -math.inf
+        self.failsafe = False
+        self.ground_since_s = now_s
+        self.locked_step_ms = None
+        self.booting_until_s = now_s + BOOT_S
+        self.counters["reboots"] += 1
+        self.text(mavlink2.MAV_SEVERITY_WARNING, "Rebooting")
+
+    def check_boot(self, now_s: float) -> None:
+        if self.booting_until_s is not None and now_s >= self.booting_until_s - 1e-9:
+            self.booting_until_s = None
+            self.text(mavlink2.MAV_SEVERITY_INFO, "Ready (booted)")
 
     def text(self, severity: int, msg: str) -> None:
         self.statustext.append((severity, msg[:50]))

@@ -66,11 +66,11 @@ async def test_signed_link_flies_and_unsigned_is_rejected(sitl_factory):
             break
         await asyncio.sleep(0.05)
     assert bad.peer is not None and not bad.of_type("HEARTBEAT")  # it cannot verify the vehicle either
-    assert bad.rx.rx_unsigned_rejected > 0 or bad.mav.signing.reject_count > 0
-    before = api.rx.rx_unsigned_rejected
+    assert bad.rx.rx_bad_signature_rejected > 0  # the vehicle's frames fail its key
+    before = api.rx.rx_bad_signature_rejected
     bad.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     await asyncio.sleep(0.5)
-    assert not v.armed and api.rx.rx_unsigned_rejected > before
+    assert not v.armed and api.rx.rx_bad_signature_rejected > before
     await bad.aclose()
 
     # the bridge signs, and checks the vehicle's signatures

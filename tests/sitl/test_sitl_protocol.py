@@ -187,7 +187,7 @@ async def test_every_command_gets_an_ack(sitl_factory):
     cl = await _client(srv)
     try:
         assert await cl.command(31999) == M.MAV_RESULT_UNSUPPORTED  # unknown: never silence
-        assert await cl.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1) == M.MAV_RESULT_UNSUPPORTED
+        assert await cl.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 2) == M.MAV_RESULT_UNSUPPORTED  # shutdown
         assert await cl.command(M.MAV_CMD_COMPONENT_ARM_DISARM, math.nan) == M.MAV_RESULT_DENIED
         assert await cl.command(M.MAV_CMD_DO_SET_MODE, math.nan, math.inf) == M.MAV_RESULT_DENIED
         assert await cl.command(M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_DENIED  # not armed

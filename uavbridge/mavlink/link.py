@@ -12,6 +12,13 @@ pymavlink's generated codec only (``parse_buffer`` + a file-like writer), UDP th
   in lockstep they never answer a step they were not computed for.
 * Link loss (no HEARTBEAT for ``link_timeout_s``) is counted; with ``udpin`` the next
   datagram from any address re-establishes the link (``stats["reconnects"]``).
+* ``tap(raw, outbound)`` sees every datagram that crosses the socket (a tlog writer);
+  :meth:`MavlinkLink.silence` simulates a radio outage: nothing crosses, in either
+  direction, for that long (dropped datagrams are counted, never tapped).
+* Hostile input: a frame that does not decode, is not signed as it must be (signing on:
+  ``rx_unsigned_rejected`` / ``rx_bad_signature_rejected`` / ``rx_replay_rejected``), or
+  carries implausible values (NaN, inf, out of the physical range below) is a counted drop
+  and changes no state.
 """
 
 from __future__ import annotations
@@ -20,8 +27,9 @@ import asyncio
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
-from typing import AsyncIterator
+from typing import AsyncIterator, Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -29,6 +37,17 @@ from pymavlink.dialects.v20 import common as mavlink2
 from uavbridge.mavlink import protocol as P
 
 log = logging.getLogger(__name__)
+
+#: plausibility bounds of received telemetry (anything beyond is a counted drop): positions
+#: within 1000 km of the origin, speeds below 1 km/s, angles within two turns
+MAX_ABS_POS_M = 1e6
+MAX_ABS_VEL_M_S = 1e3
+MAX_ABS_ANGLE_RAD = 4 * math.pi
+#: GLOBAL_POSITION_INT: AMSL - relative altitude (the home's AMSL altitude) in this range
+AMSL_OFFSET_RANGE_M = (-1000.0, 10000.0)
+#: OBSTACLE_DISTANCE frames a vehicle may report in (MAVLink common.xml)
+OBSTACLE_FRAMES = (mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD)
+STATUS_TEXTS_MAXLEN = 64
 
 
 class LinkError(RuntimeError):
@@ -60,6 +79,15 @@ class ObstacleScan:
     min_distance_cm: int
     max_distance_cm: int
     frame: int
+
+
+def _clean_text(text) -> str:
+    """STATUSTEXT text as printable ASCII (NUL padding cut, anything else replaced)."""
+    if isinstance(text, (bytes, bytearray)):
+        text = bytes(text).split(b"\0", 1)[0].decode("ascii", "replace")
+    else:
+        text = str(text).split("\0", 1)[0]
+    return "".join(c if " " <= c <= "~" else "?" for c in text)
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -105,9 +133,16 @@ class MavlinkLink:
         self.system_status = 0
         self.amsl_offset_m: float | None = None  # GLOBAL_POSITION_INT alt - relative_alt
         self.landed_state = 0
+        #: (monotonic s, MAV_SEVERITY, text) of STATUSTEXT from the target, oldest first
+        self.status_texts: deque[tuple[float, int, str]] = deque(maxlen=STATUS_TEXTS_MAXLEN)
+        #: monotonic time of the last valid message from the target system (None: none yet)
+        self.last_rx_mono: float | None = None
+        self.tap: Callable[[bytes, bool], None] | None = None
+        self._silent_until = 0.0
         self._rx = P.RxCounters()
         self._stats = {"tx_packets": 0, "tx_errors": 0, "reconnects": 0, "link_lost": 0,
-                       "setpoints_sent": 0, "watchdog_holds": 0, "acks": 0}
+                       "setpoints_sent": 0, "watchdog_holds": 0, "acks": 0, "silenced_rx": 0,
+                       "silenced_tx": 0, "tap_errors": 0, "rx_foreign_heartbeats": 0, "rx_unknown_mode": 0}
         self._mode_dir = "out"
         self._remote: tuple[str, int] | None = None
         self._transport: asyncio.DatagramTransport | None = None
@@ -133,10 +168,15 @@ class MavlinkLink:
     @classmethod
     async def open(cls, url: str, *, source_system: int = 245, source_component: int = 191,
                    target_system: int | None = None, signing_key: bytes | None = None,
-                   stream_hz: float = 20.0, stale_s: float = 0.5, link_timeout_s: float = 3.0) -> "MavlinkLink":
+                   stream_hz: float = 20.0, stale_s: float = 0.5, link_timeout_s: float = 3.0,
+                   tap: Callable[[bytes, bool], None] | None = None) -> "MavlinkLink":
+        """``tap(raw, outbound)`` is called for every datagram received from (False) or
+        sent to (True) the vehicle, on the event loop; its exceptions are logged and
+        counted (``stats["tap_errors"]``), never raised."""
         direction, host, port = parse_url(url)
         self = cls(source_system=source_system, source_component=source_component, target_system=target_system,
                    signing_key=signing_key, stream_hz=stream_hz, stale_s=stale_s, link_timeout_s=link_timeout_s)
+        self.tap = tap
         self._mode_dir = direction
         loop = asyncio.get_running_loop()
         if direction == "in":
@@ -185,20 +225,52 @@ class MavlinkLink:
     def stats(self) -> dict[str, int]:
         s = self._rx.as_dict()
         s.update(self._stats)
-        s["rx_unsigned_rejected"] = self._mav.signing.reject_count
         return s
+
+    # ------------------------------------------------------------------ outage
+    def silence(self, duration_s: float) -> None:
+        """Drop every inbound and outbound datagram for ``duration_s`` wall seconds from
+        now (a radio/cable outage; ``stats["silenced_rx"]``/``["silenced_tx"]``). A later
+        call replaces the end time; ``silence(0)`` ends an outage now."""
+        d = float(duration_s)
+        if not math.isfinite(d) or d < 0:
+            raise ValueError(f"silence duration must be a finite number of seconds >= 0, got {duration_s!r}")
+        self._silent_until = time.monotonic() + d
+        if d > 0:
+            log.info("link to system %s silenced for %.2f s", self.target_system, d)
+
+    @property
+    def silenced(self) -> bool:
+        return time.monotonic() < self._silent_until
+
+    def _tap(self, data: bytes, outbound: bool) -> None:
+        if self.tap is None:
+            return
+        try:
+            self.tap(data, outbound)
+        except Exception:  # a log writer must never take the link down
+            self._stats["tap_errors"] += 1
+            if self._stats["tap_errors"] == 1:
+                log.exception("link tap failed (further failures only counted)")
 
     # ------------------------------------------------------------------ I/O
     def _send_bytes(self, buf: bytes) -> None:
         if self._transport is None or self._remote is None or self._closed:
             return
+        if self.silenced:
+            self._stats["silenced_tx"] += 1
+            return
         self._transport.sendto(buf, self._remote)
         self._stats["tx_packets"] += 1
+        self._tap(buf, True)
 
     def _on_datagram(self, data: bytes, addr) -> None:
+        if self.silenced:
+            self._stats["silenced_rx"] += 1
+            return
+        self._tap(data, False)
         before = self._rx.rx_packets
         msgs = P.parse_datagram(self._mav, data, self._rx)
-        self._rx.rx_unsigned_rejected = self._mav.signing.reject_count
         if not msgs:
             return
         if self._mode_dir == "in" and self._rx.rx_packets > before:
@@ -208,27 +280,46 @@ class MavlinkLink:
                 self._remote = tuple(addr[:2])  # type: ignore[assignment]
         for m in msgs:
             try:
-                self._handle(m)
+                ok = self._handle(m)
             except Exception:  # a hostile value must never kill the receive path
                 self._rx.rx_bad_values += 1
                 log.debug("dropped %s", m.get_type(), exc_info=True)
+                continue
+            if ok and self.target_system is not None and m.get_srcSystem() == self.target_system:
+                self.last_rx_mono = time.monotonic()
 
-    def _handle(self, m) -> None:
+    def _bad(self) -> bool:
+        self._rx.rx_bad_values += 1
+        return False
+
+    def _handle(self, m) -> bool:
+        """Apply one decoded message; False when it was ignored or dropped (no state
+        changed)."""
         t = m.get_type()
         src = m.get_srcSystem()
         if self.target_system is not None and src != self.target_system:
-            return
+            return False
         if t == "HEARTBEAT":
             if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
-                return  # another GCS
+                return False  # another GCS
+            ap = P.personality_of(m.autopilot)
+            comp = m.get_srcComponent()
+            if ap is None or (self._last_hb_mono and comp != self.target_component):
+                # a camera, gimbal or companion of that system, or something pretending:
+                # only the autopilot's HEARTBEAT says armed/mode/status
+                self._stats["rx_foreign_heartbeats"] += 1
+                return False
+            if m.system_status > mavlink2.MAV_STATE_FLIGHT_TERMINATION:
+                return self._bad()
+            mode = P.mode_name(ap, m.custom_mode)
+            if mode.startswith("unknown"):
+                self._stats["rx_unknown_mode"] += 1  # a mode this bridge does not fly (not offboard)
             if self.target_system is None:
                 self.target_system = src
-            self.target_component = m.get_srcComponent()
-            ap = P.personality_of(m.autopilot)
-            if ap is not None:
-                self.autopilot = ap
+            self.target_component = comp
+            self.autopilot = ap
             self.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.mode = P.mode_name(self.autopilot, m.custom_mode)
+            self.mode = mode
             self.system_status = m.system_status
             self._last_hb_mono = time.monotonic()
             if self._lost:
@@ -237,10 +328,9 @@ class MavlinkLink:
                 log.info("link to system %s back", src)
             self._hb_event.set()
         elif t == "LOCAL_POSITION_NED":
-            vals = (m.x, m.y, m.z, m.vx, m.vy)
-            if not P.finite(*vals):
-                self._rx.rx_bad_values += 1
-                return
+            if not (P.finite(m.x, m.y, m.z, m.vx, m.vy, m.vz) and max(abs(m.x), abs(m.y), abs(m.z)) <= MAX_ABS_POS_M
+                    and max(abs(m.vx), abs(m.vy), abs(m.vz)) <= MAX_ABS_VEL_M_S):
+                return self._bad()
             yaw = self._yaw
             self.latest = Telemetry(
                 time_boot_ms=int(m.time_boot_ms), pos_ned_m=(float(m.x), float(m.y)), down_m=float(m.z),
@@ -250,26 +340,45 @@ class MavlinkLink:
             ev, self._tel_event = self._tel_event, asyncio.Event()
             ev.set()
         elif t == "ATTITUDE":
-            if P.finite(m.yaw):
-                self._yaw = float(m.yaw) % (2 * math.pi)
-            else:
-                self._rx.rx_bad_values += 1
+            vals = (m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
+            if not P.finite(*vals) or max(abs(v) for v in vals) > MAX_ABS_ANGLE_RAD:
+                return self._bad()
+            self._yaw = float(m.yaw) % (2 * math.pi)
         elif t == "OBSTACLE_DISTANCE":
+            inc = float(m.increment_f) if m.increment_f else float(m.increment)
+            if (not P.finite(inc, m.angle_offset) or not 0.0 < inc <= 360.0 or abs(m.angle_offset) > 360.0
+                    or m.min_distance > m.max_distance or int(m.frame) not in OBSTACLE_FRAMES
+                    or len(m.distances) != 72):
+                return self._bad()
             self.latest_scan = ObstacleScan(
                 time_usec=int(m.time_usec), distances_cm=np.asarray(m.distances, dtype=np.uint16),
-                increment_deg=float(m.increment_f or m.increment), angle_offset_deg=float(m.angle_offset),
+                increment_deg=inc, angle_offset_deg=float(m.angle_offset),
                 min_distance_cm=int(m.min_distance), max_distance_cm=int(m.max_distance), frame=int(m.frame))
         elif t == "COMMAND_ACK":
+            if m.target_system not in (0, self.source_system):
+                return False  # an answer to another client of that vehicle
             self._stats["acks"] += 1
             fut = self._acks.get(m.command)
             if fut is not None and not fut.done():
                 if m.result == mavlink2.MAV_RESULT_IN_PROGRESS:
-                    return
+                    return True
                 fut.set_result(m.result)
         elif t == "GLOBAL_POSITION_INT":
-            self.amsl_offset_m = (m.alt - m.relative_alt) / 1000.0
+            offset_m = (m.alt - m.relative_alt) / 1000.0
+            lo, hi = AMSL_OFFSET_RANGE_M
+            if not (abs(m.lat) <= 900_000_000 and abs(m.lon) <= 1_800_000_000 and lo <= offset_m <= hi
+                    and abs(m.relative_alt) <= 1000 * MAX_ABS_POS_M):
+                return self._bad()
+            self.amsl_offset_m = offset_m
         elif t == "EXTENDED_SYS_STATE":
+            if m.landed_state > mavlink2.MAV_LANDED_STATE_LANDING:
+                return self._bad()
             self.landed_state = m.landed_state
+        elif t == "STATUSTEXT":
+            if m.severity > mavlink2.MAV_SEVERITY_DEBUG:
+                return self._bad()
+            self.status_texts.append((time.monotonic(), int(m.severity), _clean_text(m.text)))
+        return True
 
 
     # ------------------------------------------------------------------ background tasks

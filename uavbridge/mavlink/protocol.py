@@ -7,7 +7,11 @@ that turns one UDP payload into decoded messages plus drop counters, never raisi
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
+import struct
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -123,8 +127,63 @@ class CallbackWriter:
         self._send(bytes(buf))
 
 
-def new_codec(send: Callable[[bytes], None], source_system: int, source_component: int) -> mavlink2.MAVLink:
-    mav = mavlink2.MAVLink(CallbackWriter(send), srcSystem=source_system, srcComponent=source_component)
+#: why a MAVLink 2 codec refused a frame's signature (keys of :attr:`Codec.sig_rejected`)
+SIG_UNSIGNED, SIG_BAD_SIGNATURE, SIG_REPLAY = "unsigned", "bad_signature", "replay"
+#: a stream not heard before may start at most this far (10 µs units = 60 s) behind our
+#: own signing timestamp (MAVLink 2 signing spec; what pymavlink and the C library use)
+SIGNING_NEW_STREAM_WINDOW = 6_000_000
+
+
+class Codec(mavlink2.MAVLink):
+    """pymavlink's generated codec whose MAVLink 2 signature check says WHY it refused a
+    frame (``sig_rejected``: unsigned / bad signature / replay).
+
+    pymavlink's own ``check_signature`` records a stream's timestamp *before* it verifies
+    the signature, so one forged frame with a far-future timestamp would make every later
+    genuine frame of that stream look like a replay (and unauthenticated frames grow its
+    stream table). Here the HMAC is checked first; only an authentic frame advances the
+    stream's timestamp. Replay rule as the spec: a known stream's timestamp must increase;
+    a new stream may start at most one minute behind our own timestamp.
+    """
+
+    def __init__(self, file, srcSystem: int = 0, srcComponent: int = 0) -> None:
+        super().__init__(file, srcSystem=srcSystem, srcComponent=srcComponent)
+        self.allow_unsigned: Callable[[int], bool] | None = None
+        self.sig_rejected: dict[str, int] = {SIG_UNSIGNED: 0, SIG_BAD_SIGNATURE: 0, SIG_REPLAY: 0}
+        self._sig_failure: str | None = None  # reason of the signed frame being decoded
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        sign = self.signing
+        assert sign.secret_key is not None
+        link_id = msgbuf[-13]
+        tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        stamp = tlow + (thigh << 32)
+        digest = hashlib.sha256(bytes(sign.secret_key) + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            self._sig_failure = SIG_BAD_SIGNATURE
+            return False
+        key = (link_id, srcSystem, srcComponent)
+        last = sign.stream_timestamps.get(key)
+        if (last is not None and stamp <= last) or (last is None and stamp + SIGNING_NEW_STREAM_WINDOW < sign.timestamp):
+            self._sig_failure = SIG_REPLAY
+            return False
+        sign.stream_timestamps[key] = stamp
+        sign.timestamp = max(sign.timestamp, stamp)
+        self._sig_failure = None
+        return True
+
+    def _accept_unsigned(self, _mav, msgid: int) -> bool:
+        """pymavlink calls this for every unsigned frame and every signed frame whose
+        signature failed (signing on); False drops the frame."""
+        reason, self._sig_failure = self._sig_failure or SIG_UNSIGNED, None
+        ok = bool(self.allow_unsigned is not None and self.allow_unsigned(msgid))
+        if not ok:
+            self.sig_rejected[reason] += 1
+        return ok
+
+
+def new_codec(send: Callable[[bytes], None], source_system: int, source_component: int) -> Codec:
+    mav = Codec(CallbackWriter(send), srcSystem=source_system, srcComponent=source_component)
     mav.robust_parsing = True
     return mav
 
@@ -132,12 +191,10 @@ def new_codec(send: Callable[[bytes], None], source_system: int, source_componen
 def setup_signing(mav: mavlink2.MAVLink, key: bytes, *, sign_outgoing: bool = True,
                   allow_unsigned: Callable[[int], bool] | None = None, link_id: int = 0,
                   timestamp_10us: int | None = None) -> None:
-    """MAVLink 2 signing on a codec: 32-byte key; unsigned messages accepted only where
-    ``allow_unsigned(msgid)`` says so (default: none)."""
+    """MAVLink 2 signing on a codec: 32-byte key; unsigned (or badly signed) messages
+    accepted only where ``allow_unsigned(msgid)`` says so (default: none)."""
     if len(key) != 32:
         raise ValueError("a MAVLink 2 signing key is 32 bytes")
-    import time
-
     mav.signing.secret_key = bytes(key)
     mav.signing.sign_outgoing = sign_outgoing
     mav.signing.link_id = link_id
@@ -145,8 +202,12 @@ def setup_signing(mav: mavlink2.MAVLink, key: bytes, *, sign_outgoing: bool = Tr
     if timestamp_10us is None:
         timestamp_10us = int((time.time() - 1420070400) * 100_000)
     mav.signing.timestamp = timestamp_10us
-    mav.signing.allow_unsigned_callback = (
-        (lambda _m, msgid: bool(allow_unsigned(msgid))) if allow_unsigned else (lambda _m, _id: False))
+    if isinstance(mav, Codec):
+        mav.allow_unsigned = allow_unsigned
+        mav.signing.allow_unsigned_callback = mav._accept_unsigned
+    else:
+        mav.signing.allow_unsigned_callback = (
+            (lambda _m, msgid: bool(allow_unsigned(msgid))) if allow_unsigned else (lambda _m, _id: False))
 
 
 def load_key_file(path: str) -> bytes:
@@ -181,7 +242,9 @@ class RxCounters:
     rx_truncated: int = 0  # datagrams ending inside a frame
     rx_oversized: int = 0  # datagrams longer than any MAVLink frame could be
     rx_unknown_msgid: int = 0
-    rx_unsigned_rejected: int = 0
+    rx_unsigned_rejected: int = 0  # signing on: unsigned frame of a message that must be signed
+    rx_bad_signature_rejected: int = 0  # signed with another key (or corrupted signature)
+    rx_replay_rejected: int = 0  # authentic signature, timestamp not newer than the stream's
     rx_bad_values: int = 0  # decoded frames whose fields were non-finite / out of range
 
     def as_dict(self) -> dict[str, int]:
@@ -201,6 +264,7 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
     truncated frame cannot corrupt the next datagram. Never raises.
     """
     counters.rx_datagrams += 1
+    sig_before = dict(mav.sig_rejected) if isinstance(mav, Codec) else None
     if len(data) > MAX_DATAGRAM_BYTES:
         counters.rx_oversized += 1
         return []
@@ -219,7 +283,8 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
             elif "CRC" in reason:
                 counters.rx_bad_crc += 1
             elif "signature" in reason:
-                counters.rx_unsigned_rejected += 1
+                if sig_before is None:  # a plain pymavlink codec cannot say why
+                    counters.rx_unsigned_rejected += 1
             else:
                 counters.rx_bad_frames += 1
             continue
@@ -233,6 +298,11 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
     mav.buf = bytearray()
     mav.buf_index = 0
     mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    if sig_before is not None:
+        sig = mav.sig_rejected  # type: ignore[attr-defined]
+        counters.rx_unsigned_rejected += sig[SIG_UNSIGNED] - sig_before[SIG_UNSIGNED]
+        counters.rx_bad_signature_rejected += sig[SIG_BAD_SIGNATURE] - sig_before[SIG_BAD_SIGNATURE]
+        counters.rx_replay_rejected += sig[SIG_REPLAY] - sig_before[SIG_REPLAY]
     return out
 
 
@@ -241,5 +311,5 @@ def finite(*values: float) -> bool:
 
 
 __all__ = [n for n in dir() if n.isupper() or n in (
-    "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "new_codec", "setup_signing",
+    "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "Codec", "new_codec", "setup_signing",
     "load_key_file", "RxCounters", "parse_datagram", "finite")]
