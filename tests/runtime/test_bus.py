@@ -34,7 +34,9 @@ async def test_state_exchange_and_malformed_counted(bus):
     bus.put_raw(4, b"UB\x09" + bytes(61))
     await until(lambda: bus.drops["unknown_version"] == 1)
     bus.put_raw(2, encode(sample(4, 9)))  # key says 2, sample says 4: spoofed
-    await until(lambda: bus.drops["malformed"] == 2)
+    await until(lambda: bus.drops["spoofed"] == 1)
+    bus.put_raw(4, encode(sample(4, 1)))  # a replay of the first sample
+    await until(lambda: bus.drops["out_of_order"] == 1)
     assert len(got) == 1
     pub.close()
 
@@ -95,3 +97,33 @@ async def test_keep_latest_per_key(bus):
     await until(lambda: got and got[-1] == 200)
     assert got == sorted(got) and len(got) <= 200
     pub.close()
+
+
+async def test_identity_expands_in_the_file_name_and_text(tmp_path, bus_config):
+    conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+            "listen": {"endpoints": ["tcp/127.0.0.1:0"]}, "metadata": {"name": "agent-{id}"}}
+    (tmp_path / "agent_7.json5").write_text(json.dumps(conf))
+    bc = BusConfig(swarm=bus_config.swarm, zenoh_config_file=str(tmp_path / "agent_{id}.json5"), identity="7")
+    assert bc.config_path() == tmp_path / "agent_7.json5"
+    async with Bus(bc) as b:
+        assert b.session.info.zid is not None
+    with pytest.raises(BusError, match="identity"):  # {id} without one: one line, not a missing file
+        async with Bus(BusConfig(swarm=bus_config.swarm, zenoh_config_file=str(tmp_path / "agent_{id}.json5"))):
+            pass
+    (tmp_path / "one.json5").write_text(json.dumps(conf))
+    with pytest.raises(BusError, match="identity"):  # {id} in the text
+        async with Bus(BusConfig(swarm=bus_config.swarm, zenoh_config_file=str(tmp_path / "one.json5"))):
+            pass
+    with pytest.raises(ValueError):
+        BusConfig(identity="../x")
+
+
+def test_key_ids_are_plain_integers():
+    from uavbridge.runtime.bus import _id_from_key
+    sw = "s"
+    assert _id_from_key("uavbridge/s/uav/3/state", sw, "state") == 3
+    assert _id_from_key("uavbridge/s/alive/65535", sw, "alive") == 65535
+    for bad in ("03", "+3", "3_0", "x", "", "0", "65536", "\u0663", " 3", "3.0"):
+        assert _id_from_key(f"uavbridge/s/uav/{bad}/state", sw, "state") is None, bad
+    assert _id_from_key("uavbridge/other/uav/3/state", sw, "state") is None
+    assert _id_from_key("uavbridge/s/uav/3/state/x", sw, "state") is None

@@ -10,8 +10,23 @@ Key expressions (``<swarm>`` is the swarm name, ``<id>`` the UAV / MAVLink syste
 
 Defaults: peer mode, multicast scouting OFF, listening on ``tcp/127.0.0.1:0`` (nothing
 leaves the machine). ``--zenoh-config FILE`` replaces all of it with Zenoh's own JSON5
-configuration (connect/listen endpoints, a ``zenohd`` router in client mode, TLS/mTLS,
-access control).
+configuration (connect/listen endpoints, a router in client mode, TLS/mTLS, access
+control). ``{id}`` in the file's name and in its text is replaced by the session's
+identity (:attr:`BusConfig.identity`: the UAV id of an agent, ``monitor`` for the ground
+station), so that one template serves every vehicle with its own certificate
+(``deploy/zenoh/``).
+
+Hostile input never reaches a listener: the bus subscribes to everything under
+``uavbridge/<swarm>/`` and drops, counted in :attr:`Bus.drops` by the reasons of
+:data:`uavbridge.runtime.wire.DROP_REASONS`, payloads over ``MAX_PAYLOAD_BYTES`` (by
+size, in the Zenoh thread, before copying), samples that do not decode or are
+implausible, keys that are not a vehicle's state key ("bad_key": other paths, ids that are
+not a plain integer 1..65535), samples whose sender is not the key's vehicle ("spoofed"),
+samples sent more than :attr:`BusConfig.max_future_s` ahead of this machine's clock
+("implausible") and replays (a sender's seq not increasing: "out_of_order"; a seq far
+ahead: "implausible"; a sender's sequence restarts when it joins or leaves). What needs the
+vehicle clock (stale, stamped in the future) is the agents' :class:`SequenceGate`. Access control proper (who may
+publish which key) is the router's job: see ``deploy/zenoh/README.md``.
 
 zenoh-python has no asyncio API and forbids Zenoh calls inside callbacks, so callbacks
 only store the payload (latest per key wins) and hand the batch to the event loop with
@@ -25,6 +40,7 @@ import asyncio
 import collections
 import json
 import logging
+import re
 import threading
 import time
 from dataclasses import dataclass, field
@@ -33,7 +49,7 @@ from typing import Callable
 
 import zenoh
 
-from uavbridge.runtime.wire import StateSample, WireError, decode, encode
+from uavbridge.runtime.wire import MAX_PAYLOAD_BYTES, ReplayGate, StateSample, WireError, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -48,16 +64,22 @@ def alive_key(swarm: str, uav_id: int | str) -> str:
     return f"{ROOT}/{swarm}/alive/{uav_id}"
 
 
+_ID = re.compile(r"[1-9][0-9]{0,4}")  # what state_key writes for a u16 sender id; no "03", "+3", "3_0"
+IDENTITY = "{id}"
+
+
 def _id_from_key(key: str, swarm: str, kind: str) -> int | None:
+    """The UAV id of a state or alive key of this swarm; None for any other key."""
     parts = key.split("/")
-    try:
-        if kind == "state" and len(parts) == 5 and parts[:3] == [ROOT, swarm, "uav"] and parts[4] == "state":
-            return int(parts[3])
-        if kind == "alive" and len(parts) == 4 and parts[:3] == [ROOT, swarm, "alive"]:
-            return int(parts[3])
-    except ValueError:
+    if kind == "state" and len(parts) == 5 and parts[:3] == [ROOT, swarm, "uav"] and parts[4] == "state":
+        part = parts[3]
+    elif kind == "alive" and len(parts) == 4 and parts[:3] == [ROOT, swarm, "alive"]:
+        part = parts[3]
+    else:
         return None
-    return None
+    if not _ID.fullmatch(part) or int(part) > 0xFFFF:
+        return None
+    return int(part)
 
 
 class BusError(RuntimeError):
@@ -71,19 +93,48 @@ class BusConfig:
     zenoh_config_file: str | None = None
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     connect: tuple[str, ...] = ()
+    #: replaces ``{id}`` in ``zenoh_config_file``'s name and text: the agent's UAV id,
+    #: ``monitor`` for a ground station (None: the file must not contain ``{id}``)
+    identity: str | None = None
+    #: samples sent (their ``sent_us``) further ahead of this machine's wall clock are
+    #: implausible (the bus assumes clocks synchronised to well within this)
+    max_future_s: float = 10.0
 
     def __post_init__(self) -> None:
         if not self.swarm or any(c in self.swarm for c in "/*$?#"):
             raise ValueError(f"bad swarm name {self.swarm!r} (no / * $ ? #)")
+        if self.identity is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", self.identity):
+            raise ValueError(f"bad identity {self.identity!r} (letters, digits, - and _)")
+        if not self.max_future_s > 0:
+            raise ValueError("max_future_s must be > 0")
+
+    def config_path(self) -> Path | None:
+        """``zenoh_config_file`` with ``{id}`` expanded (BusError without an identity)."""
+        if not self.zenoh_config_file:
+            return None
+        return Path(expand_identity(self.zenoh_config_file, self.identity, self.zenoh_config_file))
+
+
+def expand_identity(text: str, identity: str | None, source: str) -> str:
+    if IDENTITY not in text:
+        return text
+    if identity is None:
+        raise BusError(f"--zenoh-config {source}: contains {IDENTITY} but this session has no identity "
+                       "(one Zenoh session per agent: fly --processes)")
+    return text.replace(IDENTITY, identity)
 
 
 def zenoh_config(bc: BusConfig) -> zenoh.Config:
     if bc.zenoh_config_file:
-        path = Path(bc.zenoh_config_file)
+        path = bc.config_path()
         try:
-            return zenoh.Config.from_json5(path.read_text())
+            text = expand_identity(path.read_text(), bc.identity, str(path))
         except OSError as exc:
-            raise BusError(f"--zenoh-config {path}: {exc.strerror}") from None
+            raise BusError(f"--zenoh-config {path}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise BusError(f"--zenoh-config {path}: not a text file") from None
+        try:
+            return zenoh.Config.from_json5(text)
         except Exception as exc:  # zenoh raises ZError with the parser's message
             raise BusError(f"--zenoh-config {path}: {str(exc).splitlines()[0] if str(exc) else 'invalid'}") from None
     conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}},
@@ -130,8 +181,12 @@ class Bus:
     def __init__(self, cfg: BusConfig = BusConfig()):
         self.cfg = cfg
         self.session: zenoh.Session | None = None
+        #: dropped samples per reason (:data:`uavbridge.runtime.wire.DROP_REASONS`)
         self.drops: collections.Counter[str] = collections.Counter()
         self.received = 0
+        self.listener_errors = 0
+        self._gate = ReplayGate()  # seq only: the bus has no vehicle clock
+        self._oversized = 0  # counted in the Zenoh thread, folded into drops on the loop
         self.present: set[int] = set()
         self._state_listeners: list[StateListener] = []
         self._presence_listeners: list[PresenceListener] = []
@@ -151,7 +206,9 @@ class Bus:
         except Exception as exc:
             raise BusError(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
         try:
-            self._declared.append(self.session.declare_subscriber(state_key(self.cfg.swarm, "*"), self._on_sample))
+            # everything under the swarm, so that samples on keys outside the schema are
+            # counted ("bad_key") rather than unseen
+            self._declared.append(self.session.declare_subscriber(f"{ROOT}/{self.cfg.swarm}/**", self._on_sample))
             self._declared.append(self.session.liveliness().declare_subscriber(
                 alive_key(self.cfg.swarm, "*"), self._on_alive, history=True))
         except BaseException:
@@ -182,6 +239,7 @@ class Bus:
     # -- declarations --------------------------------------------------------------
     def declare_vehicle(self, uav_id: int) -> VehiclePublisher:
         assert self.session is not None, "bus not open"
+        self._gate.forget(uav_id)  # a fresh sequence (a new flight on a reused bus)
         pub = self.session.declare_publisher(state_key(self.cfg.swarm, uav_id))
         self._declared.append(pub)
         tok = self.session.liveliness().declare_token(alive_key(self.cfg.swarm, uav_id))
@@ -206,8 +264,20 @@ class Bus:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._closing:
             return
-        item = (sample.payload.to_bytes(), time.time_ns())
-        key = str(sample.key_expr)
+        try:
+            if len(sample.payload) > MAX_PAYLOAD_BYTES:  # by size, before copying a byte
+                with self._lock:
+                    self._oversized += 1
+                    if self._scheduled:
+                        return
+                    self._scheduled = True
+                self._hand_off(self._drain)
+                return
+            item = (sample.payload.to_bytes(), time.time_ns())
+            key = str(sample.key_expr)
+        except Exception:  # never raise into Zenoh's thread
+            log.exception("bus: unreadable sample")
+            return
         with self._lock:
             self._pending[key] = item  # keep-latest per key
             if self._scheduled:
@@ -233,23 +303,45 @@ class Bus:
     def _drain(self) -> None:
         with self._lock:
             batch, self._pending = self._pending, {}
+            oversized, self._oversized = self._oversized, 0
             self._scheduled = False
+        if oversized:
+            self.received += oversized
+            self.drops["oversized"] += oversized
         for key, (payload, recv_ns) in batch.items():
             self.received += 1
             try:
-                s = decode(payload)
+                s = self.check(key, payload, recv_ns)
             except WireError as exc:
                 self.drops[exc.reason] += 1
-                continue
-            if _id_from_key(key, self.cfg.swarm, "state") != s.sender_id:
-                self.drops["malformed"] += 1  # the key and the sender disagree
+                log.debug("bus: dropped %s: %s", key, exc)
                 continue
             for fn in list(self._state_listeners):
-                fn(s, recv_ns)
+                try:
+                    fn(s, recv_ns)
+                except Exception:  # one listener's bug must not starve the others
+                    self.listener_errors += 1
+                    log.exception("bus: state listener failed")
+
+    def check(self, key: str, payload: bytes, recv_ns: int) -> StateSample:
+        """The sample a payload received on ``key`` at ``recv_ns`` (wall clock) carries, or
+        :class:`WireError` with the reason it is dropped. Accepting it advances the
+        sender's replay gate."""
+        uid = _id_from_key(key, self.cfg.swarm, "state")
+        if uid is None:
+            raise WireError("bad_key", key)
+        s = decode(payload)
+        if uid != s.sender_id:
+            raise WireError("spoofed", f"uav {s.sender_id}'s sample on uav {uid}'s key")
+        if s.sent_us * 1000 - recv_ns > self.cfg.max_future_s * 1e9:
+            raise WireError("implausible", f"uav {uid} sent {(s.sent_us * 1000 - recv_ns) / 1e9:.0f} s in the future")
+        self._gate.accept(s)
+        return s
 
     def _presence(self, key: str, present: bool) -> None:
         uid = _id_from_key(key, self.cfg.swarm, "alive")
         if uid is None:
+            self.drops["bad_key"] += 1
             return
         if present:
             if uid in self.present:
@@ -257,6 +349,7 @@ class Bus:
             self.present.add(uid)
         else:
             self.present.discard(uid)
+        self._gate.forget(uid)  # a sender (re)joining or leaving starts a fresh sequence
         log.debug("uav %d %s", uid, "joined" if present else "left")
         for fn in list(self._presence_listeners):
             fn(uid, present)
