@@ -1,0 +1,247 @@
+"""The agents' fault behaviours on fakes (no sockets, no SITL): a follower never flies on a
+stale leader state (hold, resume, give up and land), stale neighbours are not used, a crash
+or a reboot is an outcome, an agent restarted over an airborne vehicle rejoins, a failsafe
+during a link outage is re-engaged while a pilot's mode change on a healthy link is
+respected. The decisions themselves are pure functions, tested first."""
+
+import asyncio
+
+import pytest
+
+from matrix_helpers import STEP_MS, FakeBus, FakeLink, follower, hear_all, mission, sample
+from uavbridge.runtime import agents as A
+from uavbridge.runtime.wire import Flags
+
+
+# ---------------------------------------------------------------------------- pure decisions
+def test_leader_state_usable_boundary():
+    assert A.leader_state_usable(0, 1000) and A.leader_state_usable(1000, 1000)
+    assert not A.leader_state_usable(1001, 1000)
+    assert not A.leader_state_usable(None, 1000)
+
+
+def test_leader_watch_state_machine():
+    fresh, since = A.leader_watch(200, 5000, None, 1000, 3000)
+    assert (fresh, since) == (A.LEADER_FRESH, None)
+    v, since = A.leader_watch(1100, 5000, None, 1000, 3000)
+    assert (v, since) == (A.LEADER_STALE, 5000)
+    v, since2 = A.leader_watch(None, 7900, since, 1000, 3000)
+    assert (v, since2) == (A.LEADER_STALE, 5000)
+    v, _ = A.leader_watch(None, 8000, since, 1000, 3000)
+    assert v == A.LEADER_LOST
+    v, since3 = A.leader_watch(0, 8000, since, 1000, 3000)  # a fresh sample clears it
+    assert (v, since3) == (A.LEADER_FRESH, None)
+
+
+def test_vehicle_condition_and_already_flying():
+    assert A.vehicle_condition(True, 4) == A.VEHICLE_OK
+    assert A.vehicle_condition(True, 5) == A.vehicle_condition(True, 6) == A.VEHICLE_CRASHED
+    assert A.vehicle_condition(False, 3) == A.VEHICLE_REBOOTED
+    assert A.vehicle_condition(True, 1) == A.VEHICLE_REBOOTED
+    assert A.vehicle_condition(False, 5) == A.VEHICLE_CRASHED  # a crash says more than the disarm
+    assert A.already_flying(True, -10.0, 10.0) and not A.already_flying(True, -0.2, 10.0)
+    assert not A.already_flying(False, -10.0, 10.0) and not A.already_flying(True, None, 10.0)
+
+
+def test_fresh_ids_and_gap():
+    assert A.fresh_ids({1: 0, 2: 900, 3: 1000}, 2000, 1000) == {3}
+    assert A.telemetry_gap(1000, 2000, 1000) and not A.telemetry_gap(1000, 1900, 1000)
+    assert not A.telemetry_gap(None, 2000, 1000)
+
+
+# ---------------------------------------------------------------------------- stale leader
+async def fly_steps(agent, link, stamps, heard=lambda k: True, skip=()):
+    for k in stamps:
+        if heard(k):
+            hear_all(agent, k, skip=skip)
+        await agent._on_telemetry(link.tel(k))
+        if agent.done.is_set():
+            return
+
+
+async def test_follower_holds_on_stale_leader_resumes_then_gives_up():
+    a, link, bus = follower(1)
+    lid = a.mission.consensus.leader_id
+    # 20 steps with the leader heard, then the leader's samples stop (others still heard)
+    await fly_steps(a, link, range(0, 2000, STEP_MS))
+    await fly_steps(a, link, range(2000, 3500, STEP_MS), skip=(lid,))
+    ev = [e[1] for e in a.events]
+    assert "leader_stale" in ev and not a.done.is_set()
+    # every step: either a hold at zero velocity, or the leader state was fresh
+    for age, hold in zip(a.log.leader_age_ms, a.log.holding):
+        assert hold or (age is not None and age <= a.ac.stale_ms)
+    assert a.log.holding[-1] and a.log.leader_age_ms[-1] > a.ac.stale_ms
+    n_hold = sum(a.log.holding)
+    assert n_hold == (3400 - 1900 - a.ac.stale_ms) // STEP_MS  # from the first step older than stale_ms
+    assert link.setpoints[-1][:2] == ((0.0, 0.0), 0.0)
+    # the leader is heard again: flying on, "leader_fresh"
+    await fly_steps(a, link, range(3500, 3800, STEP_MS))
+    assert not a.log.holding[-1] and [e[1] for e in a.events].count("leader_fresh") == 1
+    assert link.setpoints[-1][:2] != ((0.0, 0.0), 0.0)
+    # silent for good: hold, then after leader_lost_s give up (outcome, land follows)
+    await fly_steps(a, link, range(3800, 9000, STEP_MS), skip=(lid,))
+    assert a.done.is_set() and a.outcome == "leader_lost"
+    lost_at = [e[0] for e in a.events if e[1] == "leader_lost"][0]
+    stale_at = [e[0] for e in a.events if e[1] == "leader_stale"][-1]
+    assert lost_at - stale_at == int(a.ac.leader_lost_s * 1000)
+    for age, hold in zip(a.log.leader_age_ms, a.log.holding):
+        assert hold or age <= a.ac.stale_ms
+
+
+async def test_leader_liveliness_loss_holds_reports_and_lands():
+    a, link, bus = follower(2)
+    lid = a.mission.consensus.leader_id
+    await fly_steps(a, link, range(0, 1000, STEP_MS))
+    bus.leave(lid)  # its session died: the liveliness token is gone
+    await fly_steps(a, link, range(1000, 1100, STEP_MS), skip=(lid,))
+    assert a.log.holding[-1] and ["leader_stale", "left"] in [e[1:] for e in a.events]
+    await fly_steps(a, link, range(1100, 6000, STEP_MS), skip=(lid,))
+    assert a.outcome == "leader_lost"
+
+
+async def test_stale_neighbour_is_not_used():
+    a, link, bus = follower(1)
+    await fly_steps(a, link, range(0, 500, STEP_MS))
+    assert 4 in a.log.heard[-1]
+    await fly_steps(a, link, range(500, 2000, STEP_MS), skip=(4,))
+    ages = [k - 400 for k in range(500, 2000, STEP_MS)]
+    used = [4 in h for h in a.log.heard[5:]]
+    assert used == [age <= a.ac.stale_ms for age in ages]
+    assert [e[1:] for e in a.events if e[1] == "neighbour_lost"] == [["neighbour_lost", "uav 4 1100 ms old"]]
+    await fly_steps(a, link, range(2000, 2200, STEP_MS))
+    assert 4 in a.log.heard[-1] and "neighbour_back" in [e[1] for e in a.events]
+
+
+# ---------------------------------------------------------------------------- vehicle faults
+async def test_crash_is_an_outcome_with_the_vehicles_text():
+    a, link, bus = follower(3)
+    await fly_steps(a, link, range(0, 500, STEP_MS))
+    link.system_status = 5  # MAV_STATE_CRITICAL
+    link.mode = "hold"
+    link.status_texts.append((0.0, 2, "Collision with obstacle: stopped"))
+    await fly_steps(a, link, [500])
+    assert a.outcome == "vehicle_crashed" and a.done.is_set()
+    assert ["vehicle_crashed", "Collision with obstacle: stopped"] in [e[1:] for e in a.events]
+
+
+async def test_reboot_ends_the_flight_and_skips_landing():
+    cfg, m = mission()
+    link = FakeLink()
+    bus = FakeBus(set(range(1, 7)))
+    a = A.Agent(A.AgentConfig(1, m, cfg, start_barrier_s=0.0), link, bus)
+    task = asyncio.create_task(a.run())
+    while "start_offboard" not in link.calls:
+        await asyncio.sleep(0.005)
+    for k in range(0, 500, STEP_MS):
+        hear_all(a, k)
+        link.feed(k)
+    await asyncio.sleep(0.05)
+    link.armed, link.mode, link.system_status, link.down_m = False, "hold", 1, 0.0  # rebooted: on the ground
+    link.feed(500)
+    res = await asyncio.wait_for(task, 10)
+    assert res.outcome == "vehicle_rebooted" and res.error is None
+    assert "land" not in link.calls and "hold" not in link.calls
+    assert res.landed  # on the ground, disarmed
+    assert ["vehicle_rebooted", "armed False, mode hold"] in [e[1:] for e in res.events]
+
+
+
+
+async def test_restarted_agent_rejoins_an_airborne_vehicle():
+    cfg, m = mission()
+    link = FakeLink(armed=True, mode="hold", down_m=-10.0)  # the failsafe held it while the agent was dead
+    link.tel(12_000)
+    bus = FakeBus(set(range(1, 7)))
+    a = A.Agent(A.AgentConfig(3, m, cfg, lockstep=True, sync_timeout_s=0.05), link, bus)
+    task = asyncio.create_task(a.run())
+    while "start_offboard" not in link.calls:
+        await asyncio.sleep(0.005)
+    for k in range(12_000, 12_500, STEP_MS):
+        link.feed(k)
+        await asyncio.sleep(0.01)  # (its clock first: samples from its future are implausible)
+        hear_all(a, k)
+    await asyncio.sleep(0.1)
+    assert "arm" not in link.calls and "takeoff" not in link.calls
+    assert ["rejoined", ""] in [e[1:] for e in a.events]
+    # joins at once (no wait for a common first step: the others fly already)
+    assert a.k0_ms == 12_000 and len(a.log.stamp_ms) >= 4
+    assert not any(a.log.holding[1:]) and a.log.leader_age_ms[-1] == 0
+    lid = m.consensus.leader_id
+    a.on_sample(sample(lid, 12_500, flags=Flags.LEADER | Flags.DONE), 0)
+    link.feed(12_500)
+    res = await asyncio.wait_for(task, 10)
+    assert res.outcome == "leader_done" and "land" in link.calls and res.landed
+
+
+async def test_failsafe_during_link_outage_is_re_engaged():
+    a, link, bus = follower(2)
+    await fly_steps(a, link, range(0, 1000, STEP_MS))
+    # 2.5 s without telemetry; the vehicle's offboard-loss failsafe switched it to Hold, but
+    # the HEARTBEAT saying so was lost: the link still says offboard until asked
+    link.mode_on_request = "hold"
+    await fly_steps(a, link, [3500])
+    assert [e[1] for e in a.events][:2] == ["link_silent", "link_back"]
+    await asyncio.wait_for(a._recovery_task, 5)
+    ev = [e[1:] for e in a.events]
+    assert ["failsafe", "hold"] in ev and ["failsafe_recovered", "hold"] in ev
+    assert f"command_long:{A.MAV_CMD_REQUEST_MESSAGE}" in link.calls and link.calls.count("start_offboard") == 1
+    await fly_steps(a, link, range(3600, 4000, STEP_MS))
+    assert not a.done.is_set() and a.log.stamp_ms[-1] == 3900
+
+
+async def test_link_back_without_failsafe_changes_nothing():
+    a, link, bus = follower(2)
+    await fly_steps(a, link, range(0, 1000, STEP_MS))
+    await fly_steps(a, link, [2500])
+    await asyncio.wait_for(a._recovery_task, 5)
+    assert "start_offboard" not in link.calls and "failsafe" not in [e[1] for e in a.events]
+    assert not a.done.is_set()
+
+
+async def test_failsafe_recovery_is_bounded():
+    a, link, bus = follower(2, failsafe_retries=2)
+    await fly_steps(a, link, range(0, 1000, STEP_MS))
+    link.mode_on_request = "hold"
+    link.offboard_failures = 5
+    await fly_steps(a, link, [3000])
+    await asyncio.wait_for(a._recovery_task, 5)
+    assert link.calls.count("start_offboard") == 2
+    assert a.done.is_set() and a.outcome == "failsafe:hold"
+
+
+async def test_pilot_mode_change_on_a_healthy_link_is_respected():
+    a, link, bus = follower(4)
+    await fly_steps(a, link, range(0, 1000, STEP_MS))
+    link.mode = "posctl"  # a pilot took over; telemetry never stopped
+    await fly_steps(a, link, [1000])
+    assert a.outcome == "left_offboard:posctl"
+    assert "start_offboard" not in link.calls and a._recovery_task is None
+
+
+async def test_silent_link_is_reported_on_the_wall_clock():
+    a, link, bus = follower(1, link_silent_s=0.1)
+    await fly_steps(a, link, [0, 100])
+    watchdog = asyncio.create_task(a._link_watchdog())
+    await asyncio.sleep(0.6)
+    watchdog.cancel()
+    assert [e[1] for e in a.events].count("link_silent") == 1
+    await fly_steps(a, link, [200])  # telemetry again, no vehicle-clock gap: still "back"
+    assert [e[1] for e in a.events][-1] in ("link_back",)
+    await asyncio.wait_for(a._recovery_task, 5)
+
+
+@pytest.mark.parametrize("kind", ["duplicate", "reorder"])
+async def test_injected_duplicates_and_reorders_are_dropped_by_the_sequence_gate(kind):
+    from matrix_helpers import faults
+
+    a, link, bus = follower(1, faults=faults(**{kind: 0.3, "seed": 5}))
+    await fly_steps(a, link, range(0, 10_000, STEP_MS))
+    counted = a.faults.counts["duplicated" if kind == "duplicate" else "held_back"]
+    assert counted > 10
+    if kind == "duplicate":
+        assert a.drops["out_of_order"] == counted  # every second copy, and only those
+    else:
+        assert 0 < a.drops["out_of_order"] <= counted  # a held-back sample arrives after its successor
+    # a held-back leader sample leaves the previous one (100 ms old) in use: no hold, except
+    # at the very first step when that sample is all there is
+    assert not any(a.log.holding[1:])
