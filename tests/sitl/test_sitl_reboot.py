@@ -1,0 +1,131 @@
+"""SITL faults the fault matrix drives: a vehicle reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+and ``SitlServer.restart_vehicle``) and the lockstep straggler rule (a dead agent costs one
+grace period, not one per step)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from uavbridge.mavlink.link import LinkError, MavlinkLink
+
+pytestmark = pytest.mark.timeout(120)
+REBOOT = M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+FORCE = float(M.REBOOT_SHUTDOWN_CONDITIONS_FORCE)
+
+
+async def _wait(pred, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+@pytest.mark.parametrize("autopilot,refusal", [("px4", M.MAV_RESULT_DENIED), ("ardupilot", M.MAV_RESULT_FAILED)])
+async def test_reboot_refused_while_armed_unless_forced(sitl_factory, autopilot, refusal):
+    srv = await sitl_factory(1, speed=4.0, autopilot=autopilot)
+    v = srv.vehicles[0]
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}")
+    try:
+        await link.wait_heartbeat(5)
+        await link.arm()
+        await link.takeoff(3.0)
+        await link.start_offboard()
+        link.set_velocity_setpoint((1.0, 0.5), 0.1)
+        await asyncio.sleep(0.3)
+        api = srv.links[0][0]
+        api.set_rate("ATTITUDE", 0.0, 0.1)  # what a client's SET_MESSAGE_INTERVAL did
+        assert await link.command_long(REBOOT, (1.0,)) == refusal
+        assert v.armed and v.airborne and v.counters["reboots"] == 0
+        assert await link.command_long(REBOOT, (1.0, 0, 0, 0, 0, 1.0)) == refusal  # not the magic
+        assert await link.command_long(REBOOT, (3.0, 0, 0, 0, 0, FORCE)) == M.MAV_RESULT_UNSUPPORTED  # bootloader
+        xy = tuple(srv.state[0, :2])
+        t0 = time.monotonic()
+        assert await link.command_long(REBOOT, (1.0, 0, 0, 0, 0, FORCE)) == M.MAV_RESULT_ACCEPTED
+        assert v.counters["reboots"] == 1 and not v.armed and not v.airborne and v.down_m == 0.0
+        assert tuple(srv.state[0, :2]) == pytest.approx(xy, abs=0.5)  # on the ground where it was
+        assert v.setpoint is None and not v.failsafe and not v.crashed
+        assert v.mode == ("hold" if autopilot == "px4" else "stabilize")
+        assert api.every_steps["ATTITUDE"] == 1  # streams back to the configured rates
+        await _wait(lambda: link.system_status == M.MAV_STATE_BOOT and not link.armed, 2.0, "BOOT heartbeat")
+        await _wait(lambda: any(t == "Rebooting" for m, _, t in link.status_texts if m >= t0), 2.0, "Rebooting text")
+        with pytest.raises(LinkError):  # arming refused while booting
+            await link.arm(timeout_s=1.0)
+        await _wait(lambda: link.system_status == M.MAV_STATE_STANDBY, 3.0, "STANDBY after boot")
+        assert srv.state[0, 3] == 0.0
+        await link.arm()  # flies again after the boot
+    finally:
+        await link.close()
+
+
+async def test_restart_vehicle_clears_a_crash(sitl_factory):
+    srv = await sitl_factory(2, speed=4.0)
+    v = srv.vehicles[1]
+    v.arm(True, False, srv.now_s)
+    v.takeoff(3.0, srv.now_s)
+    await _wait(lambda: v.phase == "air", 5.0, "airborne")
+    srv._crash(1, "obstacle")
+    assert v.system_status() == M.MAV_STATE_CRITICAL
+    srv.restart_vehicle(2)
+    assert not v.crashed and v.system_status() == M.MAV_STATE_BOOT and srv.vehicles[0].counters["reboots"] == 0
+    assert srv.stats()["reboots"] == 1
+    with pytest.raises(ValueError):
+        srv.restart_vehicle(3)
+    with pytest.raises(ValueError):
+        srv.restart_vehicle(0)
+
+
+async def _agent(link: MavlinkLink, vel: tuple[float, float]) -> None:
+    """A minimal lockstep agent: answer every telemetry sample with a stamped setpoint."""
+    last = -1
+    while True:
+        tel = await link.next_telemetry(newer_than_ms=last, timeout_s=30)
+        last = tel.time_boot_ms
+        await link.send_velocity_setpoint(vel, 0.0, time_boot_ms=tel.time_boot_ms)
+
+
+async def test_lockstep_straggler_costs_one_grace_period(sitl_factory):
+    grace = 0.6
+    srv = await sitl_factory(2, clock="lockstep", speed=10.0, lockstep_grace_s=grace)
+    links = [await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(i)}", stale_s=30.0) for i in (1, 2)]
+    tasks: list[asyncio.Task] = []
+    try:
+        for link in links:
+            await link.wait_heartbeat(5)
+            await link.arm()
+            await link.takeoff(3.0)
+        tasks = [asyncio.create_task(_agent(link, (0.5, 0.0))) for link in links]
+        await asyncio.gather(*(link.start_offboard() for link in links))
+        await _wait(lambda: all(v.under_setpoint_control(srv.now_s) for v in srv.vehicles), 10, "both controlled")
+        k0 = srv.step_index
+        await _wait(lambda: srv.step_index >= k0 + 20, 20, "20 lockstep steps")
+        assert srv.lockstep_timeouts == 0
+        # agent 2 hangs; its link keeps re-sending the last setpoint (old stamp)
+        tasks[1].cancel()
+        k1 = srv.step_index
+        t1 = time.monotonic()
+        await _wait(lambda: srv.step_index >= k1 + 40, 15, "40 steps after the stall")
+        elapsed = time.monotonic() - t1
+        assert srv.lockstep_timeouts == 1 and srv.stats()["lockstep_stragglers"] == 1
+        assert elapsed < grace + 6.0, f"{elapsed:.1f} s for 40 steps: waited more than once"
+        # lockstep runs faster than wall time, so the 20 Hz re-sends are > COM_OF_LOSS_T
+        # of sim time apart: the vehicle of the hung agent holds (offboard-loss failsafe)
+        await _wait(lambda: srv.vehicles[1].mode == "hold", 10, "vehicle 2 holds")
+        # the agent comes back: it is waited for again, and no step times out
+        tasks[1] = asyncio.create_task(_agent(links[1], (0.5, 0.0)))
+        await _wait(lambda: not srv._stragglers, 5, "straggler back")
+        await links[1].start_offboard()
+        await _wait(lambda: 2 in srv._gate, 5, "vehicle 2 gated again")
+        k2 = srv.step_index
+        await _wait(lambda: srv.step_index >= k2 + 20, 20, "20 steps after the return")
+        assert srv.lockstep_timeouts == 1 and srv.stats()["lockstep_stragglers"] == 1
+        assert srv.vehicles[1].under_setpoint_control(srv.now_s)
+    finally:
+        for t in tasks:
+            t.cancel()
+        for link in links:
+            await link.close()
