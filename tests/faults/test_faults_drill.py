@@ -1,0 +1,125 @@
+"""`uavbridge fly --chaos`: the fault-drill executor (kill / restart / silence / reboot on
+the swarm clock); every drill ends in a defined state with its logs complete."""
+
+import json
+
+import pytest
+from logs_helpers import jsonl_complete, run_fly, tlog_records
+
+from uavbridge.errors import UserError
+from uavbridge.runtime.cli_fly import ChaosEvent, SwarmClock, parse_chaos
+from uavbridge.runtime.wire import Flags
+
+LOCKSTEP = ["--scenario", "open", "--controller", "apf-escape", "--lockstep"]
+
+
+def test_chaos_spec_parses_and_sorts_by_step():
+    ev = parse_chaos("restart:3@130, kill:3@80,reboot:4@120", 6, processes=True)
+    assert [(e.action, e.uav, e.step) for e in ev] == [("kill", 3, 80), ("reboot", 4, 120), ("restart", 3, 130)]
+    (s,) = parse_chaos("silence:2@100:2.5", 6, processes=False)
+    assert s == ChaosEvent("silence:2@100:2.5", "silence", 2, 100, 2.5)
+    assert parse_chaos("silence:2@100", 6, processes=False)[0].arg_s == 2.0
+    assert parse_chaos(None, 6, False) == []
+
+
+@pytest.mark.parametrize("spec, processes, msg", [
+    ("kill:3", True, "expected ACTION:UAV@STEP"),
+    ("explode:3@10", True, "unknown action"),
+    ("kill:7@10", True, "UAVs 1..6"),
+    ("kill:0@10", True, "UAVs 1..6"),
+    ("kill:3@10", False, "needs --processes"),
+    ("silence:2@10:2", True, "one-process"),
+    ("silence:2@10:nan", False, "(0, 60]"),
+    ("silence:2@10:0", False, "(0, 60]"),
+    ("silence:2@10:abc", False, "not a number"),
+    ("reboot:2@10:5", False, "takes no argument"),
+    ("restart:3@10", True, "earlier kill"),
+    ("kill:3@-1", True, "expected ACTION:UAV@STEP"),
+])
+def test_bad_chaos_specs_are_one_line_errors(spec, processes, msg):
+    with pytest.raises(UserError, match=None) as ei:
+        parse_chaos(spec, 6, processes)
+    text = str(ei.value)
+    assert msg in text and "\n" not in text
+
+
+def test_swarm_clock_counts_from_the_leaders_first_controlled_stamp():
+    class S:
+        def __init__(self, sender, stamp, flags=0):
+            self.sender_id, self.stamp_ms, self.flags = sender, stamp, Flags(flags)
+
+    c = SwarmClock(leader_id=5, dt_ms=100)
+    assert c.on_sample(S(1, 7000, Flags.OFFBOARD)) is None  # a follower's offboard does not start it
+    assert c.on_sample(S(5, 7800, Flags.OFFBOARD | Flags.LEADER)) == 0
+    assert c.on_sample(S(2, 8800)) == 10  # highest stamp heard, any vehicle
+    assert c.on_sample(S(5, 8000)) == 10  # never goes back
+
+
+def test_bad_chaos_flag_exits_2_with_one_line(tmp_path):
+    p, _ = run_fly(tmp_path / "log", "--chaos", "kill:3@10", timeout_s=60)
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
+    assert len(lines) == 1 and "--processes" in lines[0] and "Traceback" not in p.stderr
+
+
+@pytest.mark.expensive
+def test_killed_agent_process_is_reported_its_logs_complete_and_its_vehicle_landed(tmp_path):
+    out = tmp_path / "log"
+    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40", timeout_s=240)
+    assert s, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    assert p.returncode == 1  # an agent crashed: not a clean flight
+    (c,) = s["chaos"]
+    assert c["spec"] == "kill:3@40" and c["done"] and c["at_step"] >= 40 and "SIGKILL" in c["detail"]
+    assert "SIGKILL" in s["errors"]["3"]
+    assert s["gcs_landing"].get("3") == "landed"  # held by its failsafe, landed from the GCS port
+    records, trailing = tlog_records(out / "vehicle_3.tlog")
+    assert records > 100 and trailing == 0
+    rows = [json.loads(ln) for ln in (out / "agent_3.jsonl").read_text().splitlines()]
+    assert jsonl_complete(out / "agent_3.jsonl") == len(rows)
+    assert 0 < sum(r["type"] == "step" for r in rows) <= 60  # flew until killed (few steps after 40)
+    assert s["inter_vehicle_collisions"] == 0
+
+
+@pytest.mark.expensive
+def test_killed_agent_restarts_with_the_same_arguments(tmp_path):
+    out = tmp_path / "log"
+    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40,restart:3@80", timeout_s=240)
+    assert s, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    kill, restart = s["chaos"]
+    assert kill["done"] and restart["done"] and restart["at_step"] >= 80, s["chaos"]
+    starts = [json.loads(ln) for ln in (out / "agent_3.jsonl").read_text().splitlines()
+              if '"type":"start"' in ln]
+    assert len(starts) == 2 and starts[0]["pid"] != starts[1]["pid"]  # one log, both runs
+    assert "restarted" in s["errors"]["3"]
+    assert any(e[1] == "rejoined" for e in s["events"]["3"]), s["events"]["3"]
+    assert all(s["landed"].values()) and s["inter_vehicle_collisions"] == 0
+
+
+@pytest.mark.expensive
+def test_forced_reboot_from_the_gcs_port(tmp_path):
+    out = tmp_path / "log"
+    p, s = run_fly(out, *LOCKSTEP, "--chaos", "reboot:4@60", timeout_s=240)
+    assert s, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    (c,) = s["chaos"]
+    assert c["done"] and "ACCEPTED" in c["detail"], c
+    stats = [ln for ln in (out / "sitl.log").read_text().splitlines() if ln.startswith("sitl stats ")]
+    assert json.loads(stats[-1].split(" ", 2)[2])["reboots"] == 1
+    assert any(e[1:] == ["outcome", "vehicle_rebooted"] for e in s["events"]["4"]), s["events"]["4"]
+    assert s["inter_vehicle_collisions"] == 0 and not s["gcs_landing"].get("4", "").startswith("not")
+
+
+@pytest.mark.expensive
+def test_silenced_link_recovers(tmp_path):
+    out = tmp_path / "log"
+    p, s = run_fly(out, "--scenario", "open", "--controller", "apf-escape", "--speed", "4",
+                   "--chaos", "silence:2@60:2.0", timeout_s=240)
+    assert s, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    (c,) = s["chaos"]
+    assert c["done"], c
+    assert s["link_stats"]["2"]["silenced_rx"] > 0 and s["link_stats"]["2"]["silenced_tx"] > 0
+    assert s["link_stats"]["1"].get("silenced_rx", 0) == 0
+    assert s["outcome"] == "success" and all(s["landed"].values()) and s["inter_vehicle_collisions"] == 0
