@@ -8,7 +8,8 @@ process per flight; the bus, the controller and this process persist). Every
 ``--sample-s`` seconds (default 10) a sample is taken of this process's RSS and the
 SITL's (psutil), the window's agent tick latency p50/p99 (state in -> setpoint out, the
 step rows' ``tick_us``), neighbour state age (the rows' ``max_state_age_ms``: p99 and max)
-and Zenoh latency (publish -> receive, p50/p99); each sample prints a progress line.
+and Zenoh latency (publish -> receive, p50/p99), with the machine's 1-min load average (a
+shared machine's load explains latency noise); each sample prints a progress line.
 
 At the end: the first and last 20 % of the run side by side (RSS, p99 tick latency, state
 age p99 and max, bus p99) with end/start ratios, and a linear fit of RSS (MiB/h).
@@ -208,7 +209,7 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
              "tick_p50_us": _pct(w.ticks_us, 50), "tick_p99_us": _pct(w.ticks_us, 99),
              "state_age_p99_ms": _pct(w.ages_ms, 99), "state_age_max_ms": max(w.ages_ms) if w.ages_ms else None,
              "bus_p50_us": _pct(w.bus_us, 50), "bus_p99_us": _pct(w.bus_us, 99), "rows": len(w.ticks_us),
-             "flights": len(flights), "ticks_us": w.ticks_us, "ages_ms": w.ages_ms, "bus_us": w.bus_us}
+             "flights": len(flights), "load1": os.getloadavg()[0], "ticks_us": w.ticks_us, "ages_ms": w.ages_ms, "bus_us": w.bus_us}
         samples.append(s)
 
         def f(x, fmt="{:.0f}"):
@@ -218,7 +219,7 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
               f"RSS {s['rss_mib']:6.1f} MiB (SITL {f(sitl_rss, '{:.1f}')})  "
               f"tick p50/p99 {f(s['tick_p50_us'])}/{f(s['tick_p99_us'])} us  "
               f"state age p99/max {f(s['state_age_p99_ms'])}/{f(s['state_age_max_ms'])} ms  "
-              f"bus p99 {f(s['bus_p99_us'])} us  rows {s['rows']}", file=sys.stderr, flush=True)
+              f"bus p99 {f(s['bus_p99_us'])} us  rows {s['rows']}  load {s['load1']:.1f}", file=sys.stderr, flush=True)
 
     async def sampler() -> None:
         nxt = time.monotonic() + args.sample_s
