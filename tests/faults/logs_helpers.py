@@ -83,8 +83,15 @@ def vehicle_messages(path: Path) -> Counter:
 def tlog_records(path: Path) -> tuple[int, int]:
     """(complete records, trailing bytes) of a tlog: 8-byte timestamp + one MAVLink frame
     per record, walked by the frames' own lengths."""
+    frames, trailing = tlog_frames(path)
+    return len(frames), trailing
+
+
+def tlog_frames(path: Path) -> tuple[list[bytes], int]:
+    """(raw MAVLink frames, trailing bytes) of a tlog."""
     data = path.read_bytes()
     i = n = 0
+    frames = []
     while i + 8 < len(data):
         j = i + 8
         magic = data[j]
@@ -100,9 +107,17 @@ def tlog_records(path: Path) -> tuple[int, int]:
             break
         (stamp_us,) = struct.unpack(">Q", data[i:j])
         assert 1.5e15 < stamp_us < 4e15, f"{path}: record {n} has a bad timestamp"
+        frames.append(data[j:j + size])
         i = j + size
         n += 1
-    return n, len(data) - i
+    return frames, len(data) - i
+
+
+def sitl_stats(log_dir: Path) -> dict:
+    """The SITL's counters it printed at exit (last ``sitl stats {...}`` line of sitl.log)."""
+    lines = [ln for ln in (log_dir / "sitl.log").read_text().splitlines() if ln.startswith("sitl stats ")]
+    assert lines, "the SITL printed no stats"
+    return json.loads(lines[-1].split(" ", 2)[2])
 
 
 def jsonl_complete(path: Path) -> int:

@@ -103,8 +103,6 @@ def run(args: argparse.Namespace) -> int:
 
 async def _run(ac: AgentConfig, controller, bus_cfg, url: str, key: bytes | None = None,
                tlog: TlogWriter | None = None, jsonl: JsonlWriter | None = None):
-    import inspect
-
     from uavbridge.mavlink.link import LinkError, MavlinkLink
 
     stop = asyncio.Event()
@@ -113,16 +111,11 @@ async def _run(ac: AgentConfig, controller, bus_cfg, url: str, key: bytes | None
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
     async with Bus(bus_cfg) as bus:
-        has_tap = "tap" in inspect.signature(MavlinkLink.open).parameters
-        kw = {"tap": tlog.tap} if tlog is not None and has_tap else {}
         try:
-            link = await MavlinkLink.open(url, target_system=ac.uav_id, signing_key=key, **kw)
+            link = await MavlinkLink.open(url, target_system=ac.uav_id, signing_key=key,
+                                          tap=tlog.tap if tlog is not None else None)
         except (OSError, LinkError, ValueError) as exc:
             raise UserError(f"--mavlink {url}: {exc}") from None
-        if tlog is not None and not has_tap:
-            from uavbridge.runtime.cli_fly import _tap_fallback
-
-            _tap_fallback(link, tlog)
         agent = Agent(ac, link, bus, controller)
         if jsonl is not None:
             attach_agent_log(agent, jsonl)

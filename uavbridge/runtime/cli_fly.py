@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import inspect
 import json
 import logging
 import math
@@ -529,28 +528,6 @@ class Interrupts:
         self._installed = []
 
 
-def _link_supports(name: str) -> bool:
-    from uavbridge.mavlink.link import MavlinkLink
-
-    return name in inspect.signature(MavlinkLink.open).parameters
-
-
-def _tap_fallback(link, writer: TlogWriter) -> None:
-    """Until ``MavlinkLink.open(tap=...)`` lands: wrap the link's datagram in/out."""
-    rx, tx = link._on_datagram, link._send_bytes
-
-    def on_datagram(data, addr):
-        writer.tap(data, False)
-        rx(data, addr)
-
-    def send_bytes(buf):
-        writer.tap(buf, True)
-        tx(buf)
-
-    link._on_datagram, link._send_bytes = on_datagram, send_bytes
-    link._mav.file._send = send_bytes  # the codec writes through a CallbackWriter
-
-
 async def _fly(plan: FlightPlan) -> dict:
     args, cfg, mission = plan.args, plan.cfg, plan.mission
     out_dir = plan.out_dir
@@ -679,15 +656,11 @@ class _Flight:
 
         plan = self.plan
         out_dir = plan.out_dir
-        has_tap = _link_supports("tap")
 
         async def open_link(i: int):
             w = self.writers[f"tlog{i}"] = TlogWriter(out_dir / f"vehicle_{i}.tlog")
-            kw = {"tap": w.tap} if has_tap else {}
             link = await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", target_system=i,
-                                          signing_key=plan.signing_key, **kw)
-            if not has_tap:
-                _tap_fallback(link, w)
+                                          signing_key=plan.signing_key, tap=w.tap)
             self.links[i] = link
             return link
 
