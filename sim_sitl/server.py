@@ -88,10 +88,20 @@ CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCO
                 | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
 FRAMES_NED = (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_OFFSET_NED)
 FRAMES_BODY = (mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mavlink2.MAV_FRAME_BODY_FRD)
+#: MAVLink 2 message ids are 24 bits
+MAX_MSG_ID = 0xFFFFFF
+#: longest SET_MESSAGE_INTERVAL accepted (about 2.8 h); beyond is malformed
+MAX_INTERVAL_US = 1e10
 
 
 def _f(x: float) -> float | None:
     return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
+def _bounded(x: float, bound: float) -> float | None:
+    """``x`` if finite and |x| <= bound, else None (malformed)."""
+    f = _f(x)
+    return f if f is not None and abs(f) <= bound else None
 
 
 class _Proto(asyncio.DatagramProtocol):
@@ -711,24 +721,29 @@ class SitlServer:
         now = self.now_s
         fin = [_f(x) for x in p]
         if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-            if fin[0] is None:
+            action = P.integral(fin[0], 0, 1)  # 0 disarm, 1 arm; anything else is malformed
+            if action is None:
                 return DENIED
             force = fin[1] is not None and abs(fin[1] - FORCE_MAGIC) < 0.5
-            return v.arm(fin[0] > 0.5, force, now)
+            return v.arm(action == 1, force, now)
         if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
-            return v.set_mode_custom(p[0], p[1], 0.0 if fin[2] is None else p[2], now)
+            return v.set_mode_custom(p[0], p[1], 0.0 if isinstance(p[2], float) and math.isnan(p[2]) else p[2], now)
         if cmd == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            if fin[6] is None and not math.isnan(p[6]):
+                return DENIED  # ±inf: NaN alone means "default altitude"
             alt = p[6] if fin[6] is not None else math.nan
             return v.takeoff(alt, now, self.cfg.home_alt_m, amsl=v.personality == P.PX4)
         if cmd == mavlink2.MAV_CMD_NAV_LAND:
             return v.land()
         if cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if fin[0] is None or fin[1] is None:
-                return DENIED
-            name = STREAM_IDS.get(int(fin[0]))
-            if name is None:
-                return DENIED if int(fin[0]) != mavlink2.MAVLINK_MSG_ID_HEARTBEAT else ACCEPTED
+            msg_id = P.integral(fin[0], 0, MAX_MSG_ID)
             us = fin[1]
+            # interval µs: -1 disables, 0 = default rate, else (0, MAX_INTERVAL_US]
+            if msg_id is None or us is None or not (us in (-1.0, 0.0) or 0.0 < us <= MAX_INTERVAL_US):
+                return DENIED
+            name = STREAM_IDS.get(msg_id)
+            if name is None:
+                return DENIED if msg_id != mavlink2.MAVLINK_MSG_ID_HEARTBEAT else ACCEPTED
             if us == 0:
                 hz = self.cfg.rates_hz[link.kind].get(name, 0.0)
             elif us < 0:
@@ -738,9 +753,10 @@ class SitlServer:
             link.set_rate(name, hz, self.kin.dt_s)
             return ACCEPTED
         if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
-            if fin[0] is None:
+            msg_id = P.integral(fin[0], 0, MAX_MSG_ID)
+            if msg_id is None:
                 return DENIED
-            return self._request_message(link, int(fin[0]))
+            return self._request_message(link, msg_id)
         if cmd == mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
             return self._reboot_command(v, fin)
         if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -820,11 +836,12 @@ class SitlServer:
         acc_ignored = (mask & P.ACCEL_IGNORE) == P.ACCEL_IGNORE
         frame = int(m.coordinate_frame)
         vx, vy = _f(m.vx), _f(m.vy)
-        if not (vel_used and pos_ignored and acc_ignored) or frame not in FRAMES_NED + FRAMES_BODY or vx is None or vy is None:
+        if (not (vel_used and pos_ignored and acc_ignored) or frame not in FRAMES_NED + FRAMES_BODY or vx is None
+                or vy is None or max(abs(vx), abs(vy)) > P.MAX_ABS_VEL_M_S):
             v.counters["setpoints_rejected"] += 1
             return
-        yaw_rate = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else _f(m.yaw_rate)
-        yaw = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE else _f(m.yaw)
+        yaw_rate = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else _bounded(m.yaw_rate, P.MAX_ABS_RATE_RAD_S)
+        yaw = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE else _bounded(m.yaw, P.MAX_ABS_ANGLE_RAD)
         if (not mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE and yaw_rate is None) or \
                 (not mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE and yaw is None):
             v.counters["setpoints_rejected"] += 1

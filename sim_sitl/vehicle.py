@@ -51,6 +51,14 @@ PARAMS: dict[str, dict[str, float]] = {
     P.ARDUPILOT: {"GUID_TIMEOUT": 3.0, "PILOT_TKOFF_ALT": 250.0, "WPNAV_SPEED": 3000.0, "PILOT_SPEED_UP": 300.0,
                   "LAND_SPEED": 150.0, "DISARM_DELAY": 10.0, "SYSID_THISMAV": 1.0},
 }
+#: accepted PARAM_SET range per parameter (a value outside is refused, the value kept)
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "COM_OF_LOSS_T": (0.0, 60.0), "MIS_TAKEOFF_ALT": (0.5, 500.0), "MPC_XY_VEL_MAX": (0.0, 100.0),
+    "MPC_Z_VEL_MAX_UP": (0.5, 20.0), "MPC_LAND_SPEED": (0.1, 10.0), "COM_DISARM_PRFLT": (0.0, 600.0),
+    "MAV_SYS_ID": (1.0, 250.0), "GUID_TIMEOUT": (0.1, 60.0), "PILOT_TKOFF_ALT": (0.0, 100000.0),
+    "WPNAV_SPEED": (20.0, 10000.0), "PILOT_SPEED_UP": (50.0, 1000.0), "LAND_SPEED": (30.0, 200.0),
+    "DISARM_DELAY": (0.0, 127.0), "SYSID_THISMAV": (1.0, 255.0),
+}
 _LOSS_PARAM = {P.PX4: "COM_OF_LOSS_T", P.ARDUPILOT: "GUID_TIMEOUT"}
 _DISARM_PARAM = {P.PX4: "COM_DISARM_PRFLT", P.ARDUPILOT: "DISARM_DELAY"}
 _INITIAL_MODE = {P.PX4: "hold", P.ARDUPILOT: "stabilize"}
@@ -193,11 +201,11 @@ class Vehicle:
 
     def set_mode_custom(self, base_mode: float, custom_main: float, custom_sub: float, now_s: float) -> int:
         """MAV_CMD_DO_SET_MODE / SET_MODE: PX4 main+sub, ArduPilot mode number in main."""
-        if not _finite(base_mode, custom_main, custom_sub):
+        base, main, sub = (P.integral(x, 0, 255) for x in (base_mode, custom_main, custom_sub))
+        if base is None or main is None or sub is None:
+            return DENIED  # NaN, inf, fractional or out of a byte: malformed
+        if not base & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DENIED
-        if not int(base_mode) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return DENIED
-        main, sub = int(custom_main), int(custom_sub)
         if self.personality == P.PX4:
             cm = P.px4_custom_mode(main, sub if main == P.PX4_MAIN_AUTO else 0)
         else:
@@ -345,7 +353,10 @@ class Vehicle:
         return list(self.params)
 
     def set_param(self, name: str, value: float) -> bool:
-        if name not in self.params or not math.isfinite(value) or value < 0:
+        if name not in self.params or not math.isfinite(value):
+            return False
+        lo, hi = PARAM_RANGES.get(name, (0.0, math.inf))
+        if not lo <= value <= hi:
             return False
         self.params[name] = float(value)
         return True

@@ -102,15 +102,18 @@ async def test_status_texts_from_the_target_are_kept_clean_and_bounded(sitl_fact
         await link._wait_for(lambda: any(t == "Armed" for _, _, t in link.status_texts), 2.0, "Armed text")
         mono, sev, text = next(x for x in link.status_texts if x[2] == "Armed")
         assert sev == M.MAV_SEVERITY_INFO and mono <= time.monotonic()
-        # binary garbage from the target is printable text; a bad severity is a counted drop
+        # binary garbage or a bad severity from the target is a counted drop
         mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
-        link._on_datagram(bytes(M.MAVLink_statustext_message(M.MAV_SEVERITY_ALERT, b"\xff\x01bad\x7f").pack(mav)),
-                          ("127.0.0.1", 1))
-        assert link.status_texts[-1][1:] == (M.MAV_SEVERITY_ALERT, "??bad?")
         bad = link.stats["rx_bad_values"]
         n = len(link.status_texts)
-        link._on_datagram(bytes(M.MAVLink_statustext_message(200, b"x").pack(mav)), ("127.0.0.1", 1))
-        assert link.stats["rx_bad_values"] == bad + 1 and len(link.status_texts) == n
+        for sev, raw in ((M.MAV_SEVERITY_ALERT, b"\xff\x01bad\x7f"), (M.MAV_SEVERITY_ALERT, b"tab\tbell\x07"),
+                         (200, b"x")):
+            link._on_datagram(bytes(M.MAVLink_statustext_message(sev, raw).pack(mav)), ("127.0.0.1", 1))
+        assert link.stats["rx_bad_values"] == bad + 3 and len(link.status_texts) == n
+        link._on_datagram(bytes(M.MAVLink_statustext_message(1, "Höhe 5 m".encode()).pack(mav)), ("127.0.0.1", 1))
+        assert len(link.status_texts) == n  # pymavlink decodes text as ASCII: U+FFFD, dropped
+        link._on_datagram(bytes(M.MAVLink_statustext_message(1, b"Battery 5 % low").pack(mav)), ("127.0.0.1", 1))
+        assert link.status_texts[-1][1:] == (1, "Battery 5 % low")
         # another system's text is not the target's
         other = M.MAVLink(None, srcSystem=7, srcComponent=1)
         link._on_datagram(bytes(M.MAVLink_statustext_message(2, b"spoof").pack(other)), ("127.0.0.1", 1))

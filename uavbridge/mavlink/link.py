@@ -38,11 +38,10 @@ from uavbridge.mavlink import protocol as P
 
 log = logging.getLogger(__name__)
 
-#: plausibility bounds of received telemetry (anything beyond is a counted drop): positions
-#: within 1000 km of the origin, speeds below 1 km/s, angles within two turns
-MAX_ABS_POS_M = 1e6
-MAX_ABS_VEL_M_S = 1e3
-MAX_ABS_ANGLE_RAD = 4 * math.pi
+#: plausibility bounds of received telemetry (anything beyond is a counted drop)
+MAX_ABS_POS_M = P.MAX_ABS_POS_M
+MAX_ABS_VEL_M_S = P.MAX_ABS_VEL_M_S
+MAX_ABS_ANGLE_RAD = P.MAX_ABS_ANGLE_RAD
 #: GLOBAL_POSITION_INT: AMSL - relative altitude (the home's AMSL altitude) in this range
 AMSL_OFFSET_RANGE_M = (-1000.0, 10000.0)
 #: OBSTACLE_DISTANCE frames a vehicle may report in (MAVLink common.xml)
@@ -81,13 +80,18 @@ class ObstacleScan:
     frame: int
 
 
-def _clean_text(text) -> str:
-    """STATUSTEXT text as printable ASCII (NUL padding cut, anything else replaced)."""
+def _clean_text(text) -> str | None:
+    """STATUSTEXT text up to its NUL padding; None when it is not printable text (binary
+    garbage: pymavlink shows undecodable bytes as U+FFFD)."""
     if isinstance(text, (bytes, bytearray)):
-        text = bytes(text).split(b"\0", 1)[0].decode("ascii", "replace")
-    else:
-        text = str(text).split("\0", 1)[0]
-    return "".join(c if " " <= c <= "~" else "?" for c in text)
+        try:
+            text = bytes(text).split(b"\0", 1)[0].decode("utf-8")
+        except UnicodeDecodeError:
+            return None
+    text = str(text).split("\0", 1)[0]
+    if "\ufffd" in text or not text.isprintable():
+        return None
+    return text
 
 
 def parse_url(url: str) -> tuple[str, str, int]:
@@ -375,9 +379,10 @@ class MavlinkLink:
                 return self._bad()
             self.landed_state = m.landed_state
         elif t == "STATUSTEXT":
-            if m.severity > mavlink2.MAV_SEVERITY_DEBUG:
+            text = _clean_text(m.text)
+            if m.severity > mavlink2.MAV_SEVERITY_DEBUG or text is None:
                 return self._bad()
-            self.status_texts.append((time.monotonic(), int(m.severity), _clean_text(m.text)))
+            self.status_texts.append((time.monotonic(), int(m.severity), text))
         return True
 
 

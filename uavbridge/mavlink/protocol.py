@@ -116,6 +116,23 @@ def mode_name(personality: str, custom_mode: int) -> str:
     return f"unknown({custom_mode})"
 
 
+# ----------------------------------------------------------------------------- plausibility
+#: bounds beyond which a received value is malformed (a counted drop / refusal) on either
+#: side of the link: positions within 1000 km of the origin, speeds below 1 km/s, angles
+#: within two turns, turn rates below 100 rad/s
+MAX_ABS_POS_M = 1e6
+MAX_ABS_VEL_M_S = 1e3
+MAX_ABS_ANGLE_RAD = 4 * math.pi
+MAX_ABS_RATE_RAD_S = 100.0
+
+
+def integral(x: float | None, lo: int, hi: int) -> int | None:
+    """``x`` as an int if it is a finite whole number in [lo, hi], else None."""
+    if x is None or not isinstance(x, (int, float)) or not math.isfinite(x) or x != int(x):
+        return None
+    return int(x) if lo <= x <= hi else None
+
+
 # ----------------------------------------------------------------------------- codec helpers
 class CallbackWriter:
     """File-like object for ``MAVLink(file=...)``: ``write(buf)`` calls ``send(bytes)``."""
@@ -312,4 +329,4 @@ def finite(*values: float) -> bool:
 
 __all__ = [n for n in dir() if n.isupper() or n in (
     "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "Codec", "new_codec", "setup_signing",
-    "load_key_file", "RxCounters", "parse_datagram", "finite")]
+    "load_key_file", "RxCounters", "parse_datagram", "finite", "integral")]
