@@ -85,3 +85,25 @@ def test_sigkill_of_the_fly_process_leaves_complete_logs(tmp_path):
     assert not (out / "summary.json").exists()  # killed mid-flight: nothing ran after
     check_complete_logs(out)
     check_vehicle_tlogs(out)
+
+
+@pytest.mark.expensive
+@pytest.mark.parametrize("signals, code", [(1, 1), (2, 130)])
+def test_interrupted_agent_processes_lose_nothing(tmp_path, signals, code):
+    """--processes: each agent writes its own tlog (`uavbridge agent --tlog`) and jsonl; once
+    = every agent lands, twice = the agents are killed; the summary is written either way."""
+    out = tmp_path / "log"
+    with fly_process(out, *REALTIME, "--processes") as p:
+        wait_for_steps(p, out / "agent_1.jsonl", 20)
+        for _ in range(signals):
+            p.send_signal(signal.SIGTERM)
+            time.sleep(0.3)
+        _o, err = p.communicate(timeout=120)
+    assert p.returncode == code, err[-2000:]
+    assert "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["deployment"] == "processes" and s["stopped"] and s["aborted"] == (signals == 2)
+    if signals == 1:
+        assert s["outcome"] == "stopped" and all(s["landed"].values()) and not s["errors"], s["errors"]
+    check_complete_logs(out)
+    check_vehicle_tlogs(out)

@@ -20,14 +20,35 @@ def fly(tmp_path: Path, *flags: str, timeout_s: float = 120.0) -> tuple[subproce
     return p, summary
 
 
-def check_outputs(summary: dict, n: int = 6) -> None:
-    assert set(summary["tlogs"]) == {str(i) for i in range(1, n + 1)}
-    for path in summary["tlogs"].values():
-        assert Path(path).stat().st_size > 1000
-        mlog = mavutil.mavlink_connection(path)
-        m = mlog.recv_match(type="LOCAL_POSITION_NED")
-        assert m is not None and m.get_srcSystem() in range(1, n + 1)
+def first(path, msg_type: str):
+    """The first message of a type in a tlog (a fresh reader per query: pymavlink's tlog
+    reader does not find a second type after a first ``recv_match(type=...)``)."""
+    mlog = mavutil.mavlink_connection(str(path))
+    try:
+        return mlog.recv_match(type=msg_type)
+    finally:
         mlog.close()
+
+
+def check_outputs(summary: dict, n: int = 6) -> None:
+    """vehicle_<i>.tlog: agent i's link, both directions; gcs.tlog: every vehicle's GCS stream;
+    agent_<i>.jsonl: one row per controlled step."""
+    assert set(summary["tlogs"]) == {str(i) for i in range(1, n + 1)}
+    for i, path in summary["tlogs"].items():
+        assert Path(path).stat().st_size > 1000
+        m = first(path, "LOCAL_POSITION_NED")
+        assert m is not None and m.get_srcSystem() == int(i)
+        sp = first(path, "SET_POSITION_TARGET_LOCAL_NED")
+        assert sp is not None and sp.target_system == int(i)
+    mlog = mavutil.mavlink_connection(summary["gcs_tlog"])
+    seen = set()
+    while (m := mlog.recv_match(type="HEARTBEAT")) is not None and len(seen) < n:
+        seen.add(m.get_srcSystem())
+    mlog.close()
+    assert seen == set(range(1, n + 1))
+    for i, path in summary["jsonl"].items():
+        rows = [json.loads(ln) for ln in Path(path).read_text().splitlines()]
+        assert sum(r["type"] == "step" for r in rows) >= summary["steps"] - 5
     for png in summary["plots"]:
         assert Path(png).stat().st_size > 10_000
 
