@@ -5,6 +5,7 @@ during a link outage is re-engaged while a pilot's mode change on a healthy link
 respected. The decisions themselves are pure functions, tested first."""
 
 import asyncio
+import time
 
 import pytest
 
@@ -118,10 +119,11 @@ async def test_crash_is_an_outcome_with_the_vehicles_text():
     await fly_steps(a, link, range(0, 500, STEP_MS))
     link.system_status = 5  # MAV_STATE_CRITICAL
     link.mode = "hold"
-    link.status_texts.append((0.0, 2, "Collision with obstacle: stopped"))
+    link.status_texts.append((time.monotonic() - 30.0, 6, "Takeoff to 10.0 m"))  # old news
+    link.status_texts.append((time.monotonic(), 2, "Collision with obstacle: stopped"))
     await fly_steps(a, link, [500])
     assert a.outcome == "vehicle_crashed" and a.done.is_set()
-    assert ["vehicle_crashed", "Collision with obstacle: stopped"] in [e[1:] for e in a.events]
+    assert ["vehicle_crashed", "armed True, mode hold: Collision with obstacle: stopped"] in [e[1:] for e in a.events]
 
 
 async def test_reboot_ends_the_flight_and_skips_landing():

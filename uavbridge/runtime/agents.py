@@ -217,14 +217,18 @@ class LeaderCore:
         self.arena = np.array([mission.arena_max_m], float)  # the geofence (the mission's, as offline)
         controller.reset(1)
 
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None) -> Decision:
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
+               others: Heard | None = None) -> Decision:
+        """``heard``: fresh neighbour estimates; ``others`` (default ``heard``): every vehicle
+        to keep clear of, stale ones included at their last prediction."""
         cfg = self.cfg
         st = state[None, :]
         rel, mask = perceive(dist_cm[None, :], cfg.sensor)
         fo = self.controller.act(LeaderContext(st, self.goal, rel, mask, self.arena))
         force = fo.force
-        if heard:
-            p_o, v_o, o_mask = _others(heard, self.uav_id)
+        others = heard if others is None else others
+        if others:
+            p_o, v_o, o_mask = _others(others, self.uav_id)
             force = force + cons.leader_separation_force(st, p_o[None], v_o[None], o_mask[None], self.cc, cfg.kin)
         v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
         cmd = setpoint_to_command(st, v_des, cfg.kin)
@@ -246,7 +250,9 @@ class FollowerCore:
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
 
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard) -> Decision:
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None) -> Decision:
+        """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
+        ``heard``): every vehicle to keep clear of (separation only)."""
         cfg, cc, topo = self.cfg, self.cc, self.topo
         st = state[None, :]
         nb = [(j, w) for j, w in self.neighbours if (j + 1) in heard]
@@ -259,7 +265,7 @@ class FollowerCore:
             p_j, v_j = state[None, :2].astype(float), np.zeros((1, 2))
             off_j, w = topo.offsets_m[[self.row]], np.zeros(1)
         rel, mask = perceive(dist_cm[None, :], cfg.sensor)
-        p_o, v_o, o_mask = _others(heard, self.uav_id)
+        p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         _u, cmd = cons.follower_control(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
                                         rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
         vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
@@ -464,6 +470,7 @@ class Agent:
         self._recovering = False
         self._recovery_task: asyncio.Task | None = None
         self._rejoining = False
+        self._left: set[int] = set()  # agents whose liveliness token went away
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
@@ -502,10 +509,13 @@ class Agent:
         self.latest_heard[s.sender_id] = s
 
     def on_presence(self, uav_id: int, present: bool) -> None:
+        if present:
+            self._left.discard(uav_id)
         if not present and uav_id != self.ac.uav_id:
+            # its agent is gone (its vehicle is not: the estimate is kept for separation
+            # only, see _on_telemetry); a restarted agent starts a fresh sequence
             log.info("uav %d: uav %d left", self.ac.uav_id, uav_id)
-            self.estimators.pop(uav_id, None)
-            self.latest_heard.pop(uav_id, None)
+            self._left.add(uav_id)
             self.gate.forget(uav_id)
             self.heard_stamp.pop(uav_id, None)
             self._heard_event.set()
@@ -620,18 +630,26 @@ class Agent:
         holding = False
         if self.role != LEADER:
             lid = self.mission.consensus.leader_id
-            ls = self.latest_heard.get(lid)
+            ls = None if lid in self._left else self.latest_heard.get(lid)
             leader_age = state_age_ms(self.now_ms, None if ls is None else ls.stamp_ms)
             verdict = self._watch_leader(leader_age, lid)
             if verdict == LEADER_LOST:
                 self._finish("leader_lost", steps, ok=False)
                 return
             holding = verdict == LEADER_STALE
-        fresh = fresh_ids({i: s.stamp_ms for i, s in self.latest_heard.items()}, self.now_ms, self.ac.stale_ms)
+        fresh = fresh_ids({i: s.stamp_ms for i, s in self.latest_heard.items()}, self.now_ms,
+                          self.ac.stale_ms) - self._left
         self._watch_neighbours(fresh)
         t_s = self.now_ms / 1000.0
         heard = {i: est.predict_to(t_s) for i, est in self.estimators.items() if est.t_s is not None and i in fresh}
-        dec = hold_decision(state, self.cfg) if holding else self.core.decide(state, dist_cm, heard)
+        # a vehicle whose state went stale (its link or agent is down) is still there: its
+        # failsafe flies the last setpoint, then holds. It is kept clear of at its last
+        # prediction (clamped to the estimator's horizon) until it reports DONE (landing)
+        others = dict(heard)
+        for i, est in self.estimators.items():
+            if i not in heard and est.t_s is not None and not self.latest_heard[i].flags & Flags.DONE:
+                others[i] = est.predict_to(t_s)
+        dec = hold_decision(state, self.cfg) if holding else self.core.decide(state, dist_cm, heard, others)
         heard_log = {i: (float(p[0]), float(p[1])) for i, (p, _v) in heard.items()}
         await self.link.send_velocity_setpoint(dec.vel_ned_m_s, dec.yaw_rate_rad_s, self.now_ms)
         self.tick_latency_us.append((time.perf_counter_ns() - t0) / 1000.0)
@@ -692,19 +710,22 @@ class Agent:
         cond = vehicle_condition(bool(tel.armed), int(getattr(self.link, "system_status", 0) or 0))
         if cond == VEHICLE_OK:
             return False
-        detail = self._last_status_text() or f"armed {bool(tel.armed)}, mode {tel.mode}"
+        text = self._last_status_text()
+        detail = f"armed {bool(tel.armed)}, mode {tel.mode}" + (f": {text}" if text else "")
         self._event(cond, detail)
         self._finish(cond, steps, ok=False)
         return True
 
-    def _last_status_text(self) -> str:
+    def _last_status_text(self, within_s: float = 2.0) -> str:
+        """The vehicle's latest STATUSTEXT if it came in the last ``within_s`` (wall)."""
         texts = getattr(self.link, "status_texts", None)
         if not texts:
             return ""
         try:
-            return str(texts[-1][2])
-        except (IndexError, TypeError):
+            t, _sev, text = texts[-1]
+        except (IndexError, TypeError, ValueError):
             return ""
+        return str(text) if time.monotonic() - float(t) <= within_s else ""
 
     def _watch_link(self) -> None:
         """On every telemetry: a gap in the vehicle clock (or a silence the wall-clock

@@ -153,6 +153,21 @@ def aligned_positions(results: dict[int, AgentResult], mission: Mission) -> tupl
     return pos, stamps
 
 
+def in_flight(results: dict[int, AgentResult], stamps: list[int], n: int, gap_ms: int = 1000) -> np.ndarray:
+    """(T, N) bool: vehicle i logged a control step no more than ``gap_ms`` before stamp t."""
+    out = np.zeros((len(stamps), n), bool)
+    for i in range(1, n + 1):
+        r = results.get(i)
+        if r is None or not r.log.stamp_ms:
+            continue
+        own = np.asarray(sorted(r.log.stamp_ms))
+        st = np.asarray(stamps)
+        k = np.searchsorted(own, st, side="right") - 1
+        ok = k >= 0
+        out[:, i - 1] = ok & (st - own[np.maximum(k, 0)] <= gap_ms)
+    return out
+
+
 def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Config) -> tuple[dict, EpisodeResults]:
     """The JSON summary of a flight and an ``EpisodeResults`` (with trace) for plotting."""
     cc = mission.consensus
@@ -161,6 +176,13 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
     pos, stamps = aligned_positions(results, mission)
     t_n = len(stamps)
     rmse = formation_rmse(np.nan_to_num(pos), topo.offsets_m, topo.edges) if t_n else np.zeros(0)
+    # eq 32 over the vehicles still in the flight: one whose agent logged no step for
+    # longer than a stale state (killed, rebooted, landed early) leaves the formation's
+    # edges until it logs again (the others "keep formation around the gap")
+    present = in_flight(results, stamps, cc.n_uav)
+    for t in np.flatnonzero(~present.all(axis=1)):
+        keep = [e for e in range(len(topo.edges)) if present[t, topo.edges[e, 0]] and present[t, topo.edges[e, 1]]]
+        rmse[t] = formation_rmse(np.nan_to_num(pos[t]), topo.offsets_m, topo.edges[keep]) if keep else 0.0
     # inter-vehicle collisions: pairs whose discs start touching (as the offline simulator counts)
     iv = 0
     touching = np.zeros((cc.n_uav, cc.n_uav), bool)
@@ -183,6 +205,7 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
         "inter_vehicle_collisions": iv,
         "follower_obstacle_collisions": follower_hits,
         "landed": {str(i): r.landed for i, r in sorted(results.items())},
+        "outcomes": {str(i): r.outcome for i, r in sorted(results.items())},
         "errors": {str(i): r.error for i, r in sorted(results.items()) if r.error},
         "drops": {str(i): r.drops for i, r in sorted(results.items()) if r.drops},
         "sync_timeouts": sum(r.sync_timeouts for r in results.values()),
