@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import contextlib
 import itertools
 import json
@@ -77,8 +78,8 @@ def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION) -> dict:
     """Start (first ``fraction`` of the run, by time) vs end (last ``fraction``) figures:
     mean RSS, pooled p99 tick latency, pooled p99 and max state age, pooled bus p99.
 
-    ``samples``: dicts with ``t_s``, ``rss_mib``, ``sitl_rss_mib`` and the raw window
-    arrays ``ticks_us``, ``ages_ms``, ``bus_us``."""
+    ``samples``: dicts with ``t_s``, ``rss_mib``, ``sitl_rss_mib`` and (where kept) the
+    raw window arrays ``ticks_us``, ``ages_ms``, ``bus_us``."""
     if not samples:
         return {"start": {}, "end": {}, "ratios": {}}
     t_end = samples[-1]["t_s"]
@@ -87,10 +88,11 @@ def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION) -> dict:
     first = [s for s in samples if s["t_s"] - t_start <= fraction * span] or samples[:1]
     last = [s for s in samples if t_end - s["t_s"] <= fraction * span] or samples[-1:]
 
+    def pooled(ss: list[dict], key: str) -> list[float]:
+        return [float(v) for s in ss for v in s.get(key, ())]
+
     def figs(ss: list[dict]) -> dict:
-        ticks = [v for s in ss for v in s["ticks_us"]]
-        ages = [v for s in ss for v in s["ages_ms"]]
-        bus = [v for s in ss for v in s["bus_us"]]
+        ticks, ages, bus = pooled(ss, "ticks_us"), pooled(ss, "ages_ms"), pooled(ss, "bus_us")
         sitl = [s["sitl_rss_mib"] for s in ss if s.get("sitl_rss_mib") is not None]
         return {"rss_mib": float(np.mean([s["rss_mib"] for s in ss])),
                 "sitl_rss_mib": float(np.mean(sitl)) if sitl else None,
@@ -189,6 +191,10 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
     t0 = time.monotonic()
     deadline = t0 + args.minutes * 60.0
     bus_cfg = BusConfig(swarm=f"soak{os.getpid()}x{random.randrange(1 << 30)}")
+    edge_s = EDGE_FRACTION * args.minutes * 60.0
+    first_raw: dict[int, dict] = {}
+    # the end window plus slack (the last flight lands after the deadline)
+    last_raw: collections.deque = collections.deque(maxlen=int(1.5 * edge_s / args.sample_s) + 6)
 
     def on_sample(s, recv_ns: int) -> None:
         win.bus_us.append(recv_ns / 1000.0 - s.sent_us)
@@ -209,8 +215,16 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
              "tick_p50_us": _pct(w.ticks_us, 50), "tick_p99_us": _pct(w.ticks_us, 99),
              "state_age_p99_ms": _pct(w.ages_ms, 99), "state_age_max_ms": max(w.ages_ms) if w.ages_ms else None,
              "bus_p50_us": _pct(w.bus_us, 50), "bus_p99_us": _pct(w.bus_us, 99), "rows": len(w.ticks_us),
-             "flights": len(flights), "load1": os.getloadavg()[0], "ticks_us": w.ticks_us, "ages_ms": w.ages_ms, "bus_us": w.bus_us}
+             "flights": len(flights), "load1": os.getloadavg()[0]}
         samples.append(s)
+        # the raw windows are kept only where the start/end figures need them (first 20 %
+        # of the planned run; a bounded ring for the end), as float32: the soak's own
+        # bookkeeping must not grow this process's RSS with the run's length
+        raw = {"ticks_us": np.asarray(w.ticks_us, np.float32), "ages_ms": np.asarray(w.ages_ms, np.float32),
+               "bus_us": np.asarray(w.bus_us, np.float32)}
+        if s["t_s"] <= edge_s:
+            first_raw[len(samples) - 1] = raw
+        last_raw.append((len(samples) - 1, raw))
 
         def f(x, fmt="{:.0f}"):
             return "-" if x is None else fmt.format(x)
@@ -244,11 +258,12 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
                 await task
             bus.remove_state_listener(on_sample)
         take_sample()
-    edges = edge_figures(samples)
+    raw_of = {**first_raw, **dict(last_raw)}
+    edges = edge_figures([{**smp, **raw_of.get(k, {})} for k, smp in enumerate(samples)])
     out = {"minutes": args.minutes, "sample_s": args.sample_s, "speed": args.speed, "controller": name,
            "scenarios": [sc.name for sc in scenarios], "flights": flights, **edges,
            "rss_slope_mib_h": rss_slope_mib_h(samples), "verdict": verdict(edges),
-           "samples": [{k: v for k, v in s.items() if k not in ("ticks_us", "ages_ms", "bus_us")} for s in samples]}
+           "samples": samples}
     return out
 
 
