@@ -324,6 +324,8 @@ class GroundStation:
         """MAV_CMD_NAV_LAND to each vehicle of ``sysids`` still armed, then wait for every
         one to disarm; returns {sysid: "landed"|"not_landed"|"refused:..."|"no_ack"}."""
         out: dict[str, str] = {}
+        if any(self.rec.armed.get(i) for i in sysids):
+            await asyncio.sleep(0.3)  # a disarm an agent just commanded is heard before we judge
         armed = [i for i in sysids if self.rec.armed.get(i)]
         for i in armed:
             try:
