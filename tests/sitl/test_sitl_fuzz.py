@@ -105,12 +105,24 @@ def _mangle(frame: bytes, how: str, data: st.DataObject) -> bytes:
     return frame
 
 
-def _offline_sitl() -> tuple[SitlServer, VehicleLink]:
-    """A SITL with no sockets: datagrams go straight into a vehicle link's receive path."""
-    srv = SitlServer(SitlConfig(n_vehicles=1, gcs_port=None, api_port_base=1), open_scenario())
-    link = VehicleLink(srv, srv.vehicles[0], "api", ("127.0.0.1", 9))
-    srv.links.append((link, None))
-    return srv, link
+def _offline_sitl(kind: str = "api") -> tuple[SitlServer, VehicleLink]:
+    """A 2-vehicle SITL with no sockets: datagrams go straight into vehicle 1's ``kind``
+    link's receive path (the GCS link routes frames naming vehicle 2 to it)."""
+    srv = SitlServer(SitlConfig(n_vehicles=2, gcs_port=2, api_port_base=1), open_scenario())
+    for v in srv.vehicles:
+        srv.links.append((VehicleLink(srv, v, "api", ("127.0.0.1", 9)), VehicleLink(srv, v, "gcs", ("127.0.0.1", 10))))
+    api, gcs = srv.links[0]
+    return srv, (api if kind == "api" else gcs)
+
+
+def _state(srv: SitlServer) -> list:
+    """What undecodable bytes must never change."""
+    out: list = [srv.state.tolist()]
+    for v in srv.vehicles:
+        out.append((v.mode, v.armed, v.phase, v.down_m, v.setpoint, v.failsafe, v.crashed, dict(v.params),
+                    v.last_setpoint_s, v.locked_step_ms))
+    out.append([(dict(a.every_steps), dict(g.every_steps)) for a, g in srv.links])
+    return out
 
 
 def _assert_sane(srv: SitlServer) -> None:
@@ -118,30 +130,35 @@ def _assert_sane(srv: SitlServer) -> None:
     assert np.all(np.isfinite(st_))
     srv.step()  # the world still steps
     assert np.all(np.isfinite(srv.state))
-    v = srv.vehicles[0]
-    assert math.isfinite(v.down_m)
-    assert all(math.isfinite(x) for x in v.params.values())
-    if v.setpoint is not None:
-        assert all(math.isfinite(x) for x in v.setpoint.vel_m_s)
+    for v in srv.vehicles:
+        assert math.isfinite(v.down_m)
+        assert all(math.isfinite(x) for x in v.params.values())
+        if v.setpoint is not None:
+            assert all(math.isfinite(x) for x in v.setpoint.vel_m_s)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.one_of(st.binary(max_size=600), hostile_to_vehicle(),
                  st.tuples(hostile_to_vehicle(), st.sampled_from(["truncate", "crc", "oversize", "garbage_prefix",
                                                                   "unknown_id", "none"]))),
-       st.data())
-def test_sitl_survives_hostile_datagrams(payload, data):
-    srv, link = _offline_sitl()
+       st.sampled_from(["api", "gcs"]), st.data())
+def test_sitl_survives_hostile_datagrams(payload, kind, data):
+    srv, link = _offline_sitl(kind)
     # arm and fly first so setpoints and commands reach the interesting states
-    srv.vehicles[0].arm(True, False, 0.0)
-    srv.vehicles[0].takeoff(5.0, 0.0)
+    for v in srv.vehicles:
+        v.arm(True, False, 0.0)
+        v.takeoff(5.0, 0.0)
     for _ in range(30):
         srv.step()
     if isinstance(payload, tuple):
         payload = _mangle(payload[0], payload[1], data)
     before = sum(link.rx.as_dict().values())
+    decoded = link.rx.rx_packets
+    state = _state(srv)
     link.on_datagram(payload, ("127.0.0.1", 40000))
     assert sum(link.rx.as_dict().values()) > before  # every datagram is counted somewhere
+    if link.rx.rx_packets == decoded:
+        assert _state(srv) == state, "bytes that decode to nothing changed the SITL"
     _assert_sane(srv)
     # the receive path still works: a good PING gets a reply through the codec
     got: list[bytes] = []
@@ -170,7 +187,14 @@ def test_link_survives_hostile_datagrams(payload, data):
             t = link.latest
             if t is not None:
                 assert all(math.isfinite(x) for x in (*t.pos_ned_m, t.down_m, *t.vel_ned_m_s, t.speed_m_s))
+                assert max(abs(x) for x in (*t.pos_ned_m, t.down_m)) <= 1e6  # no 1e38 "positions"
+                assert max(abs(x) for x in t.vel_ned_m_s) <= 1e3
                 assert 0.0 <= t.heading_rad < 2 * math.pi
+            sc = link.latest_scan
+            if sc is not None:
+                assert 0.0 < sc.increment_deg <= 360.0 and math.isfinite(sc.angle_offset_deg)
+            if link.amsl_offset_m is not None:
+                assert -1000.0 <= link.amsl_offset_m <= 10000.0
             # a good sample still goes through
             good = _frame(mavlink2.MAVLink_local_position_ned_message(123, 1.0, 2.0, -3.0, 0.5, 0.0, 0.0), 1, 1)
             link._on_datagram(good, ("127.0.0.1", 9))
@@ -182,18 +206,18 @@ def test_link_survives_hostile_datagrams(payload, data):
 
 
 async def test_udp_flood_is_counted_and_sitl_keeps_flying(sitl_factory):
-    """Over real sockets: a flood of mixed garbage at the API socket while a link flies."""
+    """Over real sockets: a flood of mixed garbage at the API and GCS sockets while a link flies."""
     import socket
 
     srv = await sitl_factory(1, speed=4.0)
     link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}")
     try:
         await link.wait_heartbeat(5)
-        api = srv.links[0][0]
+        api, gcs = srv.links[0]
         rng = np.random.default_rng(0)
         good = _frame(mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for i in range(600):
+            for i in range(1200):
                 kind = i % 4
                 if kind == 0:
                     pkt = rng.bytes(int(rng.integers(1, 300)))
@@ -203,13 +227,14 @@ async def test_udp_flood_is_counted_and_sitl_keeps_flying(sitl_factory):
                     pkt = good[:-1] + bytes([good[-1] ^ 1])
                 else:
                     pkt = rng.bytes(9000)
-                s.sendto(pkt, ("127.0.0.1", api.local_port))
+                target = api if i < 600 else gcs  # the API port, then the GCS port
+                s.sendto(pkt, ("127.0.0.1", target.local_port))
                 if i % 4 == 3:
                     await asyncio.sleep(0.002)  # let the SITL drain its socket
         await asyncio.sleep(0.3)
-        rx = api.rx
-        assert rx.rx_datagrams >= 300  # the kernel may drop some under load; the rest are counted
-        assert rx.rx_oversized > 0 and rx.rx_bad_crc > 0 and rx.rx_truncated + rx.rx_garbage_bytes > 0
+        for rx in (api.rx, gcs.rx):
+            assert rx.rx_datagrams >= 300  # the kernel may drop some under load; the rest are counted
+            assert rx.rx_oversized > 0 and rx.rx_bad_crc > 0 and rx.rx_truncated + rx.rx_garbage_bytes > 0
         assert not srv.vehicles[0].armed  # no garbage armed it
         await link.arm()
         await link.takeoff(3.0)
