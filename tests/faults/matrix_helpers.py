@@ -226,3 +226,48 @@ def hear_all(agent: Agent, stamp_ms: int, skip=(), **kw) -> None:
 
 def faults(**kw) -> FaultConfig:
     return replace(FaultConfig(), **kw)
+
+
+# ---------------------------------------------------------------------------- matrix rows
+def fly_row(name: str, tmp_path):
+    """Fly one row of the fault matrix (the real entry point) -> (RowResult, summary,
+    {uav: agent_<i>.json})."""
+    import json
+    from pathlib import Path
+
+    from uavbridge.runtime import fault_matrix as fm
+
+    row = fm.parse_rows(name)[0]
+    res = fm.run_rows([row], tmp_path)[0]
+    log_dir = Path(res.log_dir)
+    summary = json.loads((log_dir / "summary.json").read_text())
+    return res, summary, fm.agent_results(log_dir, len(summary["landed"]))
+
+
+def follower_steps(agents: dict, leader_id: int = 5):
+    """(uav, leader_age_ms, holding) of every follower step logged."""
+    for i, a in agents.items():
+        if i == leader_id:
+            continue
+        lg = a["log"]
+        for age, hold in zip(lg["leader_age_ms"], lg["holding"]):
+            yield i, age, hold
+
+
+def assert_row_basics(res, summary, agents, collisions_allowed: bool = False) -> None:
+    """The issue's expectations of every row, read from the flight's own files."""
+    from uavbridge.runtime.fault_matrix import defined
+
+    assert res.passed, [c for c in res.checks if not c[1]]
+    assert not summary["stopped"] and not summary.get("aborted")
+    for i, a in agents.items():
+        assert defined(a["outcome"]) or a["outcome"] == "no_result", (i, a["outcome"])
+    gcs = summary.get("gcs_landing") or {}
+    assert all(v or gcs.get(i) == "landed" for i, v in summary["landed"].items()), (summary["landed"], gcs)
+    if not collisions_allowed:
+        assert summary["inter_vehicle_collisions"] == 0
+        crashed_into = [e for ev in summary["events"].values() for e in ev
+                        if e[1] == "vehicle_crashed" and "with vehicle" in e[2]]
+        assert crashed_into == []
+    flown_stale = [(i, age) for i, age, hold in follower_steps(agents) if not hold and (age is None or age > 1000)]
+    assert flown_stale == []

@@ -247,3 +247,28 @@ async def test_injected_duplicates_and_reorders_are_dropped_by_the_sequence_gate
     # a held-back leader sample leaves the previous one (100 ms old) in use: no hold, except
     # at the very first step when that sample is all there is
     assert not any(a.log.holding[1:])
+
+
+async def test_stale_or_departed_vehicle_is_kept_clear_of_but_not_followed():
+    """Its state is not used for the formation (eq 21), but the vehicle is still there (its
+    failsafe holds it): separation keeps using its last, horizon-clamped prediction until
+    it reports DONE."""
+    a, link, bus = follower(1)
+    calls = []
+    decide = a.core.decide
+
+    def spy(state, dist_cm, heard, others=None):
+        calls.append((set(heard), set(others or {})))
+        return decide(state, dist_cm, heard, others)
+
+    a.core.decide = spy
+    await fly_steps(a, link, range(0, 500, STEP_MS))
+    assert calls[-1] == ({2, 3, 4, 5, 6}, {2, 3, 4, 5, 6})
+    bus.leave(4)
+    await fly_steps(a, link, range(500, 700, STEP_MS), skip=(4,))
+    assert calls[-1] == ({2, 3, 5, 6}, {2, 3, 4, 5, 6})
+    await fly_steps(a, link, range(700, 2000, STEP_MS), skip=(2,))  # 2 stale (its link is down)
+    assert calls[-1] == ({3, 5, 6}, {2, 3, 4, 5, 6})
+    a.on_sample(sample(2, 2000, flags=Flags.DONE), 0)  # 2 is landing: no longer in the way
+    await fly_steps(a, link, range(2000, 3200, STEP_MS), skip=(2,))
+    assert calls[-1] == ({3, 5, 6}, {3, 4, 5, 6})

@@ -131,7 +131,7 @@ def test_duplicates_come_in_pairs():
 def test_no_fault_no_draw():
     inj = FaultInjector(FaultConfig(), 1)
     s = sample(1, 500)
-    assert inj.offer(s) == [s] and inj.queue == [] and not inj.counts
+    assert inj.offer(s) == [s] and inj.queue == [] and inj.counts == {"offered": 1}
 
 
 def parser():

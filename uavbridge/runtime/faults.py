@@ -105,7 +105,8 @@ class _Queued:
 
 class FaultInjector:
     """``offer(sample, origin_ms)`` -> samples to accept now (the rest wait in the delay
-    line); ``release(now_ms)`` -> the queued samples now due. ``counts`` per fault."""
+    line); ``release(now_ms)`` -> the queued samples now due. ``counts``: offered, and per
+    fault (lost, jittered, held_back, duplicated)."""
 
     def __init__(self, cfg: FaultConfig, salt: int = 0, step_ms: int = 100):
         self.cfg = cfg
@@ -132,6 +133,7 @@ class FaultInjector:
     def offer(self, sample: StateSample, origin_ms: int = 0) -> list[StateSample]:
         """Apply every fault to one received sample; returns what is delivered now."""
         d = self.draw(sample, origin_ms)
+        self.counts["offered"] += 1
         if d.lost:
             self.counts["lost"] += 1
             return []
