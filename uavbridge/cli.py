@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sitl": ("sim_sitl.cli", "run the bundled MAVLink SITL swarm"),
     "fly": ("uavbridge.runtime.cli_fly", "fly the swarm: SITL + agents over Zenoh + MAVLink"),
     "agent": ("uavbridge.runtime.cli_agent", "run one onboard agent (leader or follower)"),
+    "router": ("uavbridge.runtime.cli_router", "run a Zenoh router (TLS/mTLS, access control) from a --zenoh-config file"),
     "export": ("deploy.cli", "export the leader policy (TorchScript, ONNX)"),
 }
 

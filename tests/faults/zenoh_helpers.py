@@ -128,7 +128,8 @@ def client_conf_text(dep: dict[str, Path], identity: str) -> str:
 
 @contextlib.contextmanager
 def router_process(conf: Path, log_path: Path, port: int, timeout_s: float = 20.0):
-    """``uavbridge router --zenoh-config conf`` as a child; waits until it listens."""
+    """``uavbridge router --zenoh-config conf`` as a child; waits until it says it listens
+    (on ``port``)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(log_path, "ab") as logf:
         proc = subprocess.Popen([sys.executable, "-m", "uavbridge", "router", "--zenoh-config", str(conf)],
@@ -138,9 +139,8 @@ def router_process(conf: Path, log_path: Path, port: int, timeout_s: float = 20.
         while True:
             if proc.poll() is not None:
                 raise AssertionError(f"router exited {proc.returncode}: {log_path.read_text()[-2000:]}")
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
+            if "listening on" in log_path.read_text():  # the session is open, its links logged
+                break
             if time.monotonic() > deadline:
                 raise AssertionError("router did not listen")
             time.sleep(0.05)
@@ -153,3 +153,41 @@ def router_process(conf: Path, log_path: Path, port: int, timeout_s: float = 20.
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def make_client_cert(dep: dict[str, Path], cn: str, stem: str, ca: tuple[Path, Path] | None = None) -> tuple[Path, Path]:
+    """An extra client certificate ``stem.pem``/``stem.key`` next to the deployment's, signed
+    by the deployment's CA (or by ``ca`` = (cert, key) files of another one)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    ca_pem, ca_key = ca or (dep["ca"], dep["ca_key"])
+    cert, key = make_certs.make_leaf(x509.load_pem_x509_certificate(ca_pem.read_bytes()),
+                                     serialization.load_pem_private_key(ca_key.read_bytes(), None), cn)
+    out = dep["ca"].parent
+    (out / f"{stem}.pem").write_bytes(make_certs._pem(cert))
+    (out / f"{stem}.key").write_bytes(make_certs._key_pem(key))
+    return out / f"{stem}.pem", out / f"{stem}.key"
+
+
+def client_conf(dep: dict[str, Path], path: Path, *, cert: Path | None, key: Path | None,
+                root: Path | None = None, mode: str = "client") -> Path:
+    """A client configuration like the deployment's agent.json5 with another certificate
+    (None: none at all, mTLS off on this side) or root CA; ``mode="peer"`` keeps retrying
+    in the background instead of failing to open (to show it can neither read nor write)."""
+    conf = json.loads(dep["agent_conf"].read_text())
+    tls = conf["transport"]["link"]["tls"]
+    if root is not None:
+        tls["root_ca_certificate"] = str(root)
+    if cert is None:
+        tls.pop("connect_certificate")
+        tls.pop("connect_private_key")
+        tls["enable_mtls"] = False
+    else:
+        tls["connect_certificate"], tls["connect_private_key"] = str(cert), str(key)
+    conf["mode"] = mode
+    if mode == "peer":
+        conf["listen"] = {"endpoints": []}
+        conf["connect"].update({"exit_on_failure": False, "timeout_ms": 0})
+    path.write_text(json.dumps(conf))
+    return path
