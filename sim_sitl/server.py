@@ -196,8 +196,11 @@ class VehicleLink:
 
     def on_datagram(self, data: bytes, addr) -> None:
         msgs = P.parse_datagram(self.mav, data, self.rx)
-        if msgs and tuple(addr[:2]) != self.dest:
-            self.reply_to = tuple(addr[:2])  # a client that does not listen on the convention port
+        if msgs and tuple(addr[:2]) != self.dest and (self.mav.signing.secret_key is None
+                                                      or any(m.get_signed() for m in msgs)):
+            # a client that does not listen on the convention port; with signing on only an
+            # authenticated one (an unsigned HEARTBEAT must not redirect the telemetry)
+            self.reply_to = tuple(addr[:2])
         for m in msgs:
             try:
                 self.server.handle(self, m)

@@ -184,3 +184,54 @@ def link_snapshot(link) -> dict:
         "last_hb": link._last_hb_mono, "tel_seq": link._tel_seq, "lost": link._lost,
         "acks_pending": {k: f.done() for k, f in link._acks.items()},
     }
+
+
+# ----------------------------------------------------------------------------- over sockets
+class running_sitl:
+    """``async with running_sitl(n, **SitlConfig kwargs) as srv``: a SITL on free loopback
+    ports, closed on exit."""
+
+    def __init__(self, n: int = 1, scenario: Scenario | None = None, **kw) -> None:
+        from uavbridge.mavlink.ports import free_port_block
+
+        kw.setdefault("api_port_base", free_port_block(n))
+        kw.setdefault("gcs_port", free_udp_port())
+        self.srv = SitlServer(SitlConfig(n_vehicles=n, **kw), scenario or open_scenario())
+
+    async def __aenter__(self) -> SitlServer:
+        await self.srv.start()
+        return self.srv
+
+    async def __aexit__(self, *exc) -> None:
+        await self.srv.close()
+
+
+def free_udp_port() -> int:
+    import contextlib
+    import socket
+
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Injector:
+    """A raw UDP sender on loopback (the attacker)."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+
+    def send(self, data: bytes, port: int) -> None:
+        self.sock.sendto(data, ("127.0.0.1", port))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def decode_types(raw: bytes) -> list:
+    """Decoded messages of one datagram (no signing checks)."""
+    mav = P.new_codec(lambda b: None, GCS_SYSID, GCS_COMP)
+    return P.parse_datagram(mav, raw, P.RxCounters())
