@@ -7,9 +7,16 @@ liveliness token; the monitor only reads."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+import zenoh
 
 from uavbridge.runtime.bus import Bus, BusConfig, BusError, alive_key, state_key
 from uavbridge.runtime.wire import encode
@@ -52,8 +59,6 @@ class Recorder:
 
 async def publish_until(pub, heard, timeout_s: float = 10.0) -> None:
     """Publish the vehicle's state every 50 ms until ``heard()`` (routes take a moment)."""
-    import asyncio
-
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout_s
     k = 0
@@ -166,3 +171,43 @@ async def test_an_unauthorised_session_can_neither_read_nor_publish(deployment, 
             assert "certificate intruder" in deployment["log"].read_text()  # it did connect
         bad_pub.close()
         p2.close()
+
+
+async def test_shipped_configs_work_as_documented(tmp_path, swarm):
+    """deploy/zenoh/router.json5 + agent.json5 as the README runs them: certificates from
+    make_certs.py's command line in certs/ under the working directory."""
+    shipped = Path(make_certs.__file__).parent
+    p = subprocess.run([sys.executable, str(shipped / "make_certs.py"), "--out", str(tmp_path / "certs"), "--uavs", "6"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    # the shipped ACL is make_certs.py's for 6 UAVs
+    conf = zenoh.Config.from_json5((shipped / "router.json5").read_text())
+    acl = json.loads(conf.get_json("access_control"))
+    rules, subjects, policies = make_certs._acl_rules(6)
+    want = zenoh.Config.from_json5(json.dumps({"access_control": {"enabled": True, "default_permission": "deny",
+                                                                  "rules": rules, "subjects": subjects,
+                                                                  "policies": policies}}))
+    assert acl == json.loads(want.get_json("access_control"))  # both as Zenoh reads them
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    port = free_tcp_port()
+    agent = tmp_path / "agent.json5"
+    text = (shipped / "agent.json5").read_text()
+    assert "tls/localhost:7447" in text
+    agent.write_text(text.replace("tls/localhost:7447", f"tls/localhost:{port}"))
+    with router_process(shipped / "router.json5", tmp_path / "router.log", port, cwd=tmp_path,
+                        extra=("--listen", f"tls/127.0.0.1:{port}")):
+        old = os.getcwd()
+        os.chdir(tmp_path)  # the shipped files name certs/ relative to the working directory
+        try:
+            async with Bus(BusConfig(swarm=swarm, zenoh_config_file=str(agent), identity="5")) as b5, \
+                    Bus(BusConfig(swarm=swarm, zenoh_config_file=str(agent), identity="monitor")) as mon:
+                rm = Recorder(mon)
+                b5.session.put(state_key(swarm, 6), encode(state(6, 1, 100)))  # not its key
+                p5 = b5.declare_vehicle(5)
+                await publish_until(p5, lambda: 5 in rm.senders())
+                await quiet(0.5)
+                assert rm.senders() == {5}
+                p5.close()
+        finally:
+            os.chdir(old)
+    assert "certificate uav-5" in (tmp_path / "router.log").read_text()

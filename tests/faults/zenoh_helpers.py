@@ -127,13 +127,14 @@ def client_conf_text(dep: dict[str, Path], identity: str) -> str:
 
 
 @contextlib.contextmanager
-def router_process(conf: Path, log_path: Path, port: int, timeout_s: float = 20.0):
+def router_process(conf: Path, log_path: Path, port: int, timeout_s: float = 20.0, cwd: Path | None = None,
+                   extra: tuple[str, ...] = ()):
     """``uavbridge router --zenoh-config conf`` as a child; waits until it says it listens
     (on ``port``)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(log_path, "ab") as logf:
-        proc = subprocess.Popen([sys.executable, "-m", "uavbridge", "router", "--zenoh-config", str(conf)],
-                                stdout=logf, stderr=logf, stdin=subprocess.DEVNULL, env=env)
+        proc = subprocess.Popen([sys.executable, "-m", "uavbridge", "router", "--zenoh-config", str(conf), *extra],
+                                stdout=logf, stderr=logf, stdin=subprocess.DEVNULL, env=env, cwd=cwd)
     try:
         deadline = time.monotonic() + timeout_s
         while True:

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from uavbridge.runtime.bus import Bus, BusConfig, BusError, state_key
+from uavbridge.runtime.bus import Bus, BusConfig, BusError
 from uavbridge.runtime.wire import StateSample, encode
 
 
