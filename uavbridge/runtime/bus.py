@@ -86,6 +86,23 @@ class BusError(RuntimeError):
     """The Zenoh configuration is unusable or the session cannot open (one line)."""
 
 
+_SOURCE_LOCATION = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
+
+
+def zenoh_error_line(exc: BaseException) -> str:
+    """One readable line from a ZError: the JSON5 parser's position and expectation, or the
+    first line of the message, without Rust source locations, debug wrappers or quotes."""
+    text = str(exc) or repr(exc)
+    m = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)  # Json5Err(Message { msg: "..." ...})
+    if m:
+        text = m.group(1)
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if lines and lines[0].startswith("-->"):  # the JSON5 parser: " --> 2:1", ..., "= expected ..."
+        expected = next((ln.lstrip("= ") for ln in lines if ln.startswith("=")), "syntax error")
+        return f"line {lines[0][3:].strip()}: {expected}"
+    return _SOURCE_LOCATION.sub("", lines[0] if lines else "invalid").strip(" '\"") or "invalid"
+
+
 @dataclass(frozen=True)
 class BusConfig:
     swarm: str = "default"
@@ -136,7 +153,7 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
         try:
             return zenoh.Config.from_json5(text)
         except Exception as exc:  # zenoh raises ZError with the parser's message
-            raise BusError(f"--zenoh-config {path}: {str(exc).splitlines()[0] if str(exc) else 'invalid'}") from None
+            raise BusError(f"--zenoh-config {path}: {zenoh_error_line(exc)}") from None
     conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}},
             "listen": {"endpoints": list(bc.listen)}}
     if bc.connect:
@@ -204,7 +221,7 @@ class Bus:
         try:
             self.session = await asyncio.to_thread(zenoh.open, conf)
         except Exception as exc:
-            raise BusError(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+            raise BusError(f"cannot open the Zenoh session: {zenoh_error_line(exc)}") from None
         try:
             # everything under the swarm, so that samples on keys outside the schema are
             # counted ("bad_key") rather than unseen

@@ -20,7 +20,7 @@ import threading
 import zenoh
 
 from uavbridge.errors import UserError
-from uavbridge.runtime.bus import BusConfig, BusError, zenoh_config
+from uavbridge.runtime.bus import BusConfig, BusError, zenoh_config, zenoh_error_line
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def load_router_config(path: str, listen: list[str] | None = None) -> zenoh.Conf
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
     except Exception as exc:  # ZError: a bad endpoint
-        raise UserError(f"--listen: {str(exc).splitlines()[0]}") from None
+        raise UserError(f"--listen: {zenoh_error_line(exc)}") from None
     return conf
 
 
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             session = zenoh.open(conf)
         except Exception as exc:
-            raise UserError(f"cannot start the router: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+            raise UserError(f"cannot start the router: {zenoh_error_line(exc)}") from None
         try:
             def on_link(ev) -> None:
                 try:
