@@ -164,3 +164,38 @@ async def test_signed_link_rejects_unsigned_forged_and_replayed_telemetry():
         finally:
             attacker.close()
             await link.close()
+
+
+def test_signed_sitl_ignores_every_unsigned_command_on_both_ports():
+    """With a key, even perfectly valid unsigned (or wrongly signed) commands change nothing
+    on the API or the GCS link; each is counted by its cause."""
+    from mav_helpers import offline_sitl, sitl_snapshot, assert_same, assert_sane
+
+    key = os.urandom(32)
+    off = offline_sitl(n=2, state="offboard", key=key)
+    before = sitl_snapshot(off.srv)
+    valid = [
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0),
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_NAV_LAND, 0, 0, 0, 0, math.nan, math.nan, math.nan, math.nan),
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 20190226, 0),
+        M.MAVLink_command_long_message(2, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0),
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, -1, 0, 0, 0, 0, 0),
+        M.MAVLink_set_mode_message(1, 1, P.PX4_MODES["hold"]),
+        M.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 30.0, M.MAV_PARAM_TYPE_REAL32),
+        M.MAVLink_set_position_target_local_ned_message(0, 1, 1, M.MAV_FRAME_LOCAL_NED, P.TYPEMASK_VELOCITY_YAW_RATE,
+                                                        0, 0, 0, 0.0, 9.0, 0, 0, 0, 0, 0, 0.0),
+    ]
+    n = 0
+    for kind in ("api", "gcs"):
+        for m in valid:
+            off.feed(frame(m), 1, kind)
+            off.feed(frame(m, key=os.urandom(32)), 1, kind)
+            n += 1
+    assert_same(before, sitl_snapshot(off.srv), "unsigned commands to a signed SITL")
+    st = off.srv.stats()
+    assert (st["rx_unsigned_rejected"], st["rx_bad_signature_rejected"]) == (n, n)
+    assert not [m for m in off.replies(1, "api") + off.replies(1, "gcs") if m.get_type() == "COMMAND_ACK"]
+    # the same commands signed with the key are obeyed (the refusals above were the signing)
+    off.feed(frame(valid[1], key=key, link_id=0))
+    assert off.srv.vehicles[0].mode == "land"
+    assert_sane(off.srv)

@@ -129,3 +129,33 @@ async def test_lockstep_straggler_costs_one_grace_period(sitl_factory):
             t.cancel()
         for link in links:
             await link.close()
+
+
+def test_reboot_of_a_gated_vehicle_does_not_stall_lockstep():
+    from sim_sitl.config import SitlConfig
+    from sim_sitl.server import SitlServer
+    from sim_sitl.vehicle import Setpoint
+    from sitl_helpers import open_scenario
+
+    srv = SitlServer(SitlConfig(n_vehicles=2, clock="lockstep", api_port_base=1, gcs_port=None), open_scenario())
+    for v in srv.vehicles:
+        v.arm(True, False, 0.0)
+        v.takeoff(3.0, 0.0)
+    for _ in range(12):
+        srv.step()
+    for v in srv.vehicles:
+        v.on_setpoint(Setpoint((1.0, 0.0), False, 0.0, None, srv.time_boot_ms), srv.now_s, srv.time_boot_ms)
+        assert v.set_mode_by_name("offboard", srv.now_s) == M.MAV_RESULT_ACCEPTED
+    srv.step()
+    srv._gate = {v.sysid for v in srv._active()}
+    assert srv._gate == {1, 2} and not srv._lockstep_ready()
+    v1 = srv.vehicles[0]
+    v1.on_setpoint(Setpoint((1.0, 0.0), False, 0.0, None, srv.time_boot_ms), srv.now_s, srv.time_boot_ms)
+    assert not srv._lockstep_ready()  # still waiting for vehicle 2
+    srv.restart_vehicle(2)
+    assert srv._lockstep_ready() and 2 not in srv._gate  # a rebooted vehicle is not waited for
+    srv.step()
+    assert srv.vehicles[1].system_status() == M.MAV_STATE_BOOT
+    for _ in range(10):
+        srv.step()
+    assert srv.vehicles[1].system_status() == M.MAV_STATE_STANDBY  # 1 s of sim time later
