@@ -90,8 +90,6 @@ async def _prepare(links) -> None:
 
 
 async def _realtime(n: int, seconds: float, sp_hz: float, bar: tqdm) -> dict:
-    from pymavlink.dialects.v20 import common as mavlink2
-
     from uavbridge.mavlink.link import MavlinkLink
 
     if not Path("/proc/self/stat").exists():
