@@ -4,7 +4,7 @@ the swarm clock); every drill ends in a defined state with its logs complete."""
 import json
 
 import pytest
-from logs_helpers import jsonl_complete, run_fly, tlog_records
+from logs_helpers import jsonl_complete, run_fly, sitl_stats, tlog_records
 
 from uavbridge.errors import UserError
 from uavbridge.runtime.cli_fly import ChaosEvent, SwarmClock, parse_chaos
@@ -64,15 +64,22 @@ def test_bad_chaos_flag_exits_2_with_one_line(tmp_path):
 
 @pytest.mark.expensive
 def test_killed_agent_process_is_reported_its_logs_complete_and_its_vehicle_landed(tmp_path):
+    """Flown signed: the agent processes get the key (`uavbridge agent --signing-key`) and
+    the final landing from the GCS port is a signed command the vehicle obeys."""
     out = tmp_path / "log"
-    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40", timeout_s=240)
+    key = tmp_path / "swarm.key"
+    key.write_text("correct horse battery staple")  # a passphrase key file
+    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40", "--signing-key", str(key), timeout_s=240)
     assert s, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     assert p.returncode == 1  # an agent crashed: not a clean flight
     (c,) = s["chaos"]
     assert c["spec"] == "kill:3@40" and c["done"] and c["at_step"] >= 40 and "SIGKILL" in c["detail"]
-    assert "SIGKILL" in s["errors"]["3"]
-    assert s["gcs_landing"].get("3") == "landed"  # held by its failsafe, landed from the GCS port
+    assert "SIGKILL" in s["errors"]["3"] and set(s["errors"]) == {"3"}
+    assert s["signed"] and s["outcome"] == "success"
+    assert s["gcs_landing"] == {"3": "landed"}  # held by its failsafe, landed from the GCS port
+    st = sitl_stats(out)
+    assert st["rx_unsigned_rejected"] == 0 and st["rx_bad_signature_rejected"] == 0 and st["setpoints"] > 100, st
     records, trailing = tlog_records(out / "vehicle_3.tlog")
     assert records > 100 and trailing == 0
     rows = [json.loads(ln) for ln in (out / "agent_3.jsonl").read_text().splitlines()]
@@ -105,8 +112,7 @@ def test_forced_reboot_from_the_gcs_port(tmp_path):
     assert "Traceback" not in p.stderr
     (c,) = s["chaos"]
     assert c["done"] and "ACCEPTED" in c["detail"], c
-    stats = [ln for ln in (out / "sitl.log").read_text().splitlines() if ln.startswith("sitl stats ")]
-    assert json.loads(stats[-1].split(" ", 2)[2])["reboots"] == 1
+    assert sitl_stats(out)["reboots"] == 1
     assert any(e[1:] == ["outcome", "vehicle_rebooted"] for e in s["events"]["4"]), s["events"]["4"]
     assert s["inter_vehicle_collisions"] == 0 and not s["gcs_landing"].get("4", "").startswith("not")
 

@@ -11,7 +11,7 @@ import pytest
 from logs_helpers import fly_process, jsonl_complete, mavlogdump, tlog_records, vehicle_messages, wait_for_steps
 
 N = 6
-REALTIME = ["--scenario", "open", "--controller", "apf-escape", "--speed", "4"]
+REALTIME = ["--scenario", "open", "--controller", "apf-escape", "--speed", "8"]
 
 
 def check_complete_logs(out, n=N):

@@ -1,7 +1,8 @@
 """MAVLink 2 signing end to end in `uavbridge fly --sitl --signing-key FILE`: the SITL,
-the agents (one process or one per process) and the fly process's GCS port all sign; a
-setpoint injected unsigned, or a captured signed one replayed, into a vehicle's API port
-mid-flight is rejected and counted by the vehicle, which never flies it."""
+the agents and the fly process's GCS port all sign; a setpoint injected unsigned, or a
+captured signed one replayed, into a vehicle's API port mid-flight is rejected and counted
+by the vehicle, which never flies it. (Signed agent processes and signed GCS commands:
+test_faults_drill.py's killed-agent drill flies signed.)"""
 
 import json
 import os
@@ -57,8 +58,8 @@ def test_signed_flight_rejects_unsigned_and_replayed_setpoints(tmp_path):
                 s.sendto(replay, ("127.0.0.1", api_port))
                 time.sleep(0.05)
         _o, err = p.communicate(timeout=150)
-    assert p.returncode == 0, err[-3000:]
     summary = json.loads((out / "summary.json").read_text())
+    assert p.returncode == 0, (summary["outcome"], summary["errors"], summary["events"], err[-3000:])
     assert summary["signed"] and summary["outcome"] == "success" and all(summary["landed"].values())
     st = sitl_stats(out)
     assert st["rx_unsigned_rejected"] >= K and st["rx_replay_rejected"] >= K, st
@@ -68,21 +69,6 @@ def test_signed_flight_rejects_unsigned_and_replayed_setpoints(tmp_path):
     assert 0 < st["setpoints"] <= sent, (st["setpoints"], sent)
     # and the agents' links saw only signed traffic from the vehicles
     assert all(ls.get("rx_unsigned_rejected", 0) == 0 for ls in summary["link_stats"].values())
-
-
-@pytest.mark.expensive
-def test_signed_agent_processes_and_signed_gcs_commands(tmp_path):
-    """Agent processes get the key (`uavbridge agent --signing-key`); the final landing of a
-    killed agent's vehicle goes from the GCS port, signed, and is obeyed."""
-    out = tmp_path / "log"
-    p, s = run_fly(out, "--scenario", "open", "--controller", "apf-escape", "--lockstep", "--processes",
-                   "--signing-key", str(_key(tmp_path)), "--chaos", "kill:3@40", timeout_s=240)
-    assert s, p.stderr[-3000:]
-    assert s["signed"] and s["outcome"] == "success", s["errors"]
-    assert s["gcs_landing"] == {"3": "landed"}
-    st = sitl_stats(out)
-    assert st["rx_unsigned_rejected"] == 0 and st["rx_bad_signature_rejected"] == 0, st
-    assert st["setpoints"] > 100
 
 
 @pytest.mark.parametrize("content", [b"", None])

@@ -1,8 +1,7 @@
-"""End to end: `uavbridge fly --sitl` with the real SITL process, UDP MAVLink and Zenoh."""
+"""End to end: `uavbridge fly --sitl` with the real SITL process, UDP MAVLink and Zenoh.
+(Interrupted and killed flights: tests/faults/test_faults_logs.py.)"""
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -77,29 +76,6 @@ def test_one_process_per_agent_flies_open(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     assert s["deployment"] == "processes" and s["outcome"] == "success" and all(s["landed"].values())
     check_outputs(s)
-
-
-def test_sigterm_lands_and_exits(tmp_path):
-    out = tmp_path / "log"
-    cmd = [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status",
-           "--scenario", "open", "--controller", "apf-escape", "--speed", "2"]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 30
-        while not (out / "sitl_ports.json").exists():
-            assert time.monotonic() < deadline and p.poll() is None, "the SITL never came up"
-            time.sleep(0.1)
-        time.sleep(6.0)  # airborne, in formation flight (the whole flight takes ~18 s at x2)
-        assert p.poll() is None
-        p.send_signal(signal.SIGTERM)
-        _out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 1  # stopped, not a success
-    s = json.loads((out / "summary.json").read_text())
-    assert s["stopped"] and s["outcome"] == "stopped" and all(s["landed"].values()), err[-2000:]
-    assert "Traceback" not in err
 
 
 @pytest.mark.parametrize("flags, msg", [
