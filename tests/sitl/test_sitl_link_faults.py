@@ -55,7 +55,7 @@ async def test_silence_drops_both_directions_then_the_link_resumes(sitl_factory)
     srv = await sitl_factory(1, speed=4.0)
     tapped: list[bool] = []
     link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", tap=lambda raw, out: tapped.append(out),
-                                  link_timeout_s=0.8)
+                                  link_timeout_s=1.3)  # > the 1 Hz HEARTBEAT period
     try:
         await link.wait_heartbeat(5)
         await link.arm()
@@ -64,13 +64,13 @@ async def test_silence_drops_both_directions_then_the_link_resumes(sitl_factory)
         with pytest.raises(ValueError):
             link.silence(-1.0)
         commands_before = srv.vehicles[0].counters["commands"]
-        link.silence(1.3)
+        link.silence(2.0)
         assert link.silenced
         n_tap = len(tapped)
         seq = link._tel_seq
         rx_mono = link.last_rx_mono
         link.set_velocity_setpoint((0.0, 0.0), 0.0)  # the streamer tries to send meanwhile
-        await asyncio.sleep(1.2)
+        await asyncio.sleep(1.8)
         assert link.silenced
         assert link._tel_seq == seq and link.last_rx_mono == rx_mono  # nothing got in
         assert len(tapped) == n_tap  # a silenced datagram never crossed: not tapped
@@ -78,7 +78,7 @@ async def test_silence_drops_both_directions_then_the_link_resumes(sitl_factory)
         s = link.stats
         assert s["silenced_rx"] > 0 and s["silenced_tx"] > 0
         assert s["link_lost"] == 1  # the outage is long enough to be noticed
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(0.25)
         assert not link.silenced
         tel = await link.next_telemetry(timeout_s=2.0)
         assert tel.armed and link.last_rx_mono > rx_mono
