@@ -112,8 +112,8 @@ async def test_lockstep_straggler_costs_one_grace_period(sitl_factory):
         elapsed = time.monotonic() - t1
         assert srv.lockstep_timeouts == 1 and srv.stats()["lockstep_stragglers"] == 1
         assert elapsed < grace + 6.0, f"{elapsed:.1f} s for 40 steps: waited more than once"
-        # lockstep runs faster than wall time, so the 20 Hz re-sends are > COM_OF_LOSS_T
-        # of sim time apart: the vehicle of the hung agent holds (offboard-loss failsafe)
+        # the re-sends stop (the agent's process is gone): offboard-loss failsafe, Hold
+        links[1].clear_setpoint()
         await _wait(lambda: srv.vehicles[1].mode == "hold", 10, "vehicle 2 holds")
         # the agent comes back: it is waited for again, and no step times out
         tasks[1] = asyncio.create_task(_agent(links[1], (0.5, 0.0)))
