@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import inspect
 import json
 import logging
 import signal
@@ -52,6 +53,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase)")
 
 
+def bus_config_for(args: argparse.Namespace, swarm: str, identity: str | None, *rest):
+    """``cli_common.bus_config`` with this session's ``{id}`` identity (an agent: its UAV
+    id; the fly process's ground station: ``monitor``) once cli_common takes one."""
+    if identity is not None and "identity" in inspect.signature(cc.bus_config).parameters:
+        return cc.bus_config(args, swarm, *rest, identity=identity)
+    return cc.bus_config(args, swarm, *rest)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = Config()
     sc = cc.load_one_scenario(args.scenario)
@@ -75,8 +84,8 @@ def run(args: argparse.Namespace) -> int:
         controller = cc.build_controller(cc.resolve_controller_name(args), args, cfg, sc)
     ac = AgentConfig(args.id, mission, cfg, use_kf=not args.no_kf, faults=cc.fault_config(args),
                      lockstep=args.lockstep, expected_ids=expected)
-    bus_cfg = cc.bus_config(args, args.swarm or "default", tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)),
-                            tuple(args.zenoh_connect))
+    bus_cfg = bus_config_for(args, args.swarm or "default", str(args.id),
+                             tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)), tuple(args.zenoh_connect))
     key = None
     if args.signing_key:
         try:

@@ -53,6 +53,7 @@ from uavbridge.mavlink import protocol as P
 from uavbridge.runtime import cli_common as cc
 from uavbridge.runtime.agents import AgentConfig, AgentResult, FlightLog, Mission
 from uavbridge.runtime.bus import Bus, BusError
+from uavbridge.runtime.cli_agent import bus_config_for
 from uavbridge.runtime.swarm import StatusMonitor, flight_summary, run_swarm
 from uavbridge.runtime.tlog import JsonlWriter, TlogRecorder, TlogWriter, attach_agent_log, read_jsonl
 from uavbridge.runtime.wire import Flags
@@ -411,7 +412,9 @@ def execute(args: argparse.Namespace) -> dict:
     except OSError as exc:
         raise UserError(f"--log {out_dir}: {exc.strerror}") from None
     swarm = args.swarm or f"fly{os.getpid()}x{random.randrange(1 << 30)}"
-    bus_cfg = cc.bus_config(args, swarm)
+    # the ground station's {id} identity in --processes; one process hosts every agent,
+    # which no per-vehicle identity describes
+    bus_cfg = bus_config_for(args, swarm, "monitor" if args.processes else None)
     plan = FlightPlan(args, cfg, sc, mission, controller, name, faults, lockstep, out_dir, bus_cfg, key, chaos)
     try:
         summary = asyncio.run(_fly(plan))
