@@ -18,6 +18,27 @@ built only from the shared models, in the offline simulator's order:
 :class:`Agent` is the asyncio shell: it publishes its state on every LOCAL_POSITION_NED,
 feeds the samples it hears through fault injection, sequence checks and the estimators,
 and runs the lifecycle (heartbeat, arm, takeoff, offboard, fly, hold, land, disarm).
+
+Faults (decisions are the pure functions under "fault decisions"; every one is reported
+through :meth:`Agent._event` and kept in the result's ``events``):
+
+* a follower never flies on a stale leader state: while the leader's latest state is older
+  than ``stale_ms`` (or its liveliness token went away) it holds zero velocity
+  ("leader_stale" / "leader_fresh"); unusable for ``leader_lost_s`` -> "leader_lost": hold, land;
+* a neighbour older than ``stale_ms`` (or gone) is not used for the formation
+  ("neighbour_lost" / "neighbour_back"), but is kept clear of at its last prediction until
+  it reports DONE: its vehicle is still there, flown by its failsafe;
+* a gap in the vehicle clock of ``link_gap_ms`` (or a wall-clock silence,
+  "link_silent") means the MAVLink link was out: the agent asks for a HEARTBEAT and, if the
+  vehicle's failsafe left offboard meanwhile, re-engages it ("failsafe",
+  "failsafe_recovered"; bounded retries, then outcome "failsafe:<mode>"); on a healthy
+  link a mode change is a pilot's and is respected ("left_offboard:<mode>");
+* HEARTBEAT CRITICAL/EMERGENCY -> "vehicle_crashed"; booting or disarmed mid-flight ->
+  "vehicle_rebooted" (no landing: it is on the ground);
+* started over an armed, airborne vehicle (a restarted agent): no arm, takeoff or start
+  barrier, offboard at once, "rejoined".
+
+None of this changes a flight without faults: the controlled flight is bit-identical.
 """
 
 from __future__ import annotations
@@ -461,7 +482,7 @@ class Agent:
         #: called on lifecycle events: ``(event, detail)`` e.g. ("outcome", "success")
         self.event_listeners: list[Callable[[str, str], None]] = []
         self.events: list[list] = []  # [stamp_ms, event, detail], also in the result
-        # fault handling (see the module docstring's "Faults")
+        # fault handling (the module docstring: "Faults")
         self._leader_unusable_since: int | None = None
         self._stale_nbrs: set[int] = set()
         self._last_tel_ms: int | None = None
