@@ -872,6 +872,7 @@ def _summary(plan: FlightPlan, flight: _Flight, t0: float, cpu0: float, wall: fl
                     "stopped": stop.is_set(), "aborted": intr.aborted, "error": error,
                     "signed": plan.signing_key is not None, "cpu_s": _cpu_s() - cpu0,
                     "chaos": flight.chaos_records, "gcs_landing": flight.gcs_landing,
+                    "log_write_errors": {k: w.errors for k, w in flight.writers.items() if w.errors},
                     "events": {str(i): events_from_jsonl(out_dir / f"agent_{i}.jsonl") for i in range(1, n + 1)}})
     if intr.aborted and summary["outcome"] in ("running", "no_result"):
         summary["outcome"] = "aborted"

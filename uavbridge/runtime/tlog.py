@@ -83,17 +83,19 @@ class TlogWriter(_AppendFile):
         super().__init__(path)
         self._mav = P.new_codec(lambda _b: None, 0, 0)  # decode only (no key: signed frames pass as is)
         self._rx = P.RxCounters()
+        self.bad = 0  # datagrams with undecodable bytes
 
-    @property
-    def bad(self) -> int:
-        """Frames/bytes that were not a decodable MAVLink message (counted, not written)."""
-        r = self._rx
-        return r.rx_bad_crc + r.rx_bad_frames + r.rx_truncated + r.rx_oversized + r.rx_unknown_msgid + \
-            r.rx_unsigned_rejected
+    @staticmethod
+    def _dropped(r: P.RxCounters) -> int:
+        return (r.rx_bad_crc + r.rx_bad_frames + r.rx_truncated + r.rx_oversized + r.rx_unknown_msgid
+                + r.rx_garbage_bytes + r.rx_unsigned_rejected)
 
     def write_datagram(self, raw: bytes, stamp_us: int | None = None) -> list:
         """Write every frame of ``raw``; returns the decoded messages."""
+        before = self._dropped(self._rx)
         msgs = P.parse_datagram(self._mav, bytes(raw), self._rx)
+        if self._dropped(self._rx) != before:
+            self.bad += 1  # a datagram with bytes that are no MAVLink frame: counted, not written
         stamp = struct.pack(">Q", _now_us() if stamp_us is None else stamp_us)
         for m in msgs:
             self._write(stamp + bytes(m.get_msgbuf()))

@@ -1,0 +1,71 @@
+"""The crash-safe writers: one tlog record per MAVLink frame (a datagram may pack several),
+hostile bytes counted not written, JSON lines always complete and valid JSON."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+from logs_helpers import MAVLOGDUMP, tlog_frames
+from pymavlink.dialects.v20 import common as mavlink2
+
+from uavbridge.runtime.tlog import JsonlWriter, TlogWriter, read_jsonl
+
+
+def _frames(n: int) -> list[bytes]:
+    mav = mavlink2.MAVLink(None, srcSystem=3, srcComponent=1)
+    return [bytes(mavlink2.MAVLink_local_position_ned_message(100 * k, float(k), 2.0, -10.0, 0.5, 0.0, 0.0).pack(mav))
+            for k in range(n)]
+
+
+def test_a_packed_datagram_becomes_one_record_per_frame(tmp_path):
+    f = tmp_path / "v.tlog"
+    frames = _frames(5)
+    with TlogWriter(f) as w:
+        w.tap(b"".join(frames[:3]), False)  # one SITL burst
+        w.tap(frames[3], True)
+        w.tap(b"\x00garbage\xff" * 10, False)  # not MAVLink: counted, not written
+        w.tap(frames[4][:-3], False)  # truncated frame: counted, not written
+        assert w.bad >= 2 and w.records == 4
+    got, trailing = tlog_frames(f)
+    assert got == frames[:4] and trailing == 0
+    p = subprocess.run([sys.executable, str(MAVLOGDUMP), "--format", "json", str(f)], capture_output=True, text=True,
+                       timeout=60)
+    xs = [json.loads(ln)["data"]["x"] for ln in p.stdout.splitlines() if ln.startswith("{")]
+    assert xs == [0.0, 1.0, 2.0, 3.0]
+
+
+def test_writers_append_so_a_restarted_agent_keeps_its_history(tmp_path):
+    f = tmp_path / "v.tlog"
+    for frame in _frames(2):
+        with TlogWriter(f) as w:
+            w.write_datagram(frame)
+    assert len(tlog_frames(f)[0]) == 2
+    j = tmp_path / "a.jsonl"
+    for k in range(2):
+        with JsonlWriter(j) as w:
+            w.write({"k": k})
+    assert [r["k"] for r in read_jsonl(j)[0]] == [0, 1]
+
+
+def test_jsonl_is_strict_json_and_a_torn_line_is_skipped(tmp_path):
+    j = tmp_path / "a.jsonl"
+    with JsonlWriter(j) as w:
+        w.write({"nan": math.nan, "inf": [math.inf, 1.5], "t": (1, 2)})
+    line = j.read_text()
+    assert line.endswith("\n") and "NaN" not in line and "Infinity" not in line
+    assert json.loads(line) == {"nan": None, "inf": [None, 1.5], "t": [1, 2]}
+    with open(j, "ab") as fh:
+        fh.write(b'{"type":"step","uav_id":1,"ste')  # what a writer killed mid-line would leave
+    rows, bad = read_jsonl(j)
+    assert len(rows) == 1 and bad == 1
+    assert read_jsonl(tmp_path / "missing.jsonl") == ([], 0)
+
+
+def test_a_write_error_is_counted_not_raised(tmp_path):
+    w = JsonlWriter(tmp_path / "a.jsonl")
+    os.close(w._fd)  # the descriptor goes bad under the writer (a yanked disk)
+    w.write({"k": 1})
+    assert w.errors == 1 and w.records == 0
+    w._fd = None
