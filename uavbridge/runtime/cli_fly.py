@@ -352,8 +352,12 @@ def _result_name(res: int) -> str:
 # ---------------------------------------------------------------------------- entry points
 def run(args: argparse.Namespace) -> int:
     summary = execute(args)
-    ok = summary["outcome"] == "success" and all(summary["landed"].values()) and not summary["errors"]
-    _print_summary(summary, sys.stderr)
+    ok = summary["outcome"] == "success" and all(summary["landed"].values()) and not summary["errors"] \
+        and not summary.get("error")
+    try:
+        _print_summary(summary, sys.stderr)
+    except KeyError:  # the minimal summary of a failed summary
+        sys.stderr.write(f"flight: {summary['outcome']}: {summary.get('error')}; logs in {summary['log_dir']}\n")
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     if summary.get("aborted"):
@@ -584,8 +588,14 @@ async def _fly(plan: FlightPlan) -> dict:
         for w in flight.writers.values():
             w.close()
         intr.remove()
-        summary = _summary(plan, flight, t0, cpu0, wall, speed, error, stop, intr)
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
+        try:
+            summary = _summary(plan, flight, t0, cpu0, wall, speed, error, stop, intr)
+        except Exception as exc:  # a summary bug must not cost the record of the flight
+            log.exception("building the summary failed")
+            summary = {"outcome": "unknown", "steps": 0, "error": error or f"summary: {type(exc).__name__}: {exc}",
+                       "stopped": stop.is_set(), "aborted": intr.aborted, "log_dir": str(out_dir),
+                       "chaos": flight.chaos_records, "landed": {}, "errors": {}}
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True, default=str))
     return summary
 
 
