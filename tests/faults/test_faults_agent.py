@@ -272,3 +272,22 @@ async def test_stale_or_departed_vehicle_is_kept_clear_of_but_not_followed():
     a.on_sample(sample(2, 2000, flags=Flags.DONE), 0)  # 2 is landing: no longer in the way
     await fly_steps(a, link, range(2000, 3200, STEP_MS), skip=(2,))
     assert calls[-1] == ({3, 5, 6}, {3, 4, 5, 6})
+
+
+async def test_faulty_flight_is_the_same_whatever_the_take_off_took():
+    """Faults are drawn relative to the first controlled step, also for the samples heard
+    before it (buffered until it is known): two flights whose controlled part starts at
+    different vehicle times lose, delay and duplicate the same samples."""
+    from matrix_helpers import faults
+
+    runs = []
+    for k0 in (5_000, 9_300):
+        a, link, bus = follower(2, faults=faults(loss=0.3, delay_s=0.15, duplicate=0.2, seed=3))
+        for k in range(k0 - 800, k0, STEP_MS):  # hover: heard before the first controlled step
+            hear_all(a, k)
+        assert not a.latest_heard and len(a._pre_k0) == 8 * 5
+        await fly_steps(a, link, range(k0, k0 + 6_000, STEP_MS))
+        assert a.k0_ms == k0
+        runs.append((dict(a.faults.counts), dict(a.drops), a.log.leader_age_ms, a.log.cmd, a.log.holding))
+    assert runs[0] == runs[1]
+    assert runs[0][0]["lost"] > 0 and runs[0][0]["duplicated"] > 0

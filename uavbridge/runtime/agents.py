@@ -492,6 +492,8 @@ class Agent:
         self._recovery_task: asyncio.Task | None = None
         self._rejoining = False
         self._left: set[int] = set()  # agents whose liveliness token went away
+        #: with faults: samples heard before the first controlled step (drawn once it is known)
+        self._pre_k0: collections.deque[StateSample] = collections.deque(maxlen=256)
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
@@ -510,6 +512,14 @@ class Agent:
         if not self.faults.cfg.active:
             self._accept(s)
             return
+        if self.k0_ms is None:
+            # faults are drawn relative to the first controlled step: wait until it is known
+            # (a flight is reproducible whatever its take-off took)
+            self._pre_k0.append(s)
+            return
+        self._inject(s)
+
+    def _inject(self, s: StateSample) -> None:
         lost = self.faults.counts["lost"]
         now = self.faults.offer(s, self.k0_ms or 0)
         if self.faults.counts["lost"] != lost:
@@ -617,6 +627,8 @@ class Agent:
                 await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
                 return
             self.k0_ms = self.now_ms
+            while self._pre_k0:
+                self._inject(self._pre_k0.popleft())
         steps = int(round((self.now_ms - self.k0_ms) / (self.cfg.kin.dt_s * 1000)))
         state = state_from_telemetry(tel)
         if self.role == LEADER and steps > 0:
