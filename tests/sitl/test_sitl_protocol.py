@@ -346,6 +346,7 @@ async def test_setpoint_masks_and_frames(sitl_factory, autopilot):
     v = srv.vehicles[0]
     try:
         await _airborne(cl, srv, autopilot)
+        v.params["COM_OF_LOSS_T" if autopilot == "px4" else "GUID_TIMEOUT"] = 5.0  # a loaded CI box stalls streams
         await _offboard(cl, autopilot)
         await _stream(cl, 1.0, 6.0, 0.0, frame=M.MAV_FRAME_BODY_NED)
         vel = srv.state[0, 3] * np.array([math.cos(srv.state[0, 2]), math.sin(srv.state[0, 2])])
@@ -359,6 +360,11 @@ async def test_setpoint_masks_and_frames(sitl_factory, autopilot):
         await _stream(cl, 1.5, 0.0, 0.0, yaw=-math.pi / 2, mask=P.TYPEMASK_VELOCITY_YAW)
         assert srv.state[0, 2] == pytest.approx(3 * math.pi / 2, abs=0.05)
         # velocity + yaw rate: 1 rad/s for ~2 s simulated turns by ~2 rad
+        _sp(cl, 0.0, 0.0, yaw_rate=1.0)
+        for _ in range(100):
+            if v.setpoint is not None and v.setpoint.yaw_rate_rad_s == 1.0:
+                break
+            await asyncio.sleep(0.005)
         h0 = srv.state[0, 2]
         s0 = srv.step_index
         await _stream(cl, 0.5, 0.0, 0.0, yaw_rate=1.0)
