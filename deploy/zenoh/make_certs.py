@@ -36,8 +36,9 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-HERE = Path(__file__).resolve().parent
 MONITOR = "monitor"
+#: Zenoh discards longer messages before reassembly (default 1 GiB; a state sample is 64 B)
+MAX_MESSAGE_BYTES = 16 << 20
 
 
 def client_cn(identity: int | str) -> str:
@@ -168,7 +169,7 @@ def router_config(paths: dict[str, Path], port: int, n_uav: int, host: str = "12
         "mode": "router",
         "listen": {"endpoints": [f"tls/{host}:{port}"]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tls": {
+        "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES}, "tls": {
             "root_ca_certificate": str(paths["ca"]),
             "listen_certificate": str(paths["router"]),
             "listen_private_key": str(paths["router_key"]),
@@ -187,7 +188,7 @@ def agent_config(out_dir: str | Path, port: int, host: str = "127.0.0.1") -> dic
         "mode": "client",
         "connect": {"endpoints": [f"tls/{host}:{port}"]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": {
+        "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES}, "tls": {
             "root_ca_certificate": str(out / "ca.pem"),
             "connect_certificate": str(out / "client-{id}.pem"),
             "connect_private_key": str(out / "client-{id}.key"),

@@ -166,3 +166,25 @@ def test_check_never_raises_anything_but_a_listed_drop(key_id, payload):
     else:
         assert isinstance(s, StateSample) and str(s.sender_id) == key_id
         assert max(abs(s.pos_ned_m[0]), abs(s.pos_ned_m[1])) <= wire.MAX_POS_M
+
+
+async def test_a_giant_message_is_refused_by_zenoh_and_the_link_survives(request):
+    """Beyond MAX_ZENOH_MESSAGE_BYTES Zenoh itself discards the message before reassembly
+    (no memory spent on it, not counted here); the sender's link and real samples go on."""
+    from uavbridge.runtime.bus import MAX_ZENOH_MESSAGE_BYTES
+
+    swarm = swarm_name(request.node.nodeid)
+    port = free_tcp_port()
+    async with receiver(swarm, port=port) as r:
+        net = raw_session(port)
+        try:
+            net.put(vehicle_key(swarm, VICTIM), encode(FIRST))
+            await until(lambda: VICTIM in r.agent.latest_heard)
+            received = r.bus.received
+            net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, 11, 1100)) + bytes(2 * MAX_ZENOH_MESSAGE_BYTES))
+            net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, 12, 1200)))
+            await until(lambda: r.agent.latest_heard[VICTIM].seq == 12, timeout_s=10.0)
+            assert r.bus.received == received + 1 and not r.bus.drops and not r.loop_errors
+            assert [s.seq for s in r.heard] == [10, 12]
+        finally:
+            net.close()

@@ -19,7 +19,8 @@ station), so that one template serves every vehicle with its own certificate
 Hostile input never reaches a listener: the bus subscribes to everything under
 ``uavbridge/<swarm>/`` and drops, counted in :attr:`Bus.drops` by the reasons of
 :data:`uavbridge.runtime.wire.DROP_REASONS`, payloads over ``MAX_PAYLOAD_BYTES`` (by
-size, in the Zenoh thread, before copying), samples that do not decode or are
+size, in the Zenoh thread, before copying; Zenoh itself refuses to reassemble messages
+over :data:`MAX_ZENOH_MESSAGE_BYTES` in the default configuration and the shipped ones), samples that do not decode or are
 implausible, keys that are not a vehicle's state key ("bad_key": other paths, ids that are
 not a plain integer 1..65535), samples whose sender is not the key's vehicle ("spoofed"),
 samples sent more than :attr:`BusConfig.max_future_s` ahead of this machine's clock
@@ -64,6 +65,9 @@ def alive_key(swarm: str, uav_id: int | str) -> str:
     return f"{ROOT}/{swarm}/alive/{uav_id}"
 
 
+#: Zenoh itself discards (uncounted; the link stays up) messages longer than this before
+#: reassembling them (its default is 1 GiB); shorter oversized payloads are counted here
+MAX_ZENOH_MESSAGE_BYTES = 16 << 20
 _ID = re.compile(r"[1-9][0-9]{0,4}")  # what state_key writes for a u16 sender id; no "03", "+3", "3_0"
 IDENTITY = "{id}"
 
@@ -155,7 +159,8 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
         except Exception as exc:  # zenoh raises ZError with the parser's message
             raise BusError(f"--zenoh-config {path}: {zenoh_error_line(exc)}") from None
     conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}},
-            "listen": {"endpoints": list(bc.listen)}}
+            "listen": {"endpoints": list(bc.listen)},
+            "transport": {"link": {"rx": {"max_message_size": MAX_ZENOH_MESSAGE_BYTES}}}}
     if bc.connect:
         conf["connect"] = {"endpoints": list(bc.connect)}
     return zenoh.Config.from_json5(json.dumps(conf))
