@@ -291,3 +291,20 @@ async def test_faulty_flight_is_the_same_whatever_the_take_off_took():
         runs.append((dict(a.faults.counts), dict(a.drops), a.log.leader_age_ms, a.log.cmd, a.log.holding))
     assert runs[0] == runs[1]
     assert runs[0][0]["lost"] > 0 and runs[0][0]["duplicated"] > 0
+
+
+async def test_failsafe_announced_on_a_healthy_link_is_re_engaged_once():
+    """No telemetry gap, but the vehicle's STATUSTEXT says its setpoint-loss failsafe fired
+    (the agent's setpoints were late, e.g. a stalled computer): re-engage, not a pilot."""
+    a, link, bus = follower(6)
+    await fly_steps(a, link, range(0, 1000, STEP_MS))
+    link.mode = "hold"
+    link.status_texts.append((time.monotonic(), 4, "Failsafe: offboard lost, holding"))
+    await fly_steps(a, link, [1000])
+    await asyncio.wait_for(a._recovery_task, 5)
+    assert ["failsafe", "hold"] in [e[1:] for e in a.events] and link.mode == "offboard"
+    await fly_steps(a, link, range(1100, 1500, STEP_MS))
+    assert not a.done.is_set()
+    link.mode = "posctl"  # a pilot, later: the old failsafe text does not count again
+    await fly_steps(a, link, [1500])
+    assert a.outcome == "left_offboard:posctl" and link.calls.count("start_offboard") == 1

@@ -105,3 +105,11 @@ def test_rows_flag_and_table():
     assert md[0].startswith("| row | fault | outcome") and md[2].startswith("| none | no fault (baseline) | arrived |")
     assert md[2].rstrip(" |").endswith("pass")
     assert "1,2,3,4,6: leader_done, on ground; 5: success, on ground" in md[2]
+
+
+def test_the_swarm_must_keep_flying_up_to_30_percent():
+    """A row whose flight ended early in a defined but failed state (every vehicle left
+    offboard) fails where the issue expects the swarm to keep flying."""
+    s, a = flight(outcomes={i: "left_offboard:hold" for i in range(1, 7)})
+    assert failed(verdict("delay300", s, a)) == ["arrived"]
+    assert verdict("loss50", s, a).passed and verdict("loss50", s, a).outcome == "left_offboard:hold"

@@ -491,6 +491,7 @@ class Agent:
         self._recovering = False
         self._recovery_task: asyncio.Task | None = None
         self._rejoining = False
+        self._failsafe_text_t = -math.inf  # the last failsafe STATUSTEXT acted on (monotonic s)
         self._left: set[int] = set()  # agents whose liveliness token went away
         #: with faults: samples heard before the first controlled step (drawn once it is known)
         self._pre_k0: collections.deque[StateSample] = collections.deque(maxlen=256)
@@ -628,7 +629,9 @@ class Agent:
                 return
             self.k0_ms = self.now_ms
             while self._pre_k0:
-                self._inject(self._pre_k0.popleft())
+                s = self._pre_k0.popleft()
+                if self.now_ms - s.stamp_ms <= self.ac.stale_ms:  # older ones would be dropped as stale
+                    self._inject(s)
         steps = int(round((self.now_ms - self.k0_ms) / (self.cfg.kin.dt_s * 1000)))
         state = state_from_telemetry(tel)
         if self.role == LEADER and steps > 0:
@@ -639,6 +642,11 @@ class Agent:
         if self._vehicle_lost(tel, steps):
             return
         if not in_offboard:
+            if not self._recovering and self._failsafe_announced():
+                # the vehicle says its setpoint-loss failsafe fired (our setpoints were late:
+                # a stalled computer, a link that was out): not a pilot, re-engage
+                self._recovering = True
+                self._recovery_task = asyncio.ensure_future(self._recover())
             if self._recovering:  # a failsafe during a link outage: re-engaging offboard
                 await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
                 return
@@ -759,6 +767,26 @@ class Agent:
         except (IndexError, TypeError, ValueError):
             return ""
         return str(text) if time.monotonic() - float(t) <= within_s else ""
+
+    def _failsafe_announced(self, within_s: float = 3.0) -> bool:
+        """A STATUSTEXT announcing a failsafe came in the last ``within_s`` (wall), newer
+        than the last one acted on."""
+        texts = getattr(self.link, "status_texts", None)
+        if not texts:
+            return False
+        now = time.monotonic()
+        for item in reversed(texts):
+            try:
+                t, _sev, text = item
+                t = float(t)
+            except (TypeError, ValueError):
+                continue
+            if now - t > within_s or t <= self._failsafe_text_t:
+                return False
+            if "failsafe" in str(text).lower():
+                self._failsafe_text_t = t
+                return True
+        return False
 
     def _watch_link(self) -> None:
         """On every telemetry: a gap in the vehicle clock (or a silence the wall-clock

@@ -10,6 +10,7 @@ and is judged against the issue's expectations:
   reported, not judged on it);
 * no follower flew a step on a stale leader state (each follower's per-step log: either
   a zero-velocity hold or a leader state no older than ``stale_ms``);
+* the leader still reaches the goal, except at 50 % loss and when the leader is killed;
 * row-specific: the killed follower rejoins; the followers detect a killed leader, hold
   and land ("leader_lost"); the silenced vehicle's failsafe holds and the agent re-engages
   offboard; a rebooted vehicle / a vehicle collision is reported as an outcome.
@@ -59,13 +60,15 @@ class Row:
     #: the issue requires no inter-vehicle collision in this row
     no_collision: bool = True
     expect: str = "defined"  # row-specific check, see _checks
+    #: the fault must not stop the leader reaching the goal (the swarm keeps flying)
+    arrive: bool = True
 
 
 ROWS: tuple[Row, ...] = (
-    Row("none", "no fault (baseline)", expect="arrived"),
+    Row("none", "no fault (baseline)"),
     Row("loss10", "Zenoh sample loss 10 %", ("--inject-loss", "0.1")),
     Row("loss30", "Zenoh sample loss 30 %", ("--inject-loss", "0.3")),
-    Row("loss50", "Zenoh sample loss 50 %", ("--inject-loss", "0.5"), no_collision=False),
+    Row("loss50", "Zenoh sample loss 50 %", ("--inject-loss", "0.5"), no_collision=False, arrive=False),
     Row("delay100", "Zenoh delay 100 ms", ("--inject-delay", "0.1")),
     Row("delay300", "Zenoh delay 300 ms", ("--inject-delay", "0.3")),
     Row("jitter", "Zenoh jitter 0-300 ms", ("--inject-jitter", "0.3")),
@@ -73,7 +76,8 @@ ROWS: tuple[Row, ...] = (
     Row("duplicate", "Zenoh duplication 20 %", ("--inject-duplicate", "0.2")),
     Row("follower_kill", "follower 3 killed @60, restarted @110", ("--processes", "--chaos", "kill:3@60,restart:3@110"),
         expect="rejoin"),
-    Row("leader_kill", "leader killed @80", ("--processes", "--chaos", "kill:{leader}@80"), expect="leader_lost"),
+    Row("leader_kill", "leader killed @80", ("--processes", "--chaos", "kill:{leader}@80"), expect="leader_lost",
+        arrive=False),
     Row("silence", "MAVLink link of 2 silent 2 s @60", ("--chaos", "silence:2@60:2.0"), realtime=True,
         expect="failsafe_recovered"),
     Row("reboot", "vehicle 4 rebooted @60", ("--chaos", "reboot:4@60"), expect="rebooted"),
@@ -250,11 +254,10 @@ def _checks(row: Row, summary: dict, outcomes: dict[str, str], landed: dict[str,
     c.append(("no follower flew on a stale leader state", res.stale_steps == 0,
               f"{res.stale_steps} steps" + (f" ({res.holds} held)" if res.holds else "")))
     names = {i: [e[1] for e in ev] for i, ev in events.items()}
-    if row.expect == "arrived":
+    if row.arrive:
         c.append(("arrived", res.outcome == "arrived", res.outcome))
-    elif row.expect == "rejoin":
+    if row.expect == "rejoin":
         c.append(("killed follower rejoined", "rejoined" in names.get("3", []), str(names.get("3", []))[:80]))
-        c.append(("the others flew on", outcomes[str(leader_id)] == "success", outcomes[str(leader_id)]))
     elif row.expect == "leader_lost":
         fol = [i for i in outcomes if int(i) != leader_id]
         ok = all(outcomes[i] == "leader_lost" and "leader_stale" in names.get(i, []) for i in fol)
