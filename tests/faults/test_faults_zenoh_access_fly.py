@@ -12,18 +12,17 @@ import sys
 
 import pytest
 
-from uavbridge.runtime import cli_agent, cli_common, cli_fly
+from uavbridge.runtime import cli_common
 
 from zenoh_helpers import free_tcp_port, make_deployment, router_process
 
 N_UAV = 6  # the built-in scenarios' swarm
 
-#: the {id} plumbing of the CLIs (cli_common.bus_config(identity=), cli_agent passes its
-#: --id, cli_fly "monitor" in --processes): requested from their owners in issue 7. Until it
-#: lands the flight fails at once (BusError: {id} without an identity) and this is an
-#: expected failure; remove the marker with it.
-PLUMBED = ("identity" in inspect.signature(cli_common.bus_config).parameters
-           and "identity=" in inspect.getsource(cli_agent) and "identity=" in inspect.getsource(cli_fly))
+#: the {id} plumbing: cli_agent (its --id) and cli_fly ("monitor" in --processes) pass the
+#: identity once cli_common.bus_config takes one (requested from its owner in issue 7; it must
+#: also check the expanded path, not the raw {id} one). Until then the flight fails at once
+#: (one line: {id} without an identity) and this is an expected failure; drop the marker then.
+PLUMBED = "identity" in inspect.signature(cli_common.bus_config).parameters
 
 
 @pytest.mark.expensive
