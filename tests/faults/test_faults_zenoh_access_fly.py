@@ -26,7 +26,7 @@ PLUMBED = "identity" in inspect.signature(cli_common.bus_config).parameters
 
 
 @pytest.mark.expensive
-@pytest.mark.xfail(not PLUMBED, reason="{id} identity not yet passed by cli_agent/cli_fly", strict=True)
+@pytest.mark.xfail(not PLUMBED, reason="cli_common.bus_config takes no {id} identity yet", strict=True)
 def test_fly_processes_through_an_mtls_acl_router(tmp_path):
     port = free_tcp_port()
     dep = make_deployment(tmp_path / "certs", N_UAV, port)
