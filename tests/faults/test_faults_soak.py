@@ -27,6 +27,13 @@ def test_edges_compare_first_and_last_fifth_and_verdict_catches_growth():
     creep = [_sample(10.0 * k, 300.0, [1000.0 * (1 + k)] * 50, [100.0 * (1 + k // 5)] * 50) for k in range(10)]
     v = soak.verdict(soak.edge_figures(creep))
     assert v["rss_ok"] and not v["tick_ok"] and not v["state_age_ok"] and not v["pass"]
+    # ages in whole periods: 2 % of end rows one period late flips the p99, the mean shows how little
+    late = [_sample(10.0 * k, 300.0, [1000.0] * 50, [100.0] * (49 if k >= 8 else 50) + ([200.0] if k >= 8 else []))
+            for k in range(10)]
+    e = soak.edge_figures(late)
+    assert e["start"]["state_age_over_period_frac"] == 0.0 and e["end"]["state_age_over_period_frac"] == 0.02
+    assert e["ratios"]["state_age_mean_ms"] == pytest.approx(1.02)
+    assert e["end"]["load1"] is None  # (no load recorded in these samples)
     # no rows at all: no evidence, no pass
     empty = [_sample(10.0 * k, 300.0, [], []) for k in range(5)]
     assert not soak.verdict(soak.edge_figures(empty))["pass"]

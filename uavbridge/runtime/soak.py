@@ -12,7 +12,10 @@ and Zenoh latency (publish -> receive, p50/p99), with the machine's 1-min load a
 shared machine's load explains latency noise); each sample prints a progress line.
 
 At the end: the first and last 20 % of the run side by side (RSS, p99 tick latency, state
-age p99 and max, bus p99) with end/start ratios, and a linear fit of RSS (MiB/h).
+age p99, max and mean, the share of rows older than one control period, bus p99, load)
+with end/start ratios, and a linear fit of RSS (MiB/h). In real time the state age comes
+in whole 100 ms periods, so its p99 can only jump (100 -> 200 ms when 1 % of rows are a
+period late, e.g. while the machine is starved); the mean and the late share show how much.
 Verdict: pass when RSS grew less than 10 % + 20 MiB and the p99 tick latency and the p99
 state age end/start ratios are below 1.5. ``--json FILE`` writes every sample and the
 verdict, ``--plot FILE`` a PNG of RSS, p99 tick and state age against time.
@@ -74,7 +77,7 @@ def _ratio(end: float | None, start: float | None) -> float | None:
     return end / start
 
 
-def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION) -> dict:
+def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION, period_ms: float = 100.0) -> dict:
     """Start (first ``fraction`` of the run, by time) vs end (last ``fraction``) figures:
     mean RSS, pooled p99 tick latency, pooled p99 and max state age, pooled bus p99.
 
@@ -94,7 +97,14 @@ def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION) -> dict:
     def figs(ss: list[dict]) -> dict:
         ticks, ages, bus = pooled(ss, "ticks_us"), pooled(ss, "ages_ms"), pooled(ss, "bus_us")
         sitl = [s["sitl_rss_mib"] for s in ss if s.get("sitl_rss_mib") is not None]
+        loads = [s["load1"] for s in ss if s.get("load1") is not None]
         return {"rss_mib": float(np.mean([s["rss_mib"] for s in ss])),
+                "state_age_mean_ms": float(np.mean(ages)) if ages else None,
+                # ages come in whole control periods (100 ms) in real time: the share of
+                # rows older than one period says more than a p99 that can only jump
+                "state_age_over_period_frac": (float(np.mean(np.asarray(ages) > period_ms + 1e-6))
+                                               if ages else None),
+                "load1": float(np.mean(loads)) if loads else None,
                 "sitl_rss_mib": float(np.mean(sitl)) if sitl else None,
                 "tick_p50_us": _pct(ticks, 50), "tick_p99_us": _pct(ticks, 99),
                 "state_age_p99_ms": _pct(ages, 99), "state_age_max_ms": (float(max(ages)) if ages else None),
@@ -103,7 +113,7 @@ def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION) -> dict:
 
     start, end = figs(first), figs(last)
     ratios = {k: _ratio(end[k], start[k]) for k in ("rss_mib", "tick_p99_us", "state_age_p99_ms",
-                                                  "state_age_max_ms", "bus_p99_us")}
+                                                  "state_age_max_ms", "state_age_mean_ms", "bus_p99_us")}
     return {"start": start, "end": end, "ratios": ratios}
 
 
@@ -259,7 +269,8 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
             bus.remove_state_listener(on_sample)
         take_sample()
     raw_of = {**first_raw, **dict(last_raw)}
-    edges = edge_figures([{**smp, **raw_of.get(k, {})} for k, smp in enumerate(samples)])
+    edges = edge_figures([{**smp, **raw_of.get(k, {})} for k, smp in enumerate(samples)],
+                         period_ms=cfg.kin.dt_s * 1000.0)
     out = {"minutes": args.minutes, "sample_s": args.sample_s, "speed": args.speed, "controller": name,
            "scenarios": [sc.name for sc in scenarios], "flights": flights, **edges,
            "rss_slope_mib_h": rss_slope_mib_h(samples), "verdict": verdict(edges),
@@ -325,7 +336,9 @@ def _print_table(r: dict, f) -> None:
     rows = [("RSS (MiB)", "rss_mib", "{:.1f}"), ("SITL RSS (MiB)", "sitl_rss_mib", "{:.1f}"),
             ("tick p50 (us)", "tick_p50_us", "{:.0f}"), ("tick p99 (us)", "tick_p99_us", "{:.0f}"),
             ("state age p99 (ms)", "state_age_p99_ms", "{:.0f}"), ("state age max (ms)", "state_age_max_ms", "{:.0f}"),
-            ("bus p99 (us)", "bus_p99_us", "{:.0f}")]
+            ("state age mean (ms)", "state_age_mean_ms", "{:.1f}"),
+            ("rows > 1 period", "state_age_over_period_frac", "{:.2%}"),
+            ("bus p99 (us)", "bus_p99_us", "{:.0f}"), ("load avg (1 min)", "load1", "{:.1f}")]
     f.write(f"  {'':20s} {'start (first 20 %)':>19s} {'end (last 20 %)':>16s} {'end/start':>10s}\n")
     for label, k, fmt in rows:
         f.write(f"  {label:20s} {v(st.get(k), fmt):>19s} {v(en.get(k), fmt):>16s} {v(ra.get(k), '{:.2f}'):>10s}\n")
@@ -358,7 +371,10 @@ def plot(r: dict, path: str | Path) -> None:
     axes[1].plot(t_min, series("tick_p99_us"), label="p99")
     axes[1].plot(t_min, series("tick_p50_us"), label="p50")
     axes[1].set_ylabel("tick latency (µs)")
-    axes[1].legend(loc="best", fontsize=8)
+    axes[1].legend(loc="upper left", fontsize=8)
+    load = axes[1].twinx()
+    load.plot(t_min, series("load1"), color="grey", alpha=0.4, lw=1)
+    load.set_ylabel("load avg (1 min)", color="grey")
     axes[2].plot(t_min, series("state_age_p99_ms"), label="p99")
     axes[2].plot(t_min, series("state_age_max_ms"), label="max", alpha=0.6)
     axes[2].set_ylabel("neighbour state age (ms)")
