@@ -411,7 +411,7 @@ class AgentResult:
     bus_latency_us: list[float] = field(default_factory=list)  # receive - send wall clock, per sample
     #: [[stamp_ms (vehicle clock), event, detail], ...] as emitted through Agent._event
     events: list[list] = field(default_factory=list)
-    faults: dict[str, int] = field(default_factory=dict)  # FaultInjector.counts: offered, lost, jittered, ...)
+    faults: dict[str, int] = field(default_factory=dict)  # FaultInjector.counts (offered, lost, jittered, ...)
 
     def to_json(self) -> dict:
         return {"uav_id": self.uav_id, "role": self.role, "outcome": self.outcome, "steps": self.steps,
