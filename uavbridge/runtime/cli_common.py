@@ -12,7 +12,7 @@ from uavbridge.commands.common import make_controller
 from uavbridge.config import Config
 from uavbridge.errors import UserError
 from uavbridge.leader import LeaderController
-from uavbridge.runtime.bus import BusConfig
+from uavbridge.runtime.bus import BusConfig, BusError, zenoh_config
 from uavbridge.runtime.faults import FaultConfig
 from uavbridge.scenario import Scenario, ScenarioError, resolve_one
 
@@ -59,13 +59,24 @@ def fault_config(args: argparse.Namespace) -> FaultConfig:
 
 
 def bus_config(args: argparse.Namespace, swarm: str, listen: tuple[str, ...] = ("tcp/127.0.0.1:0",),
-               connect: tuple[str, ...] = ()) -> BusConfig:
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        raise UserError(f"--zenoh-config {args.zenoh_config}: no such file")
+               connect: tuple[str, ...] = (), identity: str | None = None) -> BusConfig:
+    """The bus configuration, checked before anything starts: the swarm name, the ``{id}``
+    identity (an agent's UAV id, ``monitor`` for a ground station; None: one process for
+    every agent) and ``--zenoh-config`` (``{id}`` expanded, the file exists and parses)."""
     try:
-        return BusConfig(swarm=swarm, zenoh_config_file=args.zenoh_config, listen=listen, connect=connect)
+        bc = BusConfig(swarm=swarm, zenoh_config_file=args.zenoh_config, listen=listen, connect=connect,
+                       identity=identity)
     except ValueError as exc:
-        raise UserError(f"--swarm: {exc}") from None
+        raise UserError(f"--swarm: {exc}" if "swarm" in str(exc) else f"identity: {exc}") from None
+    if bc.zenoh_config_file:
+        try:
+            path = bc.config_path()
+            if path is None or not path.is_file():
+                raise UserError(f"--zenoh-config {path}: no such file")
+            zenoh_config(bc)  # parse it now: a bad file is one line, not a failed flight
+        except BusError as exc:
+            raise UserError(str(exc)) from None
+    return bc
 
 
 def _shipped_policy() -> Path | None:
