@@ -410,15 +410,16 @@ def execute(args: argparse.Namespace) -> dict:
             raise UserError(f"--signing-key {args.signing_key}: {getattr(exc, 'strerror', None) or exc}") from None
     mission = Mission.from_scenario(sc, cfg)
     chaos = parse_chaos(args.chaos, mission.consensus.n_uav, args.processes)
+    swarm = args.swarm or f"fly{os.getpid()}x{random.randrange(1 << 30)}"
+    # the ground station's {id} identity in --processes; one process hosts every agent,
+    # which no per-vehicle identity describes
+    bus_cfg = bus_config_for(args, swarm, "monitor" if args.processes else None)
+    # every flag is checked: only now is anything written
     out_dir = Path(args.log) if args.log else Path("flight-logs") / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--log {out_dir}: {exc.strerror}") from None
-    swarm = args.swarm or f"fly{os.getpid()}x{random.randrange(1 << 30)}"
-    # the ground station's {id} identity in --processes; one process hosts every agent,
-    # which no per-vehicle identity describes
-    bus_cfg = bus_config_for(args, swarm, "monitor" if args.processes else None)
     plan = FlightPlan(args, cfg, sc, mission, controller, name, faults, lockstep, out_dir, bus_cfg, key, chaos)
     try:
         summary = asyncio.run(_fly(plan))
