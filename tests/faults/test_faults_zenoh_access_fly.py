@@ -5,28 +5,18 @@ to its own certificate (uav-<i>, monitor)."""
 
 from __future__ import annotations
 
-import inspect
 import json
 import subprocess
 import sys
 
 import pytest
 
-from uavbridge.runtime import cli_common
-
 from zenoh_helpers import free_tcp_port, make_deployment, router_process
 
 N_UAV = 6  # the built-in scenarios' swarm
 
-#: the {id} plumbing: cli_agent (its --id) and cli_fly ("monitor" in --processes) pass the
-#: identity once cli_common.bus_config takes one (requested from its owner in issue 7; it must
-#: also check the expanded path, not the raw {id} one). Until then the flight fails at once
-#: (one line: {id} without an identity) and this is an expected failure; drop the marker then.
-PLUMBED = "identity" in inspect.signature(cli_common.bus_config).parameters
-
 
 @pytest.mark.expensive
-@pytest.mark.xfail(not PLUMBED, reason="cli_common.bus_config takes no {id} identity yet", strict=True)
 def test_fly_processes_through_an_mtls_acl_router(tmp_path):
     port = free_tcp_port()
     dep = make_deployment(tmp_path / "certs", N_UAV, port)

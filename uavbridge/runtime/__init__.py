@@ -7,8 +7,9 @@ in-process swarm, flight summary), ``tlog`` (per-vehicle .tlog), and the CLI she
 ``cli_fly`` (``uavbridge fly --sitl``), ``cli_agent`` (``uavbridge agent``) and ``bench``
 (``uavbridge bench runtime``).
 
-Agents on separate computers: run a Zenoh router (``zenohd``, default port 7447) on a
-host every computer reaches, and start each agent with a Zenoh client configuration, e.g.
+Agents on separate computers: run a Zenoh router (``uavbridge router``, or ``zenohd``; TLS,
+mTLS and access control: deploy/zenoh) on a host every computer reaches, and start each
+agent with a Zenoh client configuration, e.g.
 ``router.json5`` = ``{mode: "client", connect: {endpoints: ["tcp/ROUTER_HOST:7447"]}}``::
 
     uavbridge agent --id 5 --mavlink udpin:0.0.0.0:14545 --scenario mission.json \\

@@ -3,7 +3,7 @@
 Runs on the vehicle's companion computer (or as one process of ``uavbridge fly
 --processes``): its own MAVLink link, its own Zenoh session. Agents on separate machines
 find each other through Zenoh endpoints (``--zenoh-connect tcp/HOST:7447`` to a
-``zenohd`` router or a peer) or a full ``--zenoh-config FILE``. SIGTERM / Ctrl-C lands.
+``uavbridge router`` (deploy/zenoh) or a peer) or a full ``--zenoh-config FILE``. SIGTERM / Ctrl-C lands.
 
 Crash-safe logs: ``--tlog FILE`` records the MAVLink link in both directions, ``--jsonl
 FILE`` the per-step rows and lifecycle events; both are appended one record per write
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import inspect
 import json
 import logging
 import signal
@@ -44,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh listen endpoint (repeatable; default tcp/127.0.0.1:0)")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to (repeatable), e.g. a zenohd router")
+                   help="Zenoh endpoint to connect to (repeatable), e.g. a `uavbridge router`")
     p.add_argument("--expected", default=None, metavar="IDS", help="comma-separated ids to wait for before offboard")
     p.add_argument("--result", metavar="FILE", help="write the agent's result (JSON) here")
     p.add_argument("--tlog", metavar="FILE", help="MAVLink log of this link, both directions (appended)")
@@ -55,10 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def bus_config_for(args: argparse.Namespace, swarm: str, identity: str | None, *rest):
     """``cli_common.bus_config`` with this session's ``{id}`` identity (an agent: its UAV
-    id; the fly process's ground station: ``monitor``) once cli_common takes one."""
-    if identity is not None and "identity" in inspect.signature(cc.bus_config).parameters:
-        return cc.bus_config(args, swarm, *rest, identity=identity)
-    return cc.bus_config(args, swarm, *rest)
+    id; the fly process's ground station: ``monitor``; None: one session for every agent)."""
+    return cc.bus_config(args, swarm, *rest, identity=identity)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -627,6 +628,7 @@ class _Flight:
         self.restarted: set[int] = set()
         self.gcs: GroundStation | None = None
         self.gcs_landing: dict[str, str] = {}
+        self.bus_drops: dict[str, int] = {}  # this process's Zenoh session (drop reason -> count)
         self.drill: ChaosDrill | None = None
         self.chaos_records: list[dict] = []
 
@@ -687,6 +689,7 @@ class _Flight:
             attach_agent_log(agent, w)
 
         async with Bus(plan.bus_cfg) as bus:
+            self.bus_drops = bus.drops
             self.start_drill(bus)
             res = await run_swarm(plan.mission, self.acs, plan.controller, open_link, plan.bus_cfg, self.stop,
                                   self.monitor, bus=bus, on_agent=on_agent)
@@ -762,6 +765,7 @@ class _Flight:
 
         self.intr.on_abort.append(kill_all)
         async with Bus(bus_cfg) as bus:
+            self.bus_drops = bus.drops
             bus.add_state_listener(self.monitor.on_sample)
             self.start_drill(bus)
             try:
@@ -875,6 +879,7 @@ def _summary(plan: FlightPlan, flight: _Flight, t0: float, cpu0: float, wall: fl
              if (out_dir / f"vehicle_{i}.tlog").exists()}
     summary.update({"scenario": plan.sc.name, "controller": plan.name, "lockstep": plan.lockstep, "speed": speed,
                     "kf": not args.no_kf, "inject_loss": plan.faults.loss, "inject_delay_s": plan.faults.delay_s,
+                    "faults": dataclasses.asdict(plan.faults), "bus_drops": dict(flight.bus_drops),
                     "wall_s": time.monotonic() - t0, "flight_wall_s": wall, "log_dir": str(out_dir),
                     "tlogs": tlogs, "gcs_tlog": str(out_dir / "gcs.tlog"),
                     "jsonl": {str(i): str(out_dir / f"agent_{i}.jsonl") for i in range(1, n + 1)
