@@ -308,3 +308,21 @@ async def test_failsafe_announced_on_a_healthy_link_is_re_engaged_once():
     link.mode = "posctl"  # a pilot, later: the old failsafe text does not count again
     await fly_steps(a, link, [1500])
     assert a.outcome == "left_offboard:posctl" and link.calls.count("start_offboard") == 1
+
+
+async def test_forged_far_future_sample_moves_nothing():
+    """A sample stamped far in the receiver's future (a forged one on the leader's key) is
+    dropped before it can end the flight (leader DONE), mark a vehicle ready or satisfy
+    the lockstep sync; the leader's genuine samples still get through afterwards."""
+    agent, link, _bus = follower(1)
+    lead = agent.mission.consensus.leader_id
+    await fly_steps(agent, link, [1000])
+    before = (dict(agent.heard_stamp), set(agent.ready_ids))
+    forged = sample(lead, 1000 + A.MAX_FUTURE_MS + 100, seq=10**6,
+                    flags=Flags.LEADER | Flags.DONE | Flags.READY | Flags.FAILED)
+    agent.on_sample(forged, 0)
+    assert agent.drops["implausible"] == 1
+    assert agent.leader_done is None and not agent.done.is_set()
+    assert (dict(agent.heard_stamp), set(agent.ready_ids)) == before
+    await fly_steps(agent, link, [1100, 1200])
+    assert agent.latest_heard[lead].stamp_ms == 1200 and not agent.done.is_set()

@@ -64,7 +64,7 @@ from uavbridge.models.world import empty_world, out_of_bounds
 from uavbridge.runtime.bus import Bus, VehiclePublisher
 from uavbridge.runtime.estimator import KfConfig, make_estimator
 from uavbridge.runtime.faults import FaultConfig, FaultInjector
-from uavbridge.runtime.wire import Flags, SequenceGate, StateSample, WireError
+from uavbridge.runtime.wire import MAX_FUTURE_MS, Flags, SequenceGate, StateSample, WireError
 from uavbridge.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -499,6 +499,11 @@ class Agent:
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
         if s.sender_id == self.ac.uav_id:
+            return
+        if self.now_ms and s.stamp_ms - self.now_ms > MAX_FUTURE_MS:
+            # a forged far-future stamp must not move the lockstep sync, the start barrier
+            # or the leader's DONE before the sequence gate refuses it
+            self.drops["implausible"] += 1
             return
         self.heard_ever.add(s.sender_id)
         self.heard_flags[s.sender_id] = (s.stamp_ms, s.flags)
