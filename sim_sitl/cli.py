@@ -17,7 +17,7 @@ from pathlib import Path
 from sim_sitl.config import LOCKSTEP, REALTIME, SitlConfig
 from uavbridge.config import ConfigError
 from uavbridge.errors import UserError
-from uavbridge.mavlink.protocol import ARDUPILOT, PX4, load_key_file
+from uavbridge.mavlink.protocol import ARDUPILOT, PX4, signing_key_from_flag
 from uavbridge.scenario import ScenarioError, resolve_one
 
 log = logging.getLogger(__name__)
@@ -51,12 +51,7 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
         raise UserError(f"--home: expected LAT,LON,ALT, got {args.home!r}") from None
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
         raise UserError("--home: latitude/longitude out of range")
-    key = None
-    if args.signing_key_file:
-        try:
-            key = load_key_file(args.signing_key_file)
-        except (OSError, ValueError) as exc:
-            raise UserError(f"--signing-key-file: {exc}") from None
+    key = signing_key_from_flag(args.signing_key_file, "--signing-key-file") if args.signing_key_file else None
     try:
         return SitlConfig(n_vehicles=args.vehicles, autopilot=args.autopilot, host=args.host,
                           api_port_base=args.api_port_base, gcs_port=args.gcs_port or None,

@@ -472,20 +472,11 @@ class MavlinkLink:
         p = (list(params) + [0.0] * 7)[:7]
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._acks[command] = fut
-        deadline = time.monotonic() + timeout_s
         try:
-            confirmation = 0
-            while True:
-                self._mav.command_long_send(self.target_system, self.target_component, command, confirmation, *p)
-                confirmation = min(confirmation + 1, 255)
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise LinkError(f"no COMMAND_ACK for command {command} within {timeout_s} s")
-                try:
-                    async with asyncio.timeout(min(retry_s, left)):
-                        return await asyncio.shield(fut)
-                except TimeoutError:
-                    continue
+            return await P.command_until_ack(
+                lambda c: self._mav.command_long_send(self.target_system, self.target_component, command, c, *p),
+                fut, timeout_s, retry_s,
+                lambda: LinkError(f"no COMMAND_ACK for command {command} within {timeout_s} s"))
         finally:
             if self._acks.get(command) is fut:
                 del self._acks[command]

@@ -7,6 +7,7 @@ that turns one UDP payload into decoded messages plus drop counters, never raisi
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import math
@@ -247,6 +248,36 @@ def load_key_file(path: str) -> bytes:
     return hashlib.sha256(text).digest()
 
 
+def signing_key_from_flag(path: str, flag: str) -> bytes:
+    """:func:`load_key_file` for a command-line flag: a bad file is one UserError line."""
+    from uavbridge.errors import UserError
+
+    try:
+        return load_key_file(path)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{flag} {path}: {getattr(exc, 'strerror', None) or exc}") from None
+
+
+async def command_until_ack(send: Callable[[int], None], ack: asyncio.Future, timeout_s: float, retry_s: float,
+                            timeout_error: Callable[[], Exception]) -> int:
+    """COMMAND_LONG retransmission as MAVLink specifies it: ``send(confirmation)`` with
+    confirmation 0, 1, 2, ... every ``retry_s`` until ``ack`` (set by the receive path with
+    the final COMMAND_ACK's MAV_RESULT) resolves; ``timeout_error()`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    confirmation = 0
+    while True:
+        send(confirmation)
+        confirmation = min(confirmation + 1, 255)
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise timeout_error()
+        try:
+            async with asyncio.timeout(min(retry_s, left)):
+                return await asyncio.shield(ack)
+        except TimeoutError:
+            continue
+
+
 @dataclass
 class RxCounters:
     """Receive-side robustness counters of one codec (monotonic)."""
@@ -329,4 +360,4 @@ def finite(*values: float) -> bool:
 
 __all__ = [n for n in dir() if n.isupper() or n in (
     "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "Codec", "new_codec", "setup_signing",
-    "load_key_file", "RxCounters", "parse_datagram", "finite", "integral")]
+    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "finite", "integral")]

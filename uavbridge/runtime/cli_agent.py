@@ -23,7 +23,7 @@ from pathlib import Path
 
 from uavbridge.config import Config
 from uavbridge.errors import UserError
-from uavbridge.mavlink.protocol import load_key_file
+from uavbridge.mavlink.protocol import signing_key_from_flag
 from uavbridge.runtime import cli_common as cc
 from uavbridge.runtime.agents import LEADER, Agent, AgentConfig, Mission
 from uavbridge.runtime.bus import Bus, BusError
@@ -83,12 +83,7 @@ def run(args: argparse.Namespace) -> int:
                      lockstep=args.lockstep, expected_ids=expected)
     bus_cfg = bus_config_for(args, args.swarm or "default", str(args.id),
                              tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)), tuple(args.zenoh_connect))
-    key = None
-    if args.signing_key:
-        try:
-            key = load_key_file(args.signing_key)
-        except (OSError, ValueError) as exc:
-            raise UserError(f"--signing-key {args.signing_key}: {getattr(exc, 'strerror', None) or exc}") from None
+    key = signing_key_from_flag(args.signing_key, "--signing-key") if args.signing_key else None
     with contextlib.ExitStack() as files:
         try:
             tlog = files.enter_context(TlogWriter(args.tlog)) if args.tlog else None

@@ -295,21 +295,15 @@ class GroundStation:
         fut = asyncio.get_running_loop().create_future()
         key = (sysid, command)
         self._acks[key] = fut
-        deadline = time.monotonic() + timeout_s
+
+        def send(confirmation: int) -> None:
+            self._dest = dest
+            self._mav.command_long_send(sysid, 1, command, confirmation, *p)
+
         try:
-            confirmation = 0
-            while True:
-                self._dest = dest
-                self._mav.command_long_send(sysid, 1, command, confirmation, *p)
-                confirmation = min(confirmation + 1, 255)
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError(f"no COMMAND_ACK from vehicle {sysid} for command {command} in {timeout_s} s")
-                try:
-                    async with asyncio.timeout(min(retry_s, left)):
-                        return await asyncio.shield(fut)
-                except TimeoutError:
-                    continue
+            return await P.command_until_ack(
+                send, fut, timeout_s, retry_s,
+                lambda: TimeoutError(f"no COMMAND_ACK from vehicle {sysid} for command {command} in {timeout_s} s"))
         finally:
             if self._acks.get(key) is fut:
                 del self._acks[key]
@@ -403,12 +397,7 @@ def execute(args: argparse.Namespace) -> dict:
     if args.speed is not None and not (0 < args.speed <= 1000):
         raise UserError("--speed must be in (0, 1000]")
     lockstep = args.lockstep or args.speed is None
-    key = None
-    if args.signing_key:
-        try:
-            key = P.load_key_file(args.signing_key)
-        except (OSError, ValueError) as exc:
-            raise UserError(f"--signing-key {args.signing_key}: {getattr(exc, 'strerror', None) or exc}") from None
+    key = P.signing_key_from_flag(args.signing_key, "--signing-key") if args.signing_key else None
     mission = Mission.from_scenario(sc, cfg)
     chaos = parse_chaos(args.chaos, mission.consensus.n_uav, args.processes)
     swarm = args.swarm or f"fly{os.getpid()}x{random.randrange(1 << 30)}"
