@@ -33,6 +33,8 @@ def test_edges_compare_first_and_last_fifth_and_verdict_catches_growth():
     e = soak.edge_figures(late)
     assert e["start"]["state_age_over_period_frac"] == 0.0 and e["end"]["state_age_over_period_frac"] == 0.02
     assert e["ratios"]["state_age_mean_ms"] == pytest.approx(1.02)
+    assert e["ratios"]["state_age_p99_ms"] == pytest.approx(2.0)  # the p99 jumped a whole period ...
+    assert soak.verdict(e)["state_age_ok"] and soak.verdict(e)["pass"]  # ... which is no creep
     assert e["end"]["load1"] is None  # (no load recorded in these samples)
     # no rows at all: no evidence, no pass
     empty = [_sample(10.0 * k, 300.0, [], []) for k in range(5)]

@@ -16,7 +16,7 @@ age p99, max and mean, the share of rows older than one control period, bus p99,
 with end/start ratios, and a linear fit of RSS (MiB/h). In real time the state age comes
 in whole 100 ms periods, so its p99 can only jump (100 -> 200 ms when 1 % of rows are a
 period late, e.g. while the machine is starved); the mean and the late share show how much.
-Verdict: pass when RSS grew less than 10 % + 20 MiB and the p99 tick latency and the p99
+Verdict: pass when RSS grew less than 10 % + 20 MiB and the p99 tick latency and the mean
 state age end/start ratios are below 1.5. ``--json FILE`` writes every sample and the
 verdict, ``--plot FILE`` a PNG of RSS, p99 tick and state age against time.
 """
@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 MIB = 1024.0 * 1024.0
 RSS_GROWTH_FRACTION = 0.10  # verdict: RSS end - start < 10 % of start + 20 MiB
 RSS_GROWTH_SLACK_MIB = 20.0
-MAX_RATIO = 1.5  # verdict: p99 tick latency and p99 state age end/start
+MAX_RATIO = 1.5  # verdict: p99 tick latency and mean state age end/start
 EDGE_FRACTION = 0.2  # start = first 20 % of the run, end = last 20 %
 BUILTINS = ("open", "several", "symmetric-trap")
 
@@ -129,15 +129,18 @@ def rss_slope_mib_h(samples: list[dict]) -> float | None:
 
 
 def verdict(edges: dict) -> dict:
-    """pass = RSS growth < 10 % + 20 MiB and p99 tick / p99 state age end/start < 1.5
-    (a ratio that cannot be computed fails: no data is no evidence)."""
+    """pass = RSS growth < 10 % + 20 MiB and p99 tick / mean state age end/start < 1.5
+    (a ratio that cannot be computed fails: no data is no evidence). State age is judged
+    by its mean: in real time ages come in whole 100 ms periods, so a p99 can only jump
+    (100 -> 200 ms once 1 % of rows are a period late, e.g. one starved minute), while a
+    creep moves the whole distribution and so the mean."""
     st, en, r = edges["start"], edges["end"], edges["ratios"]
     if not st:
         return {"rss_ok": False, "tick_ok": False, "state_age_ok": False, "pass": False}
     growth = en["rss_mib"] - st["rss_mib"]
     rss_ok = growth < RSS_GROWTH_FRACTION * st["rss_mib"] + RSS_GROWTH_SLACK_MIB
     tick_ok = r["tick_p99_us"] is not None and r["tick_p99_us"] < MAX_RATIO
-    age_ok = r["state_age_p99_ms"] is not None and r["state_age_p99_ms"] < MAX_RATIO
+    age_ok = r["state_age_mean_ms"] is not None and r["state_age_mean_ms"] < MAX_RATIO
     return {"rss_growth_mib": growth, "rss_limit_mib": RSS_GROWTH_FRACTION * st["rss_mib"] + RSS_GROWTH_SLACK_MIB,
             "rss_ok": bool(rss_ok), "tick_ok": bool(tick_ok), "state_age_ok": bool(age_ok),
             "max_ratio": MAX_RATIO, "pass": bool(rss_ok and tick_ok and age_ok)}
