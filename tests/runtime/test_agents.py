@@ -138,3 +138,25 @@ def test_cores_are_the_shared_models():
     for i in m.consensus.follower_ids:
         dec = FollowerCore(cfg, m, i).decide(state[i - 1], scan[i - 1], heard)
         np.testing.assert_allclose(dec.cmd, cmd_all[0, i - 1], atol=1e-9)
+
+
+def test_onboard_policy_runs_on_one_torch_thread():
+    """The fly/agent CLI loads a td3-apf policy for batch-1 onboard inference on one torch
+    thread (torch's pool only adds tick-latency jitter there); other controllers leave torch alone."""
+    import argparse
+
+    import torch
+
+    from uavbridge.runtime import cli_common as cc
+    from uavbridge.scenario import builtin
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        args = argparse.Namespace(k_att=None, k_rep=None, policy=None)
+        cc.build_controller("apf", args, Config(), builtin("open"))
+        assert torch.get_num_threads() == 2
+        cc.build_controller("td3-apf", args, Config(), builtin("open"))
+        assert torch.get_num_threads() == cc.ONBOARD_TORCH_THREADS == 1
+    finally:
+        torch.set_num_threads(before)

@@ -97,6 +97,24 @@ def resolve_controller_name(args: argparse.Namespace) -> str:
     return "apf-escape"
 
 
+#: CHOICE: the onboard policy is a batch-1 forward pass per control step; torch's intra-op
+#: thread pool only adds jitter to it (and CPU): `uavbridge bench runtime --quick
+#: --controller td3-apf` measured tick p99 9.8 ms / 34 % of a core with torch's default
+#: threads, 2.5 ms / 25 % with one, on the 2-core build machine. deploy's C++ program and
+#: ONNX loader use one thread too.
+ONBOARD_TORCH_THREADS = 1
+
+
+def onboard_inference_threads() -> None:
+    """One torch thread for onboard inference (only if torch is loaded: an ONNX policy
+    never imports it)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != ONBOARD_TORCH_THREADS:
+        torch.set_num_threads(ONBOARD_TORCH_THREADS)
+
+
 def build_controller(name: str, args: argparse.Namespace, cfg: Config, sc: Scenario) -> LeaderController:
     """The leader's controller; td3-apf from a checkpoint, TorchScript or ONNX artefact."""
     if name != "td3-apf":
@@ -106,6 +124,7 @@ def build_controller(name: str, args: argparse.Namespace, cfg: Config, sc: Scena
     if args.policy is None and _shipped_policy() is None:
         raise UserError("td3-apf: no shipped policy in this build; give --policy FILE")
     ctl = make_controller("td3-apf", argparse.Namespace(k_att=None, k_rep=None, policy=args.policy), cfg)
+    onboard_inference_threads()
     if hasattr(ctl, "arena_max_m"):
         import numpy as np
 
