@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -42,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="print a JSON stats line to stderr every S seconds (0 = only at exit)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="exit after S wall seconds (0 = run until Ctrl-C)")
     p.add_argument("--ports-file", metavar="FILE", help="write the vehicles' ports as JSON once up")
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="stop once process PID is no longer this one's parent "
+                        "(uavbridge fly passes its own: a killed fly leaves no orphan SITL)")
 
 
 def config_from_args(args: argparse.Namespace) -> SitlConfig:
@@ -103,6 +107,8 @@ async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
                 await asyncio.sleep(args.stats_interval)
                 print("sitl stats " + json.dumps(server.stats(), sort_keys=True), file=sys.stderr, flush=True)
         tasks.append(asyncio.create_task(stats_loop()))
+    if args.parent_pid is not None:
+        tasks.append(asyncio.create_task(_watch_parent(args.parent_pid, server.stop)))
     if args.duration > 0:
         loop.call_later(args.duration, server.stop)
     try:
@@ -112,3 +118,11 @@ async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
             t.cancel()
         print("sitl stats " + json.dumps(server.stats(), sort_keys=True), file=sys.stderr, flush=True)
     return 0
+
+
+async def _watch_parent(pid: int, stop, period_s: float = 0.5) -> None:
+    """``stop()`` once this process was re-parented (its starter died, even by SIGKILL)."""
+    while os.getppid() == pid:
+        await asyncio.sleep(period_s)
+    log.warning("parent process %d is gone: stopping the SITL", pid)
+    stop()

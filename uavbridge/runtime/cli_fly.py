@@ -452,7 +452,7 @@ def sitl_command(sc_spec: str, n: int, base: int, gcs_port: int, lockstep: bool,
                  autopilot: str, ports_file: Path, signing_key_file: str | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "sim_sitl", "--scenario", sc_spec, "-n", str(n), "--api-port-base", str(base),
            "--gcs-port", str(gcs_port), "--speed", str(speed), "--autopilot", autopilot,
-           "--ports-file", str(ports_file)]
+           "--ports-file", str(ports_file), "--parent-pid", str(os.getpid())]
     if signing_key_file:
         cmd += ["--signing-key-file", str(signing_key_file)]
     return cmd + (["--lockstep"] if lockstep else [])
