@@ -87,19 +87,10 @@ class Vehicle:
         self.personality = personality
         self.params = dict(PARAMS[personality])
         self.params["MAV_SYS_ID" if personality == P.PX4 else "SYSID_THISMAV"] = float(sysid)
-        self.mode = _INITIAL_MODE[personality]
-        self.armed = False
-        self.phase = GROUND
-        self.down_m = 0.0
-        self.takeoff_alt_m = 0.0
-        self.crashed = False
         self.home_xy_m = home_xy_m
         self.setpoint: Setpoint | None = None
-        self.last_setpoint_s = -math.inf
-        self.last_setpoint_wall = -math.inf
-        self.failsafe = False  # setpoint loss latched until a fresh setpoint
-        self.ground_since_s = 0.0
         self.locked_step_ms: int | None = None  # lockstep: stamp already accepted for this step
+        self._power_on(0.0)
         self.booting_until_s: float | None = None  # set by a reboot: MAV_STATE_BOOT until then
         self.statustext: list[tuple[int, str]] = []
         self.counters = {"setpoints": 0, "setpoints_ignored": 0, "setpoints_rejected": 0,
@@ -151,6 +142,14 @@ class Vehicle:
         """Restart the flight stack: disarmed, on the ground, default mode, setpoint,
         failsafe and crash cleared, MAV_STATE_BOOT for :data:`BOOT_S`. Parameters are
         kept (they live in flash); the server puts the body on the ground."""
+        self._power_on(now_s)
+        self.booting_until_s = now_s + BOOT_S
+        self.counters["reboots"] += 1
+        self.text(mavlink2.MAV_SEVERITY_WARNING, "Rebooting")
+
+    def _power_on(self, now_s: float) -> None:
+        """The flight state a stack starts with (power-on and reboot): disarmed on the
+        ground in the default mode, no setpoint, failsafe or crash."""
         self.mode = _INITIAL_MODE[self.personality]
         self.armed = False
         self.phase = GROUND
@@ -160,12 +159,9 @@ class Vehicle:
         self.setpoint = None
         self.last_setpoint_s = -math.inf
         self.last_setpoint_wall = -math.inf
-        self.failsafe = False
+        self.failsafe = False  # setpoint loss latched until a fresh setpoint
         self.ground_since_s = now_s
         self.locked_step_ms = None
-        self.booting_until_s = now_s + BOOT_S
-        self.counters["reboots"] += 1
-        self.text(mavlink2.MAV_SEVERITY_WARNING, "Rebooting")
 
     def check_boot(self, now_s: float) -> None:
         if self.booting_until_s is not None and now_s >= self.booting_until_s - 1e-9:
