@@ -127,3 +127,27 @@ def test_key_ids_are_plain_integers():
         assert _id_from_key(f"uavbridge/s/uav/{bad}/state", sw, "state") is None, bad
     assert _id_from_key("uavbridge/other/uav/3/state", sw, "state") is None
     assert _id_from_key("uavbridge/s/uav/3/state/x", sw, "state") is None
+
+
+async def test_a_late_join_does_not_reopen_the_replay_gate(bus, monkeypatch):
+    # Zenoh does not order a liveliness join against the sender's samples: hold the join
+    # back until after the first sample, then replay that sample
+    held = []
+    real = bus._presence
+    monkeypatch.setattr(bus, "_presence", lambda key, present: held.append((key, present)))
+    got = []
+    bus.add_state_listener(lambda s, ns: got.append(s))
+    pub = bus.declare_vehicle(4)
+    pub.put(sample(4, pub.next_seq()))
+    await until(lambda: got and held)
+    for key, present in held:
+        real(key, present)
+    assert 4 in bus.present
+    bus.put_raw(4, encode(sample(4, 1)))
+    await until(lambda: bus.drops["out_of_order"] == 1)
+    assert len(got) == 1
+    # a leave does reset it: the sender may come back counting from 1
+    real(held[0][0], False)
+    bus.put_raw(4, encode(sample(4, 1)))
+    await until(lambda: len(got) == 2)
+    pub.close()

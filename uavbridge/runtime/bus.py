@@ -371,7 +371,10 @@ class Bus:
             self.present.add(uid)
         else:
             self.present.discard(uid)
-        self._gate.forget(uid)  # a sender (re)joining or leaving starts a fresh sequence
+            # a sender that left may come back counting from 1. Only a leave resets the gate:
+            # Zenoh orders a join against the sender's samples loosely, and a join that lands
+            # after its first samples must not reopen the gate to a replay of them
+            self._gate.forget(uid)
         log.debug("uav %d %s", uid, "joined" if present else "left")
         for fn in list(self._presence_listeners):
             fn(uid, present)
