@@ -25,7 +25,7 @@ implausible, keys that are not a vehicle's state key ("bad_key": other paths, id
 not a plain integer 1..65535), samples whose sender is not the key's vehicle ("spoofed"),
 samples sent more than :attr:`BusConfig.max_future_s` ahead of this machine's clock
 ("implausible") and replays (a sender's seq not increasing: "out_of_order"; a seq far
-ahead: "implausible"; a sender's sequence restarts when it joins or leaves). What needs the
+ahead: "implausible"; a sender's sequence restarts when it leaves). What needs the
 vehicle clock (stale, stamped in the future) is the agents' :class:`SequenceGate`. Access control proper (who may
 publish which key) is the router's job: see ``deploy/zenoh/README.md``.
 
