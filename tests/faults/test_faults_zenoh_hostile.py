@@ -7,6 +7,7 @@ payload arrives in fragments), not the receiver's own session."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 import struct
 import time
@@ -117,6 +118,24 @@ async def test_hostile_sample_is_a_counted_drop_and_changes_nothing(request, nam
             net.close()
 
 
+async def publish_until_heard(net, swarm: str, r, first_seq: int, timeout_s: float = 10.0) -> int:
+    """Publish the victim's samples from ``first_seq`` on, at 10 Hz as an agent does, until
+    the receiver hears one; the last seq sent. After a burst, Zenoh's default congestion
+    control for a put (drop) may discard the next sample at the sender while its queue is
+    full (on a loaded machine it does), so "real samples still get through" means the next
+    ones, soon, not necessarily the first. Fails if none arrives within ``timeout_s``."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    seq = first_seq
+    while r.agent.latest_heard[VICTIM].seq < first_seq:
+        assert loop.time() < deadline, f"none of the {seq - first_seq} samples sent after the burst arrived"
+        net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, seq, 100 * seq)))
+        seq += 1
+        await asyncio.sleep(0.1)
+    await quiet(0.3)  # whatever else was in flight
+    return seq - 1
+
+
 async def test_presence_on_a_bad_alive_key_is_counted_and_ignored(request):
     swarm = swarm_name(request.node.nodeid)
     port = free_tcp_port()
@@ -146,9 +165,8 @@ async def test_a_burst_of_garbage_does_not_starve_real_samples(request):
             await until(lambda: VICTIM in r.agent.latest_heard)
             for k in range(1000):
                 net.put(f"uavbridge/{swarm}/uav/{k % 7 + 1}/state", bytes([k % 256]) * (k % 80))
-            net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, 20, 3000)))
-            await until(lambda: r.agent.latest_heard[VICTIM].seq == 20, timeout_s=10.0)
-            assert all(s.sender_id == VICTIM and s.seq in (10, 20) for s in r.heard)
+            last = await publish_until_heard(net, swarm, r, first_seq=20)
+            assert all(s.sender_id == VICTIM and (s.seq == 10 or 20 <= s.seq <= last) for s in r.heard)
             assert r.bus.drops["malformed"] >= 1 and not r.loop_errors
         finally:
             net.close()
@@ -170,7 +188,10 @@ def test_check_never_raises_anything_but_a_listed_drop(key_id, payload):
 
 async def test_a_giant_message_is_refused_by_zenoh_and_the_link_survives(request):
     """Beyond MAX_ZENOH_MESSAGE_BYTES Zenoh itself discards the message before reassembly
-    (no memory spent on it, not counted here); the sender's link and real samples go on."""
+    (no memory spent on it, not counted here); the sender's link and real samples go on.
+
+    While the giant's fragments fill the sender's queue, the next sample may be dropped at
+    the sender (see :func:`publish_until_heard`)."""
     from uavbridge.runtime.bus import MAX_ZENOH_MESSAGE_BYTES
 
     swarm = swarm_name(request.node.nodeid)
@@ -182,9 +203,11 @@ async def test_a_giant_message_is_refused_by_zenoh_and_the_link_survives(request
             await until(lambda: VICTIM in r.agent.latest_heard)
             received = r.bus.received
             net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, 11, 1100)) + bytes(2 * MAX_ZENOH_MESSAGE_BYTES))
-            net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, 12, 1200)))
-            await until(lambda: r.agent.latest_heard[VICTIM].seq == 12, timeout_s=10.0)
-            assert r.bus.received == received + 1 and not r.bus.drops and not r.loop_errors
-            assert [s.seq for s in r.heard] == [10, 12]
+            last = await publish_until_heard(net, swarm, r, first_seq=12)
+            heard = [s.seq for s in r.heard]
+            assert heard[0] == FIRST.seq and 11 not in heard and all(12 <= k <= last for k in heard[1:])
+            assert heard == sorted(heard)
+            assert r.bus.received == received + len(heard) - 1  # the giant one never reached the bus
+            assert not r.bus.drops and not r.loop_errors
         finally:
             net.close()
