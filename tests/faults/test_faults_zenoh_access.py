@@ -7,7 +7,6 @@ liveliness token; the monitor only reads."""
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import json
 import os
@@ -21,8 +20,8 @@ import zenoh
 from uavbridge.runtime.bus import Bus, BusConfig, BusError, alive_key, state_key
 from uavbridge.runtime.wire import encode
 
-from zenoh_helpers import (client_conf, free_tcp_port, make_client_cert, make_deployment, quiet, router_process,
-                           state, swarm_name, until)
+from zenoh_helpers import (client_conf, free_tcp_port, make_client_cert, make_deployment, publish_until, quiet,
+                           router_process, state, swarm_name, until)
 from deploy.zenoh import make_certs
 
 N_UAV = 4
@@ -57,17 +56,10 @@ class Recorder:
         return {s.sender_id for s in self.samples}
 
 
-async def publish_until(pub, heard, timeout_s: float = 10.0) -> None:
+async def publish_vehicle_until(pub, heard, timeout_s: float = 10.0) -> None:
     """Publish the vehicle's state every 50 ms until ``heard()`` (routes take a moment)."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    k = 0
-    while not heard():
-        if loop.time() > deadline:
-            raise AssertionError(f"uav {pub.uav_id}'s state never arrived")
-        k += 1
-        pub.put(state(pub.uav_id, pub.next_seq(), 100 * k))
-        await asyncio.sleep(0.05)
+    await publish_until(lambda k: pub.put(state(pub.uav_id, pub.next_seq(), 100 * k)), heard, timeout_s,
+                        what=f"uav {pub.uav_id}'s state")
 
 
 async def test_authenticated_agents_publish_and_read_the_swarm(deployment, swarm):
@@ -77,8 +69,8 @@ async def test_authenticated_agents_publish_and_read_the_swarm(deployment, swarm
         p2, p3 = b2.declare_vehicle(2), b3.declare_vehicle(3)
         await until(lambda: {2, 3} <= mon.present and 3 in b2.present and 2 in b3.present, timeout_s=10,
                     what="liveliness through the router")
-        await publish_until(p2, lambda: 2 in r3.senders() and 2 in rm.senders())
-        await publish_until(p3, lambda: 3 in r2.senders() and 3 in rm.senders())
+        await publish_vehicle_until(p2, lambda: 2 in r3.senders() and 2 in rm.senders())
+        await publish_vehicle_until(p3, lambda: 3 in r2.senders() and 3 in rm.senders())
         assert not (b2.drops or b3.drops or mon.drops)
         p3.close()  # uav 3 leaves: the others see it go
         await until(lambda: 3 not in mon.present and 3 not in b2.present, timeout_s=10)
@@ -97,7 +89,7 @@ async def test_an_agent_may_put_only_its_own_key(deployment, swarm):
         for k in range(1, 6):
             spoof.put(encode(state(3, k, 100 * k)))
         p2 = b2.declare_vehicle(2)
-        await publish_until(p2, lambda: 2 in rm.senders() and 2 in r3.senders())  # its own: allowed
+        await publish_vehicle_until(p2, lambda: 2 in rm.senders() and 2 in r3.senders())  # its own: allowed
         for k in range(6, 20):
             spoof.put(encode(state(3, k, 100 * k)))
         # the monitor publishes too (read-only)
@@ -110,7 +102,7 @@ async def test_an_agent_may_put_only_its_own_key(deployment, swarm):
         assert not mon.drops and not b3.drops  # denied by the router, not dropped here
         # and the real uav 3 still may
         p3 = b3.declare_vehicle(3)
-        await publish_until(p3, lambda: 3 in rm.senders())
+        await publish_vehicle_until(p3, lambda: 3 in rm.senders())
         for ent in (spoof, fake_token):
             ent.undeclare()
         p3.close()
@@ -157,11 +149,11 @@ async def test_an_unauthorised_session_can_neither_read_nor_publish(deployment, 
         rm, rbad = Recorder(mon), Recorder(bad)
         bad_pub = bad.declare_vehicle(4)  # a valid uav id with a token
         p2 = b2.declare_vehicle(2)
-        await publish_until(p2, lambda: 2 in rm.senders())
+        await publish_vehicle_until(p2, lambda: 2 in rm.senders())
         for k in range(1, 30):
             bad_pub.put(state(4, k, 100 * k))
             bad.session.put(state_key(swarm, 2), encode(state(2, 1000 + k, 100 * k)))
-        await publish_until(p2, lambda: len([s for s in rm.samples if s.sender_id == 2]) > 5)
+        await publish_vehicle_until(p2, lambda: len([s for s in rm.samples if s.sender_id == 2]) > 5)
         await quiet(QUIET_S)
         assert rm.senders() == {2} and all(s.seq < 1000 for s in rm.samples)  # nothing of the intruder's
         assert 4 not in mon.present and 4 not in b2.present
@@ -204,7 +196,7 @@ async def test_shipped_configs_work_as_documented(tmp_path, swarm):
                 rm = Recorder(mon)
                 b5.session.put(state_key(swarm, 6), encode(state(6, 1, 100)))  # not its key
                 p5 = b5.declare_vehicle(5)
-                await publish_until(p5, lambda: 5 in rm.senders())
+                await publish_vehicle_until(p5, lambda: 5 in rm.senders())
                 await quiet(0.5)
                 assert rm.senders() == {5}
                 p5.close()

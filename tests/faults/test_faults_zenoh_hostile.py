@@ -7,7 +7,6 @@ payload arrives in fragments), not the receiver's own session."""
 
 from __future__ import annotations
 
-import asyncio
 import math
 import struct
 import time
@@ -19,7 +18,8 @@ from uavbridge.runtime import wire
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.runtime.wire import DROP_REASONS, StateSample, WireError, encode
 
-from zenoh_helpers import free_tcp_port, quiet, raw_session, receiver, state, swarm_name, until, vehicle_key
+from zenoh_helpers import (free_tcp_port, publish_until, quiet, raw_session, receiver, state, swarm_name, until,
+                           vehicle_key)
 
 VICTIM = 3  # the vehicle whose state the attacker tries to corrupt
 FIRST = state(VICTIM, 10, 1000)
@@ -118,22 +118,15 @@ async def test_hostile_sample_is_a_counted_drop_and_changes_nothing(request, nam
             net.close()
 
 
-async def publish_until_heard(net, swarm: str, r, first_seq: int, timeout_s: float = 10.0) -> int:
-    """Publish the victim's samples from ``first_seq`` on, at 10 Hz as an agent does, until
-    the receiver hears one; the last seq sent. After a burst, Zenoh's default congestion
-    control for a put (drop) may discard the next sample at the sender while its queue is
-    full (on a loaded machine it does), so "real samples still get through" means the next
-    ones, soon, not necessarily the first. Fails if none arrives within ``timeout_s``."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    seq = first_seq
-    while r.agent.latest_heard[VICTIM].seq < first_seq:
-        assert loop.time() < deadline, f"none of the {seq - first_seq} samples sent after the burst arrived"
-        net.put(vehicle_key(swarm, VICTIM), encode(state(VICTIM, seq, 100 * seq)))
-        seq += 1
-        await asyncio.sleep(0.1)
+async def publish_until_heard(net, swarm: str, r, first_seq: int) -> int:
+    """After a burst: the victim's samples from ``first_seq`` on, at 10 Hz, until the
+    receiver hears one (:func:`publish_until`); the last seq sent."""
+    key = vehicle_key(swarm, VICTIM)
+    n = await publish_until(lambda k: net.put(key, encode(state(VICTIM, first_seq + k - 1, 100 * (first_seq + k - 1)))),
+                            lambda: r.agent.latest_heard[VICTIM].seq >= first_seq, period_s=0.1,
+                            what="a real sample after the burst")
     await quiet(0.3)  # whatever else was in flight
-    return seq - 1
+    return first_seq + n - 1
 
 
 async def test_presence_on_a_bad_alive_key_is_counted_and_ignored(request):

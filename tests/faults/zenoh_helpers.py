@@ -45,6 +45,25 @@ async def until(pred, timeout_s: float = 5.0, what: str = "condition") -> None:
         await asyncio.sleep(0.01)
 
 
+async def publish_until(put, heard, timeout_s: float = 10.0, period_s: float = 0.05,
+                        what: str = "the state") -> int:
+    """Call ``put(k)`` for k = 1, 2, ... every ``period_s`` until ``heard()``, as an agent
+    keeps publishing its state; the number of puts. Routes take a moment to form, and
+    Zenoh's default put congestion control (drop) may discard a sample at the sender while
+    its queue is full, so "it gets through" means one of the next samples, soon. Fails if
+    none is heard within ``timeout_s``."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    k = 0
+    while not heard():
+        if loop.time() > deadline:
+            raise AssertionError(f"{what} never arrived ({k} samples sent in {timeout_s} s)")
+        k += 1
+        put(k)
+        await asyncio.sleep(period_s)
+    return k
+
+
 async def quiet(duration_s: float) -> None:
     """Let whatever is in flight arrive (negative tests: assert nothing did)."""
     await asyncio.sleep(duration_s)
