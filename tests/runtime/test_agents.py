@@ -8,7 +8,8 @@ import pytest
 
 from uavbridge.config import Config
 from uavbridge.leader import EscapeController
-from uavbridge.runtime.agents import AgentConfig, FollowerCore, LeaderCore, Mission
+from uavbridge.runtime.agents import AgentConfig
+from uavbridge.runtime.cores import FollowerCore, LeaderCore, Mission
 from uavbridge.runtime.faults import FaultConfig
 from uavbridge.runtime.swarm import flight_summary, run_swarm
 from uavbridge.scenario import builtin

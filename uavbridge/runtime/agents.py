@@ -51,106 +51,20 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
-import numpy as np
 
-from uavbridge.config import Config, ConsensusConfig
-from uavbridge.leader import LeaderContext, LeaderController
-from uavbridge.models import consensus as cons
-from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
+from uavbridge.config import Config
+from uavbridge.leader import LeaderController
 from uavbridge.models.kinematics import velocity_ned
-from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, OUTCOME_NAMES
-from uavbridge.models.sensor import perceive
-from uavbridge.models.world import empty_world, out_of_bounds
+from uavbridge.models.metrics import RUNNING, SUCCESS, OUTCOME_NAMES
 from uavbridge.runtime.bus import Bus, VehiclePublisher
+from uavbridge.runtime.cores import (LEADER, FollowerCore, LeaderCore, Mission,
+                                       ScanLayoutError, hold_decision, onboard_outcome, scan_clearance_m,
+                                       scan_distances_cm, state_from_telemetry)
 from uavbridge.runtime.estimator import KfConfig, make_estimator
 from uavbridge.runtime.faults import FaultConfig, FaultInjector
 from uavbridge.runtime.wire import MAX_FUTURE_MS, Flags, SequenceGate, StateSample, WireError
-from uavbridge.scenario import Scenario
 
 log = logging.getLogger(__name__)
-
-LEADER, FOLLOWER = "leader", "follower"
-
-
-# ---------------------------------------------------------------------------- mission
-@dataclass(frozen=True)
-class Mission:
-    """What every onboard computer is told before the flight (not the world)."""
-
-    goal_m: tuple[float, float]
-    goal_radius_m: float
-    max_steps: int
-    arena_max_m: tuple[float, float]  # geofence [north extent, east extent], m
-    consensus: ConsensusConfig
-    takeoff_alt_m: float = 10.0
-
-    @classmethod
-    def from_scenario(cls, sc: Scenario, cfg: Config, takeoff_alt_m: float = 10.0) -> "Mission":
-        return cls(tuple(map(float, sc.goal_m)), float(sc.goal_radius_m), int(sc.max_steps),
-                   tuple(map(float, sc.arena_max_m)), sc.consensus(cfg.consensus), takeoff_alt_m)
-
-    def role_of(self, uav_id: int) -> str:
-        return LEADER if uav_id == self.consensus.leader_id else FOLLOWER
-
-
-@dataclass(frozen=True)
-class Decision:
-    """One control step: the setpoint sent and what produced it."""
-
-    vel_ned_m_s: tuple[float, float]
-    yaw_rate_rad_s: float
-    cmd: tuple[float, float]  # [a_c, ω_c] the setpoint reproduces
-    gains: tuple[float, float, float] = (math.nan, math.nan, math.nan)  # k_att, k_rep, θ
-
-
-def state_from_telemetry(tel: Any) -> np.ndarray:
-    """(4,) unicycle state [north_m, east_m, heading_rad, speed_m_s] from a Telemetry."""
-    return np.array([tel.pos_ned_m[0], tel.pos_ned_m[1], tel.heading_rad, tel.speed_m_s], float)
-
-
-class ScanLayoutError(ValueError):
-    pass
-
-
-def scan_distances_cm(scan: Any, cfg: Config) -> np.ndarray:
-    """(72,) distances in the sensor model's layout (sector k at k·increment, NED frame).
-
-    A scan with another increment or offset cannot be perceived by the shared model.
-    """
-    s = cfg.sensor
-    d = np.asarray(scan.distances_cm)
-    if d.shape != (s.sectors,) or abs(float(scan.increment_deg) - s.increment_deg) > 1e-6 \
-            or abs(float(scan.angle_offset_deg)) > 1e-6:
-        raise ScanLayoutError(f"OBSTACLE_DISTANCE layout {d.shape}, {scan.increment_deg}°, "
-                              f"offset {scan.angle_offset_deg}° is not the sensor model's")
-    return d
-
-
-def scan_clearance_m(dist_cm: np.ndarray, cfg: Config) -> float:
-    """Nearest obstacle surface minus the vehicle radius, from a scan (inf when none)."""
-    valid = dist_cm[dist_cm <= cfg.sensor.max_distance_cm]
-    if valid.size == 0:
-        return math.inf
-    return float(valid.min()) / 100.0 - cfg.kin.vehicle_radius_m
-
-
-def onboard_outcome(state: np.ndarray, dist_cm: np.ndarray, steps: int, mission: Mission, cfg: Config) -> int:
-    """The leader's own verdict after ``steps`` steps, in the offline simulator's priority
-    (collision > success > out of bounds > timeout). Collision: a range return closer than
-    the vehicle's radius; out of bounds: on the geofence (eq 9's clip)."""
-    pos = state[None, None, :2]
-    out = RUNNING
-    if steps >= mission.max_steps:
-        out = TIMEOUT
-    if out_of_bounds(pos, empty_world(1, mission.arena_max_m))[0, 0]:
-        out = OUT_OF_BOUNDS
-    if math.dist(state[:2], mission.goal_m) <= mission.goal_radius_m:
-        out = SUCCESS
-    valid = dist_cm[dist_cm <= cfg.sensor.max_distance_cm]
-    if valid.size and float(valid.min()) < cfg.kin.vehicle_radius_m * 100.0:
-        out = COLLISION
-    return out
-
 
 # ---------------------------------------------------------------------------- fault decisions
 #: HEARTBEAT system_status values (MAV_STATE) the agent acts on
@@ -209,96 +123,6 @@ def already_flying(armed: bool, down_m: float | None, takeoff_alt_m: float) -> b
 def telemetry_gap(prev_ms: int | None, now_ms: int, gap_ms: int) -> bool:
     """Consecutive telemetry this far apart (vehicle clock): the link was out meanwhile."""
     return prev_ms is not None and now_ms - prev_ms >= gap_ms
-
-
-# ---------------------------------------------------------------------------- pure cores
-Heard = dict[int, tuple[np.ndarray, np.ndarray]]  # uav id -> (pos (2,), vel (2,)) at the control instant
-
-
-def _others(heard: Heard, self_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(p_o (L, 2), v_o (L, 2), mask (L,)) of every other vehicle heard."""
-    ids = [k for k in sorted(heard) if k != self_id]
-    if not ids:
-        return np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1, bool)
-    return (np.array([heard[k][0] for k in ids], float), np.array([heard[k][1] for k in ids], float),
-            np.ones(len(ids), bool))
-
-
-class LeaderCore:
-    """The leader's decision from its own state and scan and the vehicles it hears
-    (B = 1 through the shared models, as ``uavbridge.sim.run_episodes`` steps it)."""
-
-    def __init__(self, cfg: Config, mission: Mission, controller: LeaderController, uav_id: int | None = None):
-        self.cfg = cfg
-        self.mission = mission
-        self.cc = mission.consensus
-        self.uav_id = uav_id or self.cc.leader_id
-        self.controller = controller
-        self.goal = np.array([mission.goal_m], float)
-        self.arena = np.array([mission.arena_max_m], float)  # the geofence (the mission's, as offline)
-        controller.reset(1)
-
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
-               others: Heard | None = None) -> Decision:
-        """``heard``: fresh neighbour estimates; ``others`` (default ``heard``): every vehicle
-        to keep clear of, stale ones included at their last prediction."""
-        cfg = self.cfg
-        st = state[None, :]
-        rel, mask = perceive(dist_cm[None, :], cfg.sensor)
-        fo = self.controller.act(LeaderContext(st, self.goal, rel, mask, self.arena))
-        force = fo.force
-        others = heard if others is None else others
-        if others:
-            p_o, v_o, o_mask = _others(others, self.uav_id)
-            force = force + cons.leader_separation_force(st, p_o[None], v_o[None], o_mask[None], self.cc, cfg.kin)
-        v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
-        cmd = setpoint_to_command(st, v_des, cfg.kin)
-        vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
-        g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
-        return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
-                        (float(cmd[0, 0]), float(cmd[0, 1])), g)
-
-
-class FollowerCore:
-    """One follower's control law (``consensus.follower_control``: eq 21 on its topology
-    neighbours, own obstacle avoidance, separation from every vehicle heard)."""
-
-    def __init__(self, cfg: Config, mission: Mission, uav_id: int):
-        self.cfg = cfg
-        self.cc = mission.consensus
-        self.uav_id = uav_id
-        self.topo = cons.Topology.from_config(self.cc)
-        self.row = uav_id - 1
-        self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
-
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None) -> Decision:
-        """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
-        ``heard``): every vehicle to keep clear of (separation only)."""
-        cfg, cc, topo = self.cfg, self.cc, self.topo
-        st = state[None, :]
-        nb = [(j, w) for j, w in self.neighbours if (j + 1) in heard]
-        if nb:
-            p_j = np.array([heard[j + 1][0] for j, _ in nb], float)
-            v_j = np.array([heard[j + 1][1] for j, _ in nb], float)
-            off_j = topo.offsets_m[[j for j, _ in nb]]
-            w = np.array([w for _, w in nb], float)
-        else:  # nobody heard: formation term zero (a self-edge of weight 0)
-            p_j, v_j = state[None, :2].astype(float), np.zeros((1, 2))
-            off_j, w = topo.offsets_m[[self.row]], np.zeros(1)
-        rel, mask = perceive(dist_cm[None, :], cfg.sensor)
-        p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
-        _u, cmd = cons.follower_control(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                        rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
-        vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
-        return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
-                        (float(cmd[0, 0]), float(cmd[0, 1])))
-
-
-def hold_decision(state: np.ndarray, cfg: Config) -> Decision:
-    """Zero velocity, zero yaw rate (a follower with no usable leader state), and the
-    command the vehicle flies for it (``setpoint_to_command``: brake, keep heading)."""
-    cmd = setpoint_to_command(state[None, :], np.zeros((1, 2)), cfg.kin, np.zeros(1))
-    return Decision((0.0, 0.0), 0.0, (float(cmd[0, 0]), float(cmd[0, 1])))
 
 
 # ---------------------------------------------------------------------------- the link we need

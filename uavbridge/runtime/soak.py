@@ -286,7 +286,8 @@ async def _one_flight(args, cfg: Config, sc, controller, bus, bus_cfg, on_row, s
     import tempfile
 
     from uavbridge.mavlink.link import MavlinkLink
-    from uavbridge.runtime.agents import AgentConfig, Mission
+    from uavbridge.runtime.agents import AgentConfig
+    from uavbridge.runtime.cores import Mission
     from uavbridge.runtime.cli_fly import free_port_block, sitl_command, sitl_process
     from uavbridge.runtime.swarm import flight_summary, run_swarm
 
