@@ -3,10 +3,12 @@
 :class:`VecLeaderEnv` steps B leaders as one numpy batch; :class:`LeaderEnv` is the
 ``gymnasium.Env`` of one of them and calls the very same :meth:`VecLeaderEnv._advance`.
 The order of operations is the offline simulator's (uavbridge.sim.run_episodes):
-scan → perceive → (observation, action) → field → setpoint_to_command → kinematics.step
-→ step_obstacles → outcome checks, with the same models. The observation comes from
-uavbridge.observation (the function the flying leader uses), the action→gains map from
-policies.networks.action_to_gains (the one that travels with the weights).
+every step is uavbridge.step's pipeline (scan → perceive → observation → gains → field →
+[a_c, ω_c] → MAVLink float32 setpoint → inner loop → kinematics → movers → contacts →
+outcome), and the observation and its memory are a
+:class:`uavbridge.policy_leader.PolicyController`'s, fed the scenario's max_steps, arena
+bounds and the MAVLink telemetry view (float32), exactly as the flying leader. The
+action→gains map is policies.networks.action_to_gains (the one that travels with the weights).
 """
 
 from __future__ import annotations
@@ -17,14 +19,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from uavbridge import step as S
 from uavbridge.config import DEFAULT, Config
-from uavbridge.leader import LeaderContext, StagnationDetector, field_force
-from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import force_to_velocity, setpoint_to_command
+from uavbridge.leader import LeaderContext, StagnationDetector
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
-from uavbridge.models.sensor import nearest_obstacle, perceive, scan_cm
-from uavbridge.models.world import World, collided, out_of_bounds, step_obstacles
-from uavbridge.observation import DEFAULT_LAYOUT, ObsMemory, build_observation, get_layout
+from uavbridge.models.sensor import nearest_obstacle, scan_cm
+from uavbridge.models.world import World, out_of_bounds
+from uavbridge.observation import DEFAULT_LAYOUT, get_layout
+from uavbridge.policy_leader import PolicyController
 from uavbridge.scenario import Scenario
 
 from policies.networks import action_to_gains
@@ -53,6 +55,22 @@ def list_sampler(scenarios: list[Scenario]) -> Sampler:
     return sample
 
 
+class _GivenGains:
+    """A LeaderController whose gains this step come from the agent's action: the env's
+    leader flies the pipeline's leader_command like every other leader."""
+
+    name = "td3-apf"
+
+    def __init__(self, leader: PolicyController, gains: np.ndarray):
+        self.leader, self.gains = leader, gains
+
+    def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        self.leader.reset(batch, rows)
+
+    def act(self, ctx: LeaderContext):
+        return self.leader.apply(ctx, self.gains)
+
+
 class VecLeaderEnv:
     """B independent leaders, auto-reset: a finished row is refilled from the sampler.
 
@@ -75,6 +93,7 @@ class VecLeaderEnv:
         self.goal_r = np.ones(b)
         self.max_steps = np.ones(b, dtype=int)
         self.arena = np.full((b, 2), 600.0)
+        self.arena_lo = np.zeros((b, 2))
         self.centers = np.zeros((b, m, 2))
         self.half = np.ones((b, m))
         self.kind = np.zeros((b, m), np.int8)
@@ -83,7 +102,9 @@ class VecLeaderEnv:
         self.steps = np.zeros(b, dtype=int)
         self.prev_raw = np.zeros((b, 4))
         self.names = [""] * b
-        self.memory = ObsMemory(cfg, b)
+        #: the observation and its memory: the flying leader's own controller, gains given
+        self.leader = PolicyController(None, cfg, self.layout.version)
+        self.leader.reset(b)
         self.stag = StagnationDetector(self.rcfg.stag_window_steps, self.rcfg.stag_min_progress_m)
         self.stag.reset(b)
         self.was_stuck = np.zeros(b, bool)
@@ -112,6 +133,7 @@ class VecLeaderEnv:
         self.vel[row, :k] = w.vel_m_s[0]
         self.omask[row, :k] = True
         self.arena[row] = sc.arena_max_m
+        self.arena_lo[row] = sc.arena_min_m
         self.state[row] = (sc.start_m[0], sc.start_m[1], sc.heading_rad, 0.0)
         self.goal[row] = sc.goal_m
         self.goal_r[row] = sc.goal_radius_m
@@ -121,26 +143,34 @@ class VecLeaderEnv:
         self.names[row] = sc.name
 
     def world(self) -> World:
-        return World(self.centers, self.half, self.kind, self.vel, self.omask, self.arena)
+        return World(self.centers, self.half, self.kind, self.vel, self.omask, self.arena, self.arena_lo)
+
+    @property
+    def memory(self):
+        """The observation memory (the leader controller's)."""
+        return self.leader.memory
 
     def _sense(self) -> None:
-        """scan → perceive for every row (the sim's first two operations)."""
+        """scan → perceive for every row (the pipeline's first two operations)."""
         scan = scan_cm(self.state[:, None, :2], self.world(), self.cfg.sensor)
-        rel, mask = perceive(scan, self.cfg.sensor)
+        rel, mask = S.perception(scan, self.cfg.sensor)
         self.rel, self.mask = rel[:, 0], mask[:, 0]
+
+    def _context(self) -> LeaderContext:
+        """What the onboard computer knows: the MAVLink view of its vehicle, the mission."""
+        return LeaderContext(S.telemetry_view(self.state), self.goal, self.rel, self.mask, self.arena, self.arena_lo,
+                             self.max_steps)
 
     def _observe(self, rows: np.ndarray | None = None) -> np.ndarray:
         """Push the memory (all rows, or only ``rows``) and build the observation of all rows."""
-        self.memory.push(self.state[:, :2], self.goal, rows)
-        return build_observation(self.layout.version, self.state, self.goal, self.rel, self.mask,
-                                 self.memory.prev_gains, self.arena, self.cfg, self.memory, self.max_steps)
+        return self.leader.observe(self._context(), rows)
 
     def reset(self, seed: int | None = None, scenarios: list[Scenario] | None = None) -> np.ndarray:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         for r in range(self.n):
             self._load(r, scenarios[r] if scenarios is not None else self.sampler(self.rng))
-        self.memory.reset(self.n)
+        self.leader.reset(self.n)
         self.stag.reset(self.n)
         self.was_stuck[:] = False
         self._sense()
@@ -152,28 +182,20 @@ class VecLeaderEnv:
         """One step of every row from raw actions (B, 4): (reward, outcome, terms)."""
         cfg = self.cfg
         action = np.clip(np.asarray(action, dtype=float).reshape(self.n, 4), -1.0, 1.0)
-        gains = gains_from_action(action, cfg)
-        self.memory.record_gains(gains)
-        ctx = LeaderContext(self.state, self.goal, self.rel, self.mask, self.arena)
-        theta = np.arctan2(gains[:, 3], gains[:, 2])
-        fo = field_force(ctx, gains[:, 0], gains[:, 1], theta, cfg.apf)
-        v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
-        cmd = setpoint_to_command(self.state, v_des, cfg.kin)
+        ctx = self._context()
+        cmd, _fo = S.leader_command(_GivenGains(self.leader, gains_from_action(action, cfg)), ctx, cfg)
+        sp_vel, sp_rate = S.crossing(ctx.state, cmd, cfg.kin)
         d_prev = np.linalg.norm(self.goal - self.state[:, :2], axis=-1)
-        self.state = kin_mod.step(self.state, cmd, cfg.kin, np.zeros_like(self.arena), self.arena)
-        w = step_obstacles(self.world(), cfg.kin.dt_s)
+        st, w = S.advance(self.state[:, None], S.inner_loop(self.state, sp_vel, sp_rate, cfg.kin)[:, None],
+                          self.world(), cfg.kin)
+        self.state = st[:, 0]
         self.centers, self.vel = w.centers_m, w.vel_m_s
         self.steps += 1
         pos = self.state[:, None, :2]
-        hit = collided(pos, self.world(), cfg.kin.vehicle_radius_m)[:, 0]
+        hit = S.obstacle_contacts(pos, self.world(), cfg.kin)[0][:, 0]
         oob = out_of_bounds(pos, self.world())[:, 0]
         d_now = np.linalg.norm(self.goal - self.state[:, :2], axis=-1)
-        arrived = d_now <= self.goal_r
-        outcome = np.full(self.n, RUNNING)
-        outcome = np.where(self.steps >= self.max_steps, TIMEOUT, outcome)
-        outcome = np.where(oob, OUT_OF_BOUNDS, outcome)
-        outcome = np.where(arrived, SUCCESS, outcome)
-        outcome = np.where(hit, COLLISION, outcome)
+        outcome = S.outcome(self.steps, self.max_steps, oob, d_now <= self.goal_r, hit)
         stuck = self.stag.update(self.state[:, :2])
         onset = stuck & ~self.was_stuck
         self.was_stuck = stuck
@@ -194,7 +216,7 @@ class VecLeaderEnv:
         if done.size:
             for r_ in done:
                 self._load(int(r_), self.sampler(self.rng))
-            self.memory.reset(self.n, done)
+            self.leader.reset(self.n, done)
             self.stag.reset(self.n, done)
             self.was_stuck[done] = False
             self._sense()

@@ -56,14 +56,12 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl.config import LOCKSTEP, SitlConfig
+from sim_sitl.physics import Physics
 from sim_sitl.vehicle import (ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Setpoint,
                               Vehicle)
 from uavbridge.config import UINT16_MAX
 from uavbridge.mavlink import protocol as P
-from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import setpoint_to_command
-from uavbridge.models.sensor import scan_cm
-from uavbridge.models.world import World, collided, step_obstacles, vehicle_pair_distance
+from uavbridge.models.world import World
 from uavbridge.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -217,22 +215,15 @@ class SitlServer:
         self.scenario = scenario
         kin = cfg.model.kin
         self.kin = kin
-        self.world: World = scenario.world()
         n = cfg.n_vehicles
-        self.state = np.zeros((n, 4))
-        self.state[:, :2] = self._spawn_positions(scenario, n)
-        self.state[:, 2] = scenario.heading_rad
+        self.physics = Physics(scenario, n, cfg.model, hold_movers=cfg.clock == LOCKSTEP)
         self.vehicles = [Vehicle(i + 1, cfg.autopilot, (float(self.state[i, 0]), float(self.state[i, 1])))
                          for i in range(n)]
         self.links: list[tuple[VehicleLink, VehicleLink | None]] = []
         self.step_index = 0
-        self.scan = np.full((n, cfg.model.sensor.sectors), UINT16_MAX, np.uint16)
-        self.last_cmd = np.zeros((n, 2))
         self._stop = asyncio.Event()
         self._setpoint_event = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
-        self._touching = np.zeros((n, n), bool)
-        self._movers_running = False
         self._hb_state: dict[int, tuple] = {}
         self._gate: set[int] = set()
         self._swarm_started = False
@@ -249,21 +240,19 @@ class SitlServer:
         self.started_wall = time.monotonic()
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
 
-    # ------------------------------------------------------------------ setup
-    @staticmethod
-    def _spawn_positions(sc: Scenario, n: int) -> np.ndarray:
-        """Formation starts with the leader at the scenario start when N matches the
-        formation (as the offline simulator), else the start plus a 10 m grid."""
-        cc = sc.consensus()
-        if n == cc.n_uav:
-            starts = sc.formation_starts(cc)
-            starts[cc.leader_id - 1] = sc.start_m
-            return np.asarray(starts, float)
-        if n == 1:
-            return np.asarray([sc.start_m], float)
-        cols = int(math.ceil(math.sqrt(n)))
-        grid = np.array([[-(i // cols) * 10.0, (i % cols) * 10.0] for i in range(n)])
-        return np.asarray(sc.start_m, float) + grid
+    # ------------------------------------------------------------------ physics (sim_sitl.physics)
+    @property
+    def state(self) -> np.ndarray:
+        """(N, 4) true vehicle states [x_north, y_east, heading, speed]."""
+        return self.physics.state
+
+    @property
+    def world(self) -> World:
+        return self.physics.world
+
+    @property
+    def scan(self) -> np.ndarray:
+        return self.physics.scan
 
     @property
     def now_s(self) -> float:
@@ -286,7 +275,6 @@ class SitlServer:
                 gcs = VehicleLink(self, v, "gcs", (host, self.cfg.gcs_port))
                 await gcs.start(host)
             self.links.append((api, gcs))
-        self.scan = scan_cm(self.state[None, :, :2], self.world, self.cfg.model.sensor)[0]
         self._tasks = [asyncio.create_task(self._heartbeat_loop(), name="sitl-heartbeat"),
                        asyncio.create_task(self._physics_loop(), name="sitl-physics")]
         log.info("SITL up: %d %s vehicles, %s clock, API ports %d.., GCS port %s", len(self.vehicles),
@@ -453,7 +441,8 @@ class SitlServer:
 
     # ------------------------------------------------------------------ world step
     def step(self) -> None:
-        """Advance the world one Δt, in the offline simulator's order."""
+        """Advance the world one Δt: the flight stacks' checks, then the physics (the shared
+        pipeline's vehicle side), the vertical channel, and the contacts."""
         kin = self.kin
         now = self.now_s
         n = len(self.vehicles)
@@ -472,61 +461,31 @@ class SitlServer:
                 rate[i] = wr
                 has_rate[i] = True
             flying[i] = v.phase == AIR and not v.crashed
-        if has_rate.all():
-            cmd = setpoint_to_command(self.state, vel, kin, rate)
-        elif not has_rate.any():
-            cmd = setpoint_to_command(self.state, vel, kin)
-        else:
-            cmd = np.where(has_rate[:, None], setpoint_to_command(self.state, vel, kin, rate),
-                           setpoint_to_command(self.state, vel, kin))
-        arena_lo = self.world.arena_min_m[0]
-        arena_hi = self.world.arena_max_m[0]
-        new_state = kin_mod.step(self.state, cmd, kin, arena_lo, arena_hi)
-        still = ~flying
-        new_state[still] = self.state[still] * np.array([1.0, 1.0, 1.0, 0.0])
-        self.last_cmd = np.where(flying[:, None], cmd, 0.0)
-        self.state = new_state
-        moving = bool(np.any(vel[flying] != 0.0) or np.any(rate[flying] != 0.0))
-        if self.cfg.clock != LOCKSTEP or self._movers_running or moving:
-            # lockstep: movers start with the first step a vehicle flies a non-zero setpoint
-            # (module docstring), so the swarm's first controlled step sees the offline
-            # simulator's world at step 0
-            self._movers_running = True
-            self.world = step_obstacles(self.world, kin.dt_s)
+        self.physics.step(vel, rate, has_rate, flying)
         for v in self.vehicles:
             v.vertical_step(kin.dt_s, self.cfg.climb_rate_m_s, self.cfg.descent_rate_m_s, now + kin.dt_s)
         self.step_index += 1
         self.steps_done += 1
         self._collisions()
-        self.scan = scan_cm(self.state[None, :, :2], self.world, self.cfg.model.sensor)[0]
 
     def _collisions(self) -> None:
-        pos = self.state[None, :, :2]
-        air = np.array([v.airborne and not v.crashed for v in self.vehicles])
-        if not air.any():
-            self._touching[:] = False
-            return
-        hit = collided(pos, self.world, self.kin.vehicle_radius_m)[0]
-        touch = vehicle_pair_distance(pos)[0] <= 2 * self.kin.vehicle_radius_m
-        np.fill_diagonal(touch, False)
-        airborne_all = np.array([v.airborne for v in self.vehicles])
-        touch &= airborne_all[:, None] & airborne_all[None, :]
+        airborne = np.array([v.airborne for v in self.vehicles])
+        alive = np.array([v.airborne and not v.crashed for v in self.vehicles])
+        hit, new_touch = self.physics.contacts(airborne, alive)
         for i, v in enumerate(self.vehicles):
-            if not air[i]:
+            if not alive[i]:
                 continue
-            other = [j + 1 for j in np.flatnonzero(touch[i] & ~self._touching[i])]
             if hit[i]:
                 self._crash(i, "obstacle")
-            elif other:
-                self._crash(i, f"vehicle {other[0]}")
-        self._touching = touch
+            elif new_touch[i]:
+                self._crash(i, f"vehicle {new_touch[i][0]}")
 
     def _crash(self, i: int, what: str) -> None:
         v = self.vehicles[i]
         v.crashed = True
         v.counters["collisions"] += 1
         v.setpoint = None
-        self.state[i, 3] = 0.0
+        self.physics.stop(i)
         v.mode = P.HOLD_MODE[v.personality] if v.mode == v.offboard_mode else v.mode
         v.text(mavlink2.MAV_SEVERITY_CRITICAL, f"Collision with {what}: stopped")
         log.warning("vehicle %d collided with %s at step %d", v.sysid, what, self.step_index)
@@ -581,12 +540,7 @@ class SitlServer:
         """Per vehicle, the floats every stream of this step needs (computed once per step):
         (x, y, heading, vn, ve, yaw_wrapped, yaw_rate)."""
         if self._values_step != self.step_index:
-            st = self.state
-            vel = kin_mod.velocity_ned(st)
-            yaw = kin_mod.wrap_pi(st[:, 2])
-            rate = self.last_cmd[:, 1] * self.kin.k_omega
-            self._values = list(zip(st[:, 0].tolist(), st[:, 1].tolist(), st[:, 2].tolist(), vel[:, 0].tolist(),
-                                    vel[:, 1].tolist(), yaw.tolist(), rate.tolist()))
+            self._values = self.physics.telemetry_values()
             self._scan_lists = self.scan.tolist()
             self._values_step = self.step_index
         return self._values
@@ -796,10 +750,7 @@ class SitlServer:
         v = self.vehicles[i]
         was = "airborne" if v.airborne else "on the ground"
         v.reboot(self.now_s)
-        self.state[i, 3] = 0.0
-        self.last_cmd[i] = 0.0
-        self._touching[i, :] = False
-        self._touching[:, i] = False
+        self.physics.stop(i)
         self._gate.discard(sysid)
         self._stragglers.pop(sysid, None)
         for link in self.links[i] if i < len(self.links) else ():

@@ -20,14 +20,20 @@ from uavbridge.models.apf import attractive, clip_norm, repulsive, repulsive_mag
 
 @dataclass
 class LeaderContext:
-    """Batch of B leaders. state (B, 4), goal_m (B, 2), rel_m (B, K, 2), mask (B, K)."""
+    """Batch of B leaders: what one onboard computer knows at a control step.
+
+    state (B, 4) its own vehicle as MAVLink telemetry reports it; goal_m (B, 2); rel_m
+    (B, K, 2) and mask (B, K) the obstacle points perceived from its own range scan;
+    arena_min_m / arena_max_m (B, 2) the geofence's [north, east] lower / upper bounds
+    (the mission's); max_steps (B,) the mission's step budget (the observation's time_n)."""
 
     state: np.ndarray
     goal_m: np.ndarray
     rel_m: np.ndarray
     mask: np.ndarray
-    #: (B, 2) [north, east] extent of the arena (the geofence), when the vehicle knows it
-    arena_max_m: np.ndarray | None = None
+    arena_max_m: np.ndarray
+    arena_min_m: np.ndarray
+    max_steps: np.ndarray
 
     @property
     def pos_m(self) -> np.ndarray:
@@ -51,16 +57,16 @@ def field_force(ctx: LeaderContext, k_att: np.ndarray, k_rep: np.ndarray, theta:
     f_att = attractive(ctx.pos_m, ctx.goal_m, k_att, apf)
     f_rep = repulsive(ctx.rel_m, ctx.mask, k_rep, theta, apf)
     force = f_att + f_rep
-    if ctx.arena_max_m is not None and apf.fence_range_m > 0:
-        force = force + fence_force(ctx.pos_m, ctx.arena_max_m, apf)
+    if apf.fence_range_m > 0:
+        force = force + fence_force(ctx.pos_m, ctx.arena_min_m, ctx.arena_max_m, apf)
     return FieldOutput(force, f_att, f_rep, np.asarray(k_att, float), np.asarray(k_rep, float), np.asarray(theta, float))
 
 
-def fence_force(pos_m: np.ndarray, arena_max_m: np.ndarray, apf: ApfConfig) -> np.ndarray:
+def fence_force(pos_m: np.ndarray, arena_min_m: np.ndarray, arena_max_m: np.ndarray, apf: ApfConfig) -> np.ndarray:
     """Geofence repulsion (not in the paper; eq 19's form) from the four arena walls of eq 9:
     each wall within fence_range_m pushes inward with fence_gain·(1/ρ̃ − 1)/ρ̃², ρ̃ = d/range;
     the sum is limited to the repulsion limit (Table II)."""
-    lo = pos_m  # distances to the south/west walls (x = 0, y = 0)
+    lo = pos_m - np.asarray(arena_min_m, float)  # distances to the south/west walls
     hi = np.asarray(arena_max_m, float) - pos_m  # to the north/east walls
     push = (repulsive_magnitude(np.maximum(lo, 0.0), apf.fence_gain, apf.fence_range_m, apf.rho_floor)
             - repulsive_magnitude(np.maximum(hi, 0.0), apf.fence_gain, apf.fence_range_m, apf.rho_floor))

@@ -9,6 +9,11 @@ Pure numpy (runs on board; no torch). Two named layouts:
   state lacks (stagnation indicator, range sectors in the goal frame, arena-wall proximity,
   distance behind the best distance so far). Deep U-traps need them.
 
+Positions in the tables (x, y, and the fences x = 0, x = X, ...) are relative to the
+arena's origin (its south-west corner ``arena_min_m``): an arena [x0, x0 + X] x [y0, y0 + Y]
+gives the numbers of [0, X] x [0, Y]. The table text is part of the layout hash, so it
+keeps the origin-0 wording of the shipped policies.
+
 Everything obstacle-related comes from the *perceived* points (``rel_m``/``mask`` from
 :func:`uavbridge.models.sensor.perceive`), never from the world.
 
@@ -221,13 +226,15 @@ def _to_unit(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray, rel_m: np.ndarray,
-                      mask: np.ndarray, prev_action: np.ndarray, arena_max_m: np.ndarray, cfg: Config,
-                      memory: ObsMemory | None = None, max_steps: np.ndarray | int | None = None) -> np.ndarray:
+                      mask: np.ndarray, prev_action: np.ndarray, arena_min_m: np.ndarray, arena_max_m: np.ndarray,
+                      cfg: Config, memory: ObsMemory | None = None,
+                      max_steps: np.ndarray | int | None = None) -> np.ndarray:
     """The (B, dim) float32 observation of ``layout_version`` (see ``LAYOUTS[...].table``).
 
     state (B, 4) [x, y, ψ, v]; goal_m (B, 2); rel_m (B, K, 2) and mask (B, K) perceived
     points; prev_action (B, 4) previous physical gains [k_att, k_rep, cos θ, sin θ];
-    arena_max_m (B, 2) or (2,) [X north extent, Y east extent]; memory: the batch's
+    arena_min_m / arena_max_m (B, 2) or (2,) the arena's [north, east] lower / upper bounds;
+    max_steps (B,) or scalar: the mission's step budget (time_n; None: cfg.max_steps); memory: the batch's
     :class:`ObsMemory` after this step's :meth:`ObsMemory.push` (None: memory entries 0).
     Every entry lies in [-1, 1] by construction (the final clip only guards rounding).
     """
@@ -235,7 +242,9 @@ def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray
     state = np.asarray(state, dtype=float)
     b = state.shape[0]
     goal_m = np.asarray(goal_m, dtype=float)
-    arena = np.broadcast_to(np.asarray(arena_max_m, dtype=float), (b, 2))
+    lo = np.broadcast_to(np.asarray(arena_min_m, dtype=float), (b, 2))
+    hi = np.broadcast_to(np.asarray(arena_max_m, dtype=float), (b, 2))
+    arena = hi - lo  # [X, Y] extents
     prev = np.asarray(prev_action, dtype=float)
     apf, kin, sen = cfg.apf, cfg.kin, cfg.sensor
     r_sense = sen.range_m
@@ -243,8 +252,8 @@ def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray
     psi = state[:, 2]
     out = np.zeros((b, lay.dim), dtype=np.float64)
     # s_kin
-    out[:, 0] = 2.0 * pos[:, 0] / arena[:, 0] - 1.0
-    out[:, 1] = 2.0 * pos[:, 1] / arena[:, 1] - 1.0
+    out[:, 0] = 2.0 * (pos[:, 0] - lo[:, 0]) / arena[:, 0] - 1.0
+    out[:, 1] = 2.0 * (pos[:, 1] - lo[:, 1]) / arena[:, 1] - 1.0
     out[:, 2] = wrap_pi(psi) / np.pi
     out[:, 3] = state[:, 3] / kin.v_max_m_s
     # s_nav
@@ -303,10 +312,10 @@ def build_observation(layout_version: str, state: np.ndarray, goal_m: np.ndarray
     out[:, i + 2] = np.cos(psi - goal_bearing)
     out[:, i + 3] = np.sin(psi - goal_bearing)
     i += 4
-    out[:, i] = 1.0 - np.minimum(pos[:, 0] / r_sense, 1.0)
-    out[:, i + 1] = 1.0 - np.minimum((arena[:, 0] - pos[:, 0]) / r_sense, 1.0)
-    out[:, i + 2] = 1.0 - np.minimum(pos[:, 1] / r_sense, 1.0)
-    out[:, i + 3] = 1.0 - np.minimum((arena[:, 1] - pos[:, 1]) / r_sense, 1.0)
+    out[:, i] = 1.0 - np.minimum((pos[:, 0] - lo[:, 0]) / r_sense, 1.0)
+    out[:, i + 1] = 1.0 - np.minimum((hi[:, 0] - pos[:, 0]) / r_sense, 1.0)
+    out[:, i + 2] = 1.0 - np.minimum((pos[:, 1] - lo[:, 1]) / r_sense, 1.0)
+    out[:, i + 3] = 1.0 - np.minimum((hi[:, 1] - pos[:, 1]) / r_sense, 1.0)
     return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 

@@ -24,41 +24,46 @@ GainsFn = Callable[[np.ndarray], np.ndarray]
 
 
 class PolicyController:
-    """Leader controller driven by a learned ``gains_fn``.
+    """Leader controller driven by a learned ``gains_fn`` (None: the gains come from outside,
+    as in the RL environment, which calls :meth:`observe` and :meth:`apply` itself).
 
-    ``arena_max_m`` ([X north, Y east] extent) is used when the context carries no
-    ``arena_max_m`` attribute (the offline simulator's 600 x 600 m arenas by default).
+    The one owner of the observation memory: every caller (offline simulator, RL
+    environment, onboard agent) feeds it a :class:`LeaderContext` carrying the mission's
+    arena bounds and max_steps, and the MAVLink view of the vehicle.
     """
 
-    def __init__(self, gains_fn: GainsFn, cfg: Config, layout_version: str,
-                 arena_max_m: tuple[float, float] = (600.0, 600.0), name: str = "td3-apf"):
+    def __init__(self, gains_fn: GainsFn | None, cfg: Config, layout_version: str, name: str = "td3-apf"):
         self.gains_fn = gains_fn
         self.cfg = cfg
         self.layout = get_layout(layout_version)
-        self.arena_max_m = np.asarray(arena_max_m, dtype=float)
         self.name = name
         self.memory = ObsMemory(cfg, 0)
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
         self.memory.reset(batch, rows)
 
-    def observe(self, ctx: LeaderContext) -> np.ndarray:
-        """Push this step into the memory and return the observation (B, D) float32."""
+    def observe(self, ctx: LeaderContext, rows: np.ndarray | None = None) -> np.ndarray:
+        """Push this step into the memory (all rows, or only ``rows``) and return the
+        observation of every row (B, D) float32."""
         b = ctx.state.shape[0]
         if self.memory.count.shape[0] != b:
             self.memory.reset(b)
-        self.memory.push(ctx.pos_m, ctx.goal_m)
-        arena = getattr(ctx, "arena_max_m", None)
-        arena = self.arena_max_m if arena is None else arena
+        self.memory.push(ctx.pos_m, ctx.goal_m, rows)
         return build_observation(self.layout.version, ctx.state, ctx.goal_m, ctx.rel_m, ctx.mask,
-                                 self.memory.prev_gains, arena, self.cfg, self.memory)
+                                 self.memory.prev_gains, ctx.arena_min_m, ctx.arena_max_m, self.cfg, self.memory,
+                                 ctx.max_steps)
 
-    def act(self, ctx: LeaderContext) -> FieldOutput:
-        obs = self.observe(ctx)
-        gains = np.asarray(self.gains_fn(obs), dtype=float).reshape(obs.shape[0], 4)
+    def apply(self, ctx: LeaderContext, gains: np.ndarray) -> FieldOutput:
+        """Record this step's physical gains (B, 4) [k_att, k_rep, cos θ, sin θ] and return
+        the field they give."""
+        gains = np.asarray(gains, dtype=float).reshape(ctx.state.shape[0], 4)
         self.memory.record_gains(gains)
         theta = np.arctan2(gains[:, 3], gains[:, 2])
         return field_force(ctx, gains[:, 0], gains[:, 1], theta, self.cfg.apf)
+
+    def act(self, ctx: LeaderContext) -> FieldOutput:
+        obs = self.observe(ctx)
+        return self.apply(ctx, self.gains_fn(obs))
 
 
 __all__ = ["PolicyController", "GainsFn"]

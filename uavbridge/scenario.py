@@ -55,11 +55,25 @@ class Scenario:
     goal_radius_m: float = 10.0
     max_steps: int = 800
     formation: dict[str, Any] | None = field(default=None, compare=False)
+    #: [north, east] of the arena's south-west corner (the lower bound of eq 9's clip)
+    arena_origin_m: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def arena_min_m(self) -> np.ndarray:
+        """[north, east] lower bounds of the arena (its origin)."""
+        return np.array(self.arena_origin_m, dtype=float)
 
     @property
     def arena_max_m(self) -> np.ndarray:
-        """[north extent, east extent] = [height, width]."""
-        return np.array([self.arena_m[1], self.arena_m[0]], dtype=float)
+        """[north, east] upper bounds = origin + [height, width]."""
+        return self.arena_min_m + np.array([self.arena_m[1], self.arena_m[0]], dtype=float)
+
+    def inside_arena(self, p: Any, closed: bool = False) -> bool:
+        """Whether the point [north, east] lies inside the arena (open, or closed bounds)."""
+        lo, hi = self.arena_min_m, self.arena_max_m
+        if closed:
+            return bool(lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1])
+        return bool(lo[0] < p[0] < hi[0] and lo[1] < p[1] < hi[1])
 
     @property
     def heading_rad(self) -> float:
@@ -77,6 +91,7 @@ class Scenario:
             vel_m_s=np.array([o.velocity_m_s for o in self.obstacles], float).reshape(1, m, 2),
             mask=np.ones((1, m), bool),
             arena_max_m=self.arena_max_m[None, :],
+            arena_min_m=self.arena_min_m[None, :],
         )
 
     def consensus(self, base: ConsensusConfig | None = None) -> ConsensusConfig:
@@ -122,7 +137,8 @@ class Scenario:
                 d["velocity"] = list(o.velocity_m_s)
             obs.append(d)
         out: dict[str, Any] = {
-            "name": self.name, "arena": {"width": self.arena_m[0], "height": self.arena_m[1]},
+            "name": self.name, "arena": {"width": self.arena_m[0], "height": self.arena_m[1],
+                                         **({"origin": list(self.arena_origin_m)} if any(self.arena_origin_m) else {})},
             "start": list(self.start_m), "goal": list(self.goal_m),
             "goal_radius": self.goal_radius_m, "max_steps": self.max_steps, "obstacles": obs,
         }
@@ -196,9 +212,10 @@ def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
         raise ScenarioError(f"{src}: arena: expected {{\"width\": w, \"height\": h}}")
     w = _num(src, "arena.width", arena["width"], positive=True, max_abs=LIMITS.max_extent_m)
     h = _num(src, "arena.height", arena["height"], positive=True, max_abs=LIMITS.max_extent_m)
-    extra = sorted(set(arena) - {"width", "height"})
+    extra = sorted(set(arena) - {"width", "height", "origin"})
     if extra:
         raise ScenarioError(f"{src}: arena.{extra[0]}: unknown key")
+    origin = _vec(src, "arena.origin", arena["origin"]) if "origin" in arena else (0.0, 0.0)
     start = _vec(src, "start", data["start"])
     goal = _vec(src, "goal", data["goal"])
     heading = None
@@ -239,12 +256,15 @@ def parse_scenario(data: Any, src: str = "<scenario>") -> Scenario:
     if formation is not None and not isinstance(formation, dict):
         raise ScenarioError(f"{src}: formation: expected an object")
     sc = Scenario(name=data["name"], arena_m=(w, h), start_m=start, goal_m=goal, obstacles=tuple(obstacles),
-                  start_heading_rad=heading, goal_radius_m=goal_radius, max_steps=ms, formation=formation)
+                  start_heading_rad=heading, goal_radius_m=goal_radius, max_steps=ms, formation=formation,
+                  arena_origin_m=origin)
+    lo, hi = sc.arena_min_m, sc.arena_max_m
     for label, p in (("start", start), ("goal", goal)):
-        if not (0 < p[0] < h and 0 < p[1] < w):
-            raise ScenarioError(f"{src}: {label}: {list(p)} is outside the arena (x in (0, {h:g}), y in (0, {w:g}))")
+        if not sc.inside_arena(p):
+            raise ScenarioError(f"{src}: {label}: {list(p)} is outside the arena "
+                                f"(x in ({lo[0]:g}, {hi[0]:g}), y in ({lo[1]:g}, {hi[1]:g}))")
     for k, o in enumerate(obstacles):
-        if not (0 <= o.center_m[0] <= h and 0 <= o.center_m[1] <= w):
+        if not sc.inside_arena(o.center_m, closed=True):
             raise ScenarioError(f"{src}: obstacles[{k}].center: {list(o.center_m)} is outside the arena")
     if obstacles:
         world = sc.world()
@@ -300,10 +320,9 @@ def _check_formation(src: str, sc: Scenario) -> None:
     if "starts" in f:
         if len(f["starts"]) != cc.n_uav:
             raise ScenarioError(f"{src}: formation.starts: expected {cc.n_uav} positions, got {len(f['starts'])}")
-        h, w = sc.arena_m[1], sc.arena_m[0]
         starts = np.asarray(f["starts"], float)
         for k, p in enumerate(starts):
-            if not (0 < p[0] < h and 0 < p[1] < w):
+            if not sc.inside_arena(p):
                 raise ScenarioError(f"{src}: formation.starts[{k}]: {p.tolist()} is outside the arena")
         if sc.obstacles:
             d, _ = surface_distance(starts[None], sc.world())

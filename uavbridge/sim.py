@@ -1,29 +1,28 @@
 """Offline simulator: batched episodes of a leader (and optionally its formation), no I/O.
 
 B scenarios fly at once (their worlds padded into one :class:`World` batch); each has V
-vehicles (1, or N for ``formation``). Per step, exactly as the SITL and agents do it:
-range scan (sensor) → perception → leader field / follower consensus → [a_c, ω_c] →
-kinematics → movers. The leader's outcome ends an episode: success (within goal radius),
-collision, out of bounds, or timeout (max_steps).
+vehicles (1, or N for ``formation``). Each step is :mod:`uavbridge.step`'s pipeline, the one
+the SITL and the agents run: range scan → perception → leader field / follower consensus →
+[a_c, ω_c] → setpoint → inner loop → kinematics → movers → contacts → outcome. The leader's
+outcome ends an episode: success (within goal radius), collision, out of bounds, or timeout
+(max_steps).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
+from uavbridge import step as S
 from uavbridge.config import Config
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import (command_to_setpoint, force_to_velocity, mavlink_setpoint,
-                                      mavlink_state_view, setpoint_to_command)
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
-from uavbridge.models.sensor import distances_to_cm, max_runs, perceive, scan_m_from_surface
-from uavbridge.models.world import (World, out_of_bounds, stack_worlds, step_obstacles, surface_distance,
-                                    vehicle_pair_distance)
+from uavbridge.models.sensor import distances_to_cm, max_runs, scan_m_from_surface
+from uavbridge.models.world import World, out_of_bounds, stack_worlds, surface_distance
 from uavbridge.scenario import Scenario
 
 
@@ -58,22 +57,11 @@ class EpisodeResults:
 
 
 def _initial_states(scenarios: list[Scenario], formation: bool, cfg: Config) -> tuple[np.ndarray, int]:
-    """(B, V, 4) states and the leader's row."""
-    rows = []
-    leader = 0
-    for sc in scenarios:
-        if formation:
-            cc = sc.consensus(cfg.consensus)
-            starts = sc.formation_starts(cc)
-            leader = cc.leader_id - 1
-            starts[leader] = sc.start_m
-            st = np.zeros((cc.n_uav, 4))
-            st[:, :2] = starts
-            st[:, 2] = sc.heading_rad
-        else:
-            st = np.array([[sc.start_m[0], sc.start_m[1], sc.heading_rad, 0.0]])
-        rows.append(st)
-    return np.stack(rows), leader
+    """(B, V, 4) states (:func:`uavbridge.step.spawn_states`) and the leader's row."""
+    if not formation:
+        return np.stack([S.spawn_states(sc, 1, cfg) for sc in scenarios]), 0
+    ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
+    return np.stack([S.spawn_states(sc, c.n_uav, cfg) for sc, c in zip(scenarios, ccs)]), ccs[0].leader_id - 1
 
 
 def run_episodes(
@@ -87,25 +75,25 @@ def run_episodes(
 ) -> EpisodeResults:
     """Fly every scenario to its end, batched. ``progress(n_done)`` is called as episodes end.
 
-    With ``mavlink_float32`` (the default) every controller sees its own vehicle as MAVLink
-    telemetry reports it (float32 fields) and its setpoint crosses as float32, exactly as the
-    agents fly the SITL; without it, controllers see the true float64 state."""
+    Each step is :mod:`uavbridge.step`'s pipeline. With ``mavlink_float32`` (the default)
+    every controller sees its own vehicle as MAVLink telemetry reports it (float32 fields)
+    and its setpoint crosses as float32, exactly as the agents fly the SITL; without it,
+    controllers see the true float64 state."""
     b = len(scenarios)
     world: World = stack_worlds([sc.world() for sc in scenarios])
+    if formation:
+        ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
+        if len({(c.n_uav, c.leader_id, c.observes_leader, c.follower_edges) for c in ccs}) != 1:
+            raise ValueError("a formation batch needs one topology for all scenarios")
     state, lead = _initial_states(scenarios, formation, cfg)
     v = state.shape[1]
     goal = np.array([sc.goal_m for sc in scenarios], float)
     goal_r = np.array([sc.goal_radius_m for sc in scenarios], float)
     max_steps = np.array([sc.max_steps for sc in scenarios])
     kin = cfg.kin
-    arena_lo = world.arena_min_m[:, None, :]
-    arena_hi = world.arena_max_m[:, None, :]
     controller.reset(b)
 
     if formation:
-        ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
-        if len({(c.n_uav, c.leader_id, c.observes_leader, c.follower_edges) for c in ccs}) != 1:
-            raise ValueError("a formation batch needs one topology for all scenarios")
         cc = ccs[0]
         topo = cons.Topology.from_config(cc)
         off = np.array([c.offsets_ned_m for c in ccs], float)  # (B, V, 2): each mission's δ_i0
@@ -114,7 +102,7 @@ def run_episodes(
         max_rmse = np.zeros(b)
         final_rmse = np.zeros(b)
         iv_coll = np.zeros(b, int)
-        touching = np.zeros((b, v, v), bool)
+        touch_prev = np.zeros((b, v, v), bool)
         omask = ~np.eye(v, dtype=bool)[None].repeat(b, axis=0)  # every other vehicle is heard
 
     outcome = np.full(b, RUNNING)
@@ -139,13 +127,12 @@ def run_episodes(
             sub = world if sd_rows.size == b else world.take(sd_rows)
             d_m = scan_m_from_surface(pos[sd_rows], sub, cfg.sensor, dist, normal)
             scan[sd_rows] = distances_to_cm(d_m)
-            rel[sd_rows], mask[sd_rows] = perceive(scan[sd_rows], cfg.sensor)
+            rel[sd_rows], mask[sd_rows] = S.perception(scan[sd_rows], cfg.sensor)
         # what each onboard computer knows of its own vehicle: MAVLink telemetry (float32)
-        view = mavlink_state_view(state) if mavlink_float32 else state
-        ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead], world.arena_max_m)
-        fo = controller.act(ctx)
-        v_des = np.zeros((b, v, 2))
-        force = fo.force
+        view = S.telemetry_view(state, mavlink_float32)
+        ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead], world.arena_max_m, world.arena_min_m,
+                            max_steps)
+        others = None
         if formation:
             # what the others hear of each vehicle over Zenoh: its telemetry view (the wire
             # format carries velocity as float32)
@@ -153,57 +140,42 @@ def run_episodes(
             hvel = kin_mod.velocity_ned(view)
             if mavlink_float32:
                 hvel = hvel.astype(np.float32).astype(float)
-            force = force + cons.leader_separation_force(view[:, lead], hpos, hvel, omask[:, lead], cc, kin)
-        v_des[:, lead] = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
-        cmd = setpoint_to_command(view, v_des, kin)
+            others = (hpos, hvel, omask[:, lead])
+        cmd = np.zeros((b, v, 2))
+        cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None)
         if formation:
-            _u, cmd_f = cons.follower_control(
+            cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
                 omask, cc, kin)
             cmd[:, followers] = cmd_f[:, followers]
         if mavlink_float32:
-            # the velocity + yaw-rate setpoint crosses MAVLink as float32; the vehicle's inner
-            # loop (the SITL's) turns it back into [a_c, ω_c] against its true state
-            sp_vel, sp_rate = mavlink_setpoint(*command_to_setpoint(view, cmd, kin))
-            cmd = setpoint_to_command(state, sp_vel, kin, sp_rate)
-        new_state = kin_mod.step(state, cmd, kin, arena_lo, arena_hi)
-        if formation:
-            new_state[follower_dead] = state[follower_dead] * np.array([1, 1, 1, 0])
-        state = np.where(active[:, None, None], new_state, state)
-        world_next = step_obstacles(world, kin.dt_s)  # only centres and velocities change
-        world = replace(world, centers_m=np.where(active[:, None, None], world_next.centers_m, world.centers_m),
-                        vel_m_s=np.where(active[:, None, None], world_next.vel_m_s, world.vel_m_s))
+            # the setpoint crosses MAVLink; the vehicle's inner loop (the SITL's) turns it
+            # back into [a_c, ω_c] against its true state (without float32 that round trip
+            # is exact: control.command_to_setpoint)
+            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin), kin)
+        state, world = S.advance(state, cmd, world, kin, active, follower_dead if formation else None)
         t += 1
         steps = np.where(active, steps + 1, steps)
         pos = state[..., :2]
         lp = pos[:, lead]
-        # clearance and collision (world.clearance / world.collided) on the shared distances
         sd_rows = np.flatnonzero(active)
         dist, normal = surface_distance(pos[sd_rows], world if sd_rows.size == b else world.take(sd_rows))
         clear = np.full((b, v), np.inf)
         hit = np.zeros((b, v), bool)
-        if dist.shape[-1]:
-            d_min = np.min(dist, axis=-1)
-            clear[sd_rows] = d_min - kin.vehicle_radius_m
-            hit[sd_rows] = d_min <= kin.vehicle_radius_m
+        hit[sd_rows], clear[sd_rows] = S.contacts(dist, kin)
         min_clear = np.where(active, np.minimum(min_clear, clear[:, lead]), min_clear)
         oob = out_of_bounds(pos, world)
-        arrived = np.linalg.norm(lp - goal, axis=-1) <= goal_r
-        new = np.full(b, RUNNING)
-        new = np.where(steps >= max_steps, TIMEOUT, new)
-        new = np.where(oob[:, lead], OUT_OF_BOUNDS, new)
-        new = np.where(arrived, SUCCESS, new)
-        new = np.where(hit[:, lead], COLLISION, new)
+        new = S.outcome(steps, max_steps, oob[:, lead], S.arrived(lp, goal, goal_r), hit[:, lead])
         if formation:
             follower_dead |= hit & active[:, None]
             follower_dead[:, lead] = False
             rm = formation_rmse(pos, off, topo.edges)
             max_rmse = np.where(active & (t > 50), np.maximum(max_rmse, rm), max_rmse)
             final_rmse = np.where(active, rm, final_rmse)
-            now_touch = vehicle_pair_distance(pos) <= 2 * kin.vehicle_radius_m
-            iv_coll += np.where(active, np.sum(np.triu(now_touch & ~touching, 1), axis=(1, 2)), 0)
-            touching = now_touch
+            now_touch = S.touching(pos, kin)
+            iv_coll += np.where(active, np.sum(np.triu(now_touch & ~touch_prev, 1), axis=(1, 2)), 0)
+            touch_prev = now_touch
         outcome = np.where(active, new, outcome)
         if record:
             trace.pos.append(pos.copy())

@@ -130,7 +130,7 @@ def sitl_snapshot(srv: SitlServer) -> dict:
     return {
         "vehicles": vehicles,
         "state": srv.state.tolist(),
-        "last_cmd": srv.last_cmd.tolist(),
+        "last_cmd": srv.physics.last_cmd.tolist(),
         "step": srv.step_index,
         "gate": sorted(srv._gate),
         "stragglers": dict(srv._stragglers),

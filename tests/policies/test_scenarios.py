@@ -1,3 +1,4 @@
+import json
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,17 @@ def test_committed_sets_load_and_are_big_enough():
     assert all(abs(np.hypot(*o.velocity_m_s) - 5.0) < 1e-9 for o in movers)
 
 
+def _rounded(x):
+    """JSON value with every float rounded to 12 significant digits."""
+    if isinstance(x, float):
+        return float(f"{x:.12g}")
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    return x
+
+
 def test_committed_sets_are_what_the_generator_writes(tmp_path):
     ms.main(["--out", str(tmp_path)])
     for sub in ("local-minima", "dynamic"):
@@ -26,7 +38,12 @@ def test_committed_sets_are_what_the_generator_writes(tmp_path):
         b = sorted(p.name for p in (tmp_path / sub).glob("*.json"))
         assert a == b
         for name in a:
-            assert (ROOT / sub / name).read_text() == (tmp_path / sub / name).read_text()
+            # the same scenarios; numbers to 1e-12 (numpy's trigonometry may differ in the
+            # last bit between releases: a committed 281.52030684152237 regenerates as
+            # 281.5203068415223 with numpy 2.4)
+            got = json.loads((tmp_path / sub / name).read_text())
+            want = json.loads((ROOT / sub / name).read_text())
+            assert _rounded(got) == _rounded(want), name
 
 
 def test_training_seeds_differ_from_committed():

@@ -122,13 +122,14 @@ def test_cores_are_the_shared_models():
     rel, mask = perceive(scan[None], cfg.sensor)
     ctl = controller(cfg)
     ctl.reset(1)
-    fo = ctl.act(LeaderContext(state[None, 4], np.array([sc.goal_m]), rel[:, 4], mask[:, 4]))
+    fo = ctl.act(LeaderContext(state[None, 4], np.array([sc.goal_m]), rel[:, 4], mask[:, 4], world.arena_max_m,
+                               world.arena_min_m, np.array([sc.max_steps])))
     force = fo.force + cons.leader_separation_force(state[None, 4], state[None, :, :2], vel_all[None], omask[:, 4],
                                                     m.consensus, cfg.kin)
     cmd = setpoint_to_command(state[None, 4], force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s), cfg.kin)
     np.testing.assert_allclose(dec.cmd, cmd[0])
     vel, w = command_to_setpoint(state[None, 4], cmd, cfg.kin)
-    np.testing.assert_allclose(dec.vel_ned_m_s, vel[0])
+    np.testing.assert_allclose(dec.vel_ned_m_s, vel[0], rtol=1e-6)  # as MAVLink carries it (float32)
     # every follower, all vehicles heard exactly: the offline simulator's batch call
     topo = cons.Topology.from_config(m.consensus)
     off = topo.offsets_m

@@ -10,26 +10,19 @@ import numpy as np
 import pytest
 
 from uavbridge.config import DEFAULT
-from uavbridge.leader import ApfController, LeaderContext
+from uavbridge.leader import ApfController
 from uavbridge.mavlink.link import MavlinkLink, Telemetry
-from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
-from uavbridge.models.sensor import perceive
+from uavbridge.runtime.cores import LeaderCore, Mission, state_from_telemetry
 from uavbridge.scenario import builtin
 from uavbridge.sim import run_episodes
 
 pytestmark = pytest.mark.timeout(200)
 
 
-def _leader_setpoint(tel: Telemetry, scan_cm: np.ndarray, goal: np.ndarray, ctl) -> tuple[tuple[float, float], float]:
-    """The offline simulator's leader pipeline, fed from MAVLink (a minimal agent)."""
-    cfg = DEFAULT
-    state = np.array([[tel.pos_ned_m[0], tel.pos_ned_m[1], tel.heading_rad, tel.speed_m_s]])
-    rel, mask = perceive(scan_cm[None], cfg.sensor)
-    fo = ctl.act(LeaderContext(state, goal[None], rel, mask))
-    v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)
-    cmd = setpoint_to_command(state, v_des, cfg.kin)
-    vel, omega = command_to_setpoint(state, cmd, cfg.kin)
-    return (float(vel[0, 0]), float(vel[0, 1])), float(omega[0])
+def _leader_setpoint(tel: Telemetry, scan_cm: np.ndarray, core: LeaderCore) -> tuple[tuple[float, float], float]:
+    """The pipeline's leader step, fed from MAVLink (a minimal agent: the agents' own core)."""
+    dec = core.decide(state_from_telemetry(tel), np.asarray(scan_cm))
+    return dec.vel_ned_m_s, dec.yaw_rate_rad_s
 
 
 async def _fly_lockstep(sitl_factory, scenario, autopilot: str, steps: int) -> np.ndarray:
@@ -38,7 +31,7 @@ async def _fly_lockstep(sitl_factory, scenario, autopilot: str, steps: int) -> n
                              lockstep_grace_s=2.0)
     link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", stale_s=5.0)
     ctl = ApfController(DEFAULT, DEFAULT.apf.k_att_default, DEFAULT.apf.k_rep_default)
-    goal = np.asarray(scenario.goal_m, float)
+    core = LeaderCore(DEFAULT, Mission.from_scenario(scenario, DEFAULT), ctl)
     path: list[np.ndarray] = []
     controlled = asyncio.Event()
 
@@ -57,7 +50,7 @@ async def _fly_lockstep(sitl_factory, scenario, autopilot: str, steps: int) -> n
             last = tel.time_boot_ms
             if link.latest_scan is None or -tel.down_m < 4.5:
                 continue
-            vel, omega = _leader_setpoint(tel, link.latest_scan.distances_cm, goal, ctl)
+            vel, omega = _leader_setpoint(tel, link.latest_scan.distances_cm, core)
             await link.send_velocity_setpoint(vel, omega, time_boot_ms=tel.time_boot_ms)
 
     try:

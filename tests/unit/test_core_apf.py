@@ -137,7 +137,9 @@ def test_repulsion_from_a_sensed_obstacle_points_away_from_its_surface(shape, an
 
 def test_field_force_and_plain_apf_controller(cfg):
     ctx = LeaderContext(state=np.array([[0.0, 0.0, 0.0, 0.0]]), goal_m=np.array([[300.0, 400.0]]),
-                        rel_m=np.array([[[0.0, 25.0]]]), mask=np.array([[True]]))
+                        rel_m=np.array([[[0.0, 25.0]]]), mask=np.array([[True]]),
+                        arena_max_m=np.array([[600.0, 600.0]]), arena_min_m=np.array([[-600.0, -600.0]]),
+                        max_steps=np.array([800]))
     out = field_force(ctx, np.array([1.0]), np.array([100.0]), np.array([0.0]), cfg.apf)
     assert out.force[0] == pytest.approx([300.0, 0.0])  # (300, 400) + (0, −400)
     ctl = ApfController(cfg, 1.0, 100.0)
@@ -162,9 +164,17 @@ def test_geofence_pushes_inward_near_walls_only():
     apf = ApfConfig(fence_range_m=20.0, fence_gain=100.0)
     arena = np.array([[600.0, 600.0]])
     # 5 m from the south wall (x = 0): ρ̃ = 0.25 -> 100·(4 − 1)/0.0625 = 4800 -> limited to 1000, north
-    f = fence_force(np.array([[5.0, 300.0]]), arena, apf)
+    zero = np.zeros((1, 2))
+    f = fence_force(np.array([[5.0, 300.0]]), zero, arena, apf)
     assert f[0] == pytest.approx([1000.0, 0.0])
     # 10 m from the east wall: ρ̃ = 0.5 -> 100·1/0.25 = 400 pushing west
-    f = fence_force(np.array([[300.0, 590.0]]), arena, apf)
+    f = fence_force(np.array([[300.0, 590.0]]), zero, arena, apf)
     assert f[0] == pytest.approx([0.0, -400.0])
-    assert fence_force(np.array([[300.0, 300.0], [21.0, 579.0]]), np.repeat(arena, 2, 0), apf).ravel() == pytest.approx(np.zeros(4))
+    assert fence_force(np.array([[300.0, 300.0], [21.0, 579.0]]), np.zeros((2, 2)), np.repeat(arena, 2, 0),
+                       apf).ravel() == pytest.approx(np.zeros(4))
+    # an arena with its origin at (-1000, 2000): the same distances to its walls, the same push
+    o = np.array([[-1000.0, 2000.0]])
+    f = fence_force(np.array([[-995.0, 2300.0]]), o, o + arena, apf)
+    assert f[0] == pytest.approx([1000.0, 0.0])
+    f = fence_force(np.array([[-700.0, 2590.0]]), o, o + arena, apf)
+    assert f[0] == pytest.approx([0.0, -400.0])

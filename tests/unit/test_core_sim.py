@@ -61,7 +61,8 @@ def naive(sc, controller, cfg):
     path = []
     for n in range(1, sc.max_steps + 1):
         rel, mask = perceive(scan_cm(state[..., :2], world, cfg.sensor), cfg.sensor)
-        fo = controller.act(LeaderContext(state[:, 0], goal, rel[:, 0], mask[:, 0], world.arena_max_m))
+        fo = controller.act(LeaderContext(state[:, 0], goal, rel[:, 0], mask[:, 0], world.arena_max_m,
+                                                 world.arena_min_m, np.array([sc.max_steps])))
         v_des = force_to_velocity(fo.force, cfg.apf, cfg.apf.v_cruise_m_s)[:, None, :]
         cmd = setpoint_to_command(state, v_des, cfg.kin)
         state = step(state, cmd, cfg.kin, world.arena_min_m[:, None], world.arena_max_m[:, None])

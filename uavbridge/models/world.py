@@ -19,7 +19,8 @@ CIRCLE, SQUARE = 0, 1
 @dataclass(frozen=True)
 class World:
     """Shapes: centers_m (B, M, 2), half_m (B, M), kind (B, M) int, vel_m_s (B, M, 2),
-    mask (B, M) bool, arena_max_m (B, 2) = [height (north extent), width (east extent)]."""
+    mask (B, M) bool, arena_max_m (B, 2) = the north/east upper bounds of the arena (the
+    geofence of eq 9), arena_min_m (B, 2) its lower bounds (default 0: an arena [0, X] x [0, Y])."""
 
     centers_m: np.ndarray
     half_m: np.ndarray
@@ -27,27 +28,30 @@ class World:
     vel_m_s: np.ndarray
     mask: np.ndarray
     arena_max_m: np.ndarray
+    arena_min_m: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.arena_min_m is None:
+            object.__setattr__(self, "arena_min_m", np.zeros_like(np.asarray(self.arena_max_m, dtype=float)))
 
     @property
     def batch(self) -> int:
         return self.centers_m.shape[0]
 
-    @property
-    def arena_min_m(self) -> np.ndarray:
-        return np.zeros_like(self.arena_max_m)
-
     def take(self, idx: np.ndarray | slice | list[int]) -> "World":
         """Sub-batch of worlds."""
         return World(*(np.asarray(a)[idx] for a in (
-            self.centers_m, self.half_m, self.kind, self.vel_m_s, self.mask, self.arena_max_m)))
+            self.centers_m, self.half_m, self.kind, self.vel_m_s, self.mask, self.arena_max_m, self.arena_min_m)))
 
 
-def empty_world(batch: int, arena_max_m: np.ndarray | tuple[float, float] = (600.0, 600.0)) -> World:
+def empty_world(batch: int, arena_max_m: np.ndarray | tuple[float, float] = (600.0, 600.0),
+                arena_min_m: np.ndarray | tuple[float, float] = (0.0, 0.0)) -> World:
     arena = np.broadcast_to(np.asarray(arena_max_m, dtype=float), (batch, 2)).copy()
+    lo = np.broadcast_to(np.asarray(arena_min_m, dtype=float), (batch, 2)).copy()
     return World(
         centers_m=np.zeros((batch, 0, 2)), half_m=np.zeros((batch, 0)),
         kind=np.zeros((batch, 0), dtype=np.int8), vel_m_s=np.zeros((batch, 0, 2)),
-        mask=np.zeros((batch, 0), dtype=bool), arena_max_m=arena,
+        mask=np.zeros((batch, 0), dtype=bool), arena_max_m=arena, arena_min_m=lo,
     )
 
 
@@ -66,6 +70,7 @@ def stack_worlds(worlds: list[World]) -> World:
         vel_m_s=np.concatenate([pad(w.vel_m_s, 0.0) for w in worlds]),
         mask=np.concatenate([pad(w.mask, False) for w in worlds]).astype(bool),
         arena_max_m=np.concatenate([w.arena_max_m for w in worlds]),
+        arena_min_m=np.concatenate([w.arena_min_m for w in worlds]),
     )
 
 
@@ -145,8 +150,9 @@ def clearance(points_m: np.ndarray, world: World, vehicle_radius_m: float) -> np
 
 def out_of_bounds(points_m: np.ndarray, world: World, eps_m: float = 1e-9) -> np.ndarray:
     """(B, V) bool: a vehicle is on the fence of eq 9 (its position was clipped)."""
+    lo = world.arena_min_m[:, None, :]
     hi = world.arena_max_m[:, None, :]
-    return np.any((points_m <= eps_m) | (points_m >= hi - eps_m), axis=-1)
+    return np.any((points_m <= lo + eps_m) | (points_m >= hi - eps_m), axis=-1)
 
 
 def vehicle_pair_distance(points_m: np.ndarray) -> np.ndarray:

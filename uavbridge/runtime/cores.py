@@ -15,12 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from uavbridge import step as S
 from uavbridge.config import Config, ConsensusConfig
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
-from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
-from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
-from uavbridge.models.sensor import perceive
 from uavbridge.models.world import empty_world, out_of_bounds
 from uavbridge.scenario import Scenario
 
@@ -34,14 +32,21 @@ class Mission:
     goal_m: tuple[float, float]
     goal_radius_m: float
     max_steps: int
-    arena_max_m: tuple[float, float]  # geofence [north extent, east extent], m
+    arena_max_m: tuple[float, float]  # geofence [north, east] upper bounds, m
     consensus: ConsensusConfig
     takeoff_alt_m: float = 10.0
+    arena_min_m: tuple[float, float] = (0.0, 0.0)  # geofence [north, east] lower bounds, m
 
     @classmethod
     def from_scenario(cls, sc: Scenario, cfg: Config, takeoff_alt_m: float = 10.0) -> "Mission":
         return cls(tuple(map(float, sc.goal_m)), float(sc.goal_radius_m), int(sc.max_steps),
-                   tuple(map(float, sc.arena_max_m)), sc.consensus(cfg.consensus), takeoff_alt_m)
+                   tuple(map(float, sc.arena_max_m)), sc.consensus(cfg.consensus), takeoff_alt_m,
+                   tuple(map(float, sc.arena_min_m)))
+
+    def context(self, state: np.ndarray, rel_m: np.ndarray, mask: np.ndarray) -> LeaderContext:
+        """The :class:`LeaderContext` of one leader (B = 1) flying this mission."""
+        return LeaderContext(state, np.array([self.goal_m], float), rel_m, mask, np.array([self.arena_max_m], float),
+                             np.array([self.arena_min_m], float), np.array([self.max_steps]))
 
     def role_of(self, uav_id: int) -> str:
         return LEADER if uav_id == self.consensus.leader_id else FOLLOWER
@@ -89,21 +94,15 @@ def scan_clearance_m(dist_cm: np.ndarray, cfg: Config) -> float:
 
 
 def onboard_outcome(state: np.ndarray, dist_cm: np.ndarray, steps: int, mission: Mission, cfg: Config) -> int:
-    """The leader's own verdict after ``steps`` steps, in the offline simulator's priority
-    (collision > success > out of bounds > timeout). Collision: a range return closer than
-    the vehicle's radius; out of bounds: on the geofence (eq 9's clip)."""
+    """The leader's own verdict after ``steps`` steps, in the pipeline's one priority
+    (:func:`uavbridge.step.outcome`). Collision: a range return closer than the vehicle's
+    radius; out of bounds: on the geofence (eq 9's clip)."""
     pos = state[None, None, :2]
-    out = RUNNING
-    if steps >= mission.max_steps:
-        out = TIMEOUT
-    if out_of_bounds(pos, empty_world(1, mission.arena_max_m))[0, 0]:
-        out = OUT_OF_BOUNDS
-    if math.dist(state[:2], mission.goal_m) <= mission.goal_radius_m:
-        out = SUCCESS
+    oob = out_of_bounds(pos, empty_world(1, mission.arena_max_m, mission.arena_min_m))[0, 0]
     valid = dist_cm[dist_cm <= cfg.sensor.max_distance_cm]
-    if valid.size and float(valid.min()) < cfg.kin.vehicle_radius_m * 100.0:
-        out = COLLISION
-    return out
+    hit = bool(valid.size and float(valid.min()) < cfg.kin.vehicle_radius_m * 100.0)
+    return int(S.outcome(steps, mission.max_steps, oob, S.arrived(state[:2], mission.goal_m, mission.goal_radius_m),
+                         hit))
 
 
 # ---------------------------------------------------------------------------- pure cores
@@ -120,8 +119,8 @@ def _others(heard: Heard, self_id: int) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 class LeaderCore:
-    """The leader's decision from its own state and scan and the vehicles it hears
-    (B = 1 through the shared models, as ``uavbridge.sim.run_episodes`` steps it)."""
+    """The leader's decision from its own state and scan and the vehicles it hears: the
+    pipeline's leader step (:func:`uavbridge.step.leader_command`, B = 1)."""
 
     def __init__(self, cfg: Config, mission: Mission, controller: LeaderController, uav_id: int | None = None):
         self.cfg = cfg
@@ -129,8 +128,6 @@ class LeaderCore:
         self.cc = mission.consensus
         self.uav_id = uav_id or self.cc.leader_id
         self.controller = controller
-        self.goal = np.array([mission.goal_m], float)
-        self.arena = np.array([mission.arena_max_m], float)  # the geofence (the mission's, as offline)
         controller.reset(1)
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
@@ -139,24 +136,23 @@ class LeaderCore:
         to keep clear of, stale ones included at their last prediction."""
         cfg = self.cfg
         st = state[None, :]
-        rel, mask = perceive(dist_cm[None, :], cfg.sensor)
-        fo = self.controller.act(LeaderContext(st, self.goal, rel, mask, self.arena))
-        force = fo.force
+        rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
         others = heard if others is None else others
+        o = None
         if others:
             p_o, v_o, o_mask = _others(others, self.uav_id)
-            force = force + cons.leader_separation_force(st, p_o[None], v_o[None], o_mask[None], self.cc, cfg.kin)
-        v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
-        cmd = setpoint_to_command(st, v_des, cfg.kin)
-        vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
+            o = (p_o[None], v_o[None], o_mask[None])
+        cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc)
+        vel, yaw_rate = S.crossing(st, cmd, cfg.kin)
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])), g)
 
 
 class FollowerCore:
-    """One follower's control law (``consensus.follower_control``: eq 21 on its topology
-    neighbours, own obstacle avoidance, separation from every vehicle heard)."""
+    """One follower's control law: the pipeline's follower step
+    (:func:`uavbridge.step.follower_command`: eq 21 on its topology neighbours, own obstacle
+    avoidance, separation from every vehicle heard)."""
 
     def __init__(self, cfg: Config, mission: Mission, uav_id: int):
         self.cfg = cfg
@@ -180,11 +176,11 @@ class FollowerCore:
         else:  # nobody heard: formation term zero (a self-edge of weight 0)
             p_j, v_j = state[None, :2].astype(float), np.zeros((1, 2))
             off_j, w = topo.offsets_m[[self.row]], np.zeros(1)
-        rel, mask = perceive(dist_cm[None, :], cfg.sensor)
+        rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
-        _u, cmd = cons.follower_control(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                        rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
-        vel, yaw_rate = command_to_setpoint(st, cmd, cfg.kin)
+        cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
+                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
+        vel, yaw_rate = S.crossing(st, cmd, cfg.kin)
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])))
 
@@ -192,7 +188,7 @@ class FollowerCore:
 def hold_decision(state: np.ndarray, cfg: Config) -> Decision:
     """Zero velocity, zero yaw rate (a follower with no usable leader state), and the
     command the vehicle flies for it (``setpoint_to_command``: brake, keep heading)."""
-    cmd = setpoint_to_command(state[None, :], np.zeros((1, 2)), cfg.kin, np.zeros(1))
+    cmd = S.inner_loop(state[None, :], np.zeros((1, 2)), np.zeros(1), cfg.kin)
     return Decision((0.0, 0.0), 0.0, (float(cmd[0, 0]), float(cmd[0, 1])))
 
 

@@ -1,0 +1,202 @@
+"""The one per-step pipeline: every part of a world step, in its one order, batched.
+
+Everything that flies calls these functions and nothing else re-implements a part of
+them: the offline simulator (:mod:`uavbridge.sim`), the RL environment
+(:mod:`policies.env`), the SITL's physics (:mod:`sim_sitl.physics`) and the agents'
+decision cores (:mod:`uavbridge.runtime.cores`). Shapes: B batch rows (scenarios), V
+vehicles per row; a row is ``(..., 4)`` state ``[x_north, y_east, heading, speed]``.
+
+One step k, onboard side (what each vehicle's computer runs, from its own telemetry):
+
+1. :func:`perception` — OBSTACLE_DISTANCE (cm) -> perceived obstacle points;
+2. leader: :func:`leader_command` — the controller (observation memory -> gains -> APF
+   field; :class:`uavbridge.policy_leader.PolicyController` owns the memory and is fed the
+   mission's max_steps and arena bounds through :class:`uavbridge.leader.LeaderContext`)
+   + separation from the vehicles it hears -> ``force_to_velocity`` -> [a_c, ω_c];
+   follower: :func:`follower_command` (eq 21 + own obstacle avoidance + separation);
+3. :func:`crossing` — [a_c, ω_c] -> the velocity + yaw-rate setpoint as MAVLink carries it
+   (float32).
+
+Vehicle side (the flight stack's inner loop and the world; what the SITL runs):
+
+4. :func:`inner_loop` — the setpoint against the vehicle's true state -> [a_c, ω_c];
+5. :func:`advance` — kinematics (eqs 3-9, clipped to the arena's bounds) and the movers;
+6. :func:`contacts` / :func:`touching` — obstacle and inter-vehicle contact;
+7. :func:`outcome` — the leader's verdict in the one priority
+   (collision > success > out of bounds > timeout).
+
+:func:`spawn_states` places a scenario's vehicles before step 0 (offline and SITL alike).
+Onboard computers see their own vehicle through :func:`telemetry_view` (MAVLink's float32
+fields): the offline simulator and the environment feed their controllers that view, so
+they fly what the agents fly against the SITL.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from uavbridge.config import Config, ConsensusConfig, KinematicsConfig, SensorConfig
+from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
+from uavbridge.models import consensus as cons
+from uavbridge.models import kinematics as kin_mod
+from uavbridge.models.control import (command_to_setpoint, force_to_velocity, mavlink_setpoint, mavlink_state_view,
+                                      setpoint_to_command)
+from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
+from uavbridge.models.sensor import perceive
+from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
+from uavbridge.scenario import Scenario
+
+#: spacing (m) of the grid a SITL swarm whose size differs from the scenario's formation spawns on
+GRID_SPACING_M = 10.0
+
+
+# ---------------------------------------------------------------------------- spawn
+def spawn_states(sc: Scenario, n: int, cfg: Config) -> np.ndarray:
+    """(n, 4) initial states of a scenario's vehicles, at rest, heading as the scenario says.
+
+    n equal to the scenario's formation: its formation starts with the leader on the
+    scenario's start; n = 1: the start; otherwise the start plus a square grid."""
+    cc = sc.consensus(cfg.consensus)
+    if n == cc.n_uav:
+        pos = np.asarray(sc.formation_starts(cc), float).copy()
+        pos[cc.leader_id - 1] = sc.start_m
+    elif n == 1:
+        pos = np.asarray([sc.start_m], float)
+    else:
+        cols = int(math.ceil(math.sqrt(n)))
+        grid = np.array([[-(i // cols) * GRID_SPACING_M, (i % cols) * GRID_SPACING_M] for i in range(n)])
+        pos = np.asarray(sc.start_m, float) + grid
+    st = np.zeros((n, 4))
+    st[:, :2] = pos
+    st[:, 2] = sc.heading_rad
+    return st
+
+
+# ---------------------------------------------------------------------------- onboard side
+def telemetry_view(state: np.ndarray, float32: bool = True) -> np.ndarray:
+    """The state an onboard computer reconstructs from its telemetry (float32 fields), or
+    the true state when ``float32`` is off."""
+    return mavlink_state_view(state) if float32 else np.asarray(state, dtype=float)
+
+
+def perception(scan_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """OBSTACLE_DISTANCE distances (..., 72) cm -> perceived points (..., K, 2) and mask."""
+    return perceive(scan_cm, sensor)
+
+
+def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config,
+                   others: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                   cc: ConsensusConfig | None = None) -> tuple[np.ndarray, FieldOutput]:
+    """[a_c, ω_c] (B, 2) of B leaders and the field that produced it.
+
+    ``others`` = (p_o (B, L, 2), v_o (B, L, 2), mask (B, L)): the vehicles the leader
+    hears and keeps clear of (separation, ``cc``'s gains); None: flying alone."""
+    fo = controller.act(ctx)
+    force = fo.force
+    if others is not None:
+        p_o, v_o, o_mask = others
+        force = force + cons.leader_separation_force(ctx.state, p_o, v_o, o_mask, cc or cfg.consensus, cfg.kin)
+    v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
+    return setpoint_to_command(ctx.state, v_des, cfg.kin), fo
+
+
+def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off_nbr: np.ndarray, w_nbr: np.ndarray,
+                     off_self: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, p_o: np.ndarray, v_o: np.ndarray,
+                     o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig) -> np.ndarray:
+    """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
+    eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``)."""
+    _u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
+                                    cc, kin)
+    return cmd
+
+
+def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
+             float32: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The velocity + yaw-rate setpoint (SET_POSITION_TARGET_LOCAL_NED, mask 0x05C7) that
+    reproduces ``cmd`` from the onboard view, as MAVLink carries it (float32)."""
+    vel, rate = command_to_setpoint(view, cmd, kin)
+    return mavlink_setpoint(vel, rate) if float32 else (vel, rate)
+
+
+# ---------------------------------------------------------------------------- vehicle side
+def inner_loop(state: np.ndarray, vel_ned_m_s: np.ndarray, yaw_rate_rad_s: np.ndarray | None,
+               kin: KinematicsConfig, has_rate: np.ndarray | None = None) -> np.ndarray:
+    """The flight stack's tracking of a velocity setpoint against the true state: [a_c, ω_c].
+
+    ``yaw_rate_rad_s`` None: every heading servoes onto its velocity; with ``has_rate``
+    (bool (...,)) only those rows fly their yaw rate, the others servo."""
+    if yaw_rate_rad_s is None or (has_rate is not None and not np.any(has_rate)):
+        return setpoint_to_command(state, vel_ned_m_s, kin)
+    with_rate = setpoint_to_command(state, vel_ned_m_s, kin, yaw_rate_rad_s)
+    if has_rate is None or np.all(has_rate):
+        return with_rate
+    return np.where(np.asarray(has_rate)[..., None], with_rate, setpoint_to_command(state, vel_ned_m_s, kin))
+
+
+def advance(state: np.ndarray, cmd: np.ndarray, world: World, kin: KinematicsConfig,
+            active: np.ndarray | None = None, still: np.ndarray | None = None,
+            movers: np.ndarray | bool = True) -> tuple[np.ndarray, World]:
+    """One Δt of B rows of V vehicles: kinematics (eqs 3-9) clipped to each row's arena,
+    then the movers.
+
+    ``active`` (B,): rows that step (an ended row is frozen, state and world); ``still``
+    (B, V): vehicles that do not fly this step (on the ground, crashed: they keep position
+    and heading at zero speed); ``movers`` (B,) or bool: rows whose obstacles move."""
+    state = np.asarray(state, dtype=float)
+    lo = world.arena_min_m[:, None, :]
+    hi = world.arena_max_m[:, None, :]
+    new = kin_mod.step(state, cmd, kin, lo, hi)
+    if still is not None and np.any(still):
+        new[still] = state[still] * np.array([1.0, 1.0, 1.0, 0.0])
+    b = state.shape[0]
+    act = np.ones(b, bool) if active is None else np.asarray(active, bool)
+    new = np.where(act[:, None, None], new, state)
+    move = act & np.broadcast_to(np.asarray(movers, bool), (b,))
+    if move.any():
+        nxt = step_obstacles(world, kin.dt_s)
+        world = replace(world, centers_m=np.where(move[:, None, None], nxt.centers_m, world.centers_m),
+                        vel_m_s=np.where(move[:, None, None], nxt.vel_m_s, world.vel_m_s))
+    return new, world
+
+
+def contacts(dist_m: np.ndarray, kin: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(hit (..., V) bool, clearance (..., V) m) from surface distances (..., V, M) of
+    :func:`uavbridge.models.world.surface_distance` (shared with the next step's scan)."""
+    if dist_m.shape[-1] == 0:
+        return np.zeros(dist_m.shape[:-1], bool), np.full(dist_m.shape[:-1], np.inf)
+    d_min = np.min(dist_m, axis=-1)
+    return d_min <= kin.vehicle_radius_m, d_min - kin.vehicle_radius_m
+
+
+def obstacle_contacts(pos_m: np.ndarray, world: World, kin: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(hit, clearance) (B, V) of positions (B, V, 2) against the world's obstacles."""
+    return contacts(surface_distance(pos_m, world)[0], kin)
+
+
+def touching(pos_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """(B, V, V) bool: vehicle discs in contact (the diagonal is False)."""
+    t = vehicle_pair_distance(pos_m) <= 2 * kin.vehicle_radius_m
+    v = t.shape[-1]
+    return t & ~np.eye(v, dtype=bool)
+
+
+def outcome(steps: np.ndarray, max_steps: np.ndarray, out_of_bounds: np.ndarray, arrived: np.ndarray,
+            collided: np.ndarray) -> np.ndarray:
+    """The leader's verdict after a step, in the one priority: collision > success >
+    out of bounds > timeout (``steps >= max_steps``) > running."""
+    out = np.where(np.asarray(steps) >= np.asarray(max_steps), TIMEOUT, RUNNING)
+    out = np.where(out_of_bounds, OUT_OF_BOUNDS, out)
+    out = np.where(arrived, SUCCESS, out)
+    return np.where(collided, COLLISION, out)
+
+
+def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) -> np.ndarray:
+    """Within the goal radius."""
+    return np.linalg.norm(np.asarray(pos_m) - np.asarray(goal_m), axis=-1) <= np.asarray(goal_radius_m)
+
+
+__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "crossing",
+           "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "outcome", "arrived"]
