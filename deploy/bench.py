@@ -65,7 +65,7 @@ def _source_policy(arg: str | None, tmp: Path) -> tuple[Path, str]:
         return shipped, "shipped"
     import torch
 
-    from deploy.layout import current_layout, default_version
+    from deploy.artifact import current_layout, default_version
     from policies.checkpoint import save_policy
     from policies.networks import LeaderPolicy
 
@@ -122,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from deploy.export import ONNX_NAME, TS_NAME, export_policy
-    from deploy.loader import ArtifactError, load_policy_artifact
+    from deploy.artifact import ONNX_NAME, TS_NAME, ArtifactError, load_policy_artifact
+    from deploy.export import export_policy
 
     if args.calls < 100 or args.rounds < 1:
         raise UserError("--calls must be >= 100 and --rounds >= 1")

@@ -17,19 +17,19 @@ s_t). B is dynamic. Artefacts written by :func:`export_policy` into one folder:
   axis ``batch``; the same metadata JSON in the model's ``metadata_props["uavbridge"]``.
 - ``manifest.json`` SHA-256 and size of each file, plus the metadata and parity figures.
 
+This module only writes. What an artefact is (file names, metadata keys, manifest, hashes)
+and every check a load makes live in :mod:`deploy.artifact`, which this module re-loads
+each written file through; it does not import :mod:`deploy.loader`.
+
 PyTorch 2.13 marks TorchScript deprecated and warns on every ``torch.jit`` call; the
 warning is silenced only around the calls made here on purpose (:func:`quiet_jit`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import json
 import logging
-import subprocess
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,33 +38,20 @@ import numpy as np
 import torch
 from torch import nn
 
+# the artefact format, hashes, manifest, metadata and the loader's checks live in
+# deploy.artifact; names re-exported here are the ones callers imported from deploy.export
+from deploy.artifact import (ARTIFACT_FORMAT, EXPORT_KINDS, FILE_NAMES, INPUT_NAME, MANIFEST_FORMAT, MANIFEST_NAME,
+                             META_KEY, ONNX_META_KEY, ONNX_NAME, OUTPUT_NAME, SIGNATURE, TS_NAME, ArtifactError,
+                             artifact_metadata, code_commit, load_policy_artifact, manifest_entry,
+                             onnx_weights_sha256, quiet_jit, sha256_file, write_manifest)
+
 log = logging.getLogger(__name__)
 
-ARTIFACT_FORMAT = "uavbridge-leader-artifact/1"
-MANIFEST_FORMAT = "uavbridge-export-manifest/1"
-TS_NAME = "leader.ts"
-ONNX_NAME = "leader.onnx"
-MANIFEST_NAME = "manifest.json"
-#: key of the metadata JSON in leader.ts's _extra_files and in leader.onnx's metadata_props
-META_KEY = "metadata.json"
-ONNX_META_KEY = "uavbridge"
-INPUT_NAME = "obs"
-OUTPUT_NAME = "gains"
-FORMATS = ("torchscript", "onnx")
-SIGNATURE = ("forward(obs: float32[B, {dim}]) -> float32[B, 4] = (k_att, k_rep, cos theta, sin theta); "
-             "obs in the layout {version}, normalisation and action->gain mapping inside, B dynamic")
+FORMATS = EXPORT_KINDS
 #: the parity bound of the issue, on the range-normalised gains (see :func:`parity`)
 PARITY_TOL = 1e-5
 #: float32 ulps of 1 that the deflection direction may differ by, over |(1 + ã3, ã4)|
 CONDITION_ULPS = 4
-
-
-@contextlib.contextmanager
-def quiet_jit() -> Iterator[None]:
-    """Silence exactly torch 2.13's "`torch.jit.X` is deprecated" warning, nothing else."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=r"`torch\.jit\.\w+` is deprecated", category=DeprecationWarning)
-        yield
 
 
 class LeaderGains(nn.Module):
@@ -80,50 +67,6 @@ class LeaderGains(nn.Module):
         if obs.dim() != 2 or obs.size(1) != self.obs_dim:
             raise ValueError("leader gains: obs must be float32 [B, D] with D = the layout width")
         return self.policy.gains(obs)
-
-
-def code_commit() -> str | None:
-    """The running code's git commit (None outside a checkout)."""
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=5, check=True)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def artifact_metadata(policy: nn.Module, metadata: dict[str, Any], kind: str, source: Path | None) -> dict[str, Any]:
-    """What every artefact carries: layout (version + table hash), action ranges, the
-    training run, the code commits (training and export), the documented signature."""
-    dim = int(policy.obs_dim)
-    version = str(metadata.get("obs_layout_version"))
-    ranges = metadata.get("action_ranges") or {"k_att": policy.k_att_range.tolist(), "k_rep": policy.k_rep_range.tolist()}
-    training = {k: metadata[k] for k in ("seed", "env_steps", "train_wall_s", "command", "run") if k in metadata}
-    return {
-        "format": ARTIFACT_FORMAT,
-        "kind": kind,
-        "obs_dim": dim,
-        "obs_layout_version": version,
-        "obs_layout_hash": metadata.get("obs_layout_hash"),
-        "action_ranges": ranges,
-        "gain_ranges": {"k_att": policy.k_att_range.tolist(), "k_rep": policy.k_rep_range.tolist()},
-        "training": training,
-        "code_commit": metadata.get("code_commit"),
-        "export_code_commit": code_commit(),
-        "source_policy": None if source is None else {"name": source.name, "sha256": sha256_file(source)},
-        "signature": SIGNATURE.format(dim=dim, version=version),
-        "input": INPUT_NAME,
-        "output": OUTPUT_NAME,
-        "torch_version": torch.__version__,
-    }
 
 
 def export_torchscript(policy: nn.Module, meta: dict[str, Any], path: str | Path) -> Path:
@@ -164,8 +107,6 @@ def export_onnx(policy: nn.Module, meta: dict[str, Any], path: str | Path) -> Pa
     finally:
         for lg, lv in zip(noisy, levels):
             lg.setLevel(lv)
-    from deploy.loader import onnx_weights_sha256
-
     proto = program.model_proto
     meta = dict(meta, weights_sha256=onnx_weights_sha256(proto))
     entry = proto.metadata_props.add()
@@ -244,12 +185,11 @@ def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[s
                   verify_samples: int = 10_000, seed: int = 0) -> ExportResult:
     """Export a checkpoint (checked against the running layout first) into ``out_dir``.
 
-    Each artefact is re-loaded through :mod:`deploy.loader` and compared with the eager
-    policy on ``verify_samples`` random observations; a difference above the bound of
-    :func:`parity` fails the export. Raises ``ArtifactError``.
+    Each artefact is re-loaded through :func:`deploy.artifact.load_policy_artifact` (every
+    check a flight load makes) and compared with the eager policy on ``verify_samples``
+    random observations; a difference above the bound of :func:`parity` fails the export.
+    Raises ``ArtifactError``.
     """
-    from deploy.loader import ArtifactError, load_policy_artifact
-
     unknown = [f for f in formats if f not in FORMATS]
     if unknown or not formats:
         raise ArtifactError(f"unknown export format(s) {unknown or formats} (one of {', '.join(FORMATS)})")
@@ -260,17 +200,16 @@ def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[s
     policy = source.module
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    writers = {"torchscript": export_torchscript, "onnx": export_onnx}
     files: dict[str, Path] = {}
     for fmt in formats:
         meta = artifact_metadata(policy, source.metadata, fmt, policy_path)
+        name = FILE_NAMES[fmt]
         try:
-            if fmt == "torchscript":
-                files[TS_NAME] = export_torchscript(policy, meta, out_dir / TS_NAME)
-            else:
-                files[ONNX_NAME] = export_onnx(policy, meta, out_dir / ONNX_NAME)
+            files[name] = writers[fmt](policy, meta, out_dir / name)
         except RuntimeError as exc:
             raise ArtifactError(f"{fmt} export failed: {str(exc).splitlines()[0][:200]}") from None
-        log.info("wrote %s", out_dir / (TS_NAME if fmt == "torchscript" else ONNX_NAME))
+        log.info("wrote %s", out_dir / name)
     report: dict[str, dict[str, float]] = {}
     if verify_samples > 0:
         obs = random_observations(policy, verify_samples, seed)
@@ -283,14 +222,14 @@ def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[s
                 raise ArtifactError(f"{name}: parity check failed vs the eager policy (max diff "
                                     f"{report[name]['max_ratio']:.3g}x the bound of {PARITY_TOL:g})")
     common = {k: v for k, v in artifact_metadata(policy, source.metadata, "", policy_path).items() if k != "kind"}
-    manifest = {
-        "format": MANIFEST_FORMAT,
-        "files": {name: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for name, p in files.items()},
-        "metadata": common,
-        "parity": {"samples": verify_samples, "seed": seed, "tolerance_range_normalised": PARITY_TOL, **report},
-    }
-    tmp = out_dir / (MANIFEST_NAME + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    tmp.replace(out_dir / MANIFEST_NAME)
+    manifest = write_manifest(out_dir, files, common, {"samples": verify_samples, "seed": seed,
+                                                       "tolerance_range_normalised": PARITY_TOL, **report})
     files[MANIFEST_NAME] = out_dir / MANIFEST_NAME
     return ExportResult(out_dir, files, manifest, report)
+
+
+__all__ = ["ARTIFACT_FORMAT", "MANIFEST_FORMAT", "TS_NAME", "ONNX_NAME", "MANIFEST_NAME", "META_KEY", "ONNX_META_KEY",
+           "INPUT_NAME", "OUTPUT_NAME", "FORMATS", "SIGNATURE", "PARITY_TOL", "CONDITION_ULPS", "ArtifactError",
+           "LeaderGains", "quiet_jit", "code_commit", "sha256_file", "manifest_entry", "artifact_metadata",
+           "onnx_weights_sha256", "export_torchscript", "export_onnx", "random_observations", "range_scale",
+           "deflection_norm", "parity", "ExportResult", "export_policy"]

@@ -8,6 +8,11 @@ plus a sidecar ``<name>.json`` holding the same metadata for humans and tools::
 
 metadata keys: obs_layout_version, obs_layout_hash, action_ranges, seed, env_steps,
 train_wall_s, code_commit, command (and anything else training adds).
+
+:func:`load_policy` only reads the file; it does not check the observation layout. Anything
+that will fly or export a policy loads it through :func:`deploy.artifact.load_policy_artifact`
+(or ``load_leader_controller``), which refuses a checkpoint without ``obs_layout_hash``, with
+another layout's hash, an unknown layout version or another input width.
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from deploy.export import ONNX_NAME, TS_NAME, export_policy
-from deploy.layout import LayoutInfo, current_layout, default_version
+from deploy.artifact import ONNX_NAME, TS_NAME, LayoutInfo, current_layout, default_version
+from deploy.export import export_policy
 from policies.checkpoint import save_policy
 from policies.networks import LeaderPolicy
 

@@ -2,17 +2,61 @@
 
 from __future__ import annotations
 
+import ast
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import onnx
 import pytest
 import torch
 
-from deploy.export import (ARTIFACT_FORMAT, FORMATS, MANIFEST_FORMAT, ONNX_META_KEY, export_policy, quiet_jit,
-                           sha256_file)
-from deploy.layout import current_layout, known_versions
-from deploy.loader import load_policy_artifact
+from deploy.artifact import (ARTIFACT_FORMAT, MANIFEST_FORMAT, ONNX_META_KEY, current_layout, known_versions,
+                             load_leader_controller, load_policy_artifact, quiet_jit, sha256_file)
+from deploy.export import FORMATS, PARITY_TOL, deflection_norm, export_policy, parity
+from uavbridge.config import DEFAULT
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+
+
+def deploy_imports(name: str) -> set[str]:
+    """The deploy.* modules deploy/<name>.py imports (at any depth of the file)."""
+    tree = ast.parse((DEPLOY / f"{name}.py").read_text(encoding="utf-8"))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("deploy"):
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("deploy"))
+    return found
+
+
+def test_one_artefact_module_and_no_import_circle():
+    """export and loader both build on deploy.artifact and not on each other; the artefact
+    module imports neither."""
+    assert deploy_imports("export") == {"deploy.artifact"}
+    assert deploy_imports("loader") == {"deploy.artifact"}
+    assert deploy_imports("artifact") == set()
+    assert not (DEPLOY / "layout.py").exists()
+    for mod in ("deploy.loader", "deploy.export", "deploy.artifact"):  # each imports alone, in a fresh interpreter
+        subprocess.run([sys.executable, "-c", f"import {mod}"], check=True, timeout=120)
+
+
+def test_the_three_formats_of_one_policy_give_the_same_gains_as_controllers(exported, layout, random_obs):
+    """load_leader_controller on the .pt, the .ts and the .onnx of one policy: the same
+    layout and (within the parity bound) the same gains."""
+    obs = random_obs(layout.dim, 500, seed=21)
+    ctls = {p.suffix: load_leader_controller(str(p), DEFAULT) for p in (exported.checkpoint, exported.ts, exported.onnx)}
+    assert {c.layout.version for c in ctls.values()} == {layout.version}
+    ref = np.asarray(ctls[".pt"].gains_fn(obs))
+    norm = deflection_norm(load_policy_artifact(exported.checkpoint).module, obs)
+    for suffix in (".ts", ".onnx"):
+        got = np.asarray(ctls[suffix].gains_fn(obs))
+        assert got.shape == ref.shape == (500, 4)
+        p = parity(ref, got, {"k_att": [0.3, 1.5], "k_rep": [50.0, 300.0]}, norm)
+        assert p["max_ratio"] <= 1.0 and p["max_scaled_well_conditioned"] <= PARITY_TOL, (suffix, p)
 
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.loader import load_policy_artifact
+from deploy.artifact import load_policy_artifact
 from uavbridge.config import DEFAULT
 from uavbridge.models.metrics import COLLISION, SUCCESS
 from uavbridge.policy_leader import PolicyController

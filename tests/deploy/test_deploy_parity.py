@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from deploy.export import PARITY_TOL, deflection_norm, export_policy, parity
-from deploy.loader import load_policy_artifact
+from deploy.artifact import load_policy_artifact
 from uavbridge.config import DEFAULT
 from uavbridge.policy_leader import PolicyController
 from uavbridge.scenario import generate

@@ -1,4 +1,5 @@
-"""A policy for another observation layout never loads; broken files give one-line errors."""
+"""A policy for another observation layout never loads, in any format and through any
+entry; broken files give one-line errors."""
 
 from __future__ import annotations
 
@@ -7,17 +8,27 @@ from pathlib import Path
 
 import pytest
 
-from deploy.export import artifact_metadata, export_onnx, export_torchscript
-from deploy.layout import UnknownLayoutError, current_layout, current_layout_hash, known_versions
-from deploy.loader import ArtifactError, load_policy_artifact
+from deploy.artifact import (ArtifactError, UnknownLayoutError, artifact_metadata, current_layout, current_layout_hash,
+                             known_versions, load_leader_controller, load_policy_artifact)
+from deploy.export import export_onnx, export_torchscript
 from policies.checkpoint import load_policy
+from policies.controller import load_controller
+from uavbridge.config import DEFAULT
+from uavbridge.errors import UserError
 
 
 def one_line_error(path: Path, match: str) -> str:
+    """``path`` is refused with the same one line naming it by every entry that loads a
+    policy: load_policy_artifact, load_leader_controller and eval's load_controller."""
     with pytest.raises(ArtifactError, match=match) as info:
         load_policy_artifact(path)
     msg = str(info.value)
     assert "\n" not in msg and str(path.name) in msg
+    with pytest.raises(ArtifactError) as ctl:
+        load_leader_controller(str(path), DEFAULT)
+    with pytest.raises(UserError) as cli:
+        load_controller(str(path), DEFAULT)
+    assert str(ctl.value) == str(cli.value) == msg
     return msg
 
 
@@ -67,6 +78,36 @@ def test_refuses_a_network_of_another_width(kind, make_checkpoint, layout, tmp_p
 def test_refuses_a_policy_without_layout_metadata(kind, make_checkpoint, tmp_path):
     ckpt = make_checkpoint(obs_layout_version=None, obs_layout_hash=None)
     one_line_error(build(kind, ckpt, tmp_path), "no observation-layout version")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_refuses_a_policy_without_a_layout_hash(kind, make_checkpoint, layout, tmp_path):
+    """A known layout version alone is not enough: without the table hash nobody can tell
+    whether the table changed since training. (eval's .pt path used to accept this.)"""
+    ckpt = make_checkpoint(obs_layout_hash=None)
+    msg = one_line_error(build(kind, ckpt, tmp_path), "no observation-layout hash")
+    assert repr(layout.version) in msg and "refusing to fly" in msg
+
+
+def test_eval_refuses_a_checkpoint_without_a_layout_hash(make_checkpoint, capsys):
+    from uavbridge.cli import main
+
+    ckpt = make_checkpoint(obs_layout_hash=None)
+    assert main(["eval", "-s", "open", "-c", "td3-apf", "--policy", str(ckpt), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "no observation-layout hash" in err and ckpt.name in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("kind", ["torchscript", "onnx"])
+def test_refuses_an_artefact_whose_metadata_lies_about_its_width(kind, make_checkpoint, layout, tmp_path):
+    """Metadata claiming the layout's width on a wider network: the probe through the
+    loaded function catches it."""
+    policy, meta = load_policy(make_checkpoint(dim=layout.dim + 3))
+    full = dict(artifact_metadata(policy, meta, kind, None), obs_dim=layout.dim)
+    writer = export_torchscript if kind == "torchscript" else export_onnx
+    path = writer(policy, full, tmp_path / ("leader.ts" if kind == "torchscript" else "leader.onnx"))
+    one_line_error(path, f"does not take a \\(1, {layout.dim}\\) observation")
 
 
 def test_refuses_another_layout_of_the_running_code(make_checkpoint, layout, tmp_path):
