@@ -77,26 +77,68 @@ async def test_bad_zenoh_config_is_one_line(tmp_path):
 
 
 async def test_zenoh_config_file_is_used(tmp_path, bus_config):
+    # the file listens on a port of its own choosing, which the defaults (and the BusConfig's
+    # own listen endpoint, ignored when a file is given) never would: a second session that
+    # connects only to that port hears the file's session only if the file was applied
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     f = tmp_path / "z.json5"
     f.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
-                             "listen": {"endpoints": ["tcp/127.0.0.1:0"]}}))
-    async with Bus(BusConfig(swarm=bus_config.swarm, zenoh_config_file=str(f))) as b:
+                             "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))
+    cfg = BusConfig(swarm=bus_config.swarm, zenoh_config_file=str(f), listen=("tcp/127.0.0.1:0",))
+    async with Bus(cfg) as a, Bus(BusConfig(swarm=bus_config.swarm, connect=(f"tcp/127.0.0.1:{port}",))) as b:
         got = []
-        b.add_state_listener(lambda s, ns: got.append(s))
+        a.add_state_listener(lambda s, ns: got.append(s.sender_id))
         p = b.declare_vehicle(1)
-        p.put(sample(1, 1))
-        await until(lambda: got)
+        await until(lambda: 1 in a.present)  # b reached a through the file's endpoint
+        for k in range(1, 50):  # until heard: the first put can race the subscription's propagation
+            p.put(sample(1, k))
+            if got:
+                break
+            await asyncio.sleep(0.1)
+        assert got and got[0] == 1
+        p.close()
 
 
 async def test_keep_latest_per_key(bus):
-    got = []
-    bus.add_state_listener(lambda s, ns: got.append(s.seq))
-    pub = bus.declare_vehicle(2)
-    for k in range(1, 201):  # a burst: the loop sees only what is newest when it drains
-        pub.put(sample(2, k))
-    await until(lambda: got and got[-1] == 200)
-    assert got == sorted(got) and len(got) <= 200
-    pub.close()
+    """A consumer blocked through a burst reads only the newest sample of each key, once."""
+    import threading
+    import time
+
+    from uavbridge.runtime.bus import state_key
+    from uavbridge.runtime.wire import decode
+
+    got: dict[int, list[int]] = {2: [], 3: []}
+    bus.add_state_listener(lambda s, ns: got[s.sender_id].append(s.seq))
+    pubs = {uid: bus.declare_vehicle(uid) for uid in got}
+    # a raw subscriber of our own, called in Zenoh's thread, tells when the whole burst has
+    # reached this session while the event loop (the bus's consumer) is still blocked
+    last_seen: dict[int, int] = {}
+    all_in = threading.Event()
+
+    def raw(smp):
+        s = decode(smp.payload.to_bytes())
+        last_seen[s.sender_id] = s.seq
+        if all(last_seen.get(uid) == 200 for uid in got):
+            all_in.set()
+
+    sub = bus.session.declare_subscriber(f"{state_key(bus.cfg.swarm, '*')}", raw)
+    try:
+        for k in range(1, 201):  # no await: the loop cannot drain during the burst
+            for uid, pub in pubs.items():
+                pub.put(sample(uid, k))
+        assert all_in.wait(10.0), last_seen  # blocks the loop on purpose
+        time.sleep(0.2)  # the bus's own callback runs after ours for the last sample
+        await until(lambda: all(got[uid] for uid in got))
+        await asyncio.sleep(0.3)  # anything more would be a queued backlog arriving
+    finally:
+        sub.undeclare()
+    # keep-latest: one sample per key, the newest; a FIFO would deliver all 200 of each
+    assert got == {2: [200], 3: [200]}, {uid: (len(v), v[:3]) for uid, v in got.items()}
+    for pub in pubs.values():
+        pub.close()
 
 
 async def test_identity_expands_in_the_file_name_and_text(tmp_path, bus_config):
