@@ -173,7 +173,14 @@ async def test_clean_shutdown(sitl_factory):
     await link.wait_heartbeat(5)
     stream = link.telemetry_stream()
     first = await asyncio.wait_for(stream.__anext__(), 3)
-    assert first.time_boot_ms >= 0
+    # the stream carries the vehicle's step stamps: whole 100 ms steps, strictly increasing
+    # (none twice), never ahead of the SITL's clock
+    stamps = [first.time_boot_ms]
+    for _ in range(3):
+        stamps.append((await asyncio.wait_for(stream.__anext__(), 3)).time_boot_ms)
+    assert all(s % 100 == 0 for s in stamps), stamps
+    assert all(b > a for a, b in zip(stamps, stamps[1:])), stamps
+    assert 0 < stamps[-1] <= srv.time_boot_ms, (stamps, srv.time_boot_ms)
     waiter = asyncio.create_task(link.next_telemetry(timeout_s=30))
     await asyncio.sleep(0)
     await link.close()
