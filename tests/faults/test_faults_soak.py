@@ -1,5 +1,6 @@
-"""`uavbridge bench soak`: the long real-time loop's figures and verdict (CI runs 2 minutes;
-the 30-minute run is reported in the issue's note)."""
+"""`uavbridge bench soak`: the long real-time loop's figures and verdict (CI runs 2 minutes
+and requires the whole verdict: RSS, tick latency and state age; the 30-minute run is
+reported in the issue's note)."""
 
 import json
 import subprocess
@@ -73,4 +74,11 @@ def test_two_minute_soak(tmp_path):
     assert v["rss_ok"] == (en["rss_mib"] - st["rss_mib"] < 0.1 * st["rss_mib"] + 20.0)
     # two minutes can show warm-up, never a leak of this size
     assert v["rss_ok"], (st["rss_mib"], en["rss_mib"])
+    # nor creep: soak.verdict's own end/start ratios (p99 tick latency, mean state age)
+    ra = r["ratios"]
+    assert v["tick_ok"], ("tick p99 end/start", ra["tick_p99_us"], st["tick_p99_us"], en["tick_p99_us"],
+                          "load1", st.get("load1"), en.get("load1"))
+    assert v["state_age_ok"], ("state age mean end/start", ra["state_age_mean_ms"], st["state_age_mean_ms"],
+                               en["state_age_mean_ms"], "load1", st.get("load1"), en.get("load1"))
+    assert v["pass"] and p.returncode == 0
     assert r["rss_slope_mib_h"] is not None
