@@ -84,7 +84,8 @@ def exported(tmp_path_factory: pytest.TempPathFactory, layout: LayoutInfo) -> Ex
 
 @pytest.fixture(scope="session")
 def shipped_exported(tmp_path_factory: pytest.TempPathFactory) -> Exported | None:
-    """The shipped policy exported once, when it exists (None before it is shipped)."""
+    """The shipped policy exported once (None when the file is missing: the test that uses
+    it fails on that)."""
     if not SHIPPED.is_file():
         return None
     root = tmp_path_factory.mktemp("shipped")
@@ -104,11 +105,15 @@ def random_obs() -> Callable[[int, int, int], np.ndarray]:
 
 @pytest.fixture(scope="session")
 def cpp_program(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """deploy/cpp built once per session against the installed wheel's libtorch."""
+    """deploy/cpp built once per session against the installed wheel's libtorch (cmake and a
+    C++ compiler are required: their absence fails the C++ tests, it does not skip them)."""
     cmake = shutil.which("cmake")
     cxx = shutil.which(os.environ.get("CXX", "c++")) or shutil.which("g++")
-    if cmake is None or cxx is None:
-        pytest.skip("no C++ toolchain (cmake + a C++ compiler) on this machine")
+    # a set-up requirement, not an optional extra: `make test` (CI) installs both
+    missing = [name for name, found in (("cmake", cmake), ("a C++ compiler (c++/g++ or $CXX)", cxx)) if found is None]
+    if missing:
+        pytest.fail(f"deploy/cpp needs {' and '.join(missing)} on PATH; `make test` installs cmake and g++ "
+                    "(apt-get), or install them yourself", pytrace=False)
     build = tmp_path_factory.mktemp("cpp-build")
     prefix = subprocess.run([sys.executable, "-c", "import torch.utils; print(torch.utils.cmake_prefix_path)"],
                             capture_output=True, text=True, check=True).stdout.strip()
