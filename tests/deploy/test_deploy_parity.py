@@ -90,8 +90,7 @@ def test_parity_on_recorded_flight_observations(exported, flight_observations, l
 
 
 def test_parity_of_the_shipped_policy(shipped_exported, layout, random_obs):
-    if shipped_exported is None:
-        pytest.skip("policies/shipped/leader.pt is not shipped yet")
+    assert shipped_exported is not None, "policies/shipped/leader.pt is missing: the build ships it"
     obs = random_obs(layout.dim, 10_000, seed=13)
     g = all_gains(shipped_exported, obs)
     n = norms(shipped_exported, obs)

@@ -72,8 +72,7 @@ def test_refuses_a_policy_without_layout_metadata(kind, make_checkpoint, tmp_pat
 def test_refuses_another_layout_of_the_running_code(make_checkpoint, layout, tmp_path):
     """A real layout of this code, but not the one the weights were trained for."""
     others = [v for v in known_versions() if v != layout.version]
-    if not others:
-        pytest.skip("the running code has a single observation layout")
+    assert others, f"the running code has a single observation layout ({known_versions()}): this test needs two"
     other = current_layout(others[0])
     ckpt = make_checkpoint(obs_layout_version=other.version, obs_layout_hash=other.hash)
     one_line_error(ckpt, "wide|differs")

@@ -11,13 +11,18 @@ import pytest
 
 from sitl_helpers import free_port_block
 
-mavsdk = pytest.importorskip("mavsdk", minversion="4.0")  # a declared dev dependency
+import mavsdk  # noqa: E402  a declared dev dependency (mavsdk>=4.0): missing fails collection, never skips
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed, VelocityNedYaw  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(150)]
+
+
+def test_mavsdk_is_the_4x_binding():
+    assert int(mavsdk.__version__.split(".")[0]) >= 4, mavsdk.__version__
+
 
 HOME = (47.397742, 8.545594, 488.0)
 
