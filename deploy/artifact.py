@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from uavbridge import observation
+from uavbridge.inference import RowInvariantMLP
 
 if TYPE_CHECKING:
     from uavbridge.config import Config
@@ -310,7 +311,6 @@ class LoadedPolicy:
 
 
 def _read_checkpoint(path: Path) -> tuple[dict[str, Any], int, Any, GainsRun]:
-    import torch
 
     from policies.checkpoint import PolicyFileError, load_policy
 
@@ -319,11 +319,24 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, Any], int, Any, GainsRun]:
     except PolicyFileError as exc:
         raise ArtifactError(str(exc)) from None
 
-    def run(x: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return policy.gains(torch.from_numpy(x)).numpy()
+    return meta, int(policy.obs_dim), policy, row_invariant(path, policy)
 
-    return meta, int(policy.obs_dim), policy, run
+
+def row_invariant(path: Path, policy: Any) -> RowInvariantMLP:
+    """The checkpoint's actor as a :class:`uavbridge.inference.RowInvariantMLP`: the same
+    gains for an observation whatever the batch it is evaluated in (eval's 200 rows, the
+    flying leader's one). Refused unless the actor is Linear/ReLU layers ending in tanh."""
+    from torch import nn
+
+    mods = list(policy.net)
+    linears = [m for m in mods if isinstance(m, nn.Linear)]
+    shape = [type(m).__name__ for m in mods]
+    want = ["Linear", "ReLU"] * (len(linears) - 1) + ["Linear", "Tanh"]
+    if shape != want:
+        raise ArtifactError(f"{path}: actor layers {shape} are not Linear/ReLU ending in Tanh")
+    layers = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in linears]
+    return RowInvariantMLP(layers, policy.obs_mean.numpy(), policy.obs_std.numpy(),
+                           tuple(policy.k_att_range.tolist()), tuple(policy.k_rep_range.tolist()))
 
 
 def _read_torchscript(path: Path) -> tuple[dict[str, Any], int, Any, GainsRun]:
