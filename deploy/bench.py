@@ -56,11 +56,11 @@ def _time_calls(fn: Callable[[], Any], n: int) -> np.ndarray:
 
 
 def _source_policy(arg: str | None, tmp: Path) -> tuple[Path, str]:
-    from deploy.cli import shipped_policy
+    from policies.controller import SHIPPED
 
     if arg:
         return Path(arg), "given"
-    shipped = shipped_policy()
+    shipped = SHIPPED
     if shipped.is_file():
         return shipped, "shipped"
     import torch
@@ -213,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
           f"fastest: {fastest} {lat[fastest]['median_us']:.1f} us median "
           f"(target <= 20 us: {'met' if lat[fastest]['median_us'] <= 20.0 else 'NOT met'})")
     if args.json:
-        from uavbridge.cli import print_json_line
+        from uavbridge.cli.parser import print_json_line
 
         print_json_line(figures)
     return 0

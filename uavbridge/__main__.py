@@ -1,3 +1,5 @@
+"""``python -m uavbridge`` == ``uavbridge``."""
+
 import sys
 
 from uavbridge.cli import main

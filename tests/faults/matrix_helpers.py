@@ -235,7 +235,7 @@ def fly_row(name: str, tmp_path):
     import json
     from pathlib import Path
 
-    from uavbridge.runtime import fault_matrix as fm
+    from uavbridge.tools import fault_matrix as fm
 
     row = fm.parse_rows(name)[0]
     res = fm.run_rows([row], tmp_path)[0]
@@ -256,7 +256,7 @@ def follower_steps(agents: dict, leader_id: int = 5):
 
 def assert_row_basics(res, summary, agents, collisions_allowed: bool = False) -> None:
     """The issue's expectations of every row, read from the flight's own files."""
-    from uavbridge.runtime.fault_matrix import defined
+    from uavbridge.tools.fault_matrix import defined
 
     assert res.passed, [c for c in res.checks if not c[1]]
     assert not summary["stopped"] and not summary.get("aborted")

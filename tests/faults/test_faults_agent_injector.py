@@ -11,7 +11,7 @@ import pytest
 
 from matrix_helpers import sample
 from uavbridge.errors import UserError
-from uavbridge.runtime import cli_common
+from uavbridge.cli import args as cli_args
 from uavbridge.runtime.faults import FaultConfig, FaultInjector, fault_draw
 from uavbridge.runtime.wire import SequenceGate, WireError
 
@@ -136,14 +136,14 @@ def test_no_fault_no_draw():
 
 def parser():
     p = argparse.ArgumentParser()
-    cli_common.add_mission_arguments(p, "open")
+    cli_args.add_fault_arguments(p)
     return p
 
 
 def test_to_argv_round_trips_through_the_cli():
     cfg = FaultConfig(loss=0.1, delay_s=0.3, seed=11, jitter_s=0.123456789, reorder=0.05, duplicate=1 / 3)
-    assert cli_common.fault_config(parser().parse_args(cfg.to_argv())) == cfg
-    assert cli_common.fault_config(parser().parse_args(FaultConfig().to_argv())) == FaultConfig()
+    assert cli_args.fault_config(parser().parse_args(cfg.to_argv())) == cfg
+    assert cli_args.fault_config(parser().parse_args(FaultConfig().to_argv())) == FaultConfig()
 
 
 @pytest.mark.parametrize("flag,value", [("--inject-jitter", "-0.1"), ("--inject-jitter", "nan"),
@@ -151,4 +151,4 @@ def test_to_argv_round_trips_through_the_cli():
                                         ("--inject-duplicate", "-1"), ("--inject-duplicate", "inf")])
 def test_bad_fault_flags_are_one_line_errors(flag, value):
     with pytest.raises(UserError, match=flag):
-        cli_common.fault_config(parser().parse_args([flag, value]))
+        cli_args.fault_config(parser().parse_args([flag, value]))

@@ -7,7 +7,7 @@ import pytest
 from logs_helpers import jsonl_complete, run_fly, sitl_stats, tlog_records
 
 from uavbridge.errors import UserError
-from uavbridge.runtime.cli_fly import ChaosEvent, SwarmClock, parse_chaos
+from uavbridge.flight.chaos import ChaosEvent, SwarmClock, parse_chaos
 from uavbridge.runtime.wire import Flags
 
 LOCKSTEP = ["--scenario", "open", "--controller", "apf-escape", "--lockstep"]

@@ -6,7 +6,7 @@ missing rejoin / leader-lost / failsafe re-engage / reboot / crash report."""
 import pytest
 
 from uavbridge.errors import UserError
-from uavbridge.runtime import fault_matrix as fm
+from uavbridge.tools import fault_matrix as fm
 
 ROWS = {r.name: r for r in fm.ROWS}
 

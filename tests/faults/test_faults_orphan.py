@@ -41,7 +41,7 @@ def test_sigkilled_fly_leaves_no_orphan_sitl(tmp_path):
 
 
 def test_parent_watch_stops_once_reparented(monkeypatch):
-    from sim_sitl import cli
+    from uavbridge.cli import sitl as cli
 
     parents = iter([42, 42, 1])
     monkeypatch.setattr(cli.os, "getppid", lambda: next(parents))

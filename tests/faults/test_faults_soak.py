@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from uavbridge.runtime import soak
+from uavbridge.tools import soak
 
 
 def _sample(t_s, rss, ticks, ages):

@@ -11,7 +11,8 @@ from uavbridge.leader import EscapeController
 from uavbridge.runtime.agents import AgentConfig
 from uavbridge.runtime.cores import FollowerCore, LeaderCore, Mission
 from uavbridge.runtime.faults import FaultConfig
-from uavbridge.runtime.swarm import flight_summary, run_swarm
+from uavbridge.flight.in_process import run_swarm
+from uavbridge.flight.metrics import flight_summary
 from uavbridge.scenario import builtin
 from uavbridge.sim import run_episodes, summarize
 
@@ -144,20 +145,17 @@ def test_cores_are_the_shared_models():
 def test_onboard_policy_runs_on_one_torch_thread():
     """The fly/agent CLI loads a td3-apf policy for batch-1 onboard inference on one torch
     thread (torch's pool only adds tick-latency jitter there); other controllers leave torch alone."""
-    import argparse
-
     import torch
 
-    from uavbridge.runtime import cli_common as cc
+    from uavbridge.cli import args as cc
     from uavbridge.scenario import builtin
 
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        args = argparse.Namespace(k_att=None, k_rep=None, policy=None)
-        cc.build_controller("apf", args, Config(), builtin("open"))
+        cc.make_onboard_controller("apf", None, None, None, Config(), builtin("open"))
         assert torch.get_num_threads() == 2
-        cc.build_controller("td3-apf", args, Config(), builtin("open"))
+        cc.make_onboard_controller("td3-apf", None, None, None, Config(), builtin("open"))
         assert torch.get_num_threads() == cc.ONBOARD_TORCH_THREADS == 1
     finally:
         torch.set_num_threads(before)

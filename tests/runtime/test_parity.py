@@ -15,7 +15,6 @@ forward pass is not batch-invariant (BLAS picks other kernels for other batch si
 closed loop turns those ulps into metres, so a 50-row batch is a different reference.
 """
 
-import argparse
 import json
 import sys
 
@@ -25,7 +24,8 @@ from tqdm import tqdm
 
 from uavbridge.config import Config
 from uavbridge.models.metrics import OUTCOME_NAMES
-from uavbridge.runtime import cli_common, cli_fly
+from uavbridge.cli import args as A
+from uavbridge.flight import ControllerSpec, fly, plan_flight
 from uavbridge.scenario import generate
 from uavbridge.sim import run_episodes
 
@@ -38,22 +38,22 @@ def parity(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("parity")
     cfg = Config()
     scs = generate("validation", N_SCENARIOS, 0, formation=True)
-    ns = argparse.Namespace(controller=None, policy=None, k_att=None, k_rep=None)
-    name = cli_common.resolve_controller_name(ns)
+    name = A.default_controller()
     flights = []
     for sc in tqdm(scs, desc="parity flights", file=sys.stderr):
         f = tmp_path / f"{sc.name}.json"
         f.write_text(json.dumps(sc.to_json()))
         out = tmp_path / sc.name
         # the real entry point, in this process (the SITL is still its own process)
-        summary = cli_fly.execute(cli_fly.parse(["--sitl", "--scenario", str(f), "--lockstep", "--controller", name,
-                                                 "--log", str(out), "--no-plot", "--no-status"]))
+        ctl = A.make_onboard_controller(name, None, None, None, cfg, sc)
+        summary = fly(plan_flight(A.load_one_scenario(str(f)), ctl, ControllerSpec(name), cfg=cfg, lockstep=True,
+                                  log_dir=out, plot=False, status=False))
         assert all(summary["landed"].values()) and not summary["errors"], (sc.name, summary["errors"])
         leader = json.loads((out / f"agent_{sc.consensus(cfg.consensus).leader_id}.json").read_text())
         flights.append((summary, np.array(leader["log"]["pos_m"])))
     rows = []
     for sc, (summary, lp) in zip(scs, flights):
-        off = run_episodes([sc], cli_common.build_controller(name, ns, cfg, sc), cfg, formation=True, record=True)
+        off = run_episodes([sc], A.make_onboard_controller(name, None, None, None, cfg, sc), cfg, formation=True, record=True)
         op = np.vstack([[sc.start_m], off.leader_path[: int(off.steps[0]), 0]])
         k = min(len(lp), len(op))
         rows.append({"name": sc.name, "outcome": summary["outcome"], "offline": OUTCOME_NAMES[int(off.outcome[0])],

@@ -199,7 +199,7 @@ def test_generator_rejects_an_unknown_set():
 def test_cli_generated_sets_keep_the_wedge_clear_for_formation_runs():
     import argparse
 
-    from uavbridge.commands.common import scenarios_from_args
+    from uavbridge.cli.args import scenarios_from_args
 
     ns = argparse.Namespace(generate="validation", count=4, seed=0, scenario=None)
     assert scenarios_from_args(ns) == generate("validation", 4, 0)

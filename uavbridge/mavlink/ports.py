@@ -1,9 +1,27 @@
-"""Finding free UDP ports on loopback for the PX4-style port convention (base + i)."""
+"""Free loopback ports: one UDP or TCP port, or a PX4-style block (base + i).
+
+The one home of these helpers: the flight (SITL API block, GCS port, Zenoh endpoints of
+``--processes``) and the benchmarks use them. A port found free can be taken by another
+process before it is bound again: callers bind soon after."""
 
 from __future__ import annotations
 
 import random
 import socket
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on ``host`` right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` right now (a Zenoh ``tcp/`` endpoint)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 def free_port_block(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:

@@ -2,10 +2,10 @@
 
 Modules: ``wire`` (binary state format), ``bus`` (Zenoh session, key expressions,
 liveliness), ``estimator`` (per-neighbour Kalman filters), ``faults`` (loss/delay
-injection), ``agents`` (leader and follower control loops), ``swarm`` (lifecycle of the
-in-process swarm, flight summary), ``tlog`` (per-vehicle .tlog), and the CLI shells
-``cli_fly`` (``uavbridge fly --sitl``), ``cli_agent`` (``uavbridge agent``) and ``bench``
-(``uavbridge bench runtime``).
+injection), ``cores`` (the pure decision cores), ``agents`` (leader and follower control
+loops), ``tlog`` (crash-safe .tlog / .jsonl logs). Flying a whole swarm is
+:mod:`uavbridge.flight`; the commands (``uavbridge fly``, ``uavbridge agent``) are in
+:mod:`uavbridge.cli`, the benchmarks in :mod:`uavbridge.tools`.
 
 Agents on separate computers: run a Zenoh router (``uavbridge router``, or ``zenohd``; TLS,
 mTLS and access control: deploy/zenoh) on a host every computer reaches, and start each

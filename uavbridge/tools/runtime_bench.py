@@ -22,32 +22,43 @@ from pathlib import Path
 
 import numpy as np
 
+from uavbridge.cli import args as A
 from uavbridge.config import Config
+from uavbridge.flight import ControllerSpec, fly, plan_flight
+from uavbridge.mavlink.ports import free_tcp_port
+from uavbridge.runtime.bus import Bus, BusConfig
+from uavbridge.runtime.faults import FaultConfig
+from uavbridge.runtime.wire import StateSample
+from uavbridge.scenario import builtin
+from uavbridge.sim import run_episodes
+
+#: the suite's own default (its figures and targets are measured with it): the
+#: deterministic classical leader, so the runtime is timed without a policy's inference
+BENCH_CONTROLLER = "apf-escape"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="skip the x1 real-time flight")
-    p.add_argument("--controller", default="apf-escape", help="leader controller (default apf-escape)")
+    p.add_argument("--controller", default=BENCH_CONTROLLER, choices=A.CONTROLLERS,
+                   help=f"leader controller (default {BENCH_CONTROLLER})")
     p.add_argument("--out", metavar="DIR", help="keep the flights' logs here")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON line")
 
 
-def _fly(flags: list[str], log_dir: Path) -> dict:
-    from uavbridge.runtime import cli_fly
-
-    return cli_fly.execute(cli_fly.parse(["--sitl", "--no-status", "--no-plot", "--log", str(log_dir), *flags]))
+def _fly(controller: str, log_dir: Path, scenario: str, speed: float | None = None,
+         faults: FaultConfig | None = None, use_kf: bool = True) -> dict:
+    """One flight through the flight library (the SITL process, UDP MAVLink, Zenoh)."""
+    cfg = Config()
+    sc = builtin(scenario)
+    ctl = A.make_onboard_controller(controller, None, None, None, cfg, sc)
+    plan = plan_flight(sc, ctl, ControllerSpec(controller), cfg=cfg, faults=faults, use_kf=use_kf, speed=speed,
+                       log_dir=log_dir, status=False, plot=False)
+    return fly(plan)
 
 
 async def _zenoh_pingpong(n: int = 2000, rate_hz: float = 200.0) -> dict:
     """One session publishes, a second (connected over loopback TCP) receives."""
-    import socket
-
-    from uavbridge.runtime.bus import Bus, BusConfig
-    from uavbridge.runtime.wire import StateSample
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_tcp_port()
     swarm = f"bench{int(time.time())}"
     lat = []
     async with Bus(BusConfig(swarm, listen=(f"tcp/127.0.0.1:{port}",))) as a, \
@@ -69,14 +80,9 @@ async def _zenoh_pingpong(n: int = 2000, rate_hz: float = 200.0) -> dict:
 
 
 def _offline_steps_per_s(scenario: str, controller: str) -> float:
-    from uavbridge.runtime.cli_common import build_controller
-    from uavbridge.scenario import builtin
-    from uavbridge.sim import run_episodes
-
     cfg = Config()
     sc = builtin(scenario)
-    ns = argparse.Namespace(k_att=None, k_rep=None, policy=None)
-    ctl = build_controller(controller, ns, cfg, sc)
+    ctl = A.make_onboard_controller(controller, None, None, None, cfg, sc)
     t0 = time.perf_counter()
     r = run_episodes([sc], ctl, cfg, formation=True)
     return float(r.steps[0]) / (time.perf_counter() - t0)
@@ -84,33 +90,32 @@ def _offline_steps_per_s(scenario: str, controller: str) -> float:
 
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="uavbridge-bench-"))
-    c = ["--controller", args.controller]
+    c = args.controller
     fig: dict = {}
 
     def say(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
     say("runtime bench: real time x2 (20 Hz) on `open` ...")
-    s = _fly(["--scenario", "open", "--speed", "2", *c], out / "rt2")
+    s = _fly(c, out / "rt2", "open", speed=2.0)
     fig["realtime_x2"] = {k: s[k] for k in ("tick_latency_us", "bus_latency_us", "cpu_fraction_of_one_core", "outcome")}
     if not args.quick:
         say("runtime bench: real time x1 (10 Hz) on `open` ...")
-        s = _fly(["--scenario", "open", "--speed", "1", *c], out / "rt1")
+        s = _fly(c, out / "rt1", "open", speed=1.0)
         fig["realtime_x1"] = {k: s[k] for k in ("tick_latency_us", "bus_latency_us", "cpu_fraction_of_one_core", "outcome")}
     say("runtime bench: Zenoh state exchange between two sessions ...")
     fig["zenoh_two_sessions"] = asyncio.run(_zenoh_pingpong())
     say("runtime bench: lockstep throughput on `several` ...")
-    s = _fly(["--scenario", "several", "--lockstep", *c], out / "lockstep")
+    s = _fly(c, out / "lockstep", "several")
     off = _offline_steps_per_s("several", args.controller)
     fig["lockstep"] = {"steps": s["steps"], "steps_per_s": s["steps_per_s"], "offline_steps_per_s": off,
                        "ratio_to_offline": (s["steps_per_s"] or 0) / off, "outcome": s["outcome"],
                        "tick_latency_us": s["tick_latency_us"]}
     base = s
     faults = {}
-    for name, extra in (("kf", []), ("no_kf", ["--no-kf"])):
+    for name, use_kf in (("kf", True), ("no_kf", False)):
         say(f"runtime bench: `several`, 30 % loss + 150 ms delay, {name} ...")
-        f = _fly(["--scenario", "several", "--lockstep", "--inject-loss", "0.3", "--inject-delay", "0.15", *extra, *c],
-                 out / f"faults_{name}")
+        f = _fly(c, out / f"faults_{name}", "several", faults=FaultConfig(loss=0.3, delay_s=0.15), use_kf=use_kf)
         faults[name] = {"outcome": f["outcome"], "max_rmse_m": f["max_rmse_m"],
                         "ratio_to_fault_free": (f["max_rmse_m"] or 0) / max(base["max_rmse_m"] or 1e-9, 1e-9),
                         "inter_vehicle_collisions": f["inter_vehicle_collisions"],

@@ -8,17 +8,18 @@ import time
 
 from tqdm import tqdm
 
-from uavbridge.cli import print_json_line
-from uavbridge.commands.common import (add_controller_arguments, add_scenario_arguments, controller_names,
-                                       make_controller, scenarios_from_args)
+from uavbridge.cli import args as A
+from uavbridge.cli.parser import print_json_line
 from uavbridge.config import DEFAULT
 from uavbridge.errors import UserError
 from uavbridge.evaluation import evaluate
+from uavbridge.plotting import plot_flight
+from uavbridge.sim import run_episodes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_scenario_arguments(p)
-    add_controller_arguments(p, multiple=True)
+    A.add_scenario_arguments(p, sets=True)
+    A.add_controller_arguments(p, multiple=True)
     p.add_argument("--formation", action="store_true", help="fly the six-UAV formation (leader + consensus followers)")
     p.add_argument("--batch", type=int, default=256, help="episodes per batch (default 256)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
@@ -30,11 +31,11 @@ def run(args: argparse.Namespace) -> int:
     if args.batch <= 0:
         raise UserError("--batch must be > 0")
     cfg = DEFAULT
-    scenarios = scenarios_from_args(args)
-    names = controller_names(args)
+    scenarios = A.scenarios_from_args(args)
+    names = A.controller_names(args)
     summaries = {}
     for name in names:
-        ctl = make_controller(name, args, cfg)
+        ctl = A.make_controller(name, args.k_att, args.k_rep, args.policy, cfg)
         t0 = time.perf_counter()
         bar = tqdm(total=len(scenarios), desc=f"eval {name}", unit="ep", file=sys.stderr,
                    disable=args.no_progress or len(scenarios) < 4, leave=False)
@@ -53,11 +54,8 @@ def run(args: argparse.Namespace) -> int:
                      f"follower obstacle hits {summary['follower_obstacle_collisions']}")
         print(line + f"  ({summary['wall_s']:.1f} s)", flush=True)
         if args.plot:
-            from uavbridge.plotting import plot_flight
-            from uavbridge.sim import run_episodes
-
             ctl.reset(1)
-            res = run_episodes([scenarios[0]], make_controller(name, args, cfg), cfg, formation=args.formation, record=True)
+            res = run_episodes([scenarios[0]], A.make_controller(name, args.k_att, args.k_rep, args.policy, cfg), cfg, formation=args.formation, record=True)
             out = args.plot if len(names) == 1 else args.plot.replace(".png", f"-{name}.png")
             files = plot_flight(scenarios[0], res, cfg, out, title=f"{scenarios[0].name} — {name}")
             print("wrote " + ", ".join(files))

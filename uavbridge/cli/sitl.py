@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from sim_sitl.config import LOCKSTEP, REALTIME, SitlConfig
+from sim_sitl.server import SitlServer
 from uavbridge.config import ConfigError
 from uavbridge.errors import UserError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4, signing_key_from_flag
@@ -79,8 +80,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
-    from sim_sitl.server import SitlServer
-
     server = SitlServer(cfg, scenario)
     await server.start()
     loop = asyncio.get_running_loop()

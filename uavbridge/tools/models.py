@@ -18,7 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from uavbridge.cli import print_json_line
+from uavbridge.cli.parser import print_json_line
 from uavbridge.config import DEFAULT, Config
 from uavbridge.errors import UserError
 from uavbridge.leader import ApfController

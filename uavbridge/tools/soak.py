@@ -33,14 +33,25 @@ import logging
 import os
 import random
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import psutil
 
+from uavbridge.cli import args as A
 from uavbridge.config import Config
 from uavbridge.errors import UserError
+from uavbridge.flight.in_process import run_swarm
+from uavbridge.flight.metrics import flight_summary
+from uavbridge.flight.sitl import sitl_command, sitl_process
+from uavbridge.mavlink.link import MavlinkLink
+from uavbridge.mavlink.ports import free_port_block
+from uavbridge.runtime.agents import AgentConfig
+from uavbridge.runtime.bus import Bus, BusConfig
+from uavbridge.runtime.cores import Mission
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default 10)")
     p.add_argument("--scenarios", default=",".join(BUILTINS),
                    help=f"comma-separated scenarios flown in turn (default {','.join(BUILTINS)})")
-    p.add_argument("--controller", default=None, choices=("td3-apf", "apf", "apf-escape"),
-                   help="leader controller (default: the shipped policy, as `uavbridge fly`)")
-    p.add_argument("--policy", default=None, help="td3-apf policy artefact")
+    A.add_controller_arguments(p)  # the default: as `uavbridge fly`
     p.add_argument("--speed", type=float, default=1.0, help="SITL speed factor (default 1 = real time)")
     p.add_argument("--json", metavar="FILE", help="write the samples, figures and verdict as JSON")
     p.add_argument("--plot", metavar="FILE", help="PNG of RSS, p99 tick latency and state age vs time")
@@ -168,16 +177,14 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--sample-s must be in [1, 600]")
     if not (0 < args.speed <= 100):
         raise UserError("--speed must be in (0, 100]")
-    from uavbridge.runtime import cli_common as cc
-
     cfg = Config()
     specs = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     if not specs:
         raise UserError("--scenarios: give at least one")
-    scenarios = [cc.load_one_scenario(s) for s in specs]
-    ns = argparse.Namespace(controller=args.controller, policy=args.policy, k_att=None, k_rep=None)
-    name = cc.resolve_controller_name(ns)
-    controllers = {sc.name: cc.build_controller(name, ns, cfg, sc) for sc in scenarios}
+    scenarios = [A.load_one_scenario(s) for s in specs]
+    name = A.controller_name(args)
+    controllers = {sc.name: A.make_onboard_controller(name, args.k_att, args.k_rep, args.policy, cfg, sc)
+                   for sc in scenarios}
     for p in (args.json, args.plot):
         if p and not Path(p).resolve().parent.is_dir():
             raise UserError(f"{p}: no such folder")
@@ -192,10 +199,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> dict:
-    import psutil
-
-    from uavbridge.runtime.bus import Bus, BusConfig
-
     me = psutil.Process(os.getpid())
     win = Window()
     samples: list[dict] = []
@@ -283,14 +286,6 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
 
 async def _one_flight(args, cfg: Config, sc, controller, bus, bus_cfg, on_row, state: dict) -> dict:
     """One real-time flight of ``sc`` through the shared ``bus`` (fresh SITL process)."""
-    import tempfile
-
-    from uavbridge.mavlink.link import MavlinkLink
-    from uavbridge.runtime.agents import AgentConfig
-    from uavbridge.runtime.cores import Mission
-    from uavbridge.runtime.cli_fly import free_port_block, sitl_command, sitl_process
-    from uavbridge.runtime.swarm import flight_summary, run_swarm
-
     mission = Mission.from_scenario(sc, cfg)
     n = mission.consensus.n_uav
     ids = tuple(range(1, n + 1))

@@ -4,15 +4,13 @@ manifest.json (see :mod:`deploy.export`), each re-loaded and parity-checked."""
 from __future__ import annotations
 
 import argparse
-from importlib import resources
 from pathlib import Path
 
+from deploy.export import PARITY_TOL, export_policy
+from deploy.loader import ArtifactError
+from uavbridge.cli.args import shipped_policy
+from uavbridge.cli.parser import print_json_line
 from uavbridge.errors import UserError
-
-
-def shipped_policy() -> Path:
-    """policies/shipped/leader.pt of the installed package (may not exist yet)."""
-    return Path(str(resources.files("policies") / "shipped" / "leader.pt"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,9 +24,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from deploy.export import PARITY_TOL, export_policy
-    from deploy.loader import ArtifactError
-
     policy = Path(args.policy) if args.policy else shipped_policy()
     if not args.policy and not policy.is_file():
         raise UserError(f"no shipped policy at {policy}; give --policy FILE")
@@ -51,7 +46,5 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     print(f"  {'manifest.json':12s} written")
     if args.json:
-        from uavbridge.cli import print_json_line
-
         print_json_line(res.manifest)
     return 0

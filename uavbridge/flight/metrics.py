@@ -1,139 +1,21 @@
-"""Swarm lifecycle: every agent of the formation in one process, one Zenoh session.
-
-``run_swarm`` sets up in order (Zenoh bus, one MAVLink link per vehicle, the agents) and
-tears down in reverse (``AsyncExitStack``); the agents fly under one ``TaskGroup`` (a
-crash in one cancels the others, and every cancelled agent still lands in its
-``finally``). ``stop`` (Ctrl-C / SIGTERM) ends the flight: every agent holds, lands and
-disarms. :func:`flight_summary` turns the agents' per-step logs into the final summary
-and the offline simulator's ``Trace`` so the plots are the same as ``uavbridge plot``.
-"""
+"""A flight's figures from the agents' per-step logs: outcome, clearance, formation RMSE
+(eq 32), inter-vehicle collisions, latencies, and the offline simulator's ``Trace`` so
+the plots are the same as ``uavbridge plot``."""
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import math
-import sys
-import time
-from dataclasses import dataclass, field
-from typing import Awaitable, Callable
 
 import numpy as np
 
 from uavbridge.config import Config
-from uavbridge.leader import LeaderController
-from uavbridge.models.metrics import OUTCOME_NAMES, formation_rmse
 from uavbridge.models.consensus import Topology
-from uavbridge.runtime.agents import LEADER, Agent, AgentConfig, AgentResult, Mission
-from uavbridge.runtime.bus import Bus, BusConfig
-from uavbridge.runtime.wire import Flags, StateSample
+from uavbridge.models.metrics import OUTCOME_NAMES, formation_rmse
+from uavbridge.runtime.agents import AgentResult
+from uavbridge.runtime.cores import LEADER, Mission
 from uavbridge.sim import EpisodeResults, Trace
 
-OpenLink = Callable[[int], Awaitable[object]]
 
-
-class StatusMonitor:
-    """Listens to the bus: latest state of every vehicle -> a live status line on stderr."""
-
-    def __init__(self, mission: Mission, cfg: Config, stream=None, period_s: float = 0.25, enabled: bool = True):
-        self.mission = mission
-        self.cfg = cfg
-        self.topo = Topology.from_config(mission.consensus)
-        self.latest: dict[int, StateSample] = {}
-        self.stream = stream if stream is not None else sys.stderr
-        self.period_s = period_s
-        self.enabled = enabled
-        self._last_print = 0.0
-        self.k0_ms: int | None = None
-        self.min_clearance_m = math.inf
-        self.lines = 0
-
-    def on_sample(self, s: StateSample, recv_ns: int) -> None:
-        self.latest[s.sender_id] = s
-        leader = self.mission.consensus.leader_id
-        if s.sender_id != leader:
-            return
-        if s.flags & Flags.OFFBOARD and self.k0_ms is None:
-            self.k0_ms = s.stamp_ms
-        if self.k0_ms is not None:
-            self.min_clearance_m = min(self.min_clearance_m, s.clearance_m)
-        now = time.monotonic()
-        if self.enabled and now - self._last_print >= self.period_s:
-            self._last_print = now
-            self.stream.write("\r" + self.line() + "\x1b[K")
-            self.stream.flush()
-            self.lines += 1
-
-    def line(self) -> str:
-        leader = self.mission.consensus.leader_id
-        ls = self.latest.get(leader)
-        if ls is None:
-            return "waiting for the leader"
-        step = 0 if self.k0_ms is None else (ls.stamp_ms - self.k0_ms) // int(self.cfg.kin.dt_s * 1000)
-        dgoal = math.dist(ls.pos_ned_m, self.mission.goal_m)
-        n = self.mission.consensus.n_uav
-        rmse = "  -"
-        if all(i in self.latest for i in range(1, n + 1)):
-            pos = np.array([self.latest[i].pos_ned_m for i in range(1, n + 1)])
-            rmse = f"{float(formation_rmse(pos, self.topo.offsets_m, self.topo.edges)):5.1f} m"
-        clr = "inf" if math.isinf(self.min_clearance_m) else f"{self.min_clearance_m:.1f} m"
-        return (f"step {step:4d}  t {ls.stamp_ms / 1000.0:6.1f} s  goal {dgoal:6.1f} m  "
-                f"rmse {rmse}  min clearance {clr}  uavs {len(self.latest)}")
-
-    def close(self) -> None:
-        if self.enabled and self.lines:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-@dataclass
-class SwarmResult:
-    results: dict[int, AgentResult]
-    wall_s: float
-    bus_drops: dict[str, int] = field(default_factory=dict)
-    bus_latency_us: list[float] = field(default_factory=list)
-
-
-async def run_swarm(
-    mission: Mission,
-    agent_configs: list[AgentConfig],
-    controller: LeaderController,
-    open_link: OpenLink,
-    bus_cfg: BusConfig = BusConfig(),
-    stop: asyncio.Event | None = None,
-    monitor: StatusMonitor | None = None,
-    bus: Bus | None = None,
-    on_agent: Callable[[Agent], None] | None = None,
-) -> SwarmResult:
-    """Fly every agent of ``agent_configs`` in this process; returns their results.
-
-    ``bus``: an open bus to reuse (a soak keeps one Zenoh session over many flights);
-    ``on_agent``: called with each agent before it flies (attach log writers)."""
-    t0 = time.monotonic()
-    stop = stop or asyncio.Event()
-    async with contextlib.AsyncExitStack() as stack:
-        if bus is None:
-            bus = await stack.enter_async_context(Bus(bus_cfg))
-        if monitor is not None:
-            bus.add_state_listener(monitor.on_sample)
-            stack.callback(bus.remove_state_listener, monitor.on_sample)
-            stack.callback(monitor.close)
-        agents = []
-        for ac in agent_configs:
-            link = await open_link(ac.uav_id)
-            stack.push_async_callback(link.close)
-            agents.append(Agent(ac, link, bus, controller if ac.role == LEADER else None))
-            if on_agent is not None:
-                on_agent(agents[-1])
-        async with asyncio.TaskGroup() as tg:
-            tasks = {a.ac.uav_id: tg.create_task(a.run(stop)) for a in agents}
-        results = {i: t.result() for i, t in tasks.items()}
-        lat = [x for a in agents for x in a.bus_latency_us]
-        drops = dict(bus.drops)
-    return SwarmResult(results, time.monotonic() - t0, drops, lat)
-
-
-# ---------------------------------------------------------------------------- summary
 def aligned_positions(results: dict[int, AgentResult], mission: Mission) -> tuple[np.ndarray, list[int]]:
     """(T, N, 2) positions of vehicles 1..N at the leader's control stamps (last known
     position carried forward for a vehicle without a row at that stamp)."""

@@ -21,12 +21,15 @@ import logging
 import signal
 from pathlib import Path
 
+from uavbridge.cli import args as A
 from uavbridge.config import Config
 from uavbridge.errors import UserError
+from uavbridge.flight.plan import DEFAULT_SCENARIO
+from uavbridge.mavlink.link import LinkError, MavlinkLink
 from uavbridge.mavlink.protocol import signing_key_from_flag
-from uavbridge.runtime import cli_common as cc
-from uavbridge.runtime.agents import LEADER, Agent, AgentConfig, Mission
-from uavbridge.runtime.bus import Bus, BusError
+from uavbridge.runtime.agents import Agent, AgentConfig, AgentResult
+from uavbridge.runtime.bus import Bus, BusConfig, BusError
+from uavbridge.runtime.cores import LEADER, Mission
 from uavbridge.runtime.tlog import JsonlWriter, TlogWriter, attach_agent_log
 
 log = logging.getLogger(__name__)
@@ -38,7 +41,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="checked against the mission's leader id (default: from the mission)")
     p.add_argument("--mavlink", required=True, metavar="URL",
                    help="udpin:127.0.0.1:14541 (listen, PX4 API port) or udpout:HOST:PORT")
-    cc.add_mission_arguments(p, "symmetric-trap")
+    A.add_scenario_arguments(p, DEFAULT_SCENARIO)
+    A.add_controller_arguments(p)
+    A.add_fault_arguments(p)
+    A.add_swarm_arguments(p)
     p.add_argument("--lockstep", action="store_true", help="the SITL runs lockstep: wait for every neighbour each step")
     p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh listen endpoint (repeatable; default tcp/127.0.0.1:0)")
@@ -52,15 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase)")
 
 
-def bus_config_for(args: argparse.Namespace, swarm: str, identity: str | None, *rest):
-    """``cli_common.bus_config`` with this session's ``{id}`` identity (an agent: its UAV
-    id; the fly process's ground station: ``monitor``; None: one session for every agent)."""
-    return cc.bus_config(args, swarm, *rest, identity=identity)
-
-
 def run(args: argparse.Namespace) -> int:
     cfg = Config()
-    sc = cc.load_one_scenario(args.scenario)
+    sc = A.load_one_scenario(args.scenario)
     mission = Mission.from_scenario(sc, cfg)
     n = mission.consensus.n_uav
     if not 1 <= args.id <= n:
@@ -78,11 +78,13 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("--expected: comma-separated integers") from None
     controller = None
     if role == LEADER:
-        controller = cc.build_controller(cc.resolve_controller_name(args), args, cfg, sc)
-    ac = AgentConfig(args.id, mission, cfg, use_kf=not args.no_kf, faults=cc.fault_config(args),
+        controller = A.make_onboard_controller(A.controller_name(args), args.k_att, args.k_rep, args.policy, cfg, sc)
+    ac = AgentConfig(args.id, mission, cfg, use_kf=not args.no_kf, faults=A.fault_config(args),
                      lockstep=args.lockstep, expected_ids=expected)
-    bus_cfg = bus_config_for(args, args.swarm or "default", str(args.id),
-                             tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)), tuple(args.zenoh_connect))
+    # this session's {id} identity: the agent's UAV id
+    bus_cfg = A.bus_config(args.zenoh_config, args.swarm or "default",
+                           tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)), tuple(args.zenoh_connect),
+                           identity=str(args.id))
     key = signing_key_from_flag(args.signing_key, "--signing-key") if args.signing_key else None
     with contextlib.ExitStack() as files:
         try:
@@ -91,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise UserError(f"cannot write a log: {exc.filename}: {exc.strerror}") from None
         try:
-            result = asyncio.run(_run(ac, controller, bus_cfg, args.mavlink, key, tlog, jsonl))
+            result = asyncio.run(fly_agent(ac, controller, bus_cfg, args.mavlink, key, tlog, jsonl))
         except BusError as exc:
             raise UserError(str(exc)) from None
     if args.result:
@@ -102,10 +104,10 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result.landed and (role != LEADER or result.outcome == "success") else 1
 
 
-async def _run(ac: AgentConfig, controller, bus_cfg, url: str, key: bytes | None = None,
-               tlog: TlogWriter | None = None, jsonl: JsonlWriter | None = None):
-    from uavbridge.mavlink.link import LinkError, MavlinkLink
-
+async def fly_agent(ac: AgentConfig, controller, bus_cfg: BusConfig, url: str, key: bytes | None = None,
+                    tlog: TlogWriter | None = None, jsonl: JsonlWriter | None = None) -> AgentResult:
+    """One agent on its own Zenoh session and MAVLink link ``url`` until it is done;
+    SIGINT/SIGTERM make it land."""
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -1,7 +1,7 @@
 """`uavbridge bench faults`: the fault matrix of issue 7, one full flight per row.
 
-Each row flies a built-in scenario through the real entry point (``cli_fly.parse`` +
-``cli_fly.execute``: the SITL process, UDP MAVLink, Zenoh, the agents) with one fault,
+Each row flies a built-in scenario through the flight library (:func:`uavbridge.flight.fly`:
+the SITL process, UDP MAVLink, Zenoh, the agents, as ``uavbridge fly``) with one fault,
 and is judged against the issue's expectations:
 
 * every row ends in a defined state: every agent has a known outcome (arrived, holding
@@ -36,7 +36,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from tqdm import tqdm
+
+from uavbridge.cli import args as A
+from uavbridge.config import Config
 from uavbridge.errors import UserError
+from uavbridge.flight import ControllerSpec, FlightPlan, fly, plan_flight
+from uavbridge.runtime.faults import FaultConfig
+from uavbridge.scenario import generate
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +62,9 @@ class Row:
 
     name: str
     fault: str  # what is injected, for the table
-    flags: tuple[str, ...] = ()
+    faults: FaultConfig = FaultConfig()  # Zenoh sample faults (every agent)
+    processes: bool = False  # one agent per process (kill/restart need it)
+    chaos: str | None = None  # the --chaos drill (``{leader}``: the leader's id)
     realtime: bool = False  # wall-clock fault: fly at --speed, not lockstep
     #: the issue requires no inter-vehicle collision in this row
     no_collision: bool = True
@@ -66,22 +75,22 @@ class Row:
 
 ROWS: tuple[Row, ...] = (
     Row("none", "no fault (baseline)"),
-    Row("loss10", "Zenoh sample loss 10 %", ("--inject-loss", "0.1")),
-    Row("loss30", "Zenoh sample loss 30 %", ("--inject-loss", "0.3")),
-    Row("loss50", "Zenoh sample loss 50 %", ("--inject-loss", "0.5"), no_collision=False, arrive=False),
-    Row("delay100", "Zenoh delay 100 ms", ("--inject-delay", "0.1")),
-    Row("delay300", "Zenoh delay 300 ms", ("--inject-delay", "0.3")),
-    Row("jitter", "Zenoh jitter 0-300 ms", ("--inject-jitter", "0.3")),
-    Row("reorder", "Zenoh reordering 20 %", ("--inject-reorder", "0.2")),
-    Row("duplicate", "Zenoh duplication 20 %", ("--inject-duplicate", "0.2")),
-    Row("follower_kill", "follower 3 killed @60, restarted @110", ("--processes", "--chaos", "kill:3@60,restart:3@110"),
+    Row("loss10", "Zenoh sample loss 10 %", FaultConfig(loss=0.1)),
+    Row("loss30", "Zenoh sample loss 30 %", FaultConfig(loss=0.3)),
+    Row("loss50", "Zenoh sample loss 50 %", FaultConfig(loss=0.5), no_collision=False, arrive=False),
+    Row("delay100", "Zenoh delay 100 ms", FaultConfig(delay_s=0.1)),
+    Row("delay300", "Zenoh delay 300 ms", FaultConfig(delay_s=0.3)),
+    Row("jitter", "Zenoh jitter 0-300 ms", FaultConfig(jitter_s=0.3)),
+    Row("reorder", "Zenoh reordering 20 %", FaultConfig(reorder=0.2)),
+    Row("duplicate", "Zenoh duplication 20 %", FaultConfig(duplicate=0.2)),
+    Row("follower_kill", "follower 3 killed @60, restarted @110", processes=True, chaos="kill:3@60,restart:3@110",
         expect="rejoin"),
-    Row("leader_kill", "leader killed @80", ("--processes", "--chaos", "kill:{leader}@80"), expect="leader_lost",
+    Row("leader_kill", "leader killed @80", processes=True, chaos="kill:{leader}@80", expect="leader_lost",
         arrive=False),
-    Row("silence", "MAVLink link of 2 silent 2 s @60", ("--chaos", "silence:2@60:2.0"), realtime=True,
+    Row("silence", "MAVLink link of 2 silent 2 s @60", chaos="silence:2@60:2.0", realtime=True,
         expect="failsafe_recovered"),
-    Row("reboot", "vehicle 4 rebooted @60", ("--chaos", "reboot:4@60"), expect="rebooted"),
-    Row("collision", "a mover hits a follower", (), expect="crashed"),
+    Row("reboot", "vehicle 4 rebooted @60", chaos="reboot:4@60", expect="rebooted"),
+    Row("collision", "a mover hits a follower", expect="crashed"),
 )
 ROW_NAMES = tuple(r.name for r in ROWS)
 
@@ -115,8 +124,6 @@ class RowResult:
 
 # ---------------------------------------------------------------------------- flying a row
 def collision_scenario(out_dir: Path) -> Path:
-    from uavbridge.scenario import generate
-
     kind, count, seed, index = COLLISION_SCENARIO
     sc = generate(kind, count, seed, formation=True)[index]
     path = out_dir / f"{sc.name}.json"
@@ -124,31 +131,30 @@ def collision_scenario(out_dir: Path) -> Path:
     return path
 
 
-def row_flags(row: Row, out_dir: Path, scenario: str, speed: float, extra: tuple[str, ...] = ()) -> list[str]:
-    """The `uavbridge fly` flags of one row (``{leader}`` in a row's flags: the leader's id)."""
-    from uavbridge.config import Config
-    from uavbridge.runtime.cli_common import load_one_scenario
+def row_plan(row: Row, out_dir: Path, scenario: str, speed: float, controller: str | None = None) -> FlightPlan:
+    """The flight of one row (``{leader}`` in a row's drill: the leader's id); its logs in
+    OUT_DIR/flight. ``controller`` None: the flight's default."""
+    cfg = Config()
+    sc = A.load_one_scenario(str(collision_scenario(out_dir)) if row.name == "collision" else scenario)
+    leader = sc.consensus(cfg.consensus).leader_id
+    name = controller or A.default_controller()
+    ctl = A.make_onboard_controller(name, None, None, None, cfg, sc)
+    chaos = row.chaos.replace("{leader}", str(leader)) if row.chaos else None
+    return plan_flight(sc, ctl, ControllerSpec(name), cfg=cfg, faults=row.faults, processes=row.processes,
+                       chaos=chaos, speed=float(speed) if row.realtime else None, log_dir=out_dir / "flight",
+                       status=False, plot=False)
 
-    sc = str(collision_scenario(out_dir)) if row.name == "collision" else scenario
-    leader = load_one_scenario(sc).consensus(Config().consensus).leader_id
-    clock = ["--speed", repr(float(speed))] if row.realtime else ["--lockstep"]
-    return ["--sitl", "--scenario", sc, *clock, "--log", str(out_dir / "flight"), "--no-plot", "--no-status",
-            *(f.replace("{leader}", str(leader)) for f in row.flags), *extra]
 
-
-def fly(flags: list[str], timeout_s: float) -> dict:
-    """One flight through the real entry point; past ``timeout_s`` it is interrupted
-    (SIGINT: the swarm lands) and the row reads as hung."""
-    from uavbridge.runtime import cli_fly
-
-    args = cli_fly.parse(flags)
+def fly_row(plan: FlightPlan, timeout_s: float) -> dict:
+    """One flight; past ``timeout_s`` it is interrupted (SIGINT: the swarm lands) and the
+    row reads as hung."""
     timer = None
     if threading.current_thread() is threading.main_thread():
         timer = threading.Timer(timeout_s, lambda: os.kill(os.getpid(), signal.SIGINT))
         timer.daemon = True
         timer.start()
     try:
-        return cli_fly.execute(args)
+        return fly(plan)
     finally:
         if timer is not None:
             timer.cancel()
@@ -277,11 +283,8 @@ def _checks(row: Row, summary: dict, outcomes: dict[str, str], landed: dict[str,
 
 # ---------------------------------------------------------------------------- the matrix
 def run_rows(rows: list[Row], out_dir: Path, scenario: str = "several", speed: float = 4.0,
-             extra: tuple[str, ...] = (), timeout_s: float = 300.0,
+             controller: str | None = None, timeout_s: float = 300.0,
              progress: Callable[[str], None] | None = None) -> list[RowResult]:
-    from uavbridge.config import Config
-    from uavbridge.runtime.cli_common import load_one_scenario
-
     results = []
     for row in rows:
         d = out_dir / row.name
@@ -289,11 +292,10 @@ def run_rows(rows: list[Row], out_dir: Path, scenario: str = "several", speed: f
         if progress is not None:
             progress(row.name)
         t0 = time.monotonic()
-        flags = row_flags(row, d, scenario, speed, extra)
-        cc = load_one_scenario(flags[flags.index("--scenario") + 1]).consensus(Config().consensus)
-        summary = fly(flags, timeout_s)
-        leader_id, n = cc.leader_id, cc.n_uav
-        res = judge(row, summary, agent_results(Path(summary["log_dir"]), n), leader_id, n)
+        plan = row_plan(row, d, scenario, speed, controller)
+        summary = fly_row(plan, timeout_s)
+        cc = plan.mission.consensus
+        res = judge(row, summary, agent_results(Path(summary["log_dir"]), cc.n_uav), cc.leader_id, cc.n_uav)
         res.wall_s = time.monotonic() - t0
         res.log_dir = summary["log_dir"]
         results.append(res)
@@ -344,7 +346,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rows", default=None, metavar="A,B", help=f"rows to fly (default all: {','.join(ROW_NAMES)})")
     p.add_argument("--scenario", default="several", help="built-in scenario of every row but 'collision' (default several)")
     p.add_argument("--speed", type=float, default=4.0, help="real-time speed of wall-clock rows (default 4)")
-    p.add_argument("--controller", "-c", default=None, choices=("td3-apf", "apf", "apf-escape"),
+    p.add_argument("--controller", "-c", default=None, choices=A.CONTROLLERS,
                    help="leader controller (default: the flight's default, the shipped TD3-APF policy)")
     p.add_argument("--log", metavar="DIR", default=None, help="flight logs (default flight-logs/faults-<UTC time>)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
@@ -363,9 +365,6 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--log {out}: {exc.strerror}") from None
-    extra = ("--controller", args.controller) if args.controller else ()
-    from tqdm import tqdm
-
     bar = tqdm(total=len(rows), desc="fault matrix", file=sys.stderr, unit="row")
 
     def progress(name: str) -> None:
@@ -374,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
     results = []
     t0 = time.monotonic()
     for row in rows:  # one at a time so the bar advances per row
-        results += run_rows([row], out, args.scenario, args.speed, extra, args.timeout, progress)
+        results += run_rows([row], out, args.scenario, args.speed, args.controller, args.timeout, progress)
         bar.update(1)
     bar.close()
     md = table(results, markdown=True)

@@ -1,1 +1,0 @@
-"""Benchmarks printing figures (never timed unit tests). See `uavbridge bench --help`."""

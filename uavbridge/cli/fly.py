@@ -1,0 +1,92 @@
+"""`uavbridge fly --sitl`: the SITL vehicles in their own process, the agents over real UDP
+MAVLink and Zenoh, the whole flight (heartbeats, arm, takeoff, offboard, formation flight
+to the goal, land, disarm); exit 0 when the leader reached the goal and every vehicle
+landed. Arguments -> :class:`FlightPlan` -> :func:`uavbridge.flight.fly` -> the summary.
+
+``--sitl`` selects the bundled SITL, started and stopped by this command: the default and
+the only target so far (flying real vehicles, ``--connect URL``, comes later).
+
+Without flags: the built-in ``symmetric-trap`` in lockstep with the shipped policy (or
+apf-escape while no policy ships). Outputs (``--log DIR``, default
+``flight-logs/<UTC time>``), written so that nothing is lost when the flight fails, an
+agent crashes or the flight is interrupted:
+
+* ``vehicle_<i>.tlog`` — agent i's MAVLink link, both directions (telemetry in, setpoints
+  and commands out), one record per message, each written (``os.write``) as it passes;
+* ``gcs.tlog`` — the ground-station stream of every vehicle, and what this process sends
+  from the GCS port (``--chaos`` reboots, the final landing);
+* ``agent_<i>.jsonl`` — agent i's per-step rows and lifecycle events, one line each;
+* ``summary.json`` — written in a ``finally``: also after a failure, an agent crash, or
+  Ctrl-C/SIGTERM (once: every vehicle lands, ``"stopped": true``; twice: abort now,
+  ``"aborted": true``); ``agent_<i>.json`` (results), ``sitl.log``, the flight PNG.
+
+``--signing-key FILE`` signs every MAVLink link (SITL, agents, the GCS port): unsigned
+and replayed messages are rejected and counted by the vehicles. ``--chaos EVENTS`` runs
+a fault drill on the swarm clock (see :func:`uavbridge.flight.chaos.parse_chaos`). At
+the end, every vehicle still armed (an agent that was killed and not restarted, a vehicle whose agent gave up)
+is landed from the GCS port (MAV_CMD_NAV_LAND, then wait for disarm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from uavbridge.cli import args as A
+from uavbridge.config import Config
+from uavbridge.flight import (DEFAULT_SCENARIO, ControllerSpec, FlightPlan, fly, fresh_swarm_name, plan_flight,
+                              print_summary, succeeded)
+from uavbridge.flight.plan import AUTOPILOTS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sitl", dest="target", action="store_const", const="sitl", default="sitl",
+                   help="target: the bundled SITL (sim_sitl, started and stopped by this command); the default "
+                        "and, for now, the only target (flying real vehicles over --connect URL comes later)")
+    A.add_scenario_arguments(p, DEFAULT_SCENARIO)
+    A.add_controller_arguments(p)
+    A.add_fault_arguments(p)
+    A.add_swarm_arguments(p)
+    p.add_argument("--lockstep", action="store_true", help="lockstep clock: deterministic, as fast as the agents (the default)")
+    p.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="real time x X (without --lockstep); with --lockstep, the speed of takeoff/landing")
+    p.add_argument("--plot", metavar="FILE", help="flight PNG (default LOG/flight.png)")
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG")
+    p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
+    p.add_argument("--processes", action="store_true", help="one agent per process (`uavbridge agent`), each with its own Zenoh session")
+    p.add_argument("--autopilot", choices=AUTOPILOTS, default="px4", help="SITL personality (default px4)")
+    p.add_argument("--no-status", action="store_true", help="no live status line")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line on stdout")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase) for every link")
+    p.add_argument("--chaos", metavar="EVENTS", default=None,
+                   help="fault drill, comma-separated ACTION:UAV@STEP[:ARG]: kill:3@80, restart:3@130 "
+                        "(--processes), silence:2@100:2.0 (one process), reboot:4@120; STEP = controlled-flight step")
+
+
+def plan_from_args(args: argparse.Namespace) -> FlightPlan:
+    """The flight of `uavbridge fly` ARGS, every flag checked (a bad one: UserError)."""
+    cfg = Config()
+    sc = A.load_one_scenario(args.scenario)
+    faults = A.fault_config(args)
+    name = A.controller_name(args)
+    # built now: a bad policy is refused before anything starts
+    controller = A.make_onboard_controller(name, args.k_att, args.k_rep, args.policy, cfg, sc)
+    bus_cfg = A.bus_config(args.zenoh_config, args.swarm or fresh_swarm_name(), identity="monitor" if args.processes else None)
+    return plan_flight(sc, controller, ControllerSpec(name, args.policy, args.k_att, args.k_rep), cfg=cfg,
+                       faults=faults, use_kf=not args.no_kf, lockstep=args.lockstep, speed=args.speed,
+                       log_dir=args.log, processes=args.processes, autopilot=args.autopilot,
+                       status=not args.no_status, plot=False if args.no_plot else (args.plot or True),
+                       signing_key_file=args.signing_key, chaos=args.chaos, bus_cfg=bus_cfg,
+                       target=args.target)
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = fly(plan_from_args(args))
+    print_summary(summary, sys.stderr)
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    if summary.get("aborted"):
+        return 130
+    return 0 if succeeded(summary) else 1

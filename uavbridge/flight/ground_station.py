@@ -1,0 +1,117 @@
+"""The flight's ground station on the GCS port (sysid 255): COMMAND_LONG to one vehicle,
+retransmitted until its COMMAND_ACK, signed when the swarm is; the ``--chaos`` reboot and
+the final landing of every vehicle still armed."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_sitl.vehicle import REBOOT_FORCE_MAGIC
+from uavbridge.mavlink import protocol as P
+from uavbridge.runtime.tlog import TlogRecorder
+
+GCS_SYSID, GCS_COMPID = 255, 190  # the fly process's ground station (QGC/MAVProxy's sysid)
+FINAL_LAND_TIMEOUT_S = 60.0
+
+
+class GroundStation:
+    """The fly process's ground station on the GCS port (sysid 255): COMMAND_LONG to one
+    vehicle with retransmission until its COMMAND_ACK, signed when the swarm is."""
+
+    def __init__(self, rec: TlogRecorder, signing_key: bytes | None, ports_file: Path):
+        self.rec = rec
+        self.ports_file = ports_file
+        self._dest: tuple[str, int] | None = None
+        self._mav = P.new_codec(self._write, GCS_SYSID, GCS_COMPID)
+        if signing_key is not None:
+            P.setup_signing(self._mav, signing_key, sign_outgoing=True, link_id=3)
+        self._acks: dict[tuple[int, int], asyncio.Future] = {}
+        rec.on_message.append(self._on_message)
+
+    def _write(self, buf: bytes) -> None:
+        if self._dest is not None:
+            self.rec.send(bytes(buf), self._dest)
+
+    def _on_message(self, m, addr) -> None:
+        if m.get_type() != "COMMAND_ACK":
+            return
+        fut = self._acks.get((m.get_srcSystem(), m.command))
+        if fut is not None and not fut.done() and m.result != mavlink2.MAV_RESULT_IN_PROGRESS:
+            fut.set_result(int(m.result))
+
+    def address(self, sysid: int) -> tuple[str, int] | None:
+        """The vehicle's GCS socket (from its heartbeats, else the SITL's ports file)."""
+        a = self.rec.addr_of.get(sysid)
+        if a is not None:
+            return a
+        try:
+            for v in json.loads(self.ports_file.read_text())["vehicles"]:
+                if v["sysid"] == sysid and v.get("gcs_local_port"):
+                    return ("127.0.0.1", int(v["gcs_local_port"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        return None
+
+    async def command(self, sysid: int, command: int, params: tuple[float, ...] = (), timeout_s: float = 5.0,
+                      retry_s: float = 0.5) -> int:
+        """MAV_RESULT of ``command`` to vehicle ``sysid``; TimeoutError without an ACK."""
+        dest = self.address(sysid)
+        if dest is None:
+            raise TimeoutError(f"vehicle {sysid} was never heard on the GCS port")
+        p = (list(params) + [0.0] * 7)[:7]
+        fut = asyncio.get_running_loop().create_future()
+        key = (sysid, command)
+        self._acks[key] = fut
+
+        def send(confirmation: int) -> None:
+            self._dest = dest
+            self._mav.command_long_send(sysid, 1, command, confirmation, *p)
+
+        try:
+            return await P.command_until_ack(
+                send, fut, timeout_s, retry_s,
+                lambda: TimeoutError(f"no COMMAND_ACK from vehicle {sysid} for command {command} in {timeout_s} s"))
+        finally:
+            if self._acks.get(key) is fut:
+                del self._acks[key]
+
+    async def reboot(self, sysid: int) -> str:
+        res = await self.command(sysid, mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,
+                                 (1.0, 0.0, 0.0, 0.0, 0.0, REBOOT_FORCE_MAGIC, 0.0))
+        name = _result_name(res)
+        if res != mavlink2.MAV_RESULT_ACCEPTED:
+            raise RuntimeError(f"reboot refused: {name}")
+        return f"forced reboot of vehicle {sysid}: {name}"
+
+    async def land_armed(self, sysids: list[int], timeout_s: float = FINAL_LAND_TIMEOUT_S) -> dict[str, str]:
+        """MAV_CMD_NAV_LAND to each vehicle of ``sysids`` still armed, then wait for every
+        one to disarm; returns {sysid: "landed"|"not_landed"|"refused:..."|"no_ack"}."""
+        out: dict[str, str] = {}
+        if any(self.rec.armed.get(i) for i in sysids):
+            await asyncio.sleep(0.3)  # a disarm an agent just commanded is heard before we judge
+        armed = [i for i in sysids if self.rec.armed.get(i)]
+        for i in armed:
+            try:
+                res = await self.command(i, mavlink2.MAV_CMD_NAV_LAND,
+                                         (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan))
+                out[str(i)] = "landing" if res == mavlink2.MAV_RESULT_ACCEPTED else f"refused:{_result_name(res)}"
+            except TimeoutError:
+                out[str(i)] = "no_ack"
+        deadline = time.monotonic() + timeout_s
+        while any(self.rec.armed.get(i) for i in armed) and time.monotonic() < deadline:
+            await asyncio.sleep(0.1)
+        for i in armed:
+            if out[str(i)] == "landing":
+                out[str(i)] = "not_landed" if self.rec.armed.get(i) else "landed"
+        return out
+
+
+def _result_name(res: int) -> str:
+    e = mavlink2.enums["MAV_RESULT"]
+    return e[res].name if res in e else str(res)

@@ -1,0 +1,120 @@
+"""What a flight is, checked and built before anything starts: :class:`FlightPlan`."""
+
+from __future__ import annotations
+
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from uavbridge.config import Config
+from uavbridge.errors import UserError
+from uavbridge.flight.chaos import ChaosEvent, parse_chaos
+from uavbridge.flight.sitl import LOCKSTEP_FREE_SPEED
+from uavbridge.leader import LeaderController
+from uavbridge.mavlink import protocol as P
+from uavbridge.runtime.bus import BusConfig
+from uavbridge.runtime.cores import Mission
+from uavbridge.runtime.faults import FaultConfig
+from uavbridge.scenario import Scenario
+
+DEFAULT_SCENARIO = "symmetric-trap"
+AUTOPILOTS = ("px4", "ardupilot")
+#: what a flight flies: the bundled SITL (started as a child process) is the only target so far
+TARGETS = ("sitl",)
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """The leader controller as plain values: how an agent process (``--processes``, a
+    ``--chaos`` restart) builds the same controller again."""
+
+    name: str
+    policy: str | None = None
+    k_att: float | None = None
+    k_rep: float | None = None
+
+    def to_argv(self) -> list[str]:
+        """The `uavbridge agent` flags of this controller."""
+        cmd = ["--controller", self.name]
+        for flag, val in (("--policy", self.policy), ("--k-att", self.k_att), ("--k-rep", self.k_rep)):
+            if val is not None:
+                cmd += [flag, str(val)]
+        return cmd
+
+
+@dataclass
+class FlightPlan:
+    """Everything a flight needs; build it with :func:`plan_flight`."""
+
+    cfg: Config
+    sc: Scenario
+    mission: Mission
+    controller: LeaderController  # the leader's, when it flies in this process
+    controller_spec: ControllerSpec
+    faults: FaultConfig
+    out_dir: Path
+    bus_cfg: BusConfig
+    lockstep: bool = True
+    speed: float = 1.0  # real time x speed; lockstep: the speed of takeoff/landing
+    use_kf: bool = True
+    processes: bool = False  # one `uavbridge agent` process per vehicle
+    autopilot: str = "px4"
+    status: bool = True  # the live status line on stderr
+    plot: Path | None = None  # the flight PNG (None: none)
+    signing_key: bytes | None = None
+    signing_key_file: str | None = None
+    chaos: list[ChaosEvent] = field(default_factory=list)
+    target: str = "sitl"
+
+    @property
+    def deployment(self) -> str:
+        return "processes" if self.processes else "one-process"
+
+
+def fresh_swarm_name() -> str:
+    """A swarm name no other flight on this machine uses."""
+    return f"fly{os.getpid()}x{random.randrange(1 << 30)}"
+
+
+def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: ControllerSpec, *,
+                cfg: Config | None = None, faults: FaultConfig | None = None, use_kf: bool = True,
+                lockstep: bool | None = None, speed: float | None = None, log_dir: str | Path | None = None,
+                processes: bool = False, autopilot: str = "px4", status: bool = True, plot: bool | str | Path = True,
+                signing_key_file: str | None = None, chaos: str | None = None,
+                bus_cfg: BusConfig | None = None, target: str = "sitl") -> FlightPlan:
+    """A checked :class:`FlightPlan`; a bad value is a one-line :class:`UserError`.
+
+    ``lockstep`` None: lockstep unless a ``speed`` is given (then real time x speed);
+    with lockstep, ``speed`` is the speed of takeoff/landing. ``log_dir`` None:
+    ``flight-logs/<UTC time>`` (created here, after every check). ``plot``: True for
+    LOG/flight.png, False for none, or a path. ``chaos``: the ``--chaos`` drill text.
+    ``bus_cfg`` None: loopback Zenoh, a fresh swarm name. ``target``: one of :data:`TARGETS`."""
+    cfg = cfg or Config()
+    if speed is not None and not (0 < speed <= 1000):
+        raise UserError("--speed must be in (0, 1000]")
+    if target not in TARGETS:
+        raise UserError(f"target {target!r}: one of {', '.join(TARGETS)}")
+    if autopilot not in AUTOPILOTS:
+        raise UserError(f"--autopilot {autopilot!r}: one of {', '.join(AUTOPILOTS)}")
+    lockstep = bool(lockstep) or speed is None
+    resolved_speed = speed if speed is not None else (LOCKSTEP_FREE_SPEED if lockstep else 1.0)
+    key = P.signing_key_from_flag(signing_key_file, "--signing-key") if signing_key_file else None
+    mission = Mission.from_scenario(sc, cfg)
+    events = parse_chaos(chaos, mission.consensus.n_uav, processes)
+    if bus_cfg is None:
+        # the ground station's {id} identity in --processes; one process hosts every
+        # agent, which no per-vehicle identity describes
+        bus_cfg = BusConfig(swarm=fresh_swarm_name(), identity="monitor" if processes else None)
+    # every value is checked: only now is anything written
+    out_dir = Path(log_dir) if log_dir else Path("flight-logs") / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--log {out_dir}: {exc.strerror}") from None
+    png = None if plot is False else (out_dir / "flight.png" if plot is True else Path(plot))
+    return FlightPlan(cfg, sc, mission, controller, controller_spec, faults or FaultConfig(), out_dir, bus_cfg,
+                      lockstep=lockstep, speed=resolved_speed, use_kf=use_kf, processes=processes,
+                      autopilot=autopilot, status=status, plot=png, signing_key=key,
+                      signing_key_file=signing_key_file, chaos=events, target=target)

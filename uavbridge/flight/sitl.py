@@ -1,0 +1,52 @@
+"""The bundled SITL as a child process of the flight (``python -m sim_sitl``)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+#: lockstep: sim speed while no vehicle is under setpoint control (takeoff, landing)
+LOCKSTEP_FREE_SPEED = 20.0
+
+
+def sitl_command(sc_spec: str, n: int, base: int, gcs_port: int, lockstep: bool, speed: float,
+                 autopilot: str, ports_file: Path, signing_key_file: str | None = None) -> list[str]:
+    """The argv of a SITL of ``n`` vehicles flying ``sc_spec``: vehicle i sends to UDP
+    ``base + i`` and to the GCS port (0: none); it writes its ports to ``ports_file`` and
+    stops when this process is gone (``--parent-pid``)."""
+    cmd = [sys.executable, "-m", "sim_sitl", "--scenario", sc_spec, "-n", str(n), "--api-port-base", str(base),
+           "--gcs-port", str(gcs_port), "--speed", str(speed), "--autopilot", autopilot,
+           "--ports-file", str(ports_file), "--parent-pid", str(os.getpid())]
+    if signing_key_file:
+        cmd += ["--signing-key-file", str(signing_key_file)]
+    return cmd + (["--lockstep"] if lockstep else [])
+
+
+@contextlib.asynccontextmanager
+async def sitl_process(cmd: list[str], log_path: Path):
+    """The SITL as a child process (stdout/stderr appended to ``log_path``); SIGTERM
+    (then SIGKILL) on the way out."""
+    with open(log_path, "ab") as errf:
+        proc = await asyncio.create_subprocess_exec(*cmd, stdout=errf, stderr=errf, stdin=subprocess.DEVNULL)
+        try:
+            yield proc
+        finally:
+            await terminate(proc)
+
+
+async def terminate(proc: asyncio.subprocess.Process, timeout_s: float = 5.0) -> None:
+    """SIGTERM a child still running, SIGKILL it after ``timeout_s``, and reap it."""
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            await asyncio.wait_for(proc.wait(), timeout_s)
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
