@@ -168,22 +168,21 @@ def make_controller(name: str, k_att: float | None, k_rep: float | None, policy:
         raise UserError(f"td3-apf needs the Python package {exc.name!r}, which is not installed") from None
 
 
-def onboard_controller(ctl: LeaderController, sc: Scenario) -> LeaderController:
-    """``ctl`` set up to fly ``sc`` onboard: the scenario's arena (a policy's observation
-    is normalised by it) and :data:`ONBOARD_TORCH_THREADS` torch threads when torch is
-    loaded (an ONNX policy never imports it)."""
+def make_onboard_controller(name: str, k_att: float | None, k_rep: float | None, policy: str | None,
+                            cfg: Config, sc: Scenario) -> LeaderController:
+    """:func:`make_controller` set up to fly ``sc`` onboard (``uavbridge fly``/``agent``):
+    the scenario's arena (a policy's observation is normalised by it) and, for td3-apf,
+    :data:`ONBOARD_TORCH_THREADS` torch threads when torch is loaded (an ONNX policy never
+    imports it); the classical controllers leave torch alone."""
+    ctl = make_controller(name, k_att, k_rep, policy, cfg)
+    if name != "td3-apf":
+        return ctl
     if hasattr(ctl, "arena_max_m"):
         ctl.arena_max_m = np.asarray((float(sc.arena_max_m[0]), float(sc.arena_max_m[1])), dtype=float)
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != ONBOARD_TORCH_THREADS:
         torch.set_num_threads(ONBOARD_TORCH_THREADS)
     return ctl
-
-
-def make_onboard_controller(name: str, k_att: float | None, k_rep: float | None, policy: str | None,
-                            cfg: Config, sc: Scenario) -> LeaderController:
-    """:func:`make_controller` then :func:`onboard_controller` (``uavbridge fly``/``agent``)."""
-    return onboard_controller(make_controller(name, k_att, k_rep, policy, cfg), sc)
 
 
 # ---------------------------------------------------------------------------- fault injection
