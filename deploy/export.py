@@ -213,7 +213,8 @@ def export_policy(policy_path: str | Path, out_dir: str | Path, formats: tuple[s
     report: dict[str, dict[str, float]] = {}
     if verify_samples > 0:
         obs = random_observations(policy, verify_samples, seed)
-        ref = source.gains(obs)
+        with torch.no_grad():  # the exported module's own eager forward pass is the reference
+            ref = policy.gains(torch.from_numpy(obs)).numpy()
         norm = deflection_norm(policy, obs)
         for name, p in files.items():
             got = load_policy_artifact(p, verify_manifest=False).gains(obs)

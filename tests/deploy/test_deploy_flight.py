@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from deploy.artifact import load_policy_artifact
 from uavbridge.config import DEFAULT
@@ -63,11 +64,17 @@ def fly_variants(fns: list, layout_version: str, scenarios) -> np.ndarray:
 def test_validation_outcomes_agree_for_every_artefact(exported, shipped_exported):
     art = shipped_exported or exported
     scenarios = generate("validation", 200, seed=0)
-    eager = load_policy_artifact(art.checkpoint)
-    arts = {p.name: load_policy_artifact(p) for p in (art.ts, art.onnx)}
-    fns = [eager.gains, nudged(eager.gains, "up"), nudged(eager.gains, "down"), nudged(eager.gains, "random", 1),
-           nudged(eager.gains, "random", 2, ulps=16), nudged(eager.gains, "bound", 3), nudged(eager.gains, "bound", 4)]
-    out = fly_variants(fns + [a.gains for a in arts.values()], eager.layout_version, scenarios)
+    pt = load_policy_artifact(art.checkpoint)
+    arts = {p.name: load_policy_artifact(p).gains for p in (art.ts, art.onnx)}
+    arts[art.checkpoint.name] = pt.gains  # the row-invariant numpy actor a .pt flies with
+
+    def eager(obs: np.ndarray) -> np.ndarray:  # the exported torch module's own forward pass
+        with torch.no_grad():
+            return pt.module.gains(torch.from_numpy(np.ascontiguousarray(obs, np.float32))).numpy()
+
+    fns = [eager, nudged(eager, "up"), nudged(eager, "down"), nudged(eager, "random", 1),
+           nudged(eager, "random", 2, ulps=16), nudged(eager, "bound", 3), nudged(eager, "bound", 4)]
+    out = fly_variants(fns + list(arts.values()), pt.layout_version, scenarios)
     ref = out[0]
     knife = np.any(out[1:len(fns)] != ref, axis=0)
     assert knife.sum() <= 20, f"{knife.sum()} knife-edge scenarios: the comparison would say little"

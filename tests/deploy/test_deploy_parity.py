@@ -34,8 +34,31 @@ def assert_parity(ref: np.ndarray, got: np.ndarray, what: str, norm: np.ndarray)
     return p
 
 
+def eager(module, obs: np.ndarray) -> np.ndarray:
+    """The checkpoint's torch module, its own float32 forward pass (what was exported)."""
+    import torch
+
+    with torch.no_grad():
+        return module.gains(torch.from_numpy(np.ascontiguousarray(obs, np.float32))).numpy()
+
+
 def all_gains(exported, obs: np.ndarray) -> dict[str, np.ndarray]:
-    return {name: load_policy_artifact(getattr(exported, name)).gains(obs) for name in ("checkpoint", "ts", "onnx")}
+    """checkpoint: torch's eager forward; pt: the row-invariant float64 actor a .pt flies
+    with (uavbridge.inference); ts, onnx: the artefacts."""
+    pt = load_policy_artifact(exported.checkpoint)
+    out = {"checkpoint": eager(pt.module, obs), "pt": pt.gains(obs)}
+    out.update({name: load_policy_artifact(getattr(exported, name)).gains(obs) for name in ("ts", "onnx")})
+    return out
+
+
+def assert_flight_actor(g: dict[str, np.ndarray], what: str, norm: np.ndarray) -> None:
+    """The row-invariant actor (float64 sums, rounded once) against torch's float32 forward:
+    the difference is torch's own float32 rounding of 256-term sums, not an export error,
+    so it gets its own bound: 3x the artefacts' (measured: 1.7e-5 of the range on the
+    shipped policy, 1.2x the artefact bound near the deflection corner)."""
+    p = parity(g["checkpoint"], g["pt"], RANGES, norm)
+    assert p["max_scaled_well_conditioned"] <= 3 * PARITY_TOL, (what, p)
+    assert p["max_ratio"] <= 3.0, (what, p)
 
 
 def norms(exported, obs: np.ndarray) -> np.ndarray:
@@ -51,6 +74,7 @@ def test_parity_on_10000_random_observations(exported, layout, random_obs):
     assert_parity(g["checkpoint"], g["ts"], "torchscript", n)
     assert_parity(g["checkpoint"], g["onnx"], "onnx", n)
     assert_parity(g["ts"], g["onnx"], "torchscript vs onnx", n)
+    assert_flight_actor(g, "row-invariant actor", n)
 
 
 def test_parity_at_batch_one(exported, layout, random_obs):
@@ -87,6 +111,7 @@ def test_parity_on_recorded_flight_observations(exported, flight_observations, l
     n = norms(exported, obs)
     assert_parity(g["checkpoint"], g["ts"], "torchscript on flight observations", n)
     assert_parity(g["checkpoint"], g["onnx"], "onnx on flight observations", n)
+    assert_flight_actor(g, "row-invariant actor on flight observations", n)
 
 
 def test_parity_of_the_shipped_policy(shipped_exported, layout, random_obs):
@@ -96,6 +121,7 @@ def test_parity_of_the_shipped_policy(shipped_exported, layout, random_obs):
     n = norms(shipped_exported, obs)
     assert_parity(g["checkpoint"], g["ts"], "shipped torchscript", n)
     assert_parity(g["checkpoint"], g["onnx"], "shipped onnx", n)
+    assert_flight_actor(g, "shipped row-invariant actor", n)
 
 
 def test_parity_near_the_deflection_corner(make_checkpoint, tmp_path, layout, random_obs):
@@ -115,7 +141,7 @@ def test_parity_near_the_deflection_corner(make_checkpoint, tmp_path, layout, ra
     obs = random_obs(layout.dim, 2000, seed=15)
     n = deflection_norm(pol, obs)
     assert np.mean(n < 0.05) > 0.1  # the corner is really exercised
-    ref = load_policy_artifact(ckpt).gains(obs)
+    ref = eager(pol, obs)
     for name in ("leader.ts", "leader.onnx"):
         p = assert_parity(ref, load_policy_artifact(tmp_path / "out" / name).gains(obs), name, n)
         assert p["ill_conditioned"] > 0 and res.parity[name]["max_ratio"] <= 1.0
@@ -125,8 +151,8 @@ def test_parity_check_catches_a_real_difference(exported, layout, random_obs):
     """The bound is not vacuous: a one-step change of one weight breaks it."""
     obs = random_obs(layout.dim, 1000, seed=14)
     ref = load_policy_artifact(exported.checkpoint)
-    g = ref.gains(obs)
+    g = eager(ref.module, obs)
     with __import__("torch").no_grad():
         ref.module.net[4].bias[1] += 1e-3
-    bad = ref.gains(obs)
+    bad = eager(ref.module, obs)
     assert parity(g, bad, RANGES, deflection_norm(ref.module, obs))["max_ratio"] > 1.0

@@ -149,14 +149,13 @@ def test_onboard_policy_runs_on_one_torch_thread():
     import torch
 
     from uavbridge.cli import args as cc
-    from uavbridge.scenario import builtin
 
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        cc.make_onboard_controller("apf", None, None, None, Config(), builtin("open"))
+        cc.make_onboard_controller("apf", None, None, None, Config())
         assert torch.get_num_threads() == 2
-        cc.make_onboard_controller("td3-apf", None, None, None, Config(), builtin("open"))
+        cc.make_onboard_controller("td3-apf", None, None, None, Config())
         assert torch.get_num_threads() == cc.ONBOARD_TORCH_THREADS == 1
     finally:
         torch.set_num_threads(before)

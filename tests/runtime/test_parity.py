@@ -45,7 +45,7 @@ def parity(tmp_path_factory):
         f.write_text(json.dumps(sc.to_json()))
         out = tmp_path / sc.name
         # the real entry point, in this process (the SITL is still its own process)
-        ctl = A.make_onboard_controller(name, None, None, None, cfg, sc)
+        ctl = A.make_onboard_controller(name, None, None, None, cfg)
         summary = fly(plan_flight(A.load_one_scenario(str(f)), ctl, ControllerSpec(name), cfg=cfg, lockstep=True,
                                   log_dir=out, plot=False, status=False))
         assert all(summary["landed"].values()) and not summary["errors"], (sc.name, summary["errors"])
@@ -53,7 +53,7 @@ def parity(tmp_path_factory):
         flights.append((summary, np.array(leader["log"]["pos_m"])))
     rows = []
     for sc, (summary, lp) in zip(scs, flights):
-        off = run_episodes([sc], A.make_onboard_controller(name, None, None, None, cfg, sc), cfg, formation=True, record=True)
+        off = run_episodes([sc], A.make_onboard_controller(name, None, None, None, cfg), cfg, formation=True, record=True)
         op = np.vstack([[sc.start_m], off.leader_path[: int(off.steps[0]), 0]])
         k = min(len(lp), len(op))
         rows.append({"name": sc.name, "outcome": summary["outcome"], "offline": OUTCOME_NAMES[int(off.outcome[0])],

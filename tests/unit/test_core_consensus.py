@@ -11,7 +11,6 @@ from uavbridge.config import DEFAULT, ConsensusConfig
 from uavbridge.leader import ApfController, FieldOutput
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as km
-from uavbridge.models.control import setpoint_to_command
 from uavbridge.models.metrics import formation_rmse
 from uavbridge.scenario import parse_scenario
 from uavbridge.sim import run_episodes

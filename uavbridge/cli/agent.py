@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("--expected: comma-separated integers") from None
     controller = None
     if role == LEADER:
-        controller = A.make_onboard_controller(A.controller_name(args), args.k_att, args.k_rep, args.policy, cfg, sc)
+        controller = A.make_onboard_controller(A.controller_name(args), args.k_att, args.k_rep, args.policy, cfg)
     ac = AgentConfig(args.id, mission, cfg, use_kf=not args.no_kf, faults=A.fault_config(args),
                      lockstep=args.lockstep, expected_ids=expected)
     # this session's {id} identity: the agent's UAV id

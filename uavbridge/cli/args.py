@@ -19,7 +19,6 @@ import sys
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
 
 from uavbridge.config import Config
 from uavbridge.errors import UserError
@@ -152,33 +151,26 @@ def make_controller(name: str, k_att: float | None, k_rep: float | None, policy:
         raise UserError("td3-apf: no shipped policy in this build; give --policy FILE")
     # td3-apf: imported here, not at the top, so that apf flights and followers never load torch
     try:
-        if policy is not None and str(policy).lower().endswith((".ts", ".onnx")):
-            from deploy.loader import ArtifactError, load_policy_artifact
-            from uavbridge.policy_leader import PolicyController
-
-            try:
-                art = load_policy_artifact(policy)
-            except ArtifactError as exc:
-                raise UserError(str(exc)) from None
-            return PolicyController(art.gains, cfg, art.layout_version)
-        from policies.controller import load_controller
-
-        return load_controller(policy, cfg)
+        from deploy.artifact import ArtifactError, load_leader_controller
     except ModuleNotFoundError as exc:
         raise UserError(f"td3-apf needs the Python package {exc.name!r}, which is not installed") from None
+    try:
+        return load_leader_controller(policy, cfg)
+    except ArtifactError as exc:
+        raise UserError(str(exc)) from None
+    except ModuleNotFoundError as exc:  # e.g. onnxruntime for an .onnx policy
+        raise UserError(f"td3-apf policy {policy}: needs the Python package {exc.name!r}, which is not installed") from None
 
 
 def make_onboard_controller(name: str, k_att: float | None, k_rep: float | None, policy: str | None,
-                            cfg: Config, sc: Scenario) -> LeaderController:
-    """:func:`make_controller` set up to fly ``sc`` onboard (``uavbridge fly``/``agent``):
-    the scenario's arena (a policy's observation is normalised by it) and, for td3-apf,
-    :data:`ONBOARD_TORCH_THREADS` torch threads when torch is loaded (an ONNX policy never
-    imports it); the classical controllers leave torch alone."""
+                            cfg: Config) -> LeaderController:
+    """:func:`make_controller` set up to fly onboard (``uavbridge fly``/``agent``): for
+    td3-apf, :data:`ONBOARD_TORCH_THREADS` torch threads when torch is loaded (an ONNX policy
+    never imports it); the classical controllers leave torch alone. (The mission's arena
+    reaches the controller through each step's LeaderContext.)"""
     ctl = make_controller(name, k_att, k_rep, policy, cfg)
     if name != "td3-apf":
         return ctl
-    if hasattr(ctl, "arena_max_m"):
-        ctl.arena_max_m = np.asarray((float(sc.arena_max_m[0]), float(sc.arena_max_m[1])), dtype=float)
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != ONBOARD_TORCH_THREADS:
         torch.set_num_threads(ONBOARD_TORCH_THREADS)

@@ -72,7 +72,7 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
     faults = A.fault_config(args)
     name = A.controller_name(args)
     # built now: a bad policy is refused before anything starts
-    controller = A.make_onboard_controller(name, args.k_att, args.k_rep, args.policy, cfg, sc)
+    controller = A.make_onboard_controller(name, args.k_att, args.k_rep, args.policy, cfg)
     bus_cfg = A.bus_config(args.zenoh_config, args.swarm or fresh_swarm_name(), identity="monitor" if args.processes else None)
     return plan_flight(sc, controller, ControllerSpec(name, args.policy, args.k_att, args.k_rep), cfg=cfg,
                        faults=faults, use_kf=not args.no_kf, lockstep=args.lockstep, speed=args.speed,

@@ -138,7 +138,7 @@ def row_plan(row: Row, out_dir: Path, scenario: str, speed: float, controller: s
     sc = A.load_one_scenario(str(collision_scenario(out_dir)) if row.name == "collision" else scenario)
     leader = sc.consensus(cfg.consensus).leader_id
     name = controller or A.default_controller()
-    ctl = A.make_onboard_controller(name, None, None, None, cfg, sc)
+    ctl = A.make_onboard_controller(name, None, None, None, cfg)
     chaos = row.chaos.replace("{leader}", str(leader)) if row.chaos else None
     return plan_flight(sc, ctl, ControllerSpec(name), cfg=cfg, faults=row.faults, processes=row.processes,
                        chaos=chaos, speed=float(speed) if row.realtime else None, log_dir=out_dir / "flight",

@@ -50,7 +50,7 @@ def _fly(controller: str, log_dir: Path, scenario: str, speed: float | None = No
     """One flight through the flight library (the SITL process, UDP MAVLink, Zenoh)."""
     cfg = Config()
     sc = builtin(scenario)
-    ctl = A.make_onboard_controller(controller, None, None, None, cfg, sc)
+    ctl = A.make_onboard_controller(controller, None, None, None, cfg)
     plan = plan_flight(sc, ctl, ControllerSpec(controller), cfg=cfg, faults=faults, use_kf=use_kf, speed=speed,
                        log_dir=log_dir, status=False, plot=False)
     return fly(plan)
@@ -82,7 +82,7 @@ async def _zenoh_pingpong(n: int = 2000, rate_hz: float = 200.0) -> dict:
 def _offline_steps_per_s(scenario: str, controller: str) -> float:
     cfg = Config()
     sc = builtin(scenario)
-    ctl = A.make_onboard_controller(controller, None, None, None, cfg, sc)
+    ctl = A.make_onboard_controller(controller, None, None, None, cfg)
     t0 = time.perf_counter()
     r = run_episodes([sc], ctl, cfg, formation=True)
     return float(r.steps[0]) / (time.perf_counter() - t0)

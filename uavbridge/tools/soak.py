@@ -183,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--scenarios: give at least one")
     scenarios = [A.load_one_scenario(s) for s in specs]
     name = A.controller_name(args)
-    controllers = {sc.name: A.make_onboard_controller(name, args.k_att, args.k_rep, args.policy, cfg, sc)
+    controllers = {sc.name: A.make_onboard_controller(name, args.k_att, args.k_rep, args.policy, cfg)
                    for sc in scenarios}
     for p in (args.json, args.plot):
         if p and not Path(p).resolve().parent.is_dir():
