@@ -1,49 +1,24 @@
 """Helpers of the agent-fault tests (test_faults_agent*.py) and the fault-matrix tests
-(test_faults_matrix*.py): a scriptable fake MAVLink link and a fake bus (the parts of the
-contracts an ``Agent`` uses, no sockets), sample/telemetry builders, and the fault matrix
-run once per test session."""
+(test_faults_matrix*.py): a fake bus (the part of the Bus an ``Agent`` uses, no sockets),
+sample builders, a follower agent on the tests' one FakeLink (tests/fakes.py), and the
+fault matrix run once per test session."""
 
 from __future__ import annotations
 
-import asyncio
-import collections
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
-from uavbridge.config import UINT16_MAX, Config
+from uavbridge.config import Config
 from uavbridge.runtime.agents import Agent, AgentConfig, Mission
 from uavbridge.runtime.faults import FaultConfig
 from uavbridge.runtime.wire import Flags, StateSample
 from uavbridge.scenario import builtin
 
+from fakes import FakeLink
+
 STEP_MS = 100
-
-
-@dataclass(frozen=True)
-class Tel:
-    """A telemetry snapshot (the link contract's Telemetry fields)."""
-
-    time_boot_ms: int
-    pos_ned_m: tuple[float, float] = (100.0, 100.0)
-    down_m: float = -10.0
-    vel_ned_m_s: tuple[float, float] = (0.0, 0.0)
-    heading_rad: float = 0.0
-    speed_m_s: float = 0.0
-    armed: bool = True
-    mode: str = "offboard"
-
-
-@dataclass(frozen=True)
-class Scan:
-    time_usec: int = 0
-    distances_cm: np.ndarray = field(default_factory=lambda: np.full(72, UINT16_MAX, np.uint16))  # nothing in range
-    increment_deg: float = 5.0
-    angle_offset_deg: float = 0.0
-    min_distance_cm: int = 1
-    max_distance_cm: int = 6000
-    frame: int = 1
 
 
 def sample(sender: int, stamp_ms: int, seq: int | None = None, pos=(100.0, 130.0), vel=(0.0, 0.0),
@@ -103,95 +78,6 @@ class FakeBus:
         self.present.discard(uav_id)
         for fn in list(self.presence_listeners):
             fn(uav_id, False)
-
-
-class FakeLink:
-    """A scriptable MavlinkLink: records every call; the test feeds telemetry with
-    :meth:`feed` (or calls the agent's step directly) and sets ``mode``/``armed``/
-    ``system_status``/``down_m`` as the vehicle would."""
-
-    def __init__(self, armed: bool = False, mode: str = "hold", down_m: float = 0.0):
-        self.armed = armed
-        self.mode = mode
-        self.system_status = 3  # MAV_STATE_STANDBY
-        self.down_m = down_m
-        self.latest: Tel | None = None
-        self.latest_scan = Scan()
-        self.stats: dict[str, int] = {"rx_packets": 0}
-        self.status_texts: collections.deque = collections.deque(maxlen=64)
-        self.calls: list[str] = []
-        self.setpoints: list[tuple[tuple[float, float], float, int | None]] = []
-        self.mode_on_request: str | None = None  # what a HEARTBEAT request reveals
-        self.offboard_failures = 0  # start_offboard raises this many times first
-        self._queue: asyncio.Queue = asyncio.Queue()
-        self.closed = False
-
-    # -- telemetry ------------------------------------------------------------------
-    def tel(self, stamp_ms: int, **kw) -> Tel:
-        t = Tel(stamp_ms, armed=self.armed, mode=self.mode, down_m=self.down_m, **kw)
-        self.latest = t
-        return t
-
-    def feed(self, stamp_ms: int, **kw) -> None:
-        self._queue.put_nowait(self.tel(stamp_ms, **kw))
-
-    async def telemetry_stream(self):
-        while not self.closed:
-            t = await self._queue.get()
-            if t is None:
-                return
-            yield t
-
-    # -- commands -------------------------------------------------------------------
-    async def wait_heartbeat(self, timeout_s: float = 10.0) -> int:
-        self.calls.append("wait_heartbeat")
-        return 1
-
-    async def arm(self, timeout_s: float = 5.0) -> None:
-        self.calls.append("arm")
-        self.armed = True
-
-    async def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
-        self.calls.append("disarm")
-        self.armed = False
-
-    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
-        self.calls.append("takeoff")
-        self.down_m = -alt_m
-        self.mode = "hold"
-
-    async def start_offboard(self, timeout_s: float = 5.0) -> None:
-        self.calls.append("start_offboard")
-        if self.offboard_failures > 0:
-            self.offboard_failures -= 1
-            raise RuntimeError("mode offboard refused: TEMPORARILY_REJECTED")
-        self.mode = "offboard"
-
-    async def hold(self) -> None:
-        self.calls.append("hold")
-        self.mode = "hold"
-
-    async def land(self, timeout_s: float = 60.0) -> None:
-        self.calls.append("land")
-        self.mode = "land"
-        self.down_m = 0.0
-        self.armed = False
-
-    async def command_long(self, command: int, params=(), *, timeout_s: float = 5.0, retry_s: float = 0.5) -> int:
-        self.calls.append(f"command_long:{command}")
-        if self.mode_on_request is not None:
-            self.mode = self.mode_on_request
-        return 0
-
-    def set_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s, time_boot_ms=None) -> None:
-        self.setpoints.append((tuple(vel_ned_m_s), float(yaw_rate_rad_s), time_boot_ms))
-
-    async def send_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s, time_boot_ms: int) -> None:
-        self.setpoints.append((tuple(vel_ned_m_s), float(yaw_rate_rad_s), int(time_boot_ms)))
-
-    async def close(self) -> None:
-        self.closed = True
-        self._queue.put_nowait(None)
 
 
 def mission(name: str = "open") -> tuple[Config, Mission]:

@@ -9,45 +9,47 @@ import time
 
 import pytest
 
-from matrix_helpers import STEP_MS, FakeBus, FakeLink, follower, hear_all, mission, sample
+from fakes import FakeLink
+from matrix_helpers import STEP_MS, FakeBus, follower, hear_all, mission, sample
 from uavbridge.runtime import agents as A
+from uavbridge.runtime import supervision as S
 from uavbridge.runtime.wire import Flags
 
 
 # ---------------------------------------------------------------------------- pure decisions
 def test_leader_state_usable_boundary():
-    assert A.leader_state_usable(0, 1000) and A.leader_state_usable(1000, 1000)
-    assert not A.leader_state_usable(1001, 1000)
-    assert not A.leader_state_usable(None, 1000)
+    assert S.leader_state_usable(0, 1000) and S.leader_state_usable(1000, 1000)
+    assert not S.leader_state_usable(1001, 1000)
+    assert not S.leader_state_usable(None, 1000)
 
 
 def test_leader_watch_state_machine():
-    fresh, since = A.leader_watch(200, 5000, None, 1000, 3000)
-    assert (fresh, since) == (A.LEADER_FRESH, None)
-    v, since = A.leader_watch(1100, 5000, None, 1000, 3000)
-    assert (v, since) == (A.LEADER_STALE, 5000)
-    v, since2 = A.leader_watch(None, 7900, since, 1000, 3000)
-    assert (v, since2) == (A.LEADER_STALE, 5000)
-    v, _ = A.leader_watch(None, 8000, since, 1000, 3000)
-    assert v == A.LEADER_LOST
-    v, since3 = A.leader_watch(0, 8000, since, 1000, 3000)  # a fresh sample clears it
-    assert (v, since3) == (A.LEADER_FRESH, None)
+    fresh, since = S.leader_watch(200, 5000, None, 1000, 3000)
+    assert (fresh, since) == (S.LEADER_FRESH, None)
+    v, since = S.leader_watch(1100, 5000, None, 1000, 3000)
+    assert (v, since) == (S.LEADER_STALE, 5000)
+    v, since2 = S.leader_watch(None, 7900, since, 1000, 3000)
+    assert (v, since2) == (S.LEADER_STALE, 5000)
+    v, _ = S.leader_watch(None, 8000, since, 1000, 3000)
+    assert v == S.LEADER_LOST
+    v, since3 = S.leader_watch(0, 8000, since, 1000, 3000)  # a fresh sample clears it
+    assert (v, since3) == (S.LEADER_FRESH, None)
 
 
 def test_vehicle_condition_and_already_flying():
-    assert A.vehicle_condition(True, 4) == A.VEHICLE_OK
-    assert A.vehicle_condition(True, 5) == A.vehicle_condition(True, 6) == A.VEHICLE_CRASHED
-    assert A.vehicle_condition(False, 3) == A.VEHICLE_REBOOTED
-    assert A.vehicle_condition(True, 1) == A.VEHICLE_REBOOTED
-    assert A.vehicle_condition(False, 5) == A.VEHICLE_CRASHED  # a crash says more than the disarm
-    assert A.already_flying(True, -10.0, 10.0) and not A.already_flying(True, -0.2, 10.0)
-    assert not A.already_flying(False, -10.0, 10.0) and not A.already_flying(True, None, 10.0)
+    assert S.vehicle_condition(True, 4) == S.VEHICLE_OK
+    assert S.vehicle_condition(True, 5) == S.vehicle_condition(True, 6) == S.VEHICLE_CRASHED
+    assert S.vehicle_condition(False, 3) == S.VEHICLE_REBOOTED
+    assert S.vehicle_condition(True, 1) == S.VEHICLE_REBOOTED
+    assert S.vehicle_condition(False, 5) == S.VEHICLE_CRASHED  # a crash says more than the disarm
+    assert S.already_flying(True, -10.0, 10.0) and not S.already_flying(True, -0.2, 10.0)
+    assert not S.already_flying(False, -10.0, 10.0) and not S.already_flying(True, None, 10.0)
 
 
 def test_fresh_ids_and_gap():
-    assert A.fresh_ids({1: 0, 2: 900, 3: 1000}, 2000, 1000) == {3}
-    assert A.telemetry_gap(1000, 2000, 1000) and not A.telemetry_gap(1000, 1900, 1000)
-    assert not A.telemetry_gap(None, 2000, 1000)
+    assert S.fresh_ids({1: 0, 2: 900, 3: 1000}, 2000, 1000) == {3}
+    assert S.telemetry_gap(1000, 2000, 1000) and not S.telemetry_gap(1000, 1900, 1000)
+    assert not S.telemetry_gap(None, 2000, 1000)
 
 
 # ---------------------------------------------------------------------------- stale leader
@@ -186,7 +188,7 @@ async def test_failsafe_during_link_outage_is_re_engaged():
     await asyncio.wait_for(a._recovery_task, 5)
     ev = [e[1:] for e in a.events]
     assert ["failsafe", "hold"] in ev and ["failsafe_recovered", "hold"] in ev
-    assert f"command_long:{A.MAV_CMD_REQUEST_MESSAGE}" in link.calls and link.calls.count("start_offboard") == 1
+    assert f"command_long:{S.MAV_CMD_REQUEST_MESSAGE}" in link.calls and link.calls.count("start_offboard") == 1
     await fly_steps(a, link, range(3600, 4000, STEP_MS))
     assert not a.done.is_set() and a.log.stamp_ms[-1] == 3900
 

@@ -25,6 +25,8 @@ from uavbridge.runtime.bus import Bus, BusConfig, state_key
 from uavbridge.runtime.wire import StateSample
 from uavbridge.scenario import builtin
 
+from fakes import FakeLink
+
 
 def free_tcp_port() -> int:
     with socket.socket() as s:
@@ -76,14 +78,6 @@ def state(uid: int, seq: int, stamp_ms: int, **kw) -> StateSample:
     return StateSample(**base)
 
 
-class FakeLink:
-    """An agent that is never flown needs a link object only."""
-
-    stats: dict = {}
-    latest = None
-    latest_scan = None
-
-
 @dataclass
 class Receiver:
     """A bus with a follower agent listening on it, as in a flight; ``heard`` records
@@ -106,7 +100,7 @@ async def receiver(swarm: str, uav_id: int = 1, port: int | None = None):
     port = port or free_tcp_port()
     loop = asyncio.get_running_loop()
     async with Bus(BusConfig(swarm=swarm, listen=(f"tcp/127.0.0.1:{port}",))) as bus:
-        agent = Agent(AgentConfig(uav_id, mission, cfg), FakeLink(), bus)
+        agent = Agent(AgentConfig(uav_id, mission, cfg), FakeLink(), bus)  # never flown: the link is idle
         r = Receiver(bus, agent)
         old = loop.get_exception_handler()
         loop.set_exception_handler(lambda _loop, ctx: r.loop_errors.append(ctx))

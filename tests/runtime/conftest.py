@@ -1,13 +1,12 @@
-"""Shared fixtures of the runtime tests: a loopback Zenoh bus, and an in-memory fake of
-the SITL + MAVLink link (the link contract's API and lockstep protocol, no sockets) so
-the agents' logic is tested apart from the real SITL."""
+"""Shared fixtures of the runtime tests: a loopback Zenoh bus, and an in-memory fake SITL
+whose vehicles are flown through the tests' one FakeLink (tests/fakes.py: the Link
+protocol, no sockets) with the real SITL's lockstep protocol, so the agents' logic is
+tested apart from the real SITL."""
 
 from __future__ import annotations
 
 import asyncio
 import socket
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 
@@ -18,6 +17,8 @@ from uavbridge.models.sensor import scan_cm
 from uavbridge.models.world import step_obstacles
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.scenario import Scenario
+
+from fakes import FakeLink, Scan, Tel
 
 
 def free_port() -> int:
@@ -37,91 +38,7 @@ async def bus(bus_config):
         yield b
 
 
-# ------------------------------------------------------------------- fake SITL + link
-@dataclass(frozen=True)
-class FakeTelemetry:
-    time_boot_ms: int
-    pos_ned_m: tuple[float, float]
-    down_m: float
-    vel_ned_m_s: tuple[float, float]
-    heading_rad: float
-    speed_m_s: float
-    armed: bool
-    mode: str
-
-
-@dataclass(frozen=True)
-class FakeScan:
-    time_usec: int
-    distances_cm: np.ndarray
-    increment_deg: float = 5.0
-    angle_offset_deg: float = 0.0
-    min_distance_cm: int = 1
-    max_distance_cm: int = 6000
-    frame: int = 1
-
-
-class FakeLink:
-    """The contract's MavlinkLink, in memory, attached to one FakeSitl vehicle."""
-
-    def __init__(self, sitl: "FakeSitl", row: int):
-        self.sitl, self.row = sitl, row
-        self.latest = None
-        self.latest_scan = None
-        self.stats = {"rx_packets": 0, "tx_packets": 0}
-        self._queue: asyncio.Queue = asyncio.Queue()
-        self.setpoint = ((0.0, 0.0), 0.0, None)
-        self.closed = False
-
-    # what the SITL calls
-    def deliver(self, scan, tel) -> None:
-        self._queue.put_nowait((scan, tel))
-
-    async def wait_heartbeat(self, timeout_s: float = 10.0) -> int:
-        return self.row + 1
-
-    async def arm(self, timeout_s: float = 5.0) -> None:
-        self.sitl.armed[self.row] = True
-
-    async def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
-        self.sitl.armed[self.row] = False
-
-    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
-        self.sitl.mode[self.row] = "takeoff"
-        await self.sitl.wait_steps(3)
-        self.sitl.mode[self.row] = "hold"
-
-    async def start_offboard(self, timeout_s: float = 5.0) -> None:
-        self.sitl.mode[self.row] = "offboard"
-
-    async def hold(self) -> None:
-        self.sitl.mode[self.row] = "hold"
-
-    async def land(self, timeout_s: float = 60.0) -> None:
-        self.sitl.mode[self.row] = "land"
-        await self.sitl.wait_steps(2)
-        self.sitl.armed[self.row] = False
-        self.sitl.landed[self.row] = True
-
-    def set_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s) -> None:
-        self.setpoint = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), None)
-
-    async def send_velocity_setpoint(self, vel_ned_m_s, yaw_rate_rad_s, time_boot_ms: int) -> None:
-        self.stats["tx_packets"] += 1
-        self.setpoint = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), int(time_boot_ms))
-        self.sitl.answered()
-
-    async def telemetry_stream(self):
-        while True:
-            scan, tel = await self._queue.get()
-            self.latest_scan, self.latest = scan, tel
-            self.stats["rx_packets"] += 2
-            yield tel
-
-    async def close(self) -> None:
-        self.closed = True
-
-
+# ------------------------------------------------------------------- fake SITL
 class FakeSitl:
     """N vehicles of one scenario, stepped in lockstep: step k's scan + telemetry go out,
     the world advances once every vehicle in offboard has answered with a setpoint
@@ -140,15 +57,17 @@ class FakeSitl:
         self.state[:, :2] = starts
         self.state[:, 2] = sc.heading_rad
         self.world = sc.world()
-        self.links = [FakeLink(self, i) for i in range(n)]
-        self.armed = [False] * n
-        self.mode = ["hold"] * n
-        self.landed = [False] * n
+        #: the vehicles' armed / mode / landed state lives in their links
+        self.links = [FakeLink(sysid=i + 1, vehicle=self) for i in range(n)]
         self.k = 0
         self.flying_started = False
         self._answer = asyncio.Event()
         self._step_event = asyncio.Event()
         self.path: list[np.ndarray] = []
+
+    @property
+    def landed(self) -> list[bool]:
+        return [link.landed for link in self.links]
 
     def answered(self) -> None:
         self._answer.set()
@@ -167,11 +86,11 @@ class FakeSitl:
             scans = scan_cm(self.state[None, :, :2], self.world, self.cfg.sensor)[0]
             vel = kin_mod.velocity_ned(self.state)
             for i, link in enumerate(self.links):
-                link.deliver(FakeScan(stamp * 1000, scans[i]), FakeTelemetry(
+                link.deliver(Scan(stamp * 1000, scans[i]), Tel(
                     stamp, (float(self.state[i, 0]), float(self.state[i, 1])), -10.0,
                     (float(vel[i, 0]), float(vel[i, 1])), float(self.state[i, 2]), float(self.state[i, 3]),
-                    self.armed[i], self.mode[i]))
-            active = [i for i in range(len(self.links)) if self.armed[i] and self.mode[i] == "offboard"]
+                    link.armed, link.mode))
+            active = [i for i, link in enumerate(self.links) if link.armed and link.mode == "offboard"]
             deadline = asyncio.get_running_loop().time() + grace_s
             while active and any(self.links[i].setpoint[2] != stamp for i in active):
                 self._answer.clear()
