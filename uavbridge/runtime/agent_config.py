@@ -88,14 +88,7 @@ class AgentConfig:
             raise bad("start_barrier_s", "must be >= 0 s", self.start_barrier_s)
         if not _is_int(self.failsafe_retries) or self.failsafe_retries < 0:
             raise bad("failsafe_retries", "must be an integer >= 0", self.failsafe_retries)
-        if not _is_real(self.cfg.kin.dt_s) or self.cfg.kin.dt_s <= 0:
-            raise bad("cfg.kin.dt_s", "(the control period) must be > 0 s", self.cfg.kin.dt_s)
 
     @property
     def role(self) -> str:
         return self.mission.role_of(self.uav_id)
-
-    @property
-    def step_ms(self) -> int:
-        """The control period, ms (vehicle clock)."""
-        return int(round(self.cfg.kin.dt_s * 1000))
