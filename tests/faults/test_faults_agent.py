@@ -328,3 +328,24 @@ async def test_forged_far_future_sample_moves_nothing():
     assert (dict(agent.heard_stamp), set(agent.ready_ids)) == before
     await fly_steps(agent, link, [1100, 1200])
     assert agent.latest_heard[lead].stamp_ms == 1200 and not agent.done.is_set()
+
+
+async def test_a_failing_helper_ends_the_flight_not_the_agent():
+    """The helpers are TaskGroup children: one that raises (here the telemetry stream)
+    ends the flight with the error in the result, run() never raises, and no helper
+    outlives run()."""
+
+    class BrokenStream(FakeLink):
+        async def telemetry_stream(self):
+            await asyncio.sleep(0.05)
+            raise ConnectionError("stream gone")
+            yield  # an async generator
+
+    cfg, m = mission()
+    link = BrokenStream()
+    a = A.Agent(A.AgentConfig(1, m, cfg, start_barrier_s=0.0), link, FakeBus(set(range(1, 7))))
+    stop = asyncio.Event()
+    res = await asyncio.wait_for(a.run(stop), 10)
+    assert res.outcome == "error" and res.error == "telemetry: ConnectionError: stream gone"
+    assert "land" in link.calls and res.landed
+    assert all(t.done() for t in a._tasks) and len(a._tasks) == 3

@@ -2,10 +2,12 @@
 
 Modules: ``wire`` (binary state format), ``bus`` (Zenoh session, key expressions,
 liveliness), ``estimator`` (per-neighbour Kalman filters), ``faults`` (loss/delay
-injection), ``agents`` (leader and follower control loops), ``swarm`` (lifecycle of the
-in-process swarm, flight summary), ``tlog`` (per-vehicle .tlog), and the CLI shells
-``cli_fly`` (``uavbridge fly --sitl``), ``cli_agent`` (``uavbridge agent``) and ``bench``
-(``uavbridge bench runtime``).
+injection), ``cores`` (the pure decisions), ``supervision`` (the fault state machine),
+``link_api`` (the vehicle link an agent needs), ``agent_config`` / ``results`` (an agent's
+validated configuration, its flight log and result), ``agents`` (the asyncio shell of the
+leader and follower agents), ``swarm`` (lifecycle of the in-process swarm, flight
+summary), ``tlog`` (per-vehicle .tlog), and the CLI shells ``cli_fly`` (``uavbridge fly
+--sitl``), ``cli_agent`` (``uavbridge agent``) and ``bench`` (``uavbridge bench runtime``).
 
 Agents on separate computers: run a Zenoh router (``uavbridge router``, or ``zenohd``; TLS,
 mTLS and access control: deploy/zenoh) on a host every computer reaches, and start each
