@@ -2,10 +2,12 @@
 
 Modules: ``wire`` (binary state format), ``bus`` (Zenoh session, key expressions,
 liveliness), ``estimator`` (per-neighbour Kalman filters), ``faults`` (loss/delay
-injection), ``cores`` (the pure decision cores), ``agents`` (leader and follower control
-loops), ``tlog`` (crash-safe .tlog / .jsonl logs). Flying a whole swarm is
-:mod:`uavbridge.flight`; the commands (``uavbridge fly``, ``uavbridge agent``) are in
-:mod:`uavbridge.cli`, the benchmarks in :mod:`uavbridge.tools`.
+injection), ``cores`` (the pure decisions), ``supervision`` (the fault state machine),
+``link_api`` (the vehicle link an agent needs), ``agent_config`` / ``results`` (an agent's
+validated configuration, its flight log and result), ``agents`` (the asyncio shell of the
+leader and follower agents), ``tlog`` (crash-safe .tlog / .jsonl logs). Flying a whole
+swarm is :mod:`uavbridge.flight`; the commands (``uavbridge fly``, ``uavbridge agent``) are
+in :mod:`uavbridge.cli`, the benchmarks in :mod:`uavbridge.tools`.
 
 Agents on separate computers: run a Zenoh router (``uavbridge router``, or ``zenohd``; TLS,
 mTLS and access control: deploy/zenoh) on a host every computer reaches, and start each
