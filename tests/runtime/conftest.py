@@ -10,11 +10,9 @@ import socket
 import numpy as np
 import pytest
 
+from sim_sitl.physics import Physics
 from uavbridge.config import Config
 from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import setpoint_to_command
-from uavbridge.models.sensor import scan_cm
-from uavbridge.models.world import step_obstacles
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.scenario import Scenario
 
@@ -42,21 +40,13 @@ async def bus(bus_config):
 class FakeSitl:
     """N vehicles of one scenario, stepped in lockstep: step k's scan + telemetry go out,
     the world advances once every vehicle in offboard has answered with a setpoint
-    stamped k. Obstacles stay frozen until the first vehicle is under setpoint control."""
+    stamped k. The physics is the SITL's own (sim_sitl.physics, the shared pipeline):
+    obstacles stay frozen until a vehicle flies a non-zero setpoint."""
 
     def __init__(self, sc: Scenario, cfg: Config, formation: bool = True):
         self.sc, self.cfg = sc, cfg
-        cc = sc.consensus(cfg.consensus)
-        if formation:
-            starts = sc.formation_starts(cc)
-            starts[cc.leader_id - 1] = sc.start_m
-        else:
-            starts = np.array([sc.start_m])
-        n = len(starts)
-        self.state = np.zeros((n, 4))
-        self.state[:, :2] = starts
-        self.state[:, 2] = sc.heading_rad
-        self.world = sc.world()
+        n = sc.consensus(cfg.consensus).n_uav if formation else 1
+        self.physics = Physics(sc, n, cfg, hold_movers=True)
         #: the vehicles' armed / mode / landed state lives in their links
         self.links = [FakeLink(sysid=i + 1, vehicle=self) for i in range(n)]
         self.k = 0
@@ -78,12 +68,14 @@ class FakeSitl:
             self._step_event.clear()
             await self._step_event.wait()
 
+    @property
+    def state(self) -> np.ndarray:
+        return self.physics.state
+
     async def run(self, grace_s: float = 2.0) -> None:
-        kin = self.cfg.kin
-        lo, hi = self.world.arena_min_m[0], self.world.arena_max_m[0]
         while True:
             stamp = self.k * 100
-            scans = scan_cm(self.state[None, :, :2], self.world, self.cfg.sensor)[0]
+            scans = self.physics.scan
             vel = kin_mod.velocity_ned(self.state)
             for i, link in enumerate(self.links):
                 link.deliver(Scan(stamp * 1000, scans[i]), Tel(
@@ -103,20 +95,12 @@ class FakeSitl:
                     break
             if not active:
                 await asyncio.sleep(0.002)
-            cmd = np.zeros((len(self.links), 2))
+            n = len(self.links)
+            vel_sp, rate_sp, flying = np.zeros((n, 2)), np.zeros(n), np.zeros(n, bool)
             for i in active:
                 v, w, _ = self.links[i].setpoint
-                cmd[i] = setpoint_to_command(self.state[i], np.array(v), kin, np.array(w))
-            new = kin_mod.step(self.state, cmd, kin, lo, hi)
-            for i in range(len(self.links)):
-                if i in active:
-                    self.state[i] = new[i]
-                else:
-                    self.state[i, 3] = 0.0
-            if active:
-                self.flying_started = True
-            if self.flying_started:
-                self.world = step_obstacles(self.world, kin.dt_s)
+                vel_sp[i], rate_sp[i], flying[i] = v, w, True
+            self.physics.step(vel_sp, rate_sp, flying, flying)
             self.path.append(self.state[:, :2].copy())
             self.k += 1
             self._step_event.set()
