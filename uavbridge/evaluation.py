@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from typing import Callable
 
-import numpy as np
-
 from uavbridge.config import Config
 from uavbridge.leader import LeaderController
 from uavbridge.scenario import Scenario
@@ -23,9 +21,7 @@ def evaluate_results(scenarios: list[Scenario], controller: LeaderController, cf
     groups: dict[tuple, list[int]] = {}
     for i, sc in enumerate(scenarios):
         groups.setdefault(_topology_key(sc, cfg) if formation else (), []).append(i)
-    n = len(scenarios)
-    outcome, steps, clear = np.zeros(n, int), np.zeros(n, int), np.zeros(n)
-    fin, mx, ivc, fcol = np.zeros(n), np.zeros(n), np.zeros(n, int), np.zeros(n, int)
+    parts: list[tuple[list[int], EpisodeResults]] = []
     for idx in groups.values():
         for k in range(0, len(idx), batch):
             part = idx[k:k + batch]
@@ -36,15 +32,9 @@ def evaluate_results(scenarios: list[Scenario], controller: LeaderController, cf
                     progress(m - done[0])
                     done[0] = m
 
-            r = run_episodes([scenarios[i] for i in part], controller, cfg, formation=formation, progress=tick)
-            outcome[part], steps[part], clear[part] = r.outcome, r.steps, r.min_clearance_m
-            if formation:
-                fin[part], mx[part] = r.final_rmse_m, r.max_rmse_m
-                ivc[part], fcol[part] = r.inter_vehicle_collisions, r.follower_collisions
-    res = EpisodeResults([sc.name for sc in scenarios], outcome, steps, clear)
-    if formation:
-        res.final_rmse_m, res.max_rmse_m, res.inter_vehicle_collisions, res.follower_collisions = fin, mx, ivc, fcol
-    return res
+            parts.append((part, run_episodes([scenarios[i] for i in part], controller, cfg, formation=formation,
+                                             progress=tick)))
+    return EpisodeResults.gather([sc.name for sc in scenarios], parts)
 
 
 def evaluate(scenarios: list[Scenario], controller: LeaderController, cfg: Config, formation: bool = False,

@@ -42,18 +42,56 @@ class Trace:
         return {k: np.asarray(getattr(self, k)) for k in ("pos", "cmd", "speed", "rmse", "gains", "obstacles")}
 
 
+#: a follower is in its slot within this distance (m) of leader position + δ_i0 (swarm success)
+SLOT_TOLERANCE_M = 5.0
+#: steps an episode goes on after the leader arrives, at most, for the formation to settle
+SETTLE_STEPS = 100
+#: settled: every follower in its slot and no faster than this (m/s)
+SETTLED_SPEED_M_S = 1.0
+
+
 @dataclass
 class EpisodeResults:
+    """Per-episode results (B,). ``steps``, ``outcome``, ``final_rmse_m`` and ``max_rmse_m``
+    are the leader's flight (up to its outcome); the swarm fields cover the settling that
+    follows a leader's arrival too (formation only)."""
+
     names: list[str]
     outcome: np.ndarray  # (B,) metrics codes
     steps: np.ndarray  # (B,) steps flown
     min_clearance_m: np.ndarray  # (B,) leader's min clearance to obstacles
-    final_rmse_m: np.ndarray | None = None  # formation only
-    max_rmse_m: np.ndarray | None = None
-    inter_vehicle_collisions: np.ndarray | None = None  # (B,) pairs that touched
-    follower_collisions: np.ndarray | None = None  # (B,) followers that hit obstacles
+    final_rmse_m: np.ndarray | None = None  # formation only: RMSE (eq 32) at the leader's end
+    max_rmse_m: np.ndarray | None = None  # after the 50-step build-up, up to the leader's end
+    inter_vehicle_collisions: np.ndarray | None = None  # (B,) pairs that touched (settling included)
+    follower_collisions: np.ndarray | None = None  # (B,) followers that hit obstacles (settling included)
+    rmse_arrival_m: np.ndarray | None = None  # RMSE when the leader arrived (NaN: it did not)
+    rmse_settled_m: np.ndarray | None = None  # RMSE at the end of the settling (NaN: no arrival)
+    mean_rmse_m: np.ndarray | None = None  # mean RMSE over the whole episode
+    min_gap_m: np.ndarray | None = None  # smallest disc-to-disc gap between any two vehicles
+    settle_steps: np.ndarray | None = None  # steps flown after the leader's arrival
+    slot_error_m: np.ndarray | None = None  # largest follower distance from its slot at the end
+    swarm_success: np.ndarray | None = None  # leader success, all in slot, no contact of any kind
     leader_path: np.ndarray | None = None  # (T, B, 2) when recorded
     trace: Trace | None = None
+
+    ARRAYS = ("outcome", "steps", "min_clearance_m", "final_rmse_m", "max_rmse_m", "inter_vehicle_collisions",
+              "follower_collisions", "rmse_arrival_m", "rmse_settled_m", "mean_rmse_m", "min_gap_m", "settle_steps",
+              "slot_error_m", "swarm_success")
+
+    @classmethod
+    def gather(cls, names: list[str], parts: list[tuple[list[int], "EpisodeResults"]]) -> "EpisodeResults":
+        """One result of len(names) episodes from parts (indices, result of those episodes)."""
+        n = len(names)
+        out = cls(names, np.zeros(n, int), np.zeros(n, int), np.zeros(n))
+        for key in cls.ARRAYS:
+            vals = [(idx, getattr(r, key)) for idx, r in parts]
+            if any(v is None for _, v in vals):
+                continue
+            arr = np.zeros(n, dtype=vals[0][1].dtype) if vals else np.zeros(n)
+            for idx, v in vals:
+                arr[idx] = v
+            setattr(out, key, arr)
+        return out
 
 
 def _initial_states(scenarios: list[Scenario], formation: bool, cfg: Config) -> tuple[np.ndarray, int]:
@@ -72,8 +110,14 @@ def run_episodes(
     record: bool = False,
     progress: Callable[[int], None] | None = None,
     mavlink_float32: bool = True,
+    settle_steps: int = SETTLE_STEPS,
 ) -> EpisodeResults:
     """Fly every scenario to its end, batched. ``progress(n_done)`` is called as episodes end.
+
+    Formation: after the leader arrives it holds (a zero-velocity setpoint) and the episode
+    goes on until the formation has settled (every follower within :data:`SLOT_TOLERANCE_M`
+    of its slot and slower than :data:`SETTLED_SPEED_M_S`) or ``settle_steps`` have passed;
+    contacts keep counting meanwhile.
 
     Each step is :mod:`uavbridge.step`'s pipeline. With ``mavlink_float32`` (the default)
     every controller sees its own vehicle as MAVLink telemetry reports it (float32 fields)
@@ -104,6 +148,15 @@ def run_episodes(
         iv_coll = np.zeros(b, int)
         touch_prev = np.zeros((b, v, v), bool)
         omask = ~np.eye(v, dtype=bool)[None].repeat(b, axis=0)  # every other vehicle is heard
+        settling = np.zeros(b, bool)
+        settled_n = np.zeros(b, int)
+        rmse_arrival = np.full(b, np.nan)
+        rmse_sum = np.zeros(b)
+        rmse_n = np.zeros(b, int)
+        min_gap = np.full(b, np.inf)
+        slot_err = np.full(b, np.nan)
+        fmask = np.ones(v, bool)
+        fmask[lead] = False
 
     outcome = np.full(b, RUNNING)
     steps = np.zeros(b, int)
@@ -120,8 +173,10 @@ def run_episodes(
     mask = np.zeros((b, v, max_runs(cfg.sensor)), bool)
     sd_rows = np.arange(b)
     dist, normal = surface_distance(state[..., :2], world)
-    while np.any(outcome == RUNNING):
-        active = outcome == RUNNING
+    settling = np.zeros(b, bool)
+    while np.any(outcome == RUNNING) or np.any(settling):
+        flying = outcome == RUNNING
+        active = flying | settling
         pos = state[..., :2]
         if sd_rows.size:
             sub = world if sd_rows.size == b else world.take(sd_rows)
@@ -143,6 +198,9 @@ def run_episodes(
             others = (hpos, hvel, omask[:, lead])
         cmd = np.zeros((b, v, 2))
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None)
+        if formation and settling.any():  # an arrived leader holds at the goal
+            hold = S.inner_loop(view[:, lead], np.zeros((b, 2)), np.zeros(b), kin)
+            cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])
         if formation:
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
@@ -156,7 +214,7 @@ def run_episodes(
             cmd = S.inner_loop(state, *S.crossing(view, cmd, kin), kin)
         state, world = S.advance(state, cmd, world, kin, active, follower_dead if formation else None)
         t += 1
-        steps = np.where(active, steps + 1, steps)
+        steps = np.where(flying, steps + 1, steps)
         pos = state[..., :2]
         lp = pos[:, lead]
         sd_rows = np.flatnonzero(active)
@@ -164,19 +222,32 @@ def run_episodes(
         clear = np.full((b, v), np.inf)
         hit = np.zeros((b, v), bool)
         hit[sd_rows], clear[sd_rows] = S.contacts(dist, kin)
-        min_clear = np.where(active, np.minimum(min_clear, clear[:, lead]), min_clear)
+        min_clear = np.where(flying, np.minimum(min_clear, clear[:, lead]), min_clear)
         oob = out_of_bounds(pos, world)
         new = S.outcome(steps, max_steps, oob[:, lead], S.arrived(lp, goal, goal_r), hit[:, lead])
         if formation:
             follower_dead |= hit & active[:, None]
             follower_dead[:, lead] = False
             rm = formation_rmse(pos, off, topo.edges)
-            max_rmse = np.where(active & (t > 50), np.maximum(max_rmse, rm), max_rmse)
-            final_rmse = np.where(active, rm, final_rmse)
+            max_rmse = np.where(flying & (t > 50), np.maximum(max_rmse, rm), max_rmse)
+            final_rmse = np.where(flying, rm, final_rmse)
+            rmse_sum += np.where(active, rm, 0.0)
+            rmse_n += active
             now_touch = S.touching(pos, kin)
             iv_coll += np.where(active, np.sum(np.triu(now_touch & ~touch_prev, 1), axis=(1, 2)), 0)
             touch_prev = now_touch
-        outcome = np.where(active, new, outcome)
+            gap = S.min_gap(pos, kin)
+            min_gap = np.where(active, np.minimum(min_gap, gap), min_gap)
+            err = S.slot_errors(pos, off, lead)[:, fmask].max(axis=-1, initial=0.0)
+            arrived_now = flying & (new == SUCCESS)
+            rmse_arrival = np.where(arrived_now, rm, rmse_arrival)
+            settled_n = np.where(settling, settled_n + 1, settled_n)
+            # settled: every follower in its slot and at rest (the leader holds at the goal)
+            calm = (err <= SLOT_TOLERANCE_M) & (state[:, fmask, 3].max(axis=-1, initial=0.0) <= SETTLED_SPEED_M_S)
+            ends = settling & (calm | (settled_n >= settle_steps))
+            slot_err = np.where(ends | (arrived_now & (calm | (settle_steps <= 0))), err, slot_err)
+            settling = (settling & ~ends) | (arrived_now & ~calm & (settle_steps > 0))
+        outcome = np.where(flying, new, outcome)
         if record:
             trace.pos.append(pos.copy())
             trace.cmd.append(cmd.copy())
@@ -186,7 +257,7 @@ def run_episodes(
             trace.obstacles.append(world.centers_m.copy())
             path.append(lp.copy())
         if progress is not None:
-            progress(int(np.sum(outcome != RUNNING)))
+            progress(int(np.sum((outcome != RUNNING) & ~settling)))
     res = EpisodeResults([sc.name for sc in scenarios], outcome, steps, min_clear, trace=trace,
                          leader_path=np.asarray(path) if record else None)
     if formation:
@@ -194,7 +265,41 @@ def run_episodes(
         res.max_rmse_m = max_rmse
         res.inter_vehicle_collisions = iv_coll
         res.follower_collisions = follower_dead.sum(axis=1)
+        arrived = outcome == SUCCESS
+        res.rmse_arrival_m = rmse_arrival
+        res.rmse_settled_m = np.where(arrived, rm, np.nan)
+        res.mean_rmse_m = rmse_sum / np.maximum(rmse_n, 1)
+        res.min_gap_m = min_gap
+        res.settle_steps = settled_n
+        res.slot_error_m = slot_err
+        res.swarm_success = (arrived & (slot_err <= SLOT_TOLERANCE_M) & (res.follower_collisions == 0)
+                             & (iv_coll == 0))
     return res
+
+
+def _quantiles(x: np.ndarray) -> tuple[float | None, float | None]:
+    x = x[np.isfinite(x)]
+    return (float(np.median(x)), float(np.percentile(x, 90))) if x.size else (None, None)
+
+
+def swarm_summary(res: EpisodeResults) -> dict:
+    """The formation's figures: swarm success, RMSE at the leader's arrival and at settling
+    (median / p90 over the episodes whose leader arrived), the mean RMSE over the flight,
+    the smallest inter-vehicle gap, and the episodes with a follower obstacle contact."""
+    n = len(res.outcome)
+    arr_med, arr_p90 = _quantiles(res.rmse_arrival_m)
+    set_med, set_p90 = _quantiles(res.rmse_settled_m)
+    return {
+        "swarm_success": float(np.mean(res.swarm_success)) if n else 0.0,
+        "rmse_arrival_median_m": arr_med, "rmse_arrival_p90_m": arr_p90,
+        "rmse_settled_median_m": set_med, "rmse_settled_p90_m": set_p90,
+        "share_settled_in_slot": float(np.mean(res.slot_error_m[res.outcome == SUCCESS] <= SLOT_TOLERANCE_M))
+        if np.any(res.outcome == SUCCESS) else 0.0,
+        "mean_rmse_m": float(np.mean(res.mean_rmse_m)) if n else 0.0,
+        "min_inter_vehicle_gap_m": float(np.min(res.min_gap_m)) if n else None,
+        "episodes_follower_obstacle_contact": int(np.sum(res.follower_collisions > 0)),
+        "episodes_inter_vehicle_contact": int(np.sum(res.inter_vehicle_collisions > 0)),
+    }
 
 
 def summarize(res: EpisodeResults) -> dict:
@@ -214,7 +319,11 @@ def summarize(res: EpisodeResults) -> dict:
         out["max_rmse_m"] = float(np.max(res.max_rmse_m)) if n else 0.0
         out["inter_vehicle_collisions"] = int(np.sum(res.inter_vehicle_collisions))
         out["follower_obstacle_collisions"] = int(np.sum(res.follower_collisions))
+        out.update(swarm_summary(res))
     from uavbridge.models.metrics import OUTCOME_NAMES
     out["per_scenario"] = {nm: {"outcome": OUTCOME_NAMES[int(o)], "steps": int(s)}
                            for nm, o, s in zip(res.names, res.outcome, res.steps)}
+    if res.swarm_success is not None:
+        for nm, ok, e in zip(res.names, res.swarm_success, res.slot_error_m):
+            out["per_scenario"][nm].update(swarm_success=bool(ok), slot_error_m=None if np.isnan(e) else round(float(e), 3))
     return out

@@ -183,6 +183,21 @@ def touching(pos_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     return t & ~np.eye(v, dtype=bool)
 
 
+def min_gap(pos_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """(B,) smallest disc-to-disc gap between two vehicles of each row (inf for one vehicle)."""
+    d = vehicle_pair_distance(pos_m)
+    v = d.shape[-1]
+    d = np.where(np.eye(v, dtype=bool), np.inf, d)
+    return d.min(axis=(-2, -1), initial=np.inf) - 2 * kin.vehicle_radius_m
+
+
+def slot_errors(pos_m: np.ndarray, offsets_m: np.ndarray, leader: int) -> np.ndarray:
+    """(B, V) distance of each vehicle from its formation slot, the leader's position plus
+    its offset δ_i0 (eq 18; the leader's own error is 0)."""
+    slot = pos_m[:, leader:leader + 1, :] + (offsets_m - offsets_m[:, leader:leader + 1, :])
+    return np.linalg.norm(pos_m - slot, axis=-1)
+
+
 def outcome(steps: np.ndarray, max_steps: np.ndarray, out_of_bounds: np.ndarray, arrived: np.ndarray,
             collided: np.ndarray) -> np.ndarray:
     """The leader's verdict after a step, in the one priority: collision > success >
@@ -199,4 +214,5 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
 
 
 __all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "crossing",
-           "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "outcome", "arrived"]
+           "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
+           "arrived"]

@@ -49,9 +49,15 @@ def run(args: argparse.Namespace) -> int:
                 f"timeout {summary['timeout']:6.1%}  mean steps (success) "
                 f"{summary['mean_steps_success'] if summary['mean_steps_success'] is not None else float('nan'):6.1f}")
         if args.formation:
-            line += (f"  final RMSE {summary['mean_final_rmse_m']:.2f} m  max RMSE {summary['max_rmse_m']:.2f} m  "
+            num = lambda x: "n/a" if x is None else f"{x:.2f}"  # noqa: E731
+            line += (f"\n           swarm success {summary['swarm_success']:6.1%}  RMSE at arrival median "
+                     f"{num(summary['rmse_arrival_median_m'])} / p90 {num(summary['rmse_arrival_p90_m'])} m  "
+                     f"settled median {num(summary['rmse_settled_median_m'])} / p90 "
+                     f"{num(summary['rmse_settled_p90_m'])} m  mean RMSE {summary['mean_rmse_m']:.2f} m  "
+                     f"min gap {num(summary['min_inter_vehicle_gap_m'])} m  "
                      f"inter-vehicle collisions {summary['inter_vehicle_collisions']}  "
-                     f"follower obstacle hits {summary['follower_obstacle_collisions']}")
+                     f"follower obstacle hits {summary['follower_obstacle_collisions']} "
+                     f"({summary['episodes_follower_obstacle_contact']} episodes)")
         print(line + f"  ({summary['wall_s']:.1f} s)", flush=True)
         if args.plot:
             ctl.reset(1)
