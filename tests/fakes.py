@@ -5,7 +5,7 @@ Alone it is scriptable: the test feeds telemetry (:meth:`FakeLink.feed`, or buil
 :meth:`FakeLink.tel` and calls the agent's step directly) and sets ``mode`` / ``armed`` /
 ``system_status`` / ``down_m`` / ``status_texts`` as the vehicle would; every command is
 recorded in ``calls`` and every setpoint in ``setpoints``. Attached to a simulated
-``vehicle`` (tests/runtime/conftest.py's FakeSitl) its take-off and landing take sim
+``vehicle`` (:class:`FakeSitl` below, the ``fake_sitl`` fixture of tests/conftest.py) its take-off and landing take sim
 steps, and each sent setpoint wakes the simulator (lockstep).
 """
 
@@ -19,7 +19,10 @@ from typing import Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from uavbridge.config import UINT16_MAX
+from sim_sitl.physics import Physics
+from uavbridge.config import UINT16_MAX, Config
+from uavbridge.models import kinematics as kin_mod
+from uavbridge.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -179,3 +182,73 @@ class FakeLink:
     async def close(self) -> None:
         self.closed = True
         self._queue.put_nowait(None)
+
+
+# ------------------------------------------------------------------- fake SITL
+class FakeSitl:
+    """N vehicles of one scenario, stepped in lockstep: step k's scan + telemetry go out,
+    the world advances once every vehicle in offboard has answered with a setpoint
+    stamped k. The physics is the SITL's own (sim_sitl.physics, the shared pipeline):
+    obstacles stay frozen until a vehicle flies a non-zero setpoint."""
+
+    def __init__(self, sc: Scenario, cfg: Config, formation: bool = True):
+        self.sc, self.cfg = sc, cfg
+        n = sc.consensus(cfg.consensus).n_uav if formation else 1
+        self.physics = Physics(sc, n, cfg, hold_movers=True)
+        #: the vehicles' armed / mode / landed state lives in their links
+        self.links = [FakeLink(sysid=i + 1, vehicle=self) for i in range(n)]
+        self.k = 0
+        self.flying_started = False
+        self._answer = asyncio.Event()
+        self._step_event = asyncio.Event()
+        self.path: list[np.ndarray] = []
+
+    @property
+    def landed(self) -> list[bool]:
+        return [link.landed for link in self.links]
+
+    def answered(self) -> None:
+        self._answer.set()
+
+    async def wait_steps(self, n: int) -> None:
+        target = self.k + n
+        while self.k < target:
+            self._step_event.clear()
+            await self._step_event.wait()
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.physics.state
+
+    async def run(self, grace_s: float = 2.0) -> None:
+        while True:
+            stamp = self.k * 100
+            scans = self.physics.scan
+            vel = kin_mod.velocity_ned(self.state)
+            for i, link in enumerate(self.links):
+                link.deliver(Scan(stamp * 1000, scans[i]), Tel(
+                    stamp, (float(self.state[i, 0]), float(self.state[i, 1])), -10.0,
+                    (float(vel[i, 0]), float(vel[i, 1])), float(self.state[i, 2]), float(self.state[i, 3]),
+                    link.armed, link.mode))
+            active = [i for i, link in enumerate(self.links) if link.armed and link.mode == "offboard"]
+            deadline = asyncio.get_running_loop().time() + grace_s
+            while active and any(self.links[i].setpoint[2] != stamp for i in active):
+                self._answer.clear()
+                left = deadline - asyncio.get_running_loop().time()
+                if left <= 0:
+                    break
+                try:
+                    await asyncio.wait_for(self._answer.wait(), left)
+                except TimeoutError:
+                    break
+            if not active:
+                await asyncio.sleep(0.002)
+            n = len(self.links)
+            vel_sp, rate_sp, flying = np.zeros((n, 2)), np.zeros(n), np.zeros(n, bool)
+            for i in active:
+                v, w, _ = self.links[i].setpoint
+                vel_sp[i], rate_sp[i], flying[i] = v, w, True
+            self.physics.step(vel_sp, rate_sp, flying, flying)
+            self.path.append(self.state[:, :2].copy())
+            self.k += 1
+            self._step_event.set()

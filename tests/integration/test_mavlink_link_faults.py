@@ -11,7 +11,7 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import common as M
-from sitl_helpers import free_udp_port
+from uavbridge.mavlink.ports import free_udp_port
 
 from uavbridge.mavlink import protocol as P
 from uavbridge.mavlink.link import MavlinkLink

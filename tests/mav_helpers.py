@@ -192,7 +192,7 @@ class running_sitl:
     ports, closed on exit."""
 
     def __init__(self, n: int = 1, scenario: Scenario | None = None, **kw) -> None:
-        from uavbridge.mavlink.ports import free_port_block
+        from uavbridge.mavlink.ports import free_port_block, free_udp_port
 
         kw.setdefault("api_port_base", free_port_block(n))
         kw.setdefault("gcs_port", free_udp_port())
@@ -204,15 +204,6 @@ class running_sitl:
 
     async def __aexit__(self, *exc) -> None:
         await self.srv.close()
-
-
-def free_udp_port() -> int:
-    import contextlib
-    import socket
-
-    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Injector:

@@ -18,8 +18,8 @@ from uavbridge.runtime import wire
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.runtime.wire import DROP_REASONS, StateSample, WireError, encode
 
-from zenoh_helpers import (free_tcp_port, publish_until, quiet, raw_session, receiver, state, swarm_name, until,
-                           vehicle_key)
+from zenoh_helpers import publish_until, quiet, raw_session, receiver, state, swarm_name, until, vehicle_key
+from uavbridge.mavlink.ports import free_tcp_port
 
 VICTIM = 3  # the vehicle whose state the attacker tries to corrupt
 FIRST = state(VICTIM, 10, 1000)

@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from zenoh_helpers import free_tcp_port, make_deployment, router_process
+from zenoh_helpers import make_deployment, router_process
+from uavbridge.mavlink.ports import free_tcp_port
 
 
 def router(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from uavbridge.mavlink.ports import free_tcp_port
 from uavbridge.runtime.bus import Bus, BusConfig, BusError
 from uavbridge.runtime.wire import StateSample, encode
 
@@ -43,10 +44,7 @@ async def test_state_exchange_and_malformed_counted(bus):
 
 async def test_two_sessions_see_each_other_join_and_leave(bus_config):
     # session A listens on a known port; B connects to it (what `fly --processes` does)
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_tcp_port()
     a_cfg = BusConfig(swarm=bus_config.swarm, listen=(f"tcp/127.0.0.1:{port}",))
     b_cfg = BusConfig(swarm=bus_config.swarm, connect=(f"tcp/127.0.0.1:{port}",))
     async with Bus(a_cfg) as a, Bus(b_cfg) as b:
@@ -80,10 +78,7 @@ async def test_zenoh_config_file_is_used(tmp_path, bus_config):
     # the file listens on a port of its own choosing, which the defaults (and the BusConfig's
     # own listen endpoint, ignored when a file is given) never would: a second session that
     # connects only to that port hears the file's session only if the file was applied
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_tcp_port()
     f = tmp_path / "z.json5"
     f.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
                              "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from sitl_helpers import free_port_block
+from uavbridge.mavlink.ports import free_port_block
 
 pytestmark = pytest.mark.timeout(120)
 

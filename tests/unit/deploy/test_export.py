@@ -18,7 +18,7 @@ from deploy.artifact import (ARTIFACT_FORMAT, MANIFEST_FORMAT, ONNX_META_KEY, cu
 from deploy.export import FORMATS, PARITY_TOL, deflection_norm, export_policy, parity
 from uavbridge.config import DEFAULT
 
-DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
 
 
 def deploy_imports(name: str) -> set[str]:

@@ -10,7 +10,8 @@ import os
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_helpers import RawClient, free_port_block
+from sitl_helpers import RawClient
+from uavbridge.mavlink.ports import free_port_block
 from uavbridge.mavlink.link import LinkError, MavlinkLink, parse_url
 from uavbridge.mavlink.protocol import load_key_file
 

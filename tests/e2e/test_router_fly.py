@@ -11,7 +11,8 @@ import sys
 
 import pytest
 
-from zenoh_helpers import free_tcp_port, make_deployment, router_process
+from zenoh_helpers import make_deployment, router_process
+from uavbridge.mavlink.ports import free_tcp_port
 
 N_UAV = 6  # the built-in scenarios' swarm
 

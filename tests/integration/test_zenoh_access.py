@@ -20,8 +20,9 @@ import zenoh
 from uavbridge.runtime.bus import Bus, BusConfig, BusError, alive_key, state_key
 from uavbridge.runtime.wire import encode
 
-from zenoh_helpers import (client_conf, free_tcp_port, make_client_cert, make_deployment, publish_until, quiet,
-                           router_process, state, swarm_name, until)
+from zenoh_helpers import (client_conf, make_client_cert, make_deployment, publish_until, quiet, router_process, state,
+                           swarm_name, until)
+from uavbridge.mavlink.ports import free_tcp_port
 from deploy.zenoh import make_certs
 
 N_UAV = 4

@@ -9,7 +9,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,18 +19,13 @@ import zenoh
 
 from deploy.zenoh import make_certs
 from uavbridge.config import Config
+from uavbridge.mavlink.ports import free_tcp_port
 from uavbridge.runtime.agents import Agent, AgentConfig, Mission
 from uavbridge.runtime.bus import Bus, BusConfig, state_key
 from uavbridge.runtime.wire import StateSample
 from uavbridge.scenario import builtin
 
 from fakes import FakeLink
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def swarm_name(nodeid: str) -> str:

@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from sitl_helpers import free_port_block
+from uavbridge.mavlink.ports import free_port_block
 
 import mavsdk  # noqa: E402  a declared dev dependency (mavsdk>=4.0): missing fails collection, never skips
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402

@@ -1,24 +1,9 @@
-"""Helpers shared by the SITL tests (imported as ``sitl_helpers``; pytest puts this
-folder on sys.path)."""
+"""Helpers shared by the SITL tests (imported as ``sitl_helpers``; pyproject's
+``pythonpath`` puts tests/ on sys.path). Free ports: :mod:`uavbridge.mavlink.ports`."""
 
 from __future__ import annotations
 
-import contextlib
-import socket
-
-from uavbridge.mavlink import ports
 from uavbridge.scenario import Obstacle, Scenario
-
-
-def free_udp_port() -> int:
-    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_port_block(n: int) -> int:
-    """A base port B such that B+1..B+n are free UDP ports on loopback right now."""
-    return ports.free_port_block(n)
 
 
 def open_scenario(**kw) -> Scenario:
