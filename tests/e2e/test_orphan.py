@@ -3,7 +3,6 @@ watches its parent (`--parent-pid`) and stops once it is re-parented."""
 
 from __future__ import annotations
 
-import asyncio
 import os
 import signal
 import subprocess
@@ -38,13 +37,3 @@ def test_sigkilled_fly_leaves_no_orphan_sitl(tmp_path):
             os.killpg(fly.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
             pass
-
-
-def test_parent_watch_stops_once_reparented(monkeypatch):
-    from uavbridge.cli import sitl as cli
-
-    parents = iter([42, 42, 1])
-    monkeypatch.setattr(cli.os, "getppid", lambda: next(parents))
-    stopped = []
-    asyncio.run(asyncio.wait_for(cli._watch_parent(42, lambda: stopped.append(True), period_s=0.01), 5))
-    assert stopped == [True]

@@ -1,5 +1,6 @@
 """The bridge's link: signing both ways, reconnect after link loss, the setpoint
-streamer's stale watchdog, clean shutdown, URL handling, lockstep stamping."""
+streamer's stale watchdog, clean shutdown, lockstep stamping (URL parsing and key files:
+tests/unit/uavbridge/mavlink/)."""
 
 from __future__ import annotations
 
@@ -12,34 +13,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_helpers import RawClient
 from uavbridge.mavlink.ports import free_port_block
-from uavbridge.mavlink.link import LinkError, MavlinkLink, parse_url
-from uavbridge.mavlink.protocol import load_key_file
+from uavbridge.mavlink.link import LinkError, MavlinkLink
 
 pytestmark = pytest.mark.timeout(60)
 M = mavlink2
-
-
-def test_parse_url():
-    assert parse_url("udpin:127.0.0.1:14541") == ("in", "127.0.0.1", 14541)
-    assert parse_url("udpout:127.0.0.1:5") == ("out", "127.0.0.1", 5)
-    assert parse_url("udp:10.0.0.2:14550") == ("out", "10.0.0.2", 14550)
-    for bad in ("tcp:1.2.3.4:5", "udpin:127.0.0.1", "udpin:127.0.0.1:99999", "udpin:h:p"):
-        with pytest.raises(ValueError):
-            parse_url(bad)
-
-
-def test_key_file_formats(tmp_path):
-    raw = os.urandom(32)
-    (tmp_path / "raw").write_bytes(raw)
-    (tmp_path / "hex").write_text(raw.hex() + "\n")
-    (tmp_path / "pass").write_text("correct horse battery staple\n")
-    assert load_key_file(str(tmp_path / "raw")) == raw
-    assert load_key_file(str(tmp_path / "hex")) == raw
-    k = load_key_file(str(tmp_path / "pass"))
-    assert len(k) == 32 and k != raw
-    (tmp_path / "empty").write_text("")
-    with pytest.raises(ValueError):
-        load_key_file(str(tmp_path / "empty"))
 
 
 async def test_signed_link_flies_and_unsigned_is_rejected(sitl_factory):

@@ -141,21 +141,3 @@ def test_cores_are_the_shared_models():
     for i in m.consensus.follower_ids:
         dec = FollowerCore(cfg, m, i).decide(state[i - 1], scan[i - 1], heard)
         np.testing.assert_allclose(dec.cmd, cmd_all[0, i - 1], atol=1e-9)
-
-
-def test_onboard_policy_runs_on_one_torch_thread():
-    """The fly/agent CLI loads a td3-apf policy for batch-1 onboard inference on one torch
-    thread (torch's pool only adds tick-latency jitter there); other controllers leave torch alone."""
-    import torch
-
-    from uavbridge.cli import args as cc
-
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        cc.make_onboard_controller("apf", None, None, None, Config())
-        assert torch.get_num_threads() == 2
-        cc.make_onboard_controller("td3-apf", None, None, None, Config())
-        assert torch.get_num_threads() == cc.ONBOARD_TORCH_THREADS == 1
-    finally:
-        torch.set_num_threads(before)

@@ -1,11 +1,13 @@
 """Bad command-line flags: one line ``uavbridge: error: ...`` naming the problem, exit 2,
-no traceback, and nothing started or written (the working folder stays empty)."""
+no traceback, and nothing started or written (the working folder stays empty). And the
+onboard controller's torch thread count (uavbridge.cli.args.make_onboard_controller)."""
 
 from __future__ import annotations
 
 import pytest
 
 from uavbridge.cli import main
+from uavbridge.config import Config
 
 
 def _garbage(tmp_path):
@@ -87,3 +89,21 @@ def test_bad_flag_is_one_line_and_starts_nothing(argv, word, tmp_path, monkeypat
     assert "Traceback" not in err
     assert word in errors[0], errors[0]
     assert list(work.iterdir()) == [], "a rejected command wrote files"
+
+
+def test_onboard_policy_runs_on_one_torch_thread():
+    """The fly/agent CLI loads a td3-apf policy for batch-1 onboard inference on one torch
+    thread (torch's pool only adds tick-latency jitter there); other controllers leave torch alone."""
+    import torch
+
+    from uavbridge.cli import args as cc
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        cc.make_onboard_controller("apf", None, None, None, Config())
+        assert torch.get_num_threads() == 2
+        cc.make_onboard_controller("td3-apf", None, None, None, Config())
+        assert torch.get_num_threads() == cc.ONBOARD_TORCH_THREADS == 1
+    finally:
+        torch.set_num_threads(before)

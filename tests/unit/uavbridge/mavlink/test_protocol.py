@@ -1,0 +1,74 @@
+"""The MAVLink protocol layer (uavbridge.mavlink.protocol) on its own: type masks, mode
+encodings, the datagram parser's counters, signing-key files. No sockets."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from uavbridge.mavlink import protocol as P
+from uavbridge.mavlink.protocol import load_key_file
+
+M = mavlink2
+
+
+def test_velocity_yaw_rate_type_mask_is_0x05c7():
+    # ArduPilot "Copter commands in guided mode": 0b010111000111 = use vx, vy, vz, yaw rate
+    assert P.TYPEMASK_VELOCITY_YAW_RATE == 0x05C7
+    assert P.TYPEMASK_VELOCITY_YAW_RATE == (
+        P.POSITION_TARGET_TYPEMASK_X_IGNORE | P.POSITION_TARGET_TYPEMASK_Y_IGNORE | P.POSITION_TARGET_TYPEMASK_Z_IGNORE
+        | P.POSITION_TARGET_TYPEMASK_AX_IGNORE | P.POSITION_TARGET_TYPEMASK_AY_IGNORE
+        | P.POSITION_TARGET_TYPEMASK_AZ_IGNORE | P.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+    assert P.TYPEMASK_VELOCITY == 0x0DC7 and P.TYPEMASK_VELOCITY_YAW == 0x09C7
+    # the names agree with pymavlink's generated enum
+    assert P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE == M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    assert P.POSITION_TARGET_TYPEMASK_YAW_IGNORE == M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+
+
+def test_mode_encodings():
+    assert P.PX4_MODES["offboard"] == 6 << 16
+    assert P.PX4_MODES["hold"] == (4 << 16) | (3 << 24)
+    assert P.ARDUPILOT_MODES["guided"] == 4 and P.ARDUPILOT_MODES["loiter"] == 5
+    assert P.ARDUPILOT_MODES["brake"] == 17 and P.ARDUPILOT_MODES["land"] == 9
+    assert P.mode_name("px4", (6 << 16) | (9 << 24)) == "offboard"  # sub mode ignored outside AUTO
+    assert P.mode_name("ardupilot", 99).startswith("unknown")
+
+
+def test_parse_datagram_counts_each_kind_of_bad_input():
+    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    good = bytes(M.MAVLink_ping_message(1, 2, 0, 0).pack(mav))
+    rx_mav = P.new_codec(lambda b: None, 1, 1)
+    c = P.RxCounters()
+    assert len(P.parse_datagram(rx_mav, good + good, c)) == 2 and c.rx_packets == 2
+    P.parse_datagram(rx_mav, good[:-3], c)
+    assert c.rx_truncated == 1
+    bad = bytearray(good)
+    bad[-2] ^= 0xFF
+    P.parse_datagram(rx_mav, bytes(bad), c)
+    assert c.rx_bad_crc == 1
+    P.parse_datagram(rx_mav, b"\x01\x02\x03" + good, c)
+    assert c.rx_garbage_bytes == 3 and c.rx_packets == 3
+    P.parse_datagram(rx_mav, b"\x00" * (P.MAX_DATAGRAM_BYTES + 1), c)
+    assert c.rx_oversized == 1
+    unk = bytearray(good)
+    unk[7:10] = (0xF0, 0xFF, 0xFF)
+    P.parse_datagram(rx_mav, bytes(unk), c)
+    assert c.rx_unknown_msgid == 1
+    # state never leaks across datagrams: a good frame after a truncated one decodes
+    assert len(P.parse_datagram(rx_mav, good, c)) == 1
+
+
+def test_key_file_formats(tmp_path):
+    raw = os.urandom(32)
+    (tmp_path / "raw").write_bytes(raw)
+    (tmp_path / "hex").write_text(raw.hex() + "\n")
+    (tmp_path / "pass").write_text("correct horse battery staple\n")
+    assert load_key_file(str(tmp_path / "raw")) == raw
+    assert load_key_file(str(tmp_path / "hex")) == raw
+    k = load_key_file(str(tmp_path / "pass"))
+    assert len(k) == 32 and k != raw
+    (tmp_path / "empty").write_text("")
+    with pytest.raises(ValueError):
+        load_key_file(str(tmp_path / "empty"))
