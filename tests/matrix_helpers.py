@@ -1,5 +1,5 @@
-"""Helpers of the agent-fault tests (test_faults_agent*.py) and the fault-matrix tests
-(test_faults_matrix*.py): a fake bus (the part of the Bus an ``Agent`` uses, no sockets),
+"""Helpers of the agent-fault tests (unit/uavbridge/runtime/test_agents.py) and the fault-matrix tests
+(e2e/test_fault_matrix*.py): a fake bus (the part of the Bus an ``Agent`` uses, no sockets),
 sample builders, a follower agent on the tests' one FakeLink (tests/fakes.py), and the
 fault matrix run once per test session."""
 

@@ -1,5 +1,5 @@
 """End to end: `uavbridge fly --sitl` with the real SITL process, UDP MAVLink and Zenoh.
-(Interrupted and killed flights: tests/faults/test_faults_logs.py.)"""
+(Interrupted and killed flights: tests/e2e/test_logs.py.)"""
 
 import json
 import subprocess

@@ -2,7 +2,7 @@
 the agents and the fly process's GCS port all sign; a setpoint injected unsigned, or a
 captured signed one replayed, into a vehicle's API port mid-flight is rejected and counted
 by the vehicle, which never flies it. (Signed agent processes and signed GCS commands:
-test_faults_drill.py's killed-agent drill flies signed.)"""
+test_drills.py's killed-agent drill flies signed.)"""
 
 import json
 import os

@@ -2,7 +2,7 @@
 handles and every type the link handles, with NaN / inf / huge / out-of-range fields. Each
 frame is a counted drop or a clean refusal (COMMAND_ACK DENIED/FAILED/UNSUPPORTED), never an
 exception, and changes NO state (snapshots before/after compared); the SITL keeps stepping.
-Fuzzed bytes (hypothesis) are in tests/sitl/test_sitl_fuzz.py."""
+Fuzzed bytes (hypothesis) are in tests/integration/test_sitl_fuzz.py."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Agents against the in-memory fake SITL (conftest): the same decisions as the offline
+"""Agents against the in-memory fake SITL (fakes.FakeSitl): the same decisions as the offline
 simulator, fault injection, stop -> land. The real SITL is in test_fly_sitl.py."""
 
 import asyncio
