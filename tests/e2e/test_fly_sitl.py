@@ -1,0 +1,91 @@
+"""End to end: `uavbridge fly --sitl` with the real SITL process, UDP MAVLink and Zenoh.
+(Interrupted and killed flights: tests/e2e/test_logs.py.)"""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+
+def fly(tmp_path: Path, *flags: str, timeout_s: float = 120.0) -> tuple[subprocess.CompletedProcess, dict]:
+    out = tmp_path / "log"
+    cmd = [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status", *flags]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    return p, summary
+
+
+def first(path, msg_type: str):
+    """The first message of a type in a tlog (a fresh reader per query: pymavlink's tlog
+    reader does not find a second type after a first ``recv_match(type=...)``)."""
+    mlog = mavutil.mavlink_connection(str(path))
+    try:
+        return mlog.recv_match(type=msg_type)
+    finally:
+        mlog.close()
+
+
+def check_outputs(summary: dict, n: int = 6) -> None:
+    """vehicle_<i>.tlog: agent i's link, both directions; gcs.tlog: every vehicle's GCS stream;
+    agent_<i>.jsonl: one row per controlled step."""
+    assert set(summary["tlogs"]) == {str(i) for i in range(1, n + 1)}
+    for i, path in summary["tlogs"].items():
+        assert Path(path).stat().st_size > 1000
+        m = first(path, "LOCAL_POSITION_NED")
+        assert m is not None and m.get_srcSystem() == int(i)
+        sp = first(path, "SET_POSITION_TARGET_LOCAL_NED")
+        assert sp is not None and sp.target_system == int(i)
+    mlog = mavutil.mavlink_connection(summary["gcs_tlog"])
+    seen = set()
+    while (m := mlog.recv_match(type="HEARTBEAT")) is not None and len(seen) < n:
+        seen.add(m.get_srcSystem())
+    mlog.close()
+    assert seen == set(range(1, n + 1))
+    for i, path in summary["jsonl"].items():
+        rows = [json.loads(ln) for ln in Path(path).read_text().splitlines()]
+        assert sum(r["type"] == "step" for r in rows) >= summary["steps"] - 5
+    for png in summary["plots"]:
+        assert Path(png).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("scenario", ["open", "several", "symmetric-trap"])
+def test_lockstep_flight_of_builtin_scenario(tmp_path, scenario):
+    p, s = fly(tmp_path, "--scenario", scenario, "--controller", "apf-escape", "--lockstep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert s["outcome"] == "success" and all(s["landed"].values()) and not s["errors"]
+    assert s["inter_vehicle_collisions"] == 0
+    assert s["sync_timeouts"] == 0
+    assert "flight: success" in p.stderr
+    check_outputs(s)
+
+
+def test_default_flight_is_quick(tmp_path):
+    t0 = time.monotonic()
+    p, s = fly(tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert time.monotonic() - t0 < 60
+    assert s["outcome"] == "success"
+
+
+def test_one_process_per_agent_flies_open(tmp_path):
+    p, s = fly(tmp_path, "--scenario", "open", "--controller", "apf-escape", "--lockstep", "--processes")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert s["deployment"] == "processes" and s["outcome"] == "success" and all(s["landed"].values())
+    check_outputs(s)
+
+
+@pytest.mark.parametrize("flags, msg", [
+    (["--inject-loss", "1.5"], "inject-loss"),
+    (["--scenario", "no-such-scenario"], "no-such-scenario"),
+    (["--speed", "-1"], "speed"),
+    (["--controller", "td3-apf", "--policy", "missing.onnx"], "missing.onnx"),
+])
+def test_bad_flags_are_one_line(tmp_path, flags, msg):
+    p, _ = fly(tmp_path, *flags, timeout_s=60)
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
+    assert len(lines) == 1 and msg in lines[0] and "Traceback" not in p.stderr
