@@ -3,7 +3,7 @@
 :class:`Link` lists every attribute and method the agent uses of
 :class:`uavbridge.mavlink.link.MavlinkLink`, and nothing else: the agent never probes its
 link (no ``getattr`` / ``hasattr``), so a link, real or fake, must provide all of it.
-``tests/runtime/test_link_api.py`` checks that MavlinkLink and the tests' one fake do.
+``tests/unit/uavbridge/runtime/test_link_api.py`` checks that MavlinkLink and the tests' one fake do.
 """
 
 from __future__ import annotations

@@ -139,3 +139,39 @@ def test_float32_link_changes_the_path_by_rounding_only(cfg):
     n = min(a.leader_path.shape[0], b.leader_path.shape[0])
     dev = np.abs(a.leader_path[:n] - b.leader_path[:n]).max()
     assert 0 < dev < 0.05 and a.outcome[0] == b.outcome[0]
+
+
+def test_formation_settles_after_the_leader_arrives(cfg):
+    """The episode goes on after the leader's arrival until the followers are in their slots
+    and at rest (or 100 steps); swarm success follows its definition."""
+    from uavbridge.scenario import builtin
+    from uavbridge.sim import SETTLE_STEPS, SLOT_TOLERANCE_M
+
+    sc = builtin("several")
+    ctl = EscapeController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)
+    res = run_episodes([sc], ctl, cfg, formation=True, record=True)
+    now = run_episodes([sc], EscapeController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default), cfg,
+                       formation=True, settle_steps=0)
+    assert res.outcome[0] == SUCCESS and res.steps[0] == now.steps[0]  # the leader's flight is the same
+    assert 0 < res.settle_steps[0] <= SETTLE_STEPS and now.settle_steps[0] == 0
+    assert len(res.trace.pos) == res.steps[0] + res.settle_steps[0]  # the settling is flown and recorded
+    # arrival figures are the same; settling brings the formation closer
+    assert res.rmse_arrival_m[0] == now.rmse_arrival_m[0] == pytest.approx(res.trace.rmse[res.steps[0] - 1][0])
+    assert res.rmse_settled_m[0] < res.rmse_arrival_m[0] and res.slot_error_m[0] < now.slot_error_m[0]
+    lead = sc.consensus(cfg.consensus).leader_id - 1
+    held = np.asarray(res.trace.pos)[res.steps[0]:, 0, lead]  # the leader holds near the goal
+    assert np.all(np.linalg.norm(held - np.asarray(sc.goal_m), axis=-1) <= 2 * sc.goal_radius_m)
+    ok = (res.slot_error_m[0] <= SLOT_TOLERANCE_M and res.inter_vehicle_collisions[0] == 0
+          and res.follower_collisions[0] == 0)
+    assert bool(res.swarm_success[0]) == ok
+    assert res.min_gap_m[0] > 0 and np.isfinite(res.mean_rmse_m[0])
+
+
+def test_swarm_success_needs_every_follower_in_its_slot(cfg):
+    from uavbridge.scenario import builtin
+
+    sc = builtin("several")
+    res = run_episodes([sc], EscapeController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default), cfg,
+                       formation=True, settle_steps=0)
+    assert res.outcome[0] == SUCCESS
+    assert bool(res.swarm_success[0]) == bool(res.slot_error_m[0] <= 5.0)
