@@ -184,6 +184,12 @@ class ConsensusConfig:
     #: CHOICE: the follower's avoidance is turned by this angle (rad) toward the side its
     #: formation pull leans to, so a follower never stalls head-on behind an obstacle.
     avoid_deflection_rad: float = 0.6
+    #: CHOICE (not in the paper): the leader paces itself on its formation: its field's
+    #: velocity is scaled by clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1), e = the largest
+    #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off.
+    pace_error_lo_m: float = 5.0
+    pace_error_hi_m: float = 80.0
+    pace_min: float = 0.5
 
     def __post_init__(self) -> None:
         _require(self.n_uav >= 1, "n_uav must be >= 1")

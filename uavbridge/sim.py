@@ -187,7 +187,7 @@ def run_episodes(
         view = S.telemetry_view(state, mavlink_float32)
         ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead], world.arena_max_m, world.arena_min_m,
                             max_steps)
-        others = None
+        others = followers_heard = None
         if formation:
             # what the others hear of each vehicle over Zenoh: its telemetry view (the wire
             # format carries velocity as float32)
@@ -196,8 +196,9 @@ def run_episodes(
             if mavlink_float32:
                 hvel = hvel.astype(np.float32).astype(float)
             others = (hpos, hvel, omask[:, lead])
+            followers_heard = (hpos[:, followers], off[:, followers] - off[:, lead:lead + 1], ~follower_dead[:, followers])
         cmd = np.zeros((b, v, 2))
-        cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None)
+        cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard)
         if formation and settling.any():  # an arrived leader holds at the goal
             hold = S.inner_loop(view[:, lead], np.zeros((b, 2)), np.zeros(b), kin)
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])

@@ -89,17 +89,24 @@ def perception(scan_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, n
 
 def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config,
                    others: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                   cc: ConsensusConfig | None = None) -> tuple[np.ndarray, FieldOutput]:
+                   cc: ConsensusConfig | None = None,
+                   followers: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, FieldOutput]:
     """[a_c, ω_c] (B, 2) of B leaders and the field that produced it.
 
     ``others`` = (p_o (B, L, 2), v_o (B, L, 2), mask (B, L)): the vehicles the leader
-    hears and keeps clear of (separation, ``cc``'s gains); None: flying alone."""
+    hears and keeps clear of (separation, ``cc``'s gains); None: flying alone.
+    ``followers`` = (p_f (B, F, 2), slot offsets from the leader (B, F, 2), mask (B, F)):
+    the leader paces itself on their slot errors (:func:`consensus.formation_pace`)."""
+    cc = cc or cfg.consensus
     fo = controller.act(ctx)
     force = fo.force
     if others is not None:
         p_o, v_o, o_mask = others
-        force = force + cons.leader_separation_force(ctx.state, p_o, v_o, o_mask, cc or cfg.consensus, cfg.kin)
+        force = force + cons.leader_separation_force(ctx.state, p_o, v_o, o_mask, cc, cfg.kin)
     v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
+    if followers is not None and cc.pace_min < 1.0:
+        p_f, off_f, f_mask = followers
+        v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc)[..., None]
     return setpoint_to_command(ctx.state, v_des, cfg.kin), fo
 
 

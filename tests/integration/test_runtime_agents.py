@@ -99,8 +99,9 @@ async def test_stop_lands_everyone(fake_sitl, bus_config):
 
 def test_cores_are_the_shared_models():
     """Leader and follower decisions equal one offline step (one vehicle, exact inputs)."""
+    from uavbridge import step as S
     from uavbridge.models import consensus as cons
-    from uavbridge.models.control import command_to_setpoint, force_to_velocity, setpoint_to_command
+    from uavbridge.models.control import command_to_setpoint
     from uavbridge.models.kinematics import velocity_ned
     from uavbridge.models.sensor import perceive, scan_cm
     from uavbridge.leader import LeaderContext
@@ -123,11 +124,14 @@ def test_cores_are_the_shared_models():
     rel, mask = perceive(scan[None], cfg.sensor)
     ctl = controller(cfg)
     ctl.reset(1)
-    fo = ctl.act(LeaderContext(state[None, 4], np.array([sc.goal_m]), rel[:, 4], mask[:, 4], world.arena_max_m,
-                               world.arena_min_m, np.array([sc.max_steps])))
-    force = fo.force + cons.leader_separation_force(state[None, 4], state[None, :, :2], vel_all[None], omask[:, 4],
-                                                    m.consensus, cfg.kin)
-    cmd = setpoint_to_command(state[None, 4], force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s), cfg.kin)
+    # the leader's step as the offline simulator assembles it: every other vehicle kept clear
+    # of, every follower paced on (its slot relative to the leader)
+    ctx = LeaderContext(state[None, 4], np.array([sc.goal_m]), rel[:, 4], mask[:, 4], world.arena_max_m,
+                        world.arena_min_m, np.array([sc.max_steps]))
+    offs = np.asarray(m.consensus.offsets_ned_m)
+    fol = [i for i in range(6) if i != 4]
+    cmd, _fo = S.leader_command(ctl, ctx, cfg, (state[None, :, :2], vel_all[None], omask[:, 4]), m.consensus,
+                                (state[None, fol, :2], (offs[fol] - offs[4])[None], np.ones((1, 5), bool)))
     np.testing.assert_allclose(dec.cmd, cmd[0])
     vel, w = command_to_setpoint(state[None, 4], cmd, cfg.kin)
     np.testing.assert_allclose(dec.vel_ned_m_s, vel[0], rtol=1e-6)  # as MAVLink carries it (float32)

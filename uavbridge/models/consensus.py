@@ -201,3 +201,16 @@ def leader_separation_force(state_l: np.ndarray, p_o: np.ndarray, v_o: np.ndarra
     p = state_l[..., :2]
     v = np.stack([state_l[..., 3] * np.cos(state_l[..., 2]), state_l[..., 3] * np.sin(state_l[..., 2])], axis=-1)
     return cc.leader_separation_scale * separation_accel(p, p_o, o_mask, cc, kin, v[..., None, :] - v_o)
+
+
+def formation_pace(p_l: np.ndarray, p_f: np.ndarray, off_rel: np.ndarray, mask: np.ndarray,
+                   cc: ConsensusConfig) -> np.ndarray:
+    """The leader's speed factor (...,) from its followers: p_l (..., 2) the leader, p_f
+    (..., L, 2) the followers heard with their slots off_rel (..., L, 2) relative to the
+    leader and mask (..., L): clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1) on the largest
+    slot error e (1 with no follower heard)."""
+    err = np.linalg.norm(p_f - (p_l[..., None, :] + off_rel), axis=-1)
+    e = np.max(np.where(mask, err, 0.0), axis=-1, initial=0.0)
+    span = max(cc.pace_error_hi_m - cc.pace_error_lo_m, 1e-9)
+    return np.clip(1.0 - (e - cc.pace_error_lo_m) / span, cc.pace_min, 1.0)
+

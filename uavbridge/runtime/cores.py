@@ -128,6 +128,7 @@ class LeaderCore:
         self.cc = mission.consensus
         self.uav_id = uav_id or self.cc.leader_id
         self.controller = controller
+        self.offsets = np.asarray(self.cc.offsets_ned_m, float)
         controller.reset(1)
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
@@ -142,11 +143,22 @@ class LeaderCore:
         if others:
             p_o, v_o, o_mask = _others(others, self.uav_id)
             o = (p_o[None], v_o[None], o_mask[None])
-        cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc)
+        cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc,
+                                   self._followers(heard))
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin)
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])), g)
+
+
+    def _followers(self, heard: Heard | None):
+        """(p_f, slot offsets from the leader, mask) (1, F, 2) of the followers heard fresh."""
+        ids = [k for k in sorted(heard or {}) if k != self.uav_id and 1 <= k <= len(self.offsets)]
+        if not ids:
+            return None
+        p_f = np.array([heard[k][0] for k in ids], float)[None]
+        off = (self.offsets[[k - 1 for k in ids]] - self.offsets[self.uav_id - 1])[None]
+        return p_f, off, np.ones((1, len(ids)), bool)
 
 
 class FollowerCore:

@@ -217,3 +217,20 @@ def test_mission_frame_offsets_rotate_with_the_start_goal_bearing():
     assert parse_scenario(FREE).consensus().offsets_ned_m == DEFAULT.consensus.offsets_ned_m  # north: unchanged
     ned = parse_scenario(dict(FREE, start=[300, 100], goal=[300, 550], formation={"offsets_frame": "ned"}))
     assert ned.consensus().offsets_ned_m == DEFAULT.consensus.offsets_ned_m
+
+
+def test_formation_pace_slows_the_leader_for_lagging_followers():
+    from uavbridge.config import ConsensusConfig
+
+    cc = ConsensusConfig(pace_error_lo_m=5.0, pace_error_hi_m=45.0, pace_min=0.5)
+    p_l = np.array([[100.0, 100.0]] * 4)
+    off = np.array([[[-20.0, 0.0], [-20.0, 20.0]]] * 4)
+    slots = p_l[:, None, :] + off
+    lag = np.array([0.0, 15.0, 25.0, 500.0])  # the second follower's distance from its slot
+    p_f = slots.copy()
+    p_f[:, 1, 0] -= lag
+    pace = cons.formation_pace(p_l, p_f, off, np.ones((4, 2), bool), cc)
+    assert pace.tolist() == pytest.approx([1.0, 0.75, 0.5, 0.5])  # 1 − (e − 5)/40, floored at pace_min
+    # a follower not heard does not slow the leader; nobody heard: full speed
+    assert cons.formation_pace(p_l, p_f, off, np.array([[True, False]] * 4), cc).tolist() == [1.0] * 4
+    assert cons.formation_pace(p_l, p_f[:, :0], off[:, :0], np.zeros((4, 0), bool), cc).tolist() == [1.0] * 4
