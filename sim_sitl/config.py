@@ -37,8 +37,13 @@ class SitlConfig:
     gcs_port: int | None = 14550
     clock: str = REALTIME
     speed: float = 1.0  # sim seconds per wall second (realtime; lockstep outside setpoint control)
-    #: lockstep: longest wall-clock wait for an active vehicle's setpoint before stepping anyway
-    lockstep_grace_s: float = 1.0
+    #: lockstep watchdog: a step that waits this long (wall clock) for an attached vehicle's
+    #: answer reports an error and detaches that vehicle (a hung agent); not a pacing grace
+    lockstep_grace_s: float = 30.0
+    #: lockstep: vehicles 1..lockstep_expect are attached from power-on: the world does not
+    #: take step 0 -> 1 until each of their agents answered step 0 (0: a vehicle attaches
+    #: with its first stamped setpoint, whenever it comes)
+    lockstep_expect: int = 0
     #: lockstep: longest wall-clock wait for the rest of the swarm to enter setpoint control
     #: once the first vehicle did (the world does not step meanwhile)
     lockstep_start_grace_s: float = 10.0
@@ -60,8 +65,10 @@ class SitlConfig:
             raise ConfigError(f"clock must be {REALTIME} or {LOCKSTEP}")
         if not 0 < self.speed <= 1000:
             raise ConfigError("speed must be in (0, 1000]")
-        if not 0 < self.lockstep_grace_s <= 60:
-            raise ConfigError("lockstep_grace_s must be in (0, 60]")
+        if not 0 < self.lockstep_grace_s <= 600:
+            raise ConfigError("lockstep_grace_s must be in (0, 600]")
+        if not 0 <= self.lockstep_expect <= self.n_vehicles:
+            raise ConfigError("lockstep_expect must be in 0..n_vehicles")
         if not 0 <= self.lockstep_start_grace_s <= 600:
             raise ConfigError("lockstep_start_grace_s must be in [0, 600]")
         if not 0 <= self.api_port_base <= 65535 - self.n_vehicles:

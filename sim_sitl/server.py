@@ -13,28 +13,48 @@ offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
     -> setpoint_to_command(state_k, setpoint) -> kinematics.step -> step_obstacles
     -> collisions(state_{k+1}, world_{k+1}).
 
-Clock: ``realtime`` advances one step every Δt/speed wall seconds. ``lockstep`` advances
-step k only once every vehicle that was *active* (armed, airborne, in OFFBOARD/GUIDED with
-a live setpoint) when step k's telemetry went out has sent a SET_POSITION_TARGET_LOCAL_NED
-with ``time_boot_ms == k·100`` (or after ``lockstep_grace_s`` of wall time); a vehicle
-entering setpoint control flies its latest setpoint for that step and gates from the next
-one. With no active vehicle it runs free at ``speed``. Within a step the first setpoint
-stamped k·100 is the one flown (later re-sends with other stamps only refresh liveness).
-Swarm start: when the first vehicle comes under setpoint control, no step is taken until
-every other armed, airborne vehicle is under setpoint control too (or
-``lockstep_start_grace_s``), so the whole swarm's controlled flight starts at one step.
-HEARTBEAT comes from its own 1 Hz wall-clock timer in every mode, plus one right after an
-arming or mode change, sent BEFORE that step's telemetry (so a client never reads a step's
-LOCAL_POSITION_NED with an older mode). In lockstep the movers start with the first step
-at which a vehicle flies a non-zero setpoint (velocity or yaw rate): arming, takeoff and the
-zero-velocity hold that agents send until they agree on their first controlled step do not
-move the world, so the swarm's first controlled step sees the offline simulator's world at
-step 0 whatever the agents' start-up timing (which step's telemetry first shows the whole
-swarm in OFFBOARD depends on when the mode changes landed).
-A gated vehicle that misses a whole ``lockstep_grace_s`` is a straggler
-(``stats()["lockstep_stragglers"]``): it is not waited for again until it sends a setpoint
-newer than its last one (re-sends of an old setpoint do not count), so a dead agent costs
-one grace period, not one per step.
+Clock: ``realtime`` advances one step every Δt/speed wall seconds. ``lockstep`` is an
+attach/answer protocol, from power-on to disarm:
+
+* every vehicle is ``free``, ``expected``, ``attached`` or ``blocked``. Vehicles
+  1..``lockstep_expect`` start ``expected`` (the flight starts that many agents); the
+  others ``free``.
+* An agent answers step k's telemetry (LOCAL_POSITION_NED stamped ``time_boot_ms =
+  k·100``) with one SET_POSITION_TARGET_LOCAL_NED stamped k·100: the decided setpoint in
+  flight, a zero-velocity one otherwise (outside OFFBOARD/GUIDED it is ignored for flight,
+  as on PX4/ArduPilot, and only counts as the answer). It sends any lifecycle command for
+  step k (arm, takeoff, mode, land) BEFORE that answer; datagrams are handled in arrival
+  order (one loopback socket keeps it), so the command is applied before step k+1.
+* The world (and ``time_boot_ms``) advances k -> k+1 only when every ``expected`` or
+  ``attached`` vehicle answered step k. A ``free`` vehicle's answer for the current step
+  attaches it. Within a step the first answer is the one flown; re-sends only refresh
+  liveness.
+* Detached (no longer waited for): on disarm (landed, disarm command, auto-disarm:
+  ``blocked`` until armed again, so the answers of an agent that is about to leave do not
+  attach it again), on a crash or a reboot (``free``: an agent still answering attaches
+  again at once), and on the explicit :data:`MAV_CMD_LOCKSTEP` (``MAV_CMD_USER_1``)
+  COMMAND_LONG, param1 0 = the agent is gone (``blocked``), 1 = an agent is coming for
+  this vehicle (``expected``: the world waits for its first answer), sent by the flight's
+  ground station (GCS link) when it sees an agent process exit or restarts one.
+* Liveness is this knowledge, not a grace: the only wall clock is a long watchdog
+  (``lockstep_grace_s``, 30 s by default) after which the vehicles that did not answer are
+  reported (log error, ``stats()["lockstep_timeouts"]`` per stalled step and
+  ``["lockstep_stragglers"]`` per vehicle) and detached (``free``); their flight stack then
+  runs its own setpoint-loss failsafe on the vehicle clock. While a step waits, its
+  telemetry (and a HEARTBEAT) is re-sent every :data:`REEMIT_S` to the vehicles that have
+  not answered (an agent that started after the step was sent, a lost datagram).
+* With nobody expected or attached (before the first agent, after the last landing) the
+  world runs free at ``speed``.
+
+A legacy client that only answers under setpoint control (``lockstep_expect == 0``) keeps
+the swarm start: when the first vehicle comes under setpoint control no step is taken
+until every other armed, airborne vehicle is under setpoint control too (or
+``lockstep_start_grace_s``). HEARTBEAT comes from its own 1 Hz wall-clock timer in every
+mode, plus one right after an arming or mode change, sent BEFORE that step's telemetry (so a
+client never reads a step's LOCAL_POSITION_NED with an older mode). In lockstep the movers
+start with the first step at which a vehicle flies a non-zero setpoint (velocity or yaw
+rate): arming, takeoff and the zero-velocity answers do not move the world, so the swarm's
+first controlled step sees the offline simulator's world at step 0.
 
 Faults: a collision stops the vehicle (HEARTBEAT system_status MAV_STATE_CRITICAL,
 STATUSTEXT "Collision with ..."). MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1; refused
@@ -90,6 +110,13 @@ FRAMES_BODY = (mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, 
 MAX_MSG_ID = 0xFFFFFF
 #: longest SET_MESSAGE_INTERVAL accepted (about 2.8 h); beyond is malformed
 MAX_INTERVAL_US = 1e10
+#: lockstep attachment command (COMMAND_LONG, any link): param1 0 = the vehicle's agent is
+#: gone (detach, blocked until armed again or expected), 1 = expect an agent (the world
+#: waits for its first answer)
+MAV_CMD_LOCKSTEP = mavlink2.MAV_CMD_USER_1
+LOCK_FREE, LOCK_EXPECTED, LOCK_ATTACHED, LOCK_BLOCKED = "free", "expected", "attached", "blocked"
+#: lockstep: a waiting step's telemetry is re-sent this often (wall s) to who has not answered
+REEMIT_S = 0.25
 
 
 def _f(x: float) -> float | None:
@@ -225,18 +252,21 @@ class SitlServer:
         self._setpoint_event = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self._hb_state: dict[int, tuple] = {}
-        self._gate: set[int] = set()
+        #: lockstep attachment per sysid (see the module docstring)
+        self.attachment: dict[int, str] = {v.sysid: LOCK_EXPECTED if v.sysid <= cfg.lockstep_expect else LOCK_FREE
+                                           for v in self.vehicles}
+        self._answered: dict[int, int] = {}  # sysid -> stamp of its latest answer for the current step
+        self._was_armed: dict[int, bool] = {v.sysid: False for v in self.vehicles}
+        self._was_crashed: dict[int, bool] = {v.sysid: False for v in self.vehicles}
         self._swarm_started = False
         self._values_step = -1
         self._values: list[tuple] = []
         self._scan_lists: list[list[int]] = []  # lockstep: vehicles active when this step's telemetry went out
         self.steps_done = 0
         self.heartbeats_sent = 0  # by the 1 Hz timer
-        self.lockstep_timeouts = 0
-        #: lockstep stragglers: sysid -> stamp of the last setpoint it sent before it missed
-        #: a whole grace period; not waited for until it sends a newer one
-        self._stragglers: dict[int, int] = {}
-        self.lockstep_stragglers = 0
+        self.lockstep_timeouts = 0  # steps that waited a whole watchdog period
+        self.lockstep_stragglers = 0  # vehicles detached by the watchdog
+        self.lockstep_detaches = 0  # vehicles detached by disarm / crash / reboot / command
         self.started_wall = time.monotonic()
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
 
@@ -335,6 +365,7 @@ class SitlServer:
         out["steps"] = self.step_index
         out["lockstep_timeouts"] = self.lockstep_timeouts
         out["lockstep_stragglers"] = self.lockstep_stragglers
+        out["lockstep_detaches"] = self.lockstep_detaches
         out["sim_time_s"] = round(self.now_s, 3)
         return out
 
@@ -358,11 +389,37 @@ class SitlServer:
     def _active(self) -> list[Vehicle]:
         return [v for v in self.vehicles if v.under_setpoint_control(self.now_s)]
 
-    def _lockstep_ready(self) -> bool:
-        """Every vehicle that was active when step k's telemetry went out (and still is)
-        has answered it. A vehicle entering setpoint control mid-step first blocks step k+1."""
+    def gated(self) -> list[int]:
+        """Lockstep: the sysids the world waits for (expected or attached)."""
+        return [i for i, st in self.attachment.items() if st in (LOCK_EXPECTED, LOCK_ATTACHED)]
+
+    def _missing(self) -> list[int]:
         want = self.time_boot_ms
-        return all(v.locked_step_ms == want for v in self._active() if v.sysid in self._gate)
+        return [i for i in self.gated() if self._answered.get(i) != want]
+
+    def _set_attachment(self, sysid: int, state: str, why: str) -> None:
+        old = self.attachment.get(sysid)
+        if old == state:
+            return
+        self.attachment[sysid] = state
+        if old in (LOCK_EXPECTED, LOCK_ATTACHED) and state not in (LOCK_EXPECTED, LOCK_ATTACHED):
+            self.lockstep_detaches += 1
+        if self.cfg.clock == LOCKSTEP:
+            log.info("lockstep: vehicle %d %s -> %s at step %d (%s)", sysid, old, state, self.step_index, why)
+        self._wake_lockstep()
+
+    def _update_attachment(self) -> None:
+        """Detach on disarm (blocked until armed again) and on a crash (free)."""
+        for v in self.vehicles:
+            st = self.attachment[v.sysid]
+            if self._was_armed[v.sysid] and not v.armed and st in (LOCK_EXPECTED, LOCK_ATTACHED):
+                self._set_attachment(v.sysid, LOCK_BLOCKED, "disarmed")
+            elif st == LOCK_BLOCKED and v.armed and not self._was_armed[v.sysid]:
+                self._set_attachment(v.sysid, LOCK_FREE, "armed again")
+            if v.crashed and not self._was_crashed[v.sysid] and st == LOCK_ATTACHED:
+                self._set_attachment(v.sysid, LOCK_FREE, "crashed")
+            self._was_armed[v.sysid] = v.armed
+            self._was_crashed[v.sysid] = v.crashed
 
     async def _physics_loop(self) -> None:
         cfg = self.cfg
@@ -370,19 +427,11 @@ class SitlServer:
         self._emit_step()
         next_wall = time.monotonic() + period
         while True:
-            if cfg.clock == LOCKSTEP and not self._swarm_started and self._active():
+            if (cfg.clock == LOCKSTEP and cfg.lockstep_expect == 0 and not self._swarm_started
+                    and self._active()):
                 await self._swarm_barrier()
-            if cfg.clock == LOCKSTEP and self._gate and self._active():
-                if not self._lockstep_ready():
-                    self._setpoint_event.clear()
-                    try:
-                        async with asyncio.timeout(cfg.lockstep_grace_s):
-                            await self._wait_lockstep()
-                    except TimeoutError:
-                        self.lockstep_timeouts += 1
-                        self._mark_stragglers()
-                else:
-                    await asyncio.sleep(0)
+            if cfg.clock == LOCKSTEP and self.gated():
+                await self._wait_answers()
                 next_wall = time.monotonic() + period
             else:
                 delay = next_wall - time.monotonic()
@@ -392,9 +441,36 @@ class SitlServer:
                 await asyncio.sleep(max(0.0, delay))
                 next_wall += period
             self.step()
+            self._update_attachment()
             self._emit_step()
             if self.on_step is not None:
                 self.on_step(self.step_index)
+
+    async def _wait_answers(self) -> None:
+        """Lockstep: until every expected or attached vehicle answered this step; the
+        step's telemetry is re-sent to who has not every REEMIT_S; after the watchdog
+        (``lockstep_grace_s``) the silent ones are reported and detached."""
+        t0 = time.monotonic()
+        await asyncio.sleep(0)
+        while True:
+            missing = self._missing()
+            if not missing:
+                return
+            waited = time.monotonic() - t0
+            if waited >= self.cfg.lockstep_grace_s:
+                self.lockstep_timeouts += 1
+                for sysid in missing:
+                    self.lockstep_stragglers += 1
+                    log.error("lockstep: vehicle %d did not answer step %d within %.0f s (watchdog): detached; its "
+                              "setpoint-loss failsafe takes over", sysid, self.step_index, self.cfg.lockstep_grace_s)
+                    self._set_attachment(sysid, LOCK_FREE, "watchdog")
+                return
+            self._setpoint_event.clear()
+            try:
+                async with asyncio.timeout(min(REEMIT_S, self.cfg.lockstep_grace_s - waited)):
+                    await self._setpoint_event.wait()
+            except TimeoutError:
+                self._emit_step(resend=set(missing))
 
     def _hovering(self) -> list[Vehicle]:
         """Armed, airborne vehicles not (yet) under setpoint control."""
@@ -402,10 +478,10 @@ class SitlServer:
                 and not v.under_setpoint_control(self.now_s)]
 
     async def _swarm_barrier(self) -> None:
-        """Lockstep: when the first vehicle comes under setpoint control, the world waits
-        (no step) until every other armed, airborne vehicle is under setpoint control too
-        (or ``lockstep_start_grace_s``), so a swarm starts its controlled flight at one step.
-        The vehicles that are active then gate the current step."""
+        """Lockstep without ``lockstep_expect`` (legacy clients that answer only under
+        setpoint control): when the first vehicle comes under setpoint control, the world
+        waits (no step) until every other armed, airborne vehicle is under setpoint control
+        too (or ``lockstep_start_grace_s``), so a swarm starts its controlled flight at one step."""
         deadline = time.monotonic() + self.cfg.lockstep_start_grace_s
         while self._hovering() and time.monotonic() < deadline:
             self._setpoint_event.clear()
@@ -418,26 +494,6 @@ class SitlServer:
             log.warning("lockstep: %d vehicle(s) not under setpoint control after %.1f s; starting without them",
                         len(self._hovering()), self.cfg.lockstep_start_grace_s)
         self._swarm_started = True
-        self._gate = {v.sysid for v in self._active()} - set(self._stragglers)
-
-    def _mark_stragglers(self) -> None:
-        """After a whole grace period without its setpoint, a gated vehicle is no longer
-        waited for (a dead agent costs one grace period, not one per step) until it
-        sends a setpoint newer than the last one it sent."""
-        want = self.time_boot_ms
-        for v in self._active():
-            if v.sysid in self._gate and v.locked_step_ms != want:
-                last = v.setpoint.stamp_ms if v.setpoint is not None else -1
-                self._stragglers[v.sysid] = last
-                self.lockstep_stragglers += 1
-                self._gate.discard(v.sysid)
-                log.warning("lockstep: vehicle %d sent no setpoint for step %d within %.1f s: not waiting for it "
-                            "until it sends a new one", v.sysid, self.step_index, self.cfg.lockstep_grace_s)
-
-    async def _wait_lockstep(self) -> None:
-        while not self._lockstep_ready():
-            self._setpoint_event.clear()
-            await self._setpoint_event.wait()
 
     # ------------------------------------------------------------------ world step
     def step(self) -> None:
@@ -491,14 +547,20 @@ class SitlServer:
         log.warning("vehicle %d collided with %s at step %d", v.sysid, what, self.step_index)
 
     # ------------------------------------------------------------------ telemetry
-    def _emit_step(self) -> None:
+    def _emit_step(self, resend: set[int] | None = None) -> None:
+        """This step's telemetry; ``resend``: again, to these vehicles' API links only
+        (with a HEARTBEAT first), for a lockstep step still waiting for their answers."""
         k = self.step_index
         lock = self.cfg.clock == LOCKSTEP
-        self._gate = {v.sysid for v in self._active()} - set(self._stragglers)
         for i, (api, gcs) in enumerate(self.links):
-            self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
+            if resend is not None:
+                if self.vehicles[i].sysid not in resend:
+                    continue
+                self._send_heartbeat(api)
+            else:
+                self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
             for link in (api, gcs):
-                if link is None:
+                if link is None or (resend is not None and link.kind != "api"):
                     continue
                 link.begin_burst()
                 v = link.vehicle
@@ -509,9 +571,11 @@ class SitlServer:
                         if name == "POSITION_TARGET_LOCAL_NED" and not v.under_setpoint_control(self.now_s):
                             continue
                         self._send_stream(link, i, name)
-                self._flush_text(link, v)
+                if resend is None:
+                    self._flush_text(link, v)
                 link.flush()
-            self.vehicles[i].statustext.clear()
+            if resend is None:
+                self.vehicles[i].statustext.clear()
 
     def _heartbeat_if_changed(self, v: Vehicle) -> None:
         """An extra HEARTBEAT right after an arming or mode change (the 1 Hz timer runs
@@ -668,6 +732,7 @@ class SitlServer:
         self._flush_text(link, v)
         v.statustext.clear()
         self._heartbeat_if_changed(v)
+        self._update_attachment()
         self._wake_lockstep()
 
     def _wake_lockstep(self) -> None:
@@ -716,6 +781,16 @@ class SitlServer:
             return self._request_message(link, msg_id)
         if cmd == mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
             return self._reboot_command(v, fin)
+        if cmd == MAV_CMD_LOCKSTEP:
+            action = P.integral(fin[0], 0, 1)
+            if action is None:
+                return DENIED
+            if action == 0:
+                self._set_attachment(v.sysid, LOCK_BLOCKED, "agent gone")
+            else:
+                self._answered.pop(v.sysid, None)
+                self._set_attachment(v.sysid, LOCK_EXPECTED, "agent expected")
+            return ACCEPTED
         if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request_message(link, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         v.counters["commands_unsupported"] += 1
@@ -751,8 +826,9 @@ class SitlServer:
         was = "airborne" if v.airborne else "on the ground"
         v.reboot(self.now_s)
         self.physics.stop(i)
-        self._gate.discard(sysid)
-        self._stragglers.pop(sysid, None)
+        if self.attachment.get(sysid) == LOCK_ATTACHED:
+            self._set_attachment(sysid, LOCK_FREE, "rebooted")
+        self._was_armed[sysid] = False
         for link in self.links[i] if i < len(self.links) else ():
             if link is not None:
                 link.reset_rates()
@@ -803,9 +879,11 @@ class SitlServer:
         sp = Setpoint((vx, vy), frame in FRAMES_BODY, yaw_rate, yaw, int(m.time_boot_ms))
         lock_ms = self.time_boot_ms if self.cfg.clock == LOCKSTEP else None
         v.on_setpoint(sp, self.now_s, lock_ms)
-        last = self._stragglers.get(v.sysid)
-        if last is not None and sp.stamp_ms > last:
-            del self._stragglers[v.sysid]  # computing again: gated from the next step
-            log.info("lockstep: vehicle %d sends setpoints again", v.sysid)
-        if lock_ms is not None and v.locked_step_ms == lock_ms:
-            self._wake_lockstep()
+        if lock_ms is not None and sp.stamp_ms == lock_ms and link.kind == "api":
+            # the answer to this step (whatever the mode: outside OFFBOARD/GUIDED it is not flown)
+            st = self.attachment[v.sysid]
+            if st != LOCK_BLOCKED:
+                self._answered[v.sysid] = lock_ms
+                if st != LOCK_ATTACHED:
+                    self._set_attachment(v.sysid, LOCK_ATTACHED, f"answered step {self.step_index}")
+                self._wake_lockstep()

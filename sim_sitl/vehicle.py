@@ -283,8 +283,8 @@ class Vehicle:
         if self.failsafe:
             self.failsafe = False
         if lockstep_step_ms is not None:
-            if self.locked_step_ms == lockstep_step_ms and sp.stamp_ms != lockstep_step_ms:
-                return False  # this step's setpoint is already fixed; a re-send only refreshes
+            if self.locked_step_ms == lockstep_step_ms:
+                return False  # this step's setpoint is already fixed (the first answer); a re-send only refreshes
             if sp.stamp_ms == lockstep_step_ms:
                 self.locked_step_ms = lockstep_step_ms
         self.setpoint = sp

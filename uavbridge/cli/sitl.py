@@ -34,8 +34,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gcs-port", type=int, default=14550, help="GCS port every vehicle sends to; 0 = none (default 14550)")
     p.add_argument("--lockstep", action="store_true", help="lockstep clock (deterministic; see docs)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
-    p.add_argument("--lockstep-grace", type=float, default=1.0, metavar="S",
-                   help="lockstep: wall seconds to wait for an active vehicle's setpoint (default 1)")
+    p.add_argument("--lockstep-grace", type=float, default=30.0, metavar="S",
+                   help="lockstep watchdog: wall seconds a step may wait for an attached vehicle's answer before "
+                        "that vehicle is detached and an error reported (default 30; a hung agent, not pacing)")
+    p.add_argument("--lockstep-expect", type=int, default=0, metavar="N",
+                   help="lockstep: vehicles 1..N are attached from power-on (the world waits for their agents' "
+                        "first answers before its first step; default 0: attach with the first stamped setpoint)")
     p.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
                    help="geodetic position of the world's NED origin (default PX4 SITL's Zurich home)")
     p.add_argument("--signing-key-file", metavar="FILE",
@@ -61,7 +65,7 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
         return SitlConfig(n_vehicles=args.vehicles, autopilot=args.autopilot, host=args.host,
                           api_port_base=args.api_port_base, gcs_port=args.gcs_port or None,
                           clock=LOCKSTEP if args.lockstep else REALTIME, speed=args.speed,
-                          lockstep_grace_s=args.lockstep_grace, home_lat_deg=lat, home_lon_deg=lon,
+                          lockstep_grace_s=args.lockstep_grace, lockstep_expect=args.lockstep_expect, home_lat_deg=lat, home_lon_deg=lon,
                           home_alt_m=alt, signing_key=key)
     except ConfigError as exc:
         raise UserError(str(exc)) from None

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim_sitl.server import MAV_CMD_LOCKSTEP
 from sim_sitl.vehicle import REBOOT_FORCE_MAGIC
 from uavbridge.mavlink import protocol as P
 from uavbridge.runtime.tlog import TlogRecorder
@@ -88,6 +89,18 @@ class GroundStation:
         if res != mavlink2.MAV_RESULT_ACCEPTED:
             raise RuntimeError(f"reboot refused: {name}")
         return f"forced reboot of vehicle {sysid}: {name}"
+
+    async def lockstep_detach(self, sysid: int) -> str:
+        """Tell the SITL (lockstep) that vehicle ``sysid``'s agent is gone: the world no
+        longer waits for its answers (:data:`sim_sitl.server.MAV_CMD_LOCKSTEP`, param1 0)."""
+        res = await self.command(sysid, MAV_CMD_LOCKSTEP, (0.0,), timeout_s=2.0)
+        return _result_name(res)
+
+    async def lockstep_expect(self, sysid: int) -> str:
+        """Tell the SITL (lockstep) an agent is starting for vehicle ``sysid``: the world
+        waits for its first answer (param1 1)."""
+        res = await self.command(sysid, MAV_CMD_LOCKSTEP, (1.0,), timeout_s=2.0)
+        return _result_name(res)
 
     async def land_armed(self, sysids: list[int], timeout_s: float = FINAL_LAND_TIMEOUT_S) -> dict[str, str]:
         """MAV_CMD_NAV_LAND to each vehicle of ``sysids`` still armed, then wait for every

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Awaitable, Callable
@@ -26,6 +27,8 @@ from uavbridge.runtime.agents import Agent, AgentConfig, AgentResult
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.runtime.cores import LEADER, Mission
 from uavbridge.runtime.tlog import JsonlWriter, TlogWriter, attach_agent_log
+
+log = logging.getLogger(__name__)
 
 OpenLink = Callable[[int], Awaitable[object]]
 
@@ -121,6 +124,14 @@ class InProcessSwarm:
             flight.start_drill(bus, self.chaos_actions())
             res = await run_swarm(plan.mission, flight.acs, plan.controller, open_link, plan.bus_cfg, flight.stop,
                                   flight.monitor, bus=bus, on_agent=on_agent)
+        if plan.lockstep and flight.gcs is not None:
+            # every agent is gone: the SITL no longer waits for any (one still armed is
+            # landed from the GCS port next)
+            for i in self.agents:
+                try:
+                    await flight.gcs.lockstep_detach(i)
+                except Exception as exc:  # noqa: BLE001 - the SITL's watchdog remains
+                    log.warning("lockstep detach of vehicle %d: %s", i, exc)
         flight.results = res.results
         for i, r in flight.results.items():
             (out_dir / f"agent_{i}.json").write_text(json.dumps(r.to_json()))

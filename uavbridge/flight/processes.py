@@ -59,6 +59,14 @@ def agent_argv(flight: Flight, ac: AgentConfig, base: int, sc_file: Path, hub: i
     return cmd
 
 
+async def _quiet(aw) -> None:
+    """A lockstep attachment command: a failure is logged (the SITL's watchdog remains)."""
+    try:
+        await aw
+    except Exception as exc:  # noqa: BLE001
+        log.warning("lockstep attachment command: %s", exc)
+
+
 def signame(sig: int) -> str:
     try:
         return signal.Signals(sig).name
@@ -76,6 +84,7 @@ class ProcessSwarm:
         self.argv: dict[int, list[str]] = {}
         self.exits: dict[int, list[int]] = {}  # every exit code of each agent process
         self.restarted: set[int] = set()
+        self._bg: list[asyncio.Future] = []
 
     def chaos_actions(self) -> dict:
         return {"kill": self._kill, "restart": self._restart}
@@ -91,6 +100,8 @@ class ProcessSwarm:
         old = self.procs.get(e.uav)
         if old is not None and old.returncode is None:
             await asyncio.wait_for(old.wait(), 10.0)
+        if self.flight.plan.lockstep and self.flight.gcs is not None:
+            await _quiet(self.flight.gcs.lockstep_expect(e.uav))  # the world waits for the new agent
         p = await self._spawn(e.uav)
         self.restarted.add(e.uav)
         return f"agent {e.uav} started again (pid {p.pid})"
@@ -145,6 +156,9 @@ class ProcessSwarm:
                 if p.returncode is not None and seen_exit.get(i) != p.pid:
                     seen_exit[i] = p.pid
                     self.exits.setdefault(i, []).append(p.returncode)
+                    if flight.plan.lockstep and flight.gcs is not None:
+                        # the SITL stops waiting for a vehicle whose agent is gone
+                        self._bg.append(asyncio.ensure_future(_quiet(flight.gcs.lockstep_detach(i))))
             running = [i for i, p in self.procs.items() if p.returncode is None]
             if not running and not (flight.drill is not None and flight.drill.restart_in_flight):
                 break  # (a restart not reached yet never will be: nobody publishes)

@@ -10,7 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-#: lockstep: sim speed while no vehicle is under setpoint control (takeoff, landing)
+#: lockstep: sim speed while no agent is attached (the SITL's free run: before the first
+#: agent and after the last landing; from power-on to disarm the agents are the clock)
 LOCKSTEP_FREE_SPEED = 20.0
 
 
@@ -24,7 +25,8 @@ def sitl_command(sc_spec: str, n: int, base: int, gcs_port: int, lockstep: bool,
            "--ports-file", str(ports_file), "--parent-pid", str(os.getpid())]
     if signing_key_file:
         cmd += ["--signing-key-file", str(signing_key_file)]
-    return cmd + (["--lockstep"] if lockstep else [])
+    # lockstep: every vehicle's agent is attached from power-on (the world waits for all n)
+    return cmd + (["--lockstep", "--lockstep-expect", str(n)] if lockstep else [])
 
 
 @contextlib.asynccontextmanager

@@ -164,6 +164,9 @@ class MavlinkLink:
         self._sp: tuple[float, float, float, int] | None = None  # vn, ve, yaw_rate, stamp
         self._sp_mono = 0.0
         self._sp_watchdog = False
+        #: lockstep: the agent answers every step itself (send_velocity_setpoint); the
+        #: streamer then sends nothing (a re-send could answer a step it was not made for)
+        self.stream_enabled = True
         self._tasks: list[asyncio.Task] = []
         self._closed = False
         self._boot_mono = time.monotonic()
@@ -407,7 +410,7 @@ class MavlinkLink:
         period = 1.0 / self.stream_hz
         while True:
             await asyncio.sleep(period)
-            if self._sp is None:
+            if self._sp is None or not self.stream_enabled:
                 continue
             vn, ve, wr, stamp = self._sp
             if time.monotonic() - self._sp_mono > self.stale_s:
@@ -526,8 +529,9 @@ class MavlinkLink:
     def _altitude_m(self) -> float:
         return -self.latest.down_m if self.latest is not None else 0.0
 
-    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
-        """Climb to ``alt_m`` above home; returns when within 0.3 m of it."""
+    async def takeoff_command(self, alt_m: float, timeout_s: float = 30.0) -> None:
+        """The take-off command only (mode GUIDED first on ArduPilot), accepted; the climb
+        is the caller's to wait for (lockstep: on the vehicle clock)."""
         if self.autopilot == P.ARDUPILOT:
             if self.mode != "guided":
                 await self.set_mode("guided")
@@ -538,11 +542,24 @@ class MavlinkLink:
             param7 = float(alt_m) + float(self.amsl_offset_m)  # PX4: AMSL
         await self._command_ok(mavlink2.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, param7),
                                "takeoff", min(timeout_s, 5.0))
-        await self._wait_for(lambda: self._altitude_m() >= alt_m - 0.3, timeout_s, f"altitude {alt_m} m")
+
+    async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
+        """Climb to ``alt_m`` above home; returns when within 0.3 m of it."""
+        await self.takeoff_command(alt_m, timeout_s)
+        await self._wait_for(lambda: self.reached_altitude(alt_m), timeout_s, f"altitude {alt_m} m")
+
+    def reached_altitude(self, alt_m: float) -> bool:
+        """Within 0.3 m of ``alt_m`` above home (the take-off is over)."""
+        return self._altitude_m() >= alt_m - 0.3
 
     async def start_offboard(self, timeout_s: float = 5.0) -> None:
         """PX4: stream the current setpoint first (PX4 refuses OFFBOARD otherwise), then
-        OFFBOARD. ArduPilot: GUIDED (setpoints are only accepted there)."""
+        OFFBOARD. ArduPilot: GUIDED (setpoints are only accepted there). With the streamer
+        off (lockstep: the agent answered every step, so the stream is alive on the
+        vehicle clock) only the mode change."""
+        if not self.stream_enabled:
+            await self.set_mode(P.OFFBOARD_MODE[self.autopilot], timeout_s)
+            return
         if self._sp is None:
             self.set_velocity_setpoint((0.0, 0.0), 0.0)
         elif time.monotonic() - self._sp_mono > self.stale_s:
@@ -561,10 +578,14 @@ class MavlinkLink:
 
     async def land(self, timeout_s: float = 60.0) -> None:
         """MAV_CMD_NAV_LAND; returns when landed and disarmed."""
+        await self.land_command(timeout_s)
+        await self._wait_for(lambda: not self.armed, timeout_s, "landed and disarmed")
+
+    async def land_command(self, timeout_s: float = 60.0) -> None:
+        """MAV_CMD_NAV_LAND, accepted (the descent and disarm are the caller's to wait for)."""
         self.clear_setpoint()
         await self._command_ok(mavlink2.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan),
                                "land", min(timeout_s, 5.0))
-        await self._wait_for(lambda: not self.armed, timeout_s, "landed and disarmed")
 
     # ------------------------------------------------------------------ telemetry
     async def _wait_new(self, seq: int, timeout_s: float) -> None:

@@ -38,10 +38,11 @@ class AgentConfig:
     use_kf: bool = True
     kf: KfConfig = KfConfig()
     faults: FaultConfig = FaultConfig()
-    #: lockstep: followers wait (up to sync_timeout_s of wall time) until every present
-    #: vehicle's sample for this step has arrived, so the flight is deterministic
+    #: lockstep: every step, the agent waits until every present vehicle's sample for this
+    #: step has arrived, so the flight is deterministic; sync_timeout_s (wall) is only the
+    #: watchdog for a hung agent (not a pacing timeout)
     lockstep: bool = False
-    sync_timeout_s: float = 0.5
+    sync_timeout_s: float = 30.0
     stale_ms: int = 1000
     #: wait for every present agent to be airborne before switching to offboard
     start_barrier_s: float = 30.0

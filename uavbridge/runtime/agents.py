@@ -28,6 +28,19 @@ flight without faults: the controlled flight is bit-identical.
 
 Started over an armed, airborne vehicle (a restarted agent), it skips arm, takeoff and
 the start barrier, switches to offboard at once and reports "rejoined".
+
+Lockstep (``AgentConfig.lockstep``, the SITL's attach/answer protocol, see
+:mod:`sim_sitl.server`): the agent answers EVERY step's telemetry with one setpoint
+stamped with that step (zero velocity while not flying), from its first telemetry to its
+vehicle's disarm. Per step k, in this order: publish its sample k; wait until every
+present (or expected and not yet left) agent's sample for k was heard (no short wall
+timeout: a watchdog of ``sync_timeout_s``, 30 s by default, for a hung agent); give the
+lifecycle its turn (arm, takeoff, start barrier, offboard, hold, land, a failsafe
+re-engage: the commands of step k are sent and acknowledged then, while the world waits
+for our answer); the control step; the answer. The lifecycle waits in steps of the
+vehicle clock (:meth:`Agent._next_step`), never in wall seconds, so a command issued at
+step k lands before step k+1 whatever the machine's load, and the whole flight is
+deterministic.
 """
 
 from __future__ import annotations
@@ -64,6 +77,9 @@ __all__ = ["LEADER", "Agent", "AgentConfig", "AgentConfigError", "AgentResult", 
            "MAX_FUTURE_MS", "Mission"]
 
 log = logging.getLogger(__name__)
+
+#: lockstep: the one wall-clock limit (a hung agent or link), everything else is in steps
+LOCKSTEP_WALL_WATCHDOG_S = 30.0
 
 
 @dataclass
@@ -107,7 +123,10 @@ class Agent:
         self.faults = FaultInjector(ac.faults, salt=ac.uav_id, step_ms=int(round(ac.cfg.kin.dt_s * 1000)))
         self.sup = Supervisor(SupervisorConfig(
             ac.uav_id, ac.mission.consensus.leader_id, self.role == LEADER, ac.stale_ms,
-            int(round(ac.leader_lost_s * 1000)), ac.link_gap_ms, ac.link_silent_s, ac.failsafe_retries))
+            int(round(ac.leader_lost_s * 1000)), ac.link_gap_ms,
+            # lockstep: a gap is seen on the vehicle clock; the wall clock is only a watchdog
+            max(ac.link_silent_s, LOCKSTEP_WALL_WATCHDOG_S) if ac.lockstep else ac.link_silent_s,
+            ac.failsafe_retries))
         self.estimators: dict[int, Any] = {}
         self.latest_heard: dict[int, StateSample] = {}
         self.heard_stamp: dict[int, int] = {}  # newest stamp heard per sender (before faults)
@@ -146,6 +165,16 @@ class Agent:
         self._rejoining = False
         #: with faults: samples heard before the first controlled step (drawn once it is known)
         self._pre_k0: collections.deque[StateSample] = collections.deque(maxlen=256)
+        # -- lockstep turns (see the module docstring): the lifecycle runs between
+        # _lc_go (a step's turn) and _lc_parked (it waits for the next step, or is over)
+        self._lc_running = False
+        self._lc_over = False
+        self._lc_go = asyncio.Event()
+        self._lc_parked = asyncio.Event()
+        self._recover_pending = False
+        self._answered_ms = -1
+        self._last_answer: tuple | None = None
+        self._left: set[int] = set()  # agents seen leaving (not waited for until present again)
 
     @property
     def active(self) -> bool:
@@ -202,6 +231,10 @@ class Agent:
         self.latest_heard[s.sender_id] = s
 
     def on_presence(self, uav_id: int, present: bool) -> None:
+        if present:
+            self._left.discard(uav_id)
+        elif uav_id != self.ac.uav_id:
+            self._left.add(uav_id)
         if not present and uav_id != self.ac.uav_id:
             # its agent is gone (its vehicle is not: the estimate is kept for separation
             # only, see _estimates); a restarted agent starts a fresh sequence
@@ -211,19 +244,28 @@ class Agent:
             self._heard_event.set()
         self._apply(self.sup.on_presence(uav_id, present, self.active), self.steps)
 
+    def _sync_ids(self) -> set[int]:
+        """Lockstep: whose sample each step waits for: every present agent, and every
+        expected one not seen leaving (it is starting: the SITL waits for it too)."""
+        ids = set(self.bus.present) | (set(self.ac.expected_ids) - self._left)
+        return ids - {self.ac.uav_id} - self.laggards
+
     async def _sync(self, stamp_ms: int) -> None:
-        """Lockstep: wait until every present vehicle's sample for ``stamp_ms`` was heard."""
+        """Lockstep: wait until every present vehicle's sample for ``stamp_ms`` was heard;
+        ``sync_timeout_s`` (wall) is only a watchdog for a hung agent (it is then a laggard,
+        not waited for until it is heard again)."""
         deadline = time.monotonic() + self.ac.sync_timeout_s
         while True:
-            waiting = [i for i in self.bus.present if i != self.ac.uav_id and i not in self.laggards
-                       and self.heard_stamp.get(i, -1) < stamp_ms]
+            waiting = sorted(i for i in self._sync_ids() if self.heard_stamp.get(i, -1) < stamp_ms)
             if not waiting:
                 return
             left = deadline - time.monotonic()
             if left <= 0:
                 self.sync_timeouts += 1
                 self.laggards.update(waiting)
-                log.debug("uav %d: no step-%d sample from %s", self.ac.uav_id, stamp_ms, waiting)
+                log.log(logging.ERROR if self.ac.sync_timeout_s >= 1.0 else logging.DEBUG,
+                        "uav %d: no step-%d sample from %s within %.2f s", self.ac.uav_id, stamp_ms, waiting,
+                        self.ac.sync_timeout_s)
                 return
             self._heard_event.clear()
             try:
@@ -255,6 +297,9 @@ class Agent:
         self._apply(self.sup.on_telemetry(self.now_ms, time.monotonic(), self.active), self.steps)
         step = self._sense(tel)
         self._publish(tel, step.clearance_m)
+        if self.ac.lockstep and self._lc_running:
+            await self._sync(self.now_ms)
+            await self._turn()
         if not self.active:
             return
         if step.dist_cm is None:
@@ -310,7 +355,7 @@ class Agent:
             in_offboard = all(self.heard_flags.get(i, (-1, Flags(0)))[0] == self.now_ms
                               and self.heard_flags[i][1] & Flags.OFFBOARD for i in others)
         if not in_offboard:
-            await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
+            await self._answer((0.0, 0.0), 0.0)
             return None
         self.k0_ms = self.now_ms
         while self._pre_k0:
@@ -334,7 +379,7 @@ class Agent:
             acts = self.sup.on_left_offboard(step.tel.mode, self.link.status_texts, time.monotonic())
             self._apply(acts, steps)
             if any(isinstance(a, Hold) for a in acts):  # re-engaging offboard meanwhile
-                await self.link.send_velocity_setpoint((0.0, 0.0), 0.0, self.now_ms)
+                await self._answer((0.0, 0.0), 0.0)
             return True
         if self.role != LEADER:
             if self.leader_done is not None:
@@ -385,7 +430,7 @@ class Agent:
     async def _send(self, step: _Step) -> None:
         dec = step.dec
         assert dec is not None
-        await self.link.send_velocity_setpoint(dec.vel_ned_m_s, dec.yaw_rate_rad_s, self.now_ms)
+        await self._answer(dec.vel_ned_m_s, dec.yaw_rate_rad_s)
         self.tick_latency_us.append((time.perf_counter_ns() - step.t0_ns) / 1000.0)
         if self.first_tick_s is None:
             self.first_tick_s = time.monotonic()
@@ -431,7 +476,10 @@ class Agent:
                     self._finish(a.outcome, steps, ok=a.ok)
                     ended = True
             elif isinstance(a, ReEngage):
-                self._recovery_task = self._spawn(self._recover(), "recovery")
+                if self.ac.lockstep and self._lc_running:
+                    self._recover_pending = True  # in the lifecycle's next turn (a vehicle-clock step)
+                else:
+                    self._recovery_task = self._spawn(self._recover(), "recovery")
         return ended
 
     async def _link_watchdog(self) -> None:
@@ -538,23 +586,98 @@ class Agent:
                 log.warning("uav %d: %s still running, cancelling again", self.ac.uav_id,
                             sorted(t.get_name() for t in pending))
 
+    async def _answer(self, vel_ned_m_s, yaw_rate_rad_s: float) -> None:
+        """This step's setpoint, stamped with its telemetry (lockstep: THE answer)."""
+        await self.link.send_velocity_setpoint(vel_ned_m_s, yaw_rate_rad_s, self.now_ms)
+        self._answered_ms = self.now_ms
+        self._last_answer = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), self.now_ms)
+
     async def _telemetry_loop(self) -> None:
+        last_ms = -1
         async for tel in self.link.telemetry_stream():
             if self._closing:
                 return
+            stamp = int(tel.time_boot_ms)
+            if self.ac.lockstep and stamp <= last_ms:
+                # the SITL re-sent a step it still waits on: the same answer again
+                if self._last_answer is not None and self._last_answer[2] == stamp:
+                    await self.link.send_velocity_setpoint(*self._last_answer)
+                continue
+            last_ms = stamp
             try:
                 await self._on_telemetry(tel)
+                if self.ac.lockstep and self._lc_running and self.done.is_set() and not self._lc_over:
+                    await self._turn()  # the flight ended at this step: hold/land before its answer
             except Exception as exc:  # a control bug must not stop publishing or landing
                 log.exception("uav %d: control step failed", self.ac.uav_id)
                 self.error = f"control: {type(exc).__name__}: {exc}"
                 self.stop("error")
+            finally:
+                if self.ac.lockstep and self._answered_ms != self.now_ms and not self._closing:
+                    await self._answer((0.0, 0.0), 0.0)  # every step is answered (zero: not flying)
+
+    # -- lockstep turns ------------------------------------------------------------------
+    async def _turn(self) -> None:
+        """Telemetry side: let the lifecycle run its part of this step (it parks again in
+        _next_step, or ends) before the step is answered."""
+        if self._lc_over:
+            return
+        await self._lc_parked.wait()  # (it may still be starting: heartbeat)
+        if self._lc_over:
+            return
+        self._lc_parked.clear()
+        self._lc_go.set()
+        await self._lc_parked.wait()
+
+    async def _next_step(self) -> None:
+        """Lifecycle side: wait one step of the vehicle clock (lockstep: the next turn;
+        otherwise 20 ms of wall time)."""
+        if not (self.ac.lockstep and self._lc_running):
+            await asyncio.sleep(0.02)
+            return
+        self._lc_go.clear()
+        self._lc_parked.set()
+        await self._lc_go.wait()
+
+    def _steps_of(self, seconds: float) -> int:
+        return max(1, int(math.ceil(seconds / self.cfg.kin.dt_s)))
+
+    async def _link_op(self, coro) -> None:
+        """A link operation that takes steps, on a link without the split command/wait
+        (the tests' fakes): run it beside, watched once per step."""
+        task = asyncio.ensure_future(coro)
+        for _ in range(3):
+            await asyncio.sleep(0)
+        while not task.done():
+            await self._next_step()
+        task.result()
+
+    async def _wait_steps_for(self, pred, seconds: float, what: str) -> None:
+        for _ in range(self._steps_of(seconds)):
+            if pred():
+                return
+            await self._next_step()
+        if not pred():
+            raise TimeoutError(f"timed out after {seconds:g} s (vehicle clock) waiting for {what}")
 
     async def _watch_stop(self, stop: asyncio.Event) -> None:
         await stop.wait()
         self.stop()
 
     async def _wait_start(self) -> None:
-        """Every expected (else present) agent airborne and ready, or the barrier times out."""
+        """Every expected (else present) agent airborne and ready, or the barrier times out
+        (lockstep: ``start_barrier_s`` of the vehicle clock)."""
+        if self.ac.lockstep and self._lc_running:
+            n = self._steps_of(self.ac.start_barrier_s) if self.ac.start_barrier_s > 0 else 0
+            for k in range(n + 1):
+                want = set(self.ac.expected_ids or self.bus.present) - {self.ac.uav_id}
+                if self.done.is_set() or want <= self.ready_ids:
+                    return
+                if k == n:
+                    break
+                await self._next_step()
+            log.warning("uav %d: starting without %s", self.ac.uav_id, sorted(want - self.ready_ids))
+            return
         deadline = time.monotonic() + self.ac.start_barrier_s
         while not self.done.is_set():
             want = set(self.ac.expected_ids or self.bus.present) - {self.ac.uav_id}
@@ -570,6 +693,10 @@ class Agent:
         loop, the link watchdog, the stop watcher and any offboard re-engage run as
         children of one TaskGroup, all ended before this returns."""
         landed = False
+        if self.ac.lockstep:
+            self._lc_running = True
+            if hasattr(self.link, "stream_enabled"):
+                self.link.stream_enabled = False  # every step is answered by the agent itself
         self.pub = self.bus.declare_vehicle(self.ac.uav_id)
         self.bus.add_state_listener(self.on_sample)
         self.bus.add_presence_listener(self.on_presence)
@@ -581,7 +708,7 @@ class Agent:
                 if stop is not None:
                     self._spawn(self._watch_stop(stop), "stop")
                 try:
-                    landed = await self._lifecycle()
+                    landed = await (self._lifecycle_lockstep() if self._lc_running else self._lifecycle())
                 except Exception as exc:
                     self.error = f"{type(exc).__name__}: {exc}"
                     log.error("uav %d: %s", self.ac.uav_id, self.error)
@@ -629,6 +756,69 @@ class Agent:
             self.flying = False
             await self._land()
         return True
+
+    async def _lifecycle_lockstep(self) -> bool:
+        """:meth:`_lifecycle` on the vehicle clock: every command in a step's turn, every
+        wait in steps (see the module docstring)."""
+        link = self.link
+        try:
+            await link.wait_heartbeat()
+            if self.done.is_set():
+                return False
+            rejoin = await self._airborne_already()
+            if not rejoin:
+                await self._next_step()  # the first turn: step 0 for a swarm started together
+                await link.arm()
+            try:
+                if not rejoin:
+                    await self._takeoff_steps()
+                self.flags |= Flags.READY
+                if not rejoin:
+                    await self._next_step()  # READY goes out with the next sample
+                    await self._wait_start()
+                if not self.done.is_set():
+                    self._rejoining = rejoin
+                    self.flying = True
+                    await link.start_offboard()
+                    if rejoin:
+                        self._event("rejoined", "")
+                    while not self.done.is_set():
+                        await self._next_step()
+                        if self._recover_pending and not self.done.is_set():
+                            self._recover_pending = False
+                            await self._recover()
+            finally:
+                self.flying = False
+                await self._land_steps()
+            return True
+        finally:
+            self._lc_over = True
+            self._lc_parked.set()
+
+    async def _takeoff_steps(self) -> None:
+        alt = self.mission.takeoff_alt_m
+        cmd = getattr(self.link, "takeoff_command", None)
+        if cmd is None:
+            await self._link_op(self.link.takeoff(alt))
+            return
+        await cmd(alt)
+        await self._wait_steps_for(lambda: self.link.reached_altitude(alt), 30.0, f"altitude {alt} m")
+
+    async def _land_steps(self) -> None:
+        link = self.link
+        if not link.armed:
+            log.info("uav %d: vehicle disarmed on the ground: not landing", self.ac.uav_id)
+            return
+        try:
+            await link.hold()
+        except Exception as exc:
+            log.warning("uav %d: hold failed: %s", self.ac.uav_id, exc)
+        cmd = getattr(link, "land_command", None)
+        if cmd is None:
+            await self._link_op(link.land())
+            return
+        await cmd()
+        await self._wait_steps_for(lambda: not link.armed, 60.0, "landed and disarmed")
 
     async def _land(self) -> None:
         """Hold, then land and disarm; nothing when the vehicle is disarmed on the ground."""
