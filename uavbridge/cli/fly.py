@@ -37,7 +37,7 @@ from uavbridge.cli import args as A
 from uavbridge.config import Config
 from uavbridge.flight import (DEFAULT_SCENARIO, ControllerSpec, FlightPlan, fly, fresh_swarm_name, plan_flight,
                               print_summary, succeeded)
-from uavbridge.flight.plan import AUTOPILOTS
+from uavbridge.flight.plan import AUTOPILOTS, with_vehicles
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep", action="store_true", help="lockstep clock: deterministic, as fast as the agents (the default)")
     p.add_argument("--speed", type=float, default=None, metavar="X",
                    help="real time x X (without --lockstep); with --lockstep, the speed of takeoff/landing")
+    p.add_argument("--vehicles", type=int, default=None, metavar="N",
+                   help="fly the scenario with N vehicles (2..250): a wedge, leader 1 at its apex, every follower "
+                        "observing it, follower edges chained 2-3-..-N (default: the scenario's own formation)")
     p.add_argument("--plot", metavar="FILE", help="flight PNG (default LOG/flight.png)")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")
     p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
@@ -68,7 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def plan_from_args(args: argparse.Namespace) -> FlightPlan:
     """The flight of `uavbridge fly` ARGS, every flag checked (a bad one: UserError)."""
     cfg = Config()
-    sc = A.load_one_scenario(args.scenario)
+    sc = with_vehicles(A.load_one_scenario(args.scenario), args.vehicles)
     faults = A.fault_config(args)
     name = A.controller_name(args)
     # built now: a bad policy is refused before anything starts

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from uavbridge.config import Config
@@ -71,6 +71,34 @@ class FlightPlan:
     @property
     def deployment(self) -> str:
         return "processes" if self.processes else "one-process"
+
+
+#: ``--vehicles N``: the wedge's spacing, m (mission frame: x along start->goal, y right)
+WEDGE_SPACING_M = 12.0
+
+
+def wedge_formation(n: int, spacing_m: float = WEDGE_SPACING_M) -> dict:
+    """A scenario ``formation`` of ``n`` vehicles (2..250): leader 1 at the apex; rank r
+    behind it holds 2r+1 followers across, filled in order (so the wedge stays compact at
+    48); every follower observes the leader; follower edges chain 2-3-...-n."""
+    if not 2 <= n <= 250:
+        raise UserError("--vehicles must be in 2..250 (MAVLink system ids)")
+    offsets = [[0.0, 0.0]]
+    r = 1
+    while len(offsets) < n:
+        for j in sorted(range(-r, r + 1), key=lambda j: (abs(j), j)):
+            if len(offsets) < n:
+                offsets.append([-spacing_m * r, spacing_m * j])
+        r += 1
+    return {"offsets": offsets, "leader_id": 1, "observes_leader": list(range(2, n + 1)),
+            "edges": [[i, i + 1] for i in range(2, n)], "offsets_frame": "mission"}
+
+
+def with_vehicles(sc: Scenario, n: int | None) -> Scenario:
+    """``sc`` flown by a :func:`wedge_formation` of ``n`` vehicles (None: as it is)."""
+    if n is None:
+        return sc
+    return replace(sc, formation=wedge_formation(n))
 
 
 def fresh_swarm_name() -> str:
