@@ -255,7 +255,10 @@ class SitlServer:
         #: lockstep attachment per sysid (see the module docstring)
         self.attachment: dict[int, str] = {v.sysid: LOCK_EXPECTED if v.sysid <= cfg.lockstep_expect else LOCK_FREE
                                            for v in self.vehicles}
-        self._answered: dict[int, int] = {}  # sysid -> stamp of its latest answer for the current step
+        self._answered: dict[int, int] = {}
+        self._active_at_emit: set[int] = set()  # legacy gating (lockstep_expect == 0)
+        #: detached by the watchdog, not gated as a legacy active vehicle until it answers again
+        self._straggling: set[int] = set()  # sysid -> stamp of its latest answer for the current step
         self._was_armed: dict[int, bool] = {v.sysid: False for v in self.vehicles}
         self._was_crashed: dict[int, bool] = {v.sysid: False for v in self.vehicles}
         self._swarm_started = False
@@ -390,8 +393,16 @@ class SitlServer:
         return [v for v in self.vehicles if v.under_setpoint_control(self.now_s)]
 
     def gated(self) -> list[int]:
-        """Lockstep: the sysids the world waits for (expected or attached)."""
-        return [i for i, st in self.attachment.items() if st in (LOCK_EXPECTED, LOCK_ATTACHED)]
+        """Lockstep: the sysids the world waits for (expected or attached; without
+        ``lockstep_expect``, also a legacy client's vehicle that was under setpoint control
+        when this step's telemetry went out and still is)."""
+        out = [i for i, st in self.attachment.items() if st in (LOCK_EXPECTED, LOCK_ATTACHED)]
+        if self.cfg.lockstep_expect == 0 and self._active_at_emit:
+            now = self.now_s
+            out += [v.sysid for v in self.vehicles if v.sysid in self._active_at_emit and v.sysid not in out
+                    and v.sysid not in self._straggling and self.attachment[v.sysid] == LOCK_FREE
+                    and v.under_setpoint_control(now)]
+        return out
 
     def _missing(self) -> list[int]:
         want = self.time_boot_ms
@@ -464,6 +475,7 @@ class SitlServer:
                     log.error("lockstep: vehicle %d did not answer step %d within %.0f s (watchdog): detached; its "
                               "setpoint-loss failsafe takes over", sysid, self.step_index, self.cfg.lockstep_grace_s)
                     self._set_attachment(sysid, LOCK_FREE, "watchdog")
+                    self._straggling.add(sysid)
                 return
             self._setpoint_event.clear()
             try:
@@ -552,11 +564,14 @@ class SitlServer:
         (with a HEARTBEAT first), for a lockstep step still waiting for their answers."""
         k = self.step_index
         lock = self.cfg.clock == LOCKSTEP
+        if resend is None and lock and self.cfg.lockstep_expect == 0:
+            self._active_at_emit = {v.sysid for v in self._active()}
         for i, (api, gcs) in enumerate(self.links):
             if resend is not None:
                 if self.vehicles[i].sysid not in resend:
                     continue
-                self._send_heartbeat(api)
+                if self.attachment[self.vehicles[i].sysid] == LOCK_EXPECTED:
+                    self._send_heartbeat(api)  # an agent starting: it waits for one
             else:
                 self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
             for link in (api, gcs):
@@ -883,6 +898,7 @@ class SitlServer:
             # the answer to this step (whatever the mode: outside OFFBOARD/GUIDED it is not flown)
             st = self.attachment[v.sysid]
             if st != LOCK_BLOCKED:
+                self._straggling.discard(v.sysid)
                 self._answered[v.sysid] = lock_ms
                 if st != LOCK_ATTACHED:
                     self._set_attachment(v.sysid, LOCK_ATTACHED, f"answered step {self.step_index}")

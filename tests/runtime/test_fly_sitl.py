@@ -89,3 +89,40 @@ def test_bad_flags_are_one_line(tmp_path, flags, msg):
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
     assert len(lines) == 1 and msg in lines[0] and "Traceback" not in p.stderr
+
+
+def _fly_library(tmp_path: Path, name: str) -> tuple[dict, dict[int, list]]:
+    """`several` in lockstep through the library (uavbridge.flight): the summary and each
+    agent's logged positions."""
+    from uavbridge.flight import ControllerSpec, fly as fly_plan, plan_flight
+    from uavbridge.leader import ApfController
+    from uavbridge.config import Config
+    from uavbridge.scenario import builtin
+
+    cfg = Config()
+    ctl = ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)
+    plan = plan_flight(builtin("several"), ctl, ControllerSpec("apf"), cfg=cfg, log_dir=tmp_path / name,
+                       status=False, plot=False)
+    s = fly_plan(plan)
+    pos = {i: json.loads((tmp_path / name / f"agent_{i}.json").read_text())["log"]["pos_m"] for i in range(1, 7)}
+    return s, pos
+
+
+@pytest.mark.timeout(200)
+def test_lockstep_flight_is_bit_identical_under_cpu_load(tmp_path):
+    """The same lockstep flight, quiet and with a CPU-bound process beside it: same steps,
+    same logged positions of every vehicle to the bit (the agents are the clock from
+    power-on to disarm; no wall-clock grace decides anything)."""
+    quiet, pos_quiet = _fly_library(tmp_path, "quiet")
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        loaded, pos_loaded = _fly_library(tmp_path, "loaded")
+    finally:
+        hog.kill()
+        hog.wait()
+    assert quiet["outcome"] == loaded["outcome"] == "success"
+    assert quiet["steps"] == loaded["steps"]
+    assert quiet["final_rmse_m"] == loaded["final_rmse_m"] and quiet["max_rmse_m"] == loaded["max_rmse_m"]
+    for i in pos_quiet:
+        assert pos_quiet[i] == pos_loaded[i], f"vehicle {i} flew differently under load"
+    assert quiet["sync_timeouts"] == loaded["sync_timeouts"] == 0

@@ -117,9 +117,9 @@ async def test_lockstep_straggler_costs_one_grace_period(sitl_factory):
         await _wait(lambda: srv.vehicles[1].mode == "hold", 10, "vehicle 2 holds")
         # the agent comes back: it is waited for again, and no step times out
         tasks[1] = asyncio.create_task(_agent(links[1], (0.5, 0.0)))
-        await _wait(lambda: not srv._stragglers, 5, "straggler back")
+        await _wait(lambda: 2 not in srv._straggling, 5, "straggler back")
         await links[1].start_offboard()
-        await _wait(lambda: 2 in srv._gate, 5, "vehicle 2 gated again")
+        await _wait(lambda: 2 in srv.gated(), 5, "vehicle 2 gated again")
         k2 = srv.step_index
         await _wait(lambda: srv.step_index >= k2 + 20, 20, "20 steps after the return")
         assert srv.lockstep_timeouts == 1 and srv.stats()["lockstep_stragglers"] == 1
@@ -147,13 +147,13 @@ def test_reboot_of_a_gated_vehicle_does_not_stall_lockstep():
         v.on_setpoint(Setpoint((1.0, 0.0), False, 0.0, None, srv.time_boot_ms), srv.now_s, srv.time_boot_ms)
         assert v.set_mode_by_name("offboard", srv.now_s) == M.MAV_RESULT_ACCEPTED
     srv.step()
-    srv._gate = {v.sysid for v in srv._active()}
-    assert srv._gate == {1, 2} and not srv._lockstep_ready()
-    v1 = srv.vehicles[0]
-    v1.on_setpoint(Setpoint((1.0, 0.0), False, 0.0, None, srv.time_boot_ms), srv.now_s, srv.time_boot_ms)
-    assert not srv._lockstep_ready()  # still waiting for vehicle 2
+    for v in srv.vehicles:  # both agents answer: attached
+        srv.attachment[v.sysid] = "attached"
+    assert set(srv.gated()) == {1, 2} and srv._missing() == [1, 2]
+    srv._answered[1] = srv.time_boot_ms  # vehicle 1's answer for this step
+    assert srv._missing() == [2]  # still waiting for vehicle 2
     srv.restart_vehicle(2)
-    assert srv._lockstep_ready() and 2 not in srv._gate  # a rebooted vehicle is not waited for
+    assert not srv._missing() and 2 not in srv.gated()  # a rebooted vehicle is not waited for
     srv.step()
     assert srv.vehicles[1].system_status() == M.MAV_STATE_BOOT
     for _ in range(10):
