@@ -96,7 +96,15 @@ class InProcessSwarm:
         link = self.links.get(e.uav)
         if link is None:
             raise RuntimeError(f"the link of vehicle {e.uav} is not open")
+        gcs = self.flight.gcs if self.flight.plan.lockstep else None
+        if gcs is not None:
+            # lockstep: the world does not wait for a vehicle whose link is out (its own
+            # failsafe flies meanwhile); its agent is expected again when the link is back
+            await gcs.lockstep_detach(e.uav)
         link.silence(float(e.arg_s))
+        if gcs is not None:
+            await asyncio.sleep(float(e.arg_s))
+            await gcs.lockstep_expect(e.uav)
         return f"link of vehicle {e.uav} silent for {e.arg_s:g} s"
 
     async def fly(self, base: int) -> float:

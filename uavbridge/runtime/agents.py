@@ -245,9 +245,12 @@ class Agent:
         self._apply(self.sup.on_presence(uav_id, present, self.active), self.steps)
 
     def _sync_ids(self) -> set[int]:
-        """Lockstep: whose sample each step waits for: every present agent, and every
-        expected one not seen leaving (it is starting: the SITL waits for it too)."""
-        ids = set(self.bus.present) | (set(self.ac.expected_ids) - self._left)
+        """Lockstep: whose sample each step waits for: every present agent heard at least
+        once (a restarted agent cannot hear the samples sent before it joined), and every
+        expected one not yet present nor seen leaving (it is starting: the SITL waits for
+        it too)."""
+        present = set(self.bus.present)
+        ids = (present & self.heard_ever) | (set(self.ac.expected_ids) - self._left - present)
         return ids - {self.ac.uav_id} - self.laggards
 
     async def _sync(self, stamp_ms: int) -> None:
@@ -779,7 +782,17 @@ class Agent:
                 if not self.done.is_set():
                     self._rejoining = rejoin
                     self.flying = True
-                    await link.start_offboard()
+                    for attempt in range(5 if rejoin else 1):
+                        try:
+                            await link.start_offboard()
+                            break
+                        except Exception as exc:  # noqa: BLE001
+                            # rejoining: PX4 wants a live setpoint stream first, which our
+                            # answers of the next steps are
+                            if attempt == 4 or not rejoin:
+                                raise
+                            log.info("uav %d: offboard at rejoin (try %d): %s", self.ac.uav_id, attempt + 1, exc)
+                            await self._next_step()
                     if rejoin:
                         self._event("rejoined", "")
                     while not self.done.is_set():
