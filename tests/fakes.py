@@ -86,7 +86,9 @@ class FakeLink:
         self.mode_on_request: str | None = None  # what a HEARTBEAT request reveals
         self.offboard_failures = 0  # start_offboard raises this many times first
         self.closed = False
+        self.stream_enabled = True  # (a Link member; the fake has no streamer of its own)
         self._queue: asyncio.Queue = asyncio.Queue()
+        self._beside: set[asyncio.Task] = set()
 
     @property
     def setpoint(self) -> Setpoint:
@@ -147,6 +149,43 @@ class FakeLink:
             await self.vehicle.wait_steps(3)
         self.down_m = -alt_m
         self.mode = "hold"
+
+    def _after_steps(self, n: int, then) -> None:
+        """``then()`` once the fake vehicle advanced ``n`` steps (at once without one)."""
+        if self.vehicle is None:
+            then()
+            return
+
+        async def later():
+            await self.vehicle.wait_steps(n)
+            then()
+        task = asyncio.get_running_loop().create_task(later())
+        self._beside.add(task)
+        task.add_done_callback(self._beside.discard)
+
+    async def takeoff_command(self, alt_m: float, timeout_s: float = 30.0) -> None:
+        """The take-off, accepted: the climb takes 3 steps of the fake vehicle."""
+        self.calls.append("takeoff")
+        self.mode = "takeoff"
+
+        def climbed():
+            self.down_m = -alt_m
+            self.mode = "hold"
+        self._after_steps(3, climbed)
+
+    def reached_altitude(self, alt_m: float) -> bool:
+        return -self.down_m >= alt_m - 0.3
+
+    async def land_command(self, timeout_s: float = 60.0) -> None:
+        """The landing, accepted: down and disarmed 2 steps of the fake vehicle later."""
+        self.calls.append("land")
+        self.mode = "land"
+
+        def down():
+            self.down_m = 0.0
+            self.armed = False
+            self.landed = True
+        self._after_steps(2, down)
 
     async def start_offboard(self, timeout_s: float = 5.0) -> None:
         self.calls.append("start_offboard")

@@ -645,16 +645,6 @@ class Agent:
     def _steps_of(self, seconds: float) -> int:
         return max(1, int(math.ceil(seconds / self.cfg.kin.dt_s)))
 
-    async def _link_op(self, coro) -> None:
-        """A link operation that takes steps, on a link without the split command/wait
-        (the tests' fakes): run it beside, watched once per step."""
-        task = asyncio.ensure_future(coro)
-        for _ in range(3):
-            await asyncio.sleep(0)
-        while not task.done():
-            await self._next_step()
-        task.result()
-
     async def _wait_steps_for(self, pred, seconds: float, what: str) -> None:
         for _ in range(self._steps_of(seconds)):
             if pred():
@@ -698,8 +688,7 @@ class Agent:
         landed = False
         if self.ac.lockstep:
             self._lc_running = True
-            if hasattr(self.link, "stream_enabled"):
-                self.link.stream_enabled = False  # every step is answered by the agent itself
+            self.link.stream_enabled = False  # every step is answered by the agent itself
         self.pub = self.bus.declare_vehicle(self.ac.uav_id)
         self.bus.add_state_listener(self.on_sample)
         self.bus.add_presence_listener(self.on_presence)
@@ -810,11 +799,7 @@ class Agent:
 
     async def _takeoff_steps(self) -> None:
         alt = self.mission.takeoff_alt_m
-        cmd = getattr(self.link, "takeoff_command", None)
-        if cmd is None:
-            await self._link_op(self.link.takeoff(alt))
-            return
-        await cmd(alt)
+        await self.link.takeoff_command(alt)
         await self._wait_steps_for(lambda: self.link.reached_altitude(alt), 30.0, f"altitude {alt} m")
 
     async def _land_steps(self) -> None:
@@ -826,11 +811,7 @@ class Agent:
             await link.hold()
         except Exception as exc:
             log.warning("uav %d: hold failed: %s", self.ac.uav_id, exc)
-        cmd = getattr(link, "land_command", None)
-        if cmd is None:
-            await self._link_op(link.land())
-            return
-        await cmd()
+        await link.land_command()
         await self._wait_steps_for(lambda: not link.armed, 60.0, "landed and disarmed")
 
     async def _land(self) -> None:
