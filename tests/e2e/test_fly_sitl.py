@@ -94,14 +94,17 @@ def test_bad_flags_are_one_line(tmp_path, flags, msg):
 def _fly_library(tmp_path: Path, name: str) -> tuple[dict, dict[int, list]]:
     """`several` in lockstep through the library (uavbridge.flight): the summary and each
     agent's logged positions."""
-    from uavbridge.flight import ControllerSpec, fly as fly_plan, plan_flight
-    from uavbridge.leader import ApfController
+    from uavbridge.cli import args as A
     from uavbridge.config import Config
+    from uavbridge.flight import ControllerSpec, fly as fly_plan, plan_flight
     from uavbridge.scenario import builtin
 
     cfg = Config()
-    ctl = ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)
-    plan = plan_flight(builtin("several"), ctl, ControllerSpec("apf"), cfg=cfg, log_dir=tmp_path / name,
+    # the flight's default controller (plain APF with its default gains ends in a local
+    # minimum of `several`: a timeout, the same one quiet and loaded)
+    ctl_name = A.default_controller()
+    ctl = A.make_onboard_controller(ctl_name, None, None, None, cfg)
+    plan = plan_flight(builtin("several"), ctl, ControllerSpec(ctl_name), cfg=cfg, log_dir=tmp_path / name,
                        status=False, plot=False)
     s = fly_plan(plan)
     pos = {i: json.loads((tmp_path / name / f"agent_{i}.json").read_text())["log"]["pos_m"] for i in range(1, 7)}
