@@ -36,6 +36,14 @@ attach/answer protocol, from power-on to disarm:
   COMMAND_LONG, param1 0 = the agent is gone (``blocked``), 1 = an agent is coming for
   this vehicle (``expected``: the world waits for its first answer), sent by the flight's
   ground station (GCS link) when it sees an agent process exit or restarts one.
+* A link outage on the vehicle clock (the ``silence`` drill): :data:`MAV_CMD_LOCKSTEP`
+  param1 2, param2 = first step K, param3 = N steps (only for a step still to come, K >
+  the current one: else FAILED). For steps K..K+N-1 the vehicle's API link is silent in
+  both directions (nothing sent, every datagram received dropped: ``stats()
+  ["silenced_tx"]`` / ``["silenced_rx"]``) and the world does not wait for that vehicle;
+  at step K+N its telemetry goes out again and the world waits for its answer as before
+  (its attachment is kept), so the outage, the flight stack's setpoint-loss failsafe it
+  causes and the agent's re-engage are all on the vehicle clock: reproducible.
 * Liveness is this knowledge, not a grace: the only wall clock is a long watchdog
   (``lockstep_grace_s``, 30 s by default) after which the vehicles that did not answer are
   reported (log error, ``stats()["lockstep_timeouts"]`` per stalled step and
@@ -112,9 +120,12 @@ MAX_MSG_ID = 0xFFFFFF
 MAX_INTERVAL_US = 1e10
 #: lockstep attachment command (COMMAND_LONG, any link): param1 0 = the vehicle's agent is
 #: gone (detach, blocked until armed again or expected), 1 = expect an agent (the world
-#: waits for its first answer)
+#: waits for its first answer), 2 = silence its API link for param3 steps from step param2
 MAV_CMD_LOCKSTEP = mavlink2.MAV_CMD_USER_1
 LOCK_FREE, LOCK_EXPECTED, LOCK_ATTACHED, LOCK_BLOCKED = "free", "expected", "attached", "blocked"
+LOCK_GONE, LOCK_EXPECT, LOCK_SILENCE = 0, 1, 2  # MAV_CMD_LOCKSTEP param1
+#: the longest scheduled API-link outage, steps
+MAX_SILENCE_STEPS = 10_000
 #: lockstep: a waiting step's telemetry is re-sent this often (wall s) to who has not answered
 REEMIT_S = 0.25
 
@@ -191,6 +202,9 @@ class VehicleLink:
     def _sendto(self, data: bytes) -> None:
         if self.transport is None or self.transport.is_closing():
             return
+        if self.kind == "api" and self.server.silenced(self.vehicle.sysid):
+            self.server.silenced_tx += 1
+            return
         self.transport.sendto(data, self.dest)
         self.tx_packets += 1
         if self.reply_to is not None and self.reply_to != self.dest:
@@ -220,6 +234,9 @@ class VehicleLink:
             self.set_rate(name, hz, dt)
 
     def on_datagram(self, data: bytes, addr) -> None:
+        if self.kind == "api" and self.server.silenced(self.vehicle.sysid):
+            self.server.silenced_rx += 1
+            return
         msgs = P.parse_datagram(self.mav, data, self.rx)
         if msgs and tuple(addr[:2]) != self.dest and (self.mav.signing.secret_key is None
                                                       or any(m.get_signed() for m in msgs)):
@@ -246,6 +263,8 @@ class SitlServer:
         self.physics = Physics(scenario, n, cfg.model, hold_movers=cfg.clock == LOCKSTEP)
         self.vehicles = [Vehicle(i + 1, cfg.autopilot, (float(self.state[i, 0]), float(self.state[i, 1])))
                          for i in range(n)]
+        for v in self.vehicles:
+            v.lockstep = cfg.clock == LOCKSTEP
         self.links: list[tuple[VehicleLink, VehicleLink | None]] = []
         self.step_index = 0
         self._stop = asyncio.Event()
@@ -270,6 +289,10 @@ class SitlServer:
         self.lockstep_timeouts = 0  # steps that waited a whole watchdog period
         self.lockstep_stragglers = 0  # vehicles detached by the watchdog
         self.lockstep_detaches = 0  # vehicles detached by disarm / crash / reboot / command
+        #: scheduled API-link outages: sysid -> (first step, first step after)
+        self.silences: dict[int, tuple[int, int]] = {}
+        self.silenced_tx = 0  # datagrams not sent on a silenced API link
+        self.silenced_rx = 0  # datagrams dropped from a silenced API link
         self.started_wall = time.monotonic()
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
 
@@ -369,6 +392,8 @@ class SitlServer:
         out["lockstep_timeouts"] = self.lockstep_timeouts
         out["lockstep_stragglers"] = self.lockstep_stragglers
         out["lockstep_detaches"] = self.lockstep_detaches
+        out["silenced_tx"] = self.silenced_tx
+        out["silenced_rx"] = self.silenced_rx
         out["sim_time_s"] = round(self.now_s, 3)
         return out
 
@@ -396,13 +421,19 @@ class SitlServer:
         """Lockstep: the sysids the world waits for (expected or attached; without
         ``lockstep_expect``, also a legacy client's vehicle that was under setpoint control
         when this step's telemetry went out and still is)."""
-        out = [i for i, st in self.attachment.items() if st in (LOCK_EXPECTED, LOCK_ATTACHED)]
+        out = [i for i, st in self.attachment.items() if st in (LOCK_EXPECTED, LOCK_ATTACHED)
+               and not self.silenced(i)]
         if self.cfg.lockstep_expect == 0 and self._active_at_emit:
             now = self.now_s
             out += [v.sysid for v in self.vehicles if v.sysid in self._active_at_emit and v.sysid not in out
                     and v.sysid not in self._straggling and self.attachment[v.sysid] == LOCK_FREE
                     and v.under_setpoint_control(now)]
         return out
+
+    def silenced(self, sysid: int) -> bool:
+        """Vehicle ``sysid``'s API link is in a scheduled outage at this step."""
+        span = self.silences.get(sysid)
+        return span is not None and span[0] <= self.step_index < span[1]
 
     def _missing(self) -> list[int]:
         want = self.time_boot_ms
@@ -573,6 +604,9 @@ class SitlServer:
                 if self.attachment[self.vehicles[i].sysid] == LOCK_EXPECTED:
                     self._send_heartbeat(api)  # an agent starting: it waits for one
             else:
+                sysid = self.vehicles[i].sysid
+                if self.silences.get(sysid, (0, -1))[1] == k:
+                    self._hb_state.pop(sysid, None)  # the outage is over: the state now, first
                 self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
             for link in (api, gcs):
                 if link is None or (resend is not None and link.kind != "api"):
@@ -797,10 +831,23 @@ class SitlServer:
         if cmd == mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
             return self._reboot_command(v, fin)
         if cmd == MAV_CMD_LOCKSTEP:
-            action = P.integral(fin[0], 0, 1)
+            action = P.integral(fin[0], 0, 2)
             if action is None:
                 return DENIED
-            if action == 0:
+            if action == LOCK_SILENCE:
+                first = P.integral(fin[1], 0, 2**31 - 1)
+                n = P.integral(fin[2], 1, MAX_SILENCE_STEPS)
+                if first is None or n is None:
+                    return DENIED
+                if first <= self.step_index:
+                    # its telemetry is already out: the outage would not start where asked
+                    log.warning("lockstep: silence of vehicle %d from step %d refused at step %d (too late)",
+                                v.sysid, first, self.step_index)
+                    return FAILED
+                self.silences[v.sysid] = (first, first + n)
+                log.info("lockstep: vehicle %d API link silent for steps %d..%d", v.sysid, first, first + n - 1)
+                return ACCEPTED
+            if action == LOCK_GONE:
                 self._set_attachment(v.sysid, LOCK_BLOCKED, "agent gone")
             else:
                 self._answered.pop(v.sysid, None)

@@ -6,7 +6,7 @@ Personalities (``px4`` | ``ardupilot``):
 
 * PX4: modes by custom main/sub mode; OFFBOARD is refused unless a setpoint stream is
   alive (a setpoint within ``OFFBOARD_STREAM_ALIVE_S`` of simulated or wall time, so a
-  2 Hz+ stream qualifies at any ``--speed``); setpoints fly only in OFFBOARD;
+  2 Hz+ stream qualifies at any ``--speed``; in lockstep of simulated time only); setpoints fly only in OFFBOARD;
   offboard loss (no setpoint for COM_OF_LOSS_T, default 1.0 s) -> Hold. Takeoff param7
   is AMSL (NaN -> MIS_TAKEOFF_ALT); after takeoff the vehicle holds.
 * ArduCopter: GUIDED 4, LOITER 5, BRAKE 17, LAND 9; setpoints outside GUIDED are ignored
@@ -90,6 +90,9 @@ class Vehicle:
         self.home_xy_m = home_xy_m
         self.setpoint: Setpoint | None = None
         self.locked_step_ms: int | None = None  # lockstep: stamp already accepted for this step
+        #: lockstep (set by the server): PX4's OFFBOARD entry check is on simulated time only
+        #: (the wall-clock alternative would make it depend on the machine's speed)
+        self.lockstep = False
         self._power_on(0.0)
         self.booting_until_s: float | None = None  # set by a reboot: MAV_STATE_BOOT until then
         self.statustext: list[tuple[int, str]] = []
@@ -179,7 +182,7 @@ class Vehicle:
             return ACCEPTED
         if self.personality == P.PX4 and name == "offboard":
             alive = (now_s - self.last_setpoint_s <= OFFBOARD_STREAM_ALIVE_S
-                     or time.monotonic() - self.last_setpoint_wall <= OFFBOARD_STREAM_ALIVE_S)
+                     or (not self.lockstep and time.monotonic() - self.last_setpoint_wall <= OFFBOARD_STREAM_ALIVE_S))
             if self.setpoint is None or not alive:
                 self.text(mavlink2.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
                 return TEMP_REJECTED

@@ -1,11 +1,14 @@
-"""Fault matrix, drill rows (`uavbridge fly --chaos`, lockstep except the wall-clock link
-silence): a follower agent killed and restarted, the leader agent killed, one vehicle's
+"""Fault matrix, drill rows (`uavbridge fly --chaos`, all in lockstep, the link silence
+too: 20 steps of the vehicle clock): a follower agent killed and restarted, the leader agent killed, one vehicle's
 MAVLink link silenced for 2 s, a vehicle rebooted, a vehicle collision. Each: a defined end
 state, everyone on the ground, no inter-vehicle collision, no follower step on a stale
 leader state, and the row's own story in the agents' events."""
 
+from pathlib import Path
+
 import pytest
 
+from logs_helpers import sitl_stats
 from matrix_helpers import assert_row_basics, fly_row
 
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(600)]
@@ -46,7 +49,10 @@ def test_link_silenced_failsafe_holds_agent_re_engages(tmp_path):
     ev = names(summary, 2)
     order = [e for e in ev if e in ("link_silent", "link_back", "failsafe", "failsafe_recovered")]
     assert order == ["link_silent", "link_back", "failsafe", "failsafe_recovered"]
-    assert summary["link_stats"]["2"]["silenced_rx"] > 0
+    # lockstep: the SITL silenced vehicle 2's API link for 20 steps of the vehicle clock
+    assert sitl_stats(Path(res.log_dir))["silenced_tx"] > 0
+    silent = [e for e in summary["events"]["2"] if e[1] == "link_silent"]
+    assert len(silent) == 1 and "2100 ms (vehicle clock)" in silent[0][2], silent
     assert summary["outcomes"]["2"] == "leader_done" and summary["outcome"] == "success"
 
 

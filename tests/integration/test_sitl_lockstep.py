@@ -146,3 +146,33 @@ async def test_lockstep_swarm_is_deterministic(sitl_factory):
     assert moved.min() > 20  # every vehicle flew
     first_move = [int(np.argmax(np.linalg.norm(a[:, i, :2] - a[0, i, :2], axis=-1) > 0)) for i in range(3)]
     assert len(set(first_move)) == 1, f"vehicles started at steps {first_move}"
+
+
+def test_scheduled_silence_is_on_the_vehicle_clock():
+    """MAV_CMD_LOCKSTEP param1 2: vehicle 2's API link is silent (not waited for, nothing
+    sent, nothing taken) for exactly the N steps from step K; a step already out is refused."""
+    from pymavlink.dialects.v20 import common as M
+
+    from sim_sitl.config import SitlConfig
+    from sim_sitl.server import MAV_CMD_LOCKSTEP, SitlServer
+    from sitl_helpers import open_scenario
+
+    srv = SitlServer(SitlConfig(n_vehicles=2, clock="lockstep", api_port_base=1, gcs_port=None,
+                                lockstep_expect=2), open_scenario())
+    v2 = srv.vehicles[1]
+
+    class _Gcs:  # what _command reads of the link the command came on
+        kind = "gcs"
+
+    for _ in range(5):
+        srv.step()
+    assert srv._command(_Gcs(), v2, MAV_CMD_LOCKSTEP, (2.0, 5.0, 3.0, 0, 0, 0, 0)) == M.MAV_RESULT_FAILED  # too late
+    assert srv._command(_Gcs(), v2, MAV_CMD_LOCKSTEP, (2.0, 7.0, 0.0, 0, 0, 0, 0)) == M.MAV_RESULT_DENIED  # 0 steps
+    assert srv._command(_Gcs(), v2, MAV_CMD_LOCKSTEP, (2.0, 7.0, 3.0, 0, 0, 0, 0)) == M.MAV_RESULT_ACCEPTED
+    seen = []
+    for _ in range(6):
+        srv.step()
+        seen.append((srv.step_index, srv.silenced(2), sorted(srv.gated())))
+    assert seen == [(6, False, [1, 2]), (7, True, [1]), (8, True, [1]), (9, True, [1]), (10, False, [1, 2]),
+                    (11, False, [1, 2])]
+    assert srv.attachment[2] == "expected"  # kept: waited for again from step 10

@@ -107,12 +107,17 @@ class ChaosDrill:
     """Runs :class:`ChaosEvent` actions when the swarm clock reaches their step.
 
     ``actions[name](event) -> detail`` (async); the record of each event is
-    ``{"spec", "at_step", "done", "detail"}`` (``done`` False: never reached, or failed)."""
+    ``{"spec", "at_step", "done", "detail"}`` (``done`` False: never reached, or failed).
+
+    ``ahead``: actions scheduled on the vehicle clock (lockstep: the deployment has the
+    SITL carry them out at the event's step): they run as soon as the swarm clock has its
+    origin, long before their step, and ``at_step`` is the event's own step."""
 
     def __init__(self, events: list[ChaosEvent], clock: SwarmClock,
-                 actions: dict[str, Callable[[ChaosEvent], Awaitable[str]]]):
+                 actions: dict[str, Callable[[ChaosEvent], Awaitable[str]]], ahead: frozenset[str] = frozenset()):
         self.clock = clock
         self.actions = actions
+        self.ahead = ahead
         self.pending = list(events)
         self.records = {e.spec: {"spec": e.spec, "at_step": None, "done": False, "detail": "not reached"}
                         for e in events}
@@ -123,6 +128,10 @@ class ChaosDrill:
         step = self.clock.on_sample(s, recv_ns)
         if step is None:
             return
+        for e in [e for e in self.pending if e.action in self.ahead]:
+            self.pending.remove(e)
+            self.records[e.spec].update(at_step=e.step, detail="scheduled")
+            self.tasks.append(asyncio.ensure_future(self._run(e)))
         while self.pending and self.pending[0].step <= step and self.pending[0].uav not in self._busy:
             e = self.pending.pop(0)
             self.records[e.spec].update(at_step=step, detail="running")

@@ -102,6 +102,12 @@ class GroundStation:
         res = await self.command(sysid, MAV_CMD_LOCKSTEP, (1.0,), timeout_s=2.0)
         return _result_name(res)
 
+    async def lockstep_silence(self, sysid: int, first_step: int, n_steps: int) -> str:
+        """Tell the SITL (lockstep) to silence vehicle ``sysid``'s API link for ``n_steps``
+        steps from step ``first_step`` (param1 2): a link outage on the vehicle clock."""
+        res = await self.command(sysid, MAV_CMD_LOCKSTEP, (2.0, float(first_step), float(n_steps)), timeout_s=2.0)
+        return _result_name(res)
+
     async def land_armed(self, sysids: list[int], timeout_s: float = FINAL_LAND_TIMEOUT_S) -> dict[str, str]:
         """MAV_CMD_NAV_LAND to each vehicle of ``sysids`` still armed, then wait for every
         one to disarm; returns {sysid: "landed"|"not_landed"|"refused:..."|"no_ack"}."""

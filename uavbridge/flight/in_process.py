@@ -93,19 +93,35 @@ class InProcessSwarm:
         return {"silence": self._silence}
 
     async def _silence(self, e: ChaosEvent) -> str:
+        if self.flight.plan.lockstep:
+            return await self._silence_steps(e)
         link = self.links.get(e.uav)
         if link is None:
             raise RuntimeError(f"the link of vehicle {e.uav} is not open")
-        gcs = self.flight.gcs if self.flight.plan.lockstep else None
-        if gcs is not None:
-            # lockstep: the world does not wait for a vehicle whose link is out (its own
-            # failsafe flies meanwhile); its agent is expected again when the link is back
-            await gcs.lockstep_detach(e.uav)
         link.silence(float(e.arg_s))
-        if gcs is not None:
-            await asyncio.sleep(float(e.arg_s))
-            await gcs.lockstep_expect(e.uav)
         return f"link of vehicle {e.uav} silent for {e.arg_s:g} s"
+
+    async def _silence_steps(self, e: ChaosEvent) -> str:
+        """Lockstep: the SITL silences the vehicle's API link for the outage's steps from
+        the event's step of the swarm clock (scheduled ahead: see ChaosDrill ``ahead``);
+        the other agents here do not wait for its samples over those steps."""
+        flight = self.flight
+        clock = flight.clock
+        if flight.gcs is None or clock.k0_ms is None:
+            raise RuntimeError("no ground station or no swarm clock yet")
+        dt_s = flight.plan.cfg.kin.dt_s
+        n = max(1, int(round(float(e.arg_s) / dt_s)))
+        first = clock.k0_ms // clock.dt_ms + e.step
+        first_ms, end_ms = first * clock.dt_ms, (first + n) * clock.dt_ms
+        others = [a for i, a in self.agents.items() if i != e.uav]
+        for a in others:  # before the SITL may start it
+            a.neighbour_outage(e.uav, first_ms, end_ms)
+        res = await flight.gcs.lockstep_silence(e.uav, first, n)
+        if res != "MAV_RESULT_ACCEPTED":
+            for a in others:
+                a.neighbour_outage(e.uav, 0, 0)
+            raise RuntimeError(f"the SITL refused the silence of vehicle {e.uav} from step {first}: {res}")
+        return f"link of vehicle {e.uav} silent for {n} steps from vehicle step {first} ({e.arg_s:g} s)"
 
     async def fly(self, base: int) -> float:
         """Fly every agent here; vehicle i's link listens on UDP ``base + i``. Returns the

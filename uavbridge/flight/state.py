@@ -44,7 +44,9 @@ class Flight:
         """Listen to the swarm clock on ``bus``; with ``--chaos``, run its drill with the
         deployment's ``actions`` (plus the ground station's reboot)."""
         if self.plan.chaos:
-            self.drill = ChaosDrill(self.plan.chaos, self.clock, {**actions, "reboot": self._reboot})
+            # lockstep: a link silence is the SITL's, scheduled at its step of the vehicle clock
+            ahead = frozenset({"silence"}) if self.plan.lockstep else frozenset()
+            self.drill = ChaosDrill(self.plan.chaos, self.clock, {**actions, "reboot": self._reboot}, ahead)
             bus.add_state_listener(self.drill.on_sample)
         else:
             bus.add_state_listener(self.clock.on_sample)

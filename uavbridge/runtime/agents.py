@@ -131,6 +131,7 @@ class Agent:
         self.latest_heard: dict[int, StateSample] = {}
         self.heard_stamp: dict[int, int] = {}  # newest stamp heard per sender (before faults)
         self.laggards: set[int] = set()
+        self._outages: dict[int, tuple[int, int]] = {}  # see neighbour_outage
         self.heard_ever: set[int] = set()
         self.heard_flags: dict[int, tuple[int, Flags]] = {}
         self.drops: collections.Counter[str] = collections.Counter()
@@ -244,14 +245,22 @@ class Agent:
             self._heard_event.set()
         self._apply(self.sup.on_presence(uav_id, present, self.active), self.steps)
 
-    def _sync_ids(self) -> set[int]:
-        """Lockstep: whose sample each step waits for: every present agent heard at least
-        once (a restarted agent cannot hear the samples sent before it joined), and every
-        expected one not yet present nor seen leaving (it is starting: the SITL waits for
-        it too)."""
+    def neighbour_outage(self, uav_id: int, first_ms: int, end_ms: int) -> None:
+        """Lockstep: vehicle ``uav_id``'s link is out for the steps stamped ``first_ms`` up
+        to (not including) ``end_ms`` (a scheduled drill: the SITL silences it, so its agent
+        publishes nothing then): those steps do not wait for its sample."""
+        self._outages[uav_id] = (int(first_ms), int(end_ms))
+        self._heard_event.set()
+
+    def _sync_ids(self, stamp_ms: int) -> set[int]:
+        """Lockstep: whose sample step ``stamp_ms`` waits for: every present agent heard at
+        least once (a restarted agent cannot hear the samples sent before it joined), and
+        every expected one not yet present nor seen leaving (it is starting: the SITL waits
+        for it too); not one whose link is in a scheduled outage at that step."""
         present = set(self.bus.present)
         ids = (present & self.heard_ever) | (set(self.ac.expected_ids) - self._left - present)
-        return ids - {self.ac.uav_id} - self.laggards
+        out = {i for i, (a, b) in self._outages.items() if a <= stamp_ms < b}
+        return ids - {self.ac.uav_id} - self.laggards - out
 
     async def _sync(self, stamp_ms: int) -> None:
         """Lockstep: wait until every present vehicle's sample for ``stamp_ms`` was heard;
@@ -259,7 +268,7 @@ class Agent:
         not waited for until it is heard again)."""
         deadline = time.monotonic() + self.ac.sync_timeout_s
         while True:
-            waiting = sorted(i for i in self._sync_ids() if self.heard_stamp.get(i, -1) < stamp_ms)
+            waiting = sorted(i for i in self._sync_ids(stamp_ms) if self.heard_stamp.get(i, -1) < stamp_ms)
             if not waiting:
                 return
             left = deadline - time.monotonic()
@@ -347,6 +356,10 @@ class Agent:
         control, in lockstep; until then a zero setpoint answers)."""
         in_offboard = tel.mode in OFFBOARD_MODES
         if self.k0_ms is not None:
+            if self.ac.lockstep and self._lc_running:
+                # the mode now: the lifecycle's turn of this step may have re-engaged
+                # offboard after this telemetry (the SITL's HEARTBEAT with it has come)
+                return self.link.mode in OFFBOARD_MODES
             return in_offboard
         if self._vehicle_lost(tel, self.steps):
             return None
@@ -516,8 +529,13 @@ class Agent:
                     await self.link.start_offboard()
                 except Exception as exc:  # noqa: BLE001 - retried, then an outcome
                     log.warning("uav %d: re-engaging offboard (try %d): %s", self.ac.uav_id, attempt, exc)
-                    await asyncio.sleep(0.2)
                     self._apply(self.sup.reengage_failed(attempt, mode), self.steps)
+                    if self.ac.lockstep and self._lc_running:
+                        # the next try one step later: PX4 wants a live setpoint stream
+                        # first, which this step's answer is (the world waits for it)
+                        await self._next_step()
+                    else:
+                        await asyncio.sleep(0.2)
                 else:
                     self._apply(self.sup.reengaged(mode), self.steps)
                     return

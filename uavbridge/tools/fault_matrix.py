@@ -15,9 +15,9 @@ and is judged against the issue's expectations:
   and land ("leader_lost"); the silenced vehicle's failsafe holds and the agent re-engages
   offboard; a rebooted vehicle / a vehicle collision is reported as an outcome.
 
-Faults on the vehicle clock (bus faults, reboot, kill/restart, a collision) fly in
-lockstep (deterministic); the 2 s link silence is on the wall clock and flies in real time
-at ``--speed`` (4 by default). The table goes to stdout (``--markdown``/``--json`` to files),
+Every row flies in lockstep (deterministic), the 2 s link silence too: the SITL
+silences the vehicle's API link for 20 steps of the vehicle clock (``realtime`` rows, a
+wall-clock fault, would fly in real time at ``--speed``, 4 by default). The table goes to stdout (``--markdown``/``--json`` to files),
 progress to stderr.
 """
 
@@ -87,8 +87,7 @@ ROWS: tuple[Row, ...] = (
         expect="rejoin"),
     Row("leader_kill", "leader killed @80", processes=True, chaos="kill:{leader}@80", expect="leader_lost",
         arrive=False),
-    Row("silence", "MAVLink link of 2 silent 2 s @60", chaos="silence:2@60:2.0", realtime=True,
-        expect="failsafe_recovered"),
+    Row("silence", "MAVLink link of 2 silent 2 s @60", chaos="silence:2@60:2.0", expect="failsafe_recovered"),
     Row("reboot", "vehicle 4 rebooted @60", chaos="reboot:4@60", expect="rebooted"),
     Row("collision", "a mover hits a follower", expect="crashed"),
 )
