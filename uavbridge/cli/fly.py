@@ -53,7 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real time x X (without --lockstep); with --lockstep, the speed of takeoff/landing")
     p.add_argument("--vehicles", type=int, default=None, metavar="N",
                    help="fly the scenario with N vehicles (2..250): a wedge, leader 1 at its apex, every follower "
-                        "observing it, follower edges chained 2-3-..-N (default: the scenario's own formation)")
+                        "observing it, follower edges chained 2-3-..-N (default: the scenario's own formation). Measured: "
+                        "`several` as a wedge of 6, 12 or 24 with the shipped td3-apf leader ends out_of_bounds (the "
+                        "leader misses the goal), in the offline simulator too; apf-escape arrives")
     p.add_argument("--plot", metavar="FILE", help="flight PNG (default LOG/flight.png)")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")
     p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
