@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Awaitable, Callable
@@ -26,6 +27,8 @@ from uavbridge.runtime.agents import Agent, AgentConfig, AgentResult
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.runtime.cores import LEADER, Mission
 from uavbridge.runtime.tlog import JsonlWriter, TlogWriter, attach_agent_log
+
+log = logging.getLogger(__name__)
 
 OpenLink = Callable[[int], Awaitable[object]]
 
@@ -90,11 +93,35 @@ class InProcessSwarm:
         return {"silence": self._silence}
 
     async def _silence(self, e: ChaosEvent) -> str:
+        if self.flight.plan.lockstep:
+            return await self._silence_steps(e)
         link = self.links.get(e.uav)
         if link is None:
             raise RuntimeError(f"the link of vehicle {e.uav} is not open")
         link.silence(float(e.arg_s))
         return f"link of vehicle {e.uav} silent for {e.arg_s:g} s"
+
+    async def _silence_steps(self, e: ChaosEvent) -> str:
+        """Lockstep: the SITL silences the vehicle's API link for the outage's steps from
+        the event's step of the swarm clock (scheduled ahead: see ChaosDrill ``ahead``);
+        the other agents here do not wait for its samples over those steps."""
+        flight = self.flight
+        clock = flight.clock
+        if flight.gcs is None or clock.k0_ms is None:
+            raise RuntimeError("no ground station or no swarm clock yet")
+        dt_s = flight.plan.cfg.kin.dt_s
+        n = max(1, int(round(float(e.arg_s) / dt_s)))
+        first = clock.k0_ms // clock.dt_ms + e.step
+        first_ms, end_ms = first * clock.dt_ms, (first + n) * clock.dt_ms
+        others = [a for i, a in self.agents.items() if i != e.uav]
+        for a in others:  # before the SITL may start it
+            a.neighbour_outage(e.uav, first_ms, end_ms)
+        res = await flight.gcs.lockstep_silence(e.uav, first, n)
+        if res != "MAV_RESULT_ACCEPTED":
+            for a in others:
+                a.neighbour_outage(e.uav, 0, 0)
+            raise RuntimeError(f"the SITL refused the silence of vehicle {e.uav} from step {first}: {res}")
+        return f"link of vehicle {e.uav} silent for {n} steps from vehicle step {first} ({e.arg_s:g} s)"
 
     async def fly(self, base: int) -> float:
         """Fly every agent here; vehicle i's link listens on UDP ``base + i``. Returns the
@@ -121,6 +148,14 @@ class InProcessSwarm:
             flight.start_drill(bus, self.chaos_actions())
             res = await run_swarm(plan.mission, flight.acs, plan.controller, open_link, plan.bus_cfg, flight.stop,
                                   flight.monitor, bus=bus, on_agent=on_agent)
+        if plan.lockstep and flight.gcs is not None:
+            # every agent is gone: the SITL no longer waits for any (one still armed is
+            # landed from the GCS port next)
+            for i in self.agents:
+                try:
+                    await flight.gcs.lockstep_detach(i)
+                except Exception as exc:  # noqa: BLE001 - the SITL's watchdog remains
+                    log.warning("lockstep detach of vehicle %d: %s", i, exc)
         flight.results = res.results
         for i, r in flight.results.items():
             (out_dir / f"agent_{i}.json").write_text(json.dumps(r.to_json()))
