@@ -43,7 +43,10 @@ from uavbridge.config import Config
 from uavbridge.errors import UserError
 from uavbridge.flight import ControllerSpec, FlightPlan, fly, plan_flight
 from uavbridge.runtime.faults import FaultConfig
+from uavbridge.leader import LeaderController
+from uavbridge.models.metrics import SUCCESS
 from uavbridge.scenario import generate
+from uavbridge.sim import run_episodes
 
 log = logging.getLogger(__name__)
 
@@ -52,8 +55,11 @@ STALE_MS = 1000  # AgentConfig.stale_ms (the default every flight uses)
 DEFINED_OUTCOMES = ("success", "collision", "out_of_bounds", "timeout", "leader_done", "leader_failed",
                     "leader_lost", "vehicle_crashed", "vehicle_rebooted", "stopped")
 DEFINED_PREFIXES = ("left_offboard:", "failsafe:")
-#: the collision row's scenario: a generated dynamic one in which a mover hits follower 6
-COLLISION_SCENARIO = ("dynamic", 40, 0, 12)
+#: the collision row's candidates: a generated set (kind, count, seed); the row flies the
+#: first scenario in which the offline simulator (which predicts the flight) has the leader
+#: arrive and a follower hit an obstacle on the way (with the paced leader no dynamic
+#: scenario of seed 0 has one; validation-0-0067 does)
+COLLISION_SCENARIO = ("validation", 100, 0)
 
 
 @dataclass(frozen=True)
@@ -89,7 +95,7 @@ ROWS: tuple[Row, ...] = (
         arrive=False),
     Row("silence", "MAVLink link of 2 silent 2 s @60", chaos="silence:2@60:2.0", expect="failsafe_recovered"),
     Row("reboot", "vehicle 4 rebooted @60", chaos="reboot:4@60", expect="rebooted"),
-    Row("collision", "a mover hits a follower", expect="crashed"),
+    Row("collision", "a follower hits an obstacle", expect="crashed"),
 )
 ROW_NAMES = tuple(r.name for r in ROWS)
 
@@ -122,9 +128,17 @@ class RowResult:
 
 
 # ---------------------------------------------------------------------------- flying a row
-def collision_scenario(out_dir: Path) -> Path:
-    kind, count, seed, index = COLLISION_SCENARIO
-    sc = generate(kind, count, seed, formation=True)[index]
+def collision_scenario(out_dir: Path, controller: LeaderController, cfg: Config) -> Path:
+    """The first candidate in which, flown offline with ``controller``, the leader arrives
+    and a follower hits an obstacle before it does. A fixed index went stale whenever the
+    formation law changed."""
+    kind, count, seed = COLLISION_SCENARIO
+    scs = generate(kind, count, seed, formation=True)
+    res = run_episodes(scs, controller, cfg, formation=True, settle_steps=0)  # a flight ends with the leader's
+    hits = [i for i in range(len(scs)) if res.outcome[i] == SUCCESS and res.follower_collisions[i] > 0]
+    if not hits:
+        raise RuntimeError(f"no {kind} scenario (count {count}, seed {seed}) has a follower hit an obstacle")
+    sc = scs[hits[0]]
     path = out_dir / f"{sc.name}.json"
     path.write_text(json.dumps(sc.to_json()))
     return path
@@ -134,10 +148,13 @@ def row_plan(row: Row, out_dir: Path, scenario: str, speed: float, controller: s
     """The flight of one row (``{leader}`` in a row's drill: the leader's id); its logs in
     OUT_DIR/flight. ``controller`` None: the flight's default."""
     cfg = Config()
-    sc = A.load_one_scenario(str(collision_scenario(out_dir)) if row.name == "collision" else scenario)
-    leader = sc.consensus(cfg.consensus).leader_id
     name = controller or A.default_controller()
     ctl = A.make_onboard_controller(name, None, None, None, cfg)
+    if row.name == "collision":
+        scenario = str(collision_scenario(out_dir, ctl, cfg))
+        ctl.reset(1)
+    sc = A.load_one_scenario(scenario)
+    leader = sc.consensus(cfg.consensus).leader_id
     chaos = row.chaos.replace("{leader}", str(leader)) if row.chaos else None
     return plan_flight(sc, ctl, ControllerSpec(name), cfg=cfg, faults=row.faults, processes=row.processes,
                        chaos=chaos, speed=float(speed) if row.realtime else None, log_dir=out_dir / "flight",
