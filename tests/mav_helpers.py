@@ -132,8 +132,8 @@ def sitl_snapshot(srv: SitlServer) -> dict:
         "state": srv.state.tolist(),
         "last_cmd": srv.physics.last_cmd.tolist(),
         "step": srv.step_index,
-        "gate": sorted(srv._gate),
-        "stragglers": dict(srv._stragglers),
+        "lockstep": dict(srv.attachment),
+        "stragglers": sorted(srv._straggling),
         "rates": [(dict(a.every_steps), dict(g.every_steps) if g else None) for a, g in srv.links],
         "world": [np.asarray(x).tolist() for x in vars(srv.world).values() if isinstance(x, np.ndarray)],
     }

@@ -186,10 +186,12 @@ class ConsensusConfig:
     avoid_deflection_rad: float = 0.6
     #: CHOICE (not in the paper): the leader paces itself on its formation: its field's
     #: velocity is scaled by clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1), e = the largest
-    #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off.
+    #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off,
+    #: the default for now: with pacing on (0.5 measured best offline) the fake-SITL flight
+    #: of `several` drifts 27 steps from the offline one (529 vs 556), not yet explained.
     pace_error_lo_m: float = 5.0
     pace_error_hi_m: float = 80.0
-    pace_min: float = 0.5
+    pace_min: float = 1.0
 
     def __post_init__(self) -> None:
         _require(self.n_uav >= 1, "n_uav must be >= 1")

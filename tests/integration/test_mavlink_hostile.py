@@ -283,10 +283,10 @@ def test_lockstep_keeps_stepping_under_hostile_setpoints():
     before = sitl_snapshot(srv)
     for h in HOSTILE_FLOATS:
         off.feed(frame(_setpoint(P.TYPEMASK_VELOCITY_YAW_RATE, {"vx": h}, stamp=srv.time_boot_ms)))
-    assert v.locked_step_ms != srv.time_boot_ms and not srv._lockstep_ready()
+    assert v.locked_step_ms != srv.time_boot_ms and srv._missing() == [1]
     assert_same(before, sitl_snapshot(srv), "hostile lockstep setpoints")
     off.feed(frame(_setpoint(P.TYPEMASK_VELOCITY_YAW_RATE, {}, stamp=srv.time_boot_ms)))
-    assert srv._lockstep_ready()
+    assert srv._missing() == []
     assert_sane(srv)
 
 

@@ -57,9 +57,9 @@ DEFINED_OUTCOMES = ("success", "collision", "out_of_bounds", "timeout", "leader_
 DEFINED_PREFIXES = ("left_offboard:", "failsafe:")
 #: the collision row's candidates: a generated set (kind, count, seed); the row flies the
 #: first scenario in which the offline simulator (which predicts the flight) has the leader
-#: arrive and a follower hit an obstacle on the way (with the paced leader no dynamic
-#: scenario of seed 0 has one; validation-0-0067 does)
-COLLISION_SCENARIO = ("validation", 100, 0)
+#: arrive and a follower hit an obstacle on the way (dynamic-0-0012 with the default
+#: formation law; with the leader pacing on, none of these: validation-0-0067 has one)
+COLLISION_SCENARIO = ("dynamic", 40, 0)
 
 
 @dataclass(frozen=True)
