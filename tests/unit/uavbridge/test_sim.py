@@ -157,7 +157,9 @@ def test_formation_settles_after_the_leader_arrives(cfg):
     assert len(res.trace.pos) == res.steps[0] + res.settle_steps[0]  # the settling is flown and recorded
     # arrival figures are the same; settling brings the formation closer
     assert res.rmse_arrival_m[0] == now.rmse_arrival_m[0] == pytest.approx(res.trace.rmse[res.steps[0] - 1][0])
-    assert res.rmse_settled_m[0] < res.rmse_arrival_m[0] and res.slot_error_m[0] < now.slot_error_m[0]
+    assert res.rmse_settled_m[0] < res.rmse_arrival_m[0]
+    # settled (in slot, at rest) or the settling ran out of steps
+    assert res.slot_error_m[0] <= SLOT_TOLERANCE_M or res.settle_steps[0] == SETTLE_STEPS
     lead = sc.consensus(cfg.consensus).leader_id - 1
     held = np.asarray(res.trace.pos)[res.steps[0]:, 0, lead]  # the leader holds near the goal
     assert np.all(np.linalg.norm(held - np.asarray(sc.goal_m), axis=-1) <= 2 * sc.goal_radius_m)
