@@ -148,7 +148,6 @@ def run_episodes(
         iv_coll = np.zeros(b, int)
         touch_prev = np.zeros((b, v, v), bool)
         omask = ~np.eye(v, dtype=bool)[None].repeat(b, axis=0)  # every other vehicle is heard
-        settling = np.zeros(b, bool)
         settled_n = np.zeros(b, int)
         rmse_arrival = np.full(b, np.nan)
         rmse_sum = np.zeros(b)
