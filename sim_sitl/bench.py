@@ -234,36 +234,46 @@ class _MinimalAgent(asyncio.DatagramProtocol):
 
 
 async def _lockstep_run(n: int, steps: int, minimal: bool) -> tuple[float, int]:
-    """(world steps/s, steps timed) with MavlinkLink agents or minimal ones."""
+    """(world steps/s, steps timed) with MavlinkLink agents or minimal ones.
+
+    The SITL runs the power-on lockstep protocol (``--lockstep-expect n``), as ``fly``
+    does: from the first step every vehicle's agent answers every step, so arming,
+    take-off and the mode change run on the vehicle clock and no wall-clock stream has
+    to be "live" (the machine's load cannot refuse OFFBOARD)."""
     from uavbridge.mavlink.link import MavlinkLink
 
     base = _free_block(n)
-    proc, _ = _spawn(n, base, "--lockstep", "--speed", "20", "--lockstep-grace", "2")
+    proc, _ = _spawn(n, base, "--lockstep", "--lockstep-expect", str(n), "--speed", "20")
     links = []
     agents: list[_MinimalAgent] = []
     transports = []
+    tasks: list[asyncio.Task] = []
+    done = asyncio.Event()
+    flying = asyncio.Event()
     try:
         links = [await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", stale_s=30.0) for i in range(1, n + 1)]
-        await _prepare(links)
-        for link in links:
-            link.set_velocity_setpoint((0.0, 0.0), 0.0)
-        done = asyncio.Event()
-        tasks = []
-        if not minimal:
-            async def agent(link) -> None:
-                last = -1
-                while not done.is_set():
-                    t = await link.next_telemetry(newer_than_ms=last, timeout_s=10)
-                    last = t.time_boot_ms
-                    await link.send_velocity_setpoint((5.0, 0.0), 0.1, time_boot_ms=last)
 
-            tasks = [asyncio.create_task(agent(link)) for link in links]
-        await asyncio.gather(*(link.start_offboard(timeout_s=10) for link in links))
+        async def answer(link) -> None:  # every step, from power-on: zero until flying
+            link.stream_enabled = False
+            last = -1
+            while not done.is_set():
+                t = await link.next_telemetry(newer_than_ms=last, timeout_s=60)
+                last = t.time_boot_ms
+                await link.send_velocity_setpoint((5.0, 0.0) if flying.is_set() else (0.0, 0.0), 0.1 if flying.is_set() else 0.0,
+                                                  time_boot_ms=last)
+
+        tasks = [asyncio.create_task(answer(link)) for link in links]
+        await _prepare(links)
+        await asyncio.gather(*(link.start_offboard(timeout_s=30) for link in links))
         if minimal:
-            # hand each vehicle's API port over to a minimal agent
+            # hand each vehicle's API port over to a minimal agent (the waiting step's
+            # telemetry is re-sent to who has not answered, so the hand-over loses nothing)
+            done.set()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            tasks = []
             loop = asyncio.get_running_loop()
-            for link in links:
-                link.clear_setpoint()
             ports = [link.local_port for link in links]
             for link in links:
                 await link.close()
@@ -272,10 +282,14 @@ async def _lockstep_run(n: int, steps: int, minimal: bool) -> tuple[float, int]:
                 tr, ag = await loop.create_datagram_endpoint(lambda i=i: _MinimalAgent(i), local_addr=("127.0.0.1", port))
                 transports.append(tr)
                 agents.append(ag)
+            deadline = time.monotonic() + 60
             while min(a.answered for a in agents) < 5:  # the first samples after the hand-over
+                if time.monotonic() > deadline:
+                    raise UserError("lockstep bench: the minimal agents got no telemetry after the hand-over")
                 await asyncio.sleep(0.05)
             probe = lambda: agents[0].last_ms  # noqa: E731
         else:
+            flying.set()
             probe = lambda: links[0].latest.time_boot_ms  # noqa: E731
         await asyncio.sleep(0.5)
         k0, t0 = probe(), time.perf_counter()
@@ -283,11 +297,11 @@ async def _lockstep_run(n: int, steps: int, minimal: bool) -> tuple[float, int]:
             await asyncio.sleep(0.005)
         dt = time.perf_counter() - t0
         k1 = probe()
+    finally:
         done.set()
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-    finally:
         for link in links:
             await link.close()
         for tr in transports:

@@ -78,6 +78,13 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"uavbridge: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        from uavbridge.mavlink.link import LinkError
+
+        if not isinstance(exc, LinkError):
+            raise
+        print(f"uavbridge: error: MAVLink link: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("uavbridge: interrupted", file=sys.stderr)
         return 130

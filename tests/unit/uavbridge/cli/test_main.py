@@ -49,3 +49,27 @@ def test_bench_models_bad_flag_is_one_line(capsys):
     assert main(["bench", "models", "--batch", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("uavbridge: error: ")
+
+
+def test_a_link_error_is_one_line_not_a_traceback(monkeypatch, capsys):
+    """A refused mode or a lost vehicle mid-command (LinkError) reaches the user as one
+    line with exit 1; any other RuntimeError is still a bug and propagates."""
+    from uavbridge.cli import bench
+    from uavbridge.mavlink.link import LinkError
+
+    def refused(_args):
+        raise LinkError("mode offboard refused: MAV_RESULT_TEMPORARILY_REJECTED")
+
+    monkeypatch.setattr(bench, "run", refused)
+    assert main(["bench", "sitl"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["uavbridge: error: MAVLink link: mode offboard refused: MAV_RESULT_TEMPORARILY_REJECTED"]
+
+    def bug(_args):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(bench, "run", bug)
+    import pytest
+
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["bench", "sitl"])
