@@ -193,3 +193,63 @@ async def test_request_rates_disarm_and_refusals(sitl_factory):
             await link.set_mode("warp")
     finally:
         await link.close()
+
+
+async def test_link_over_tcp_reassembles_frames_split_across_segments():
+    """``tcp:HOST:PORT`` (ArduPilot SITL's serial-over-TCP): a byte stream, so a frame cut
+    between two segments must still decode (UDP's per-datagram reset would drop it), and
+    what the link sends reaches the server on the same connection."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from uavbridge.mavlink import protocol as P
+    from uavbridge.mavlink.link import MavlinkLink
+
+    got = bytearray()
+    got_event = asyncio.Event()
+    vehicle = P.new_codec(lambda b: None, 1, 1)
+    hb = vehicle.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                  mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, mavlink2.MAV_STATE_STANDBY).pack(vehicle)
+
+    writers = []
+
+    async def serve(reader, writer):
+        writers.append(writer)
+        for _ in range(20):  # one HEARTBEAT every 50 ms, each cut in two segments
+            writer.write(hb[:7])
+            await writer.drain()
+            await asyncio.sleep(0.02)
+            writer.write(hb[7:])
+            await writer.drain()
+            await asyncio.sleep(0.03)
+            try:
+                got.extend(await asyncio.wait_for(reader.read(4096), 0.001))
+                if got:
+                    got_event.set()
+            except TimeoutError:
+                pass
+        writer.close()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    link = await MavlinkLink.open(f"tcp:127.0.0.1:{port}", target_system=1)
+    try:
+        assert await link.wait_heartbeat(5) == 1
+        assert link.autopilot == P.ARDUPILOT
+        assert link.stats["rx_truncated"] == 0 and link.stats["rx_packets"] >= 1
+        await asyncio.wait_for(got_event.wait(), 5)  # the link's own GCS heartbeat came back up the stream
+        assert got[0] == 0xFD
+    finally:
+        await link.close()
+        for w in writers:
+            w.close()
+        server.close()
+        await server.wait_closed()
+
+
+async def test_tcp_link_to_nobody_is_a_link_error():
+    from uavbridge.mavlink.link import LinkError, MavlinkLink
+    from uavbridge.mavlink.ports import free_tcp_port
+
+    port = free_tcp_port()
+    with pytest.raises(LinkError, match="cannot connect"):
+        await MavlinkLink.open(f"tcp:127.0.0.1:{port}")

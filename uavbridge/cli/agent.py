@@ -25,7 +25,7 @@ from uavbridge.cli import args as A
 from uavbridge.config import Config
 from uavbridge.errors import UserError
 from uavbridge.flight.plan import DEFAULT_SCENARIO
-from uavbridge.mavlink.link import LinkError, MavlinkLink
+from uavbridge.mavlink.link import LinkError, MavlinkLink, parse_url
 from uavbridge.mavlink.protocol import signing_key_from_flag
 from uavbridge.runtime.agents import Agent, AgentConfig, AgentResult
 from uavbridge.runtime.bus import Bus, BusConfig, BusError
@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--role", choices=("leader", "follower"), default=None,
                    help="checked against the mission's leader id (default: from the mission)")
     p.add_argument("--mavlink", required=True, metavar="URL",
-                   help="udpin:127.0.0.1:14541 (listen, PX4 API port) or udpout:HOST:PORT")
+                   help="udpin:HOST:PORT (listen: the PX4 API port), udpout:HOST:PORT or tcp:HOST:PORT (ArduPilot SITL)")
     A.add_scenario_arguments(p, DEFAULT_SCENARIO)
     A.add_controller_arguments(p)
     A.add_fault_arguments(p)
@@ -68,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
     role = mission.role_of(args.id)
     if args.role is not None and args.role != role:
         raise UserError(f"--role {args.role}: UAV {args.id} is the mission's {role}")
-    if not args.mavlink.startswith(("udpin:", "udpout:", "udp:")):
-        raise UserError(f"--mavlink {args.mavlink!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    try:
+        parse_url(args.mavlink)
+    except ValueError as exc:
+        raise UserError(f"--mavlink: {exc}") from None
     expected = ()
     if args.expected:
         try:

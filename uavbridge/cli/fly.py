@@ -3,8 +3,10 @@ MAVLink and Zenoh, the whole flight (heartbeats, arm, takeoff, offboard, formati
 to the goal, land, disarm); exit 0 when the leader reached the goal and every vehicle
 landed. Arguments -> :class:`FlightPlan` -> :func:`uavbridge.flight.fly` -> the summary.
 
-``--sitl`` selects the bundled SITL, started and stopped by this command: the default and
-the only target so far (flying real vehicles, ``--connect URL``, comes later).
+``--sitl`` (the default) selects the bundled SITL, started and stopped by this command.
+``--connect URL[,URL...]`` flies vehicles something else started (a PX4 or ArduPilot SITL
+swarm, ``uavbridge sitl`` on its own, real vehicles): the same agents, arming and mode logic
+per autopilot (from each vehicle's HEARTBEAT), logs and summary, in real time; no SITL.
 
 Without flags: the built-in ``symmetric-trap`` in lockstep with the shipped policy (or
 apf-escape while no policy ships). Outputs (``--log DIR``, default
@@ -32,18 +34,29 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from uavbridge.cli import args as A
 from uavbridge.config import Config
+from uavbridge.errors import UserError
 from uavbridge.flight import (DEFAULT_SCENARIO, ControllerSpec, FlightPlan, fly, fresh_swarm_name, plan_flight,
                               print_summary, succeeded)
 from uavbridge.flight.plan import AUTOPILOTS, with_vehicles
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--sitl", dest="target", action="store_const", const="sitl", default="sitl",
-                   help="target: the bundled SITL (sim_sitl, started and stopped by this command); the default "
-                        "and, for now, the only target (flying real vehicles over --connect URL comes later)")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--sitl", action="store_true",
+                        help="target: the bundled SITL (sim_sitl, started and stopped by this command); the default")
+    target.add_argument("--connect", metavar="URL[,URL...]", default=None,
+                        help="target: vehicles something else started (a PX4 or ArduPilot SITL swarm, `uavbridge sitl`, "
+                             "real vehicles): one MAVLink URL per vehicle in system-id order, e.g. "
+                             "udpin:127.0.0.1:14540,udpin:127.0.0.1:14541 (PX4 API ports) or tcp:127.0.0.1:5760 "
+                             "(ArduPilot), or the ports file of `uavbridge sitl --ports-file`; real time (--lockstep: the far end "
+                             "runs `uavbridge sitl --lockstep --lockstep-expect N`); no SITL is started")
+    p.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
+                   help="with --connect: listen as the swarm's ground station on this UDP port (e.g. 14550) to land "
+                        "any vehicle still armed at the end; default none")
     A.add_scenario_arguments(p, DEFAULT_SCENARIO)
     A.add_controller_arguments(p)
     A.add_fault_arguments(p)
@@ -84,7 +97,25 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
                        log_dir=args.log, processes=args.processes, autopilot=args.autopilot,
                        status=not args.no_status, plot=False if args.no_plot else (args.plot or True),
                        signing_key_file=args.signing_key, chaos=args.chaos, bus_cfg=bus_cfg,
-                       target=args.target)
+                       target="connect" if args.connect is not None else "sitl",
+                       connect=connect_urls(args.connect) if args.connect is not None else (),
+                       gcs_port=args.gcs_port)
+
+
+def connect_urls(spec: str) -> tuple[str, ...]:
+    """``--connect``: comma-separated MAVLink URLs, or the JSON ports file a SITL wrote
+    (``uavbridge sitl --ports-file``): each vehicle's API stream, in system-id order."""
+    path = Path(spec)
+    if not spec.endswith(".json") and not path.is_file():
+        return tuple(spec.split(","))
+    try:
+        vehicles = json.loads(path.read_text())["vehicles"]
+        by_id = {int(v["sysid"]): int(v["api_port"]) for v in vehicles}
+    except OSError as exc:
+        raise UserError(f"--connect {spec}: {exc.strerror or exc}") from None
+    except (ValueError, KeyError, TypeError):
+        raise UserError(f"--connect {spec}: not a SITL ports file (a JSON object with vehicles[].sysid/api_port)") from None
+    return tuple(f"udpin:127.0.0.1:{by_id[i]}" if i in by_id else "" for i in range(1, max(by_id, default=0) + 1))
 
 
 def run(args: argparse.Namespace) -> int:

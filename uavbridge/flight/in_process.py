@@ -123,16 +123,16 @@ class InProcessSwarm:
             raise RuntimeError(f"the SITL refused the silence of vehicle {e.uav} from step {first}: {res}")
         return f"link of vehicle {e.uav} silent for {n} steps from vehicle step {first} ({e.arg_s:g} s)"
 
-    async def fly(self, base: int) -> float:
-        """Fly every agent here; vehicle i's link listens on UDP ``base + i``. Returns the
-        flight's wall time."""
+    async def fly(self, urls: dict[int, str]) -> float:
+        """Fly every agent here; vehicle i's link is ``urls[i]``. Returns the flight's wall
+        time."""
         flight = self.flight
         plan = flight.plan
         out_dir = plan.out_dir
 
         async def open_link(i: int) -> MavlinkLink:
             w = flight.writers[f"tlog{i}"] = TlogWriter(out_dir / f"vehicle_{i}.tlog")
-            link = await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", target_system=i,
+            link = await MavlinkLink.open(urls[i], target_system=i,
                                           signing_key=plan.signing_key, tap=w.tap)
             self.links[i] = link
             return link

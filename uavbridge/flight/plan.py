@@ -21,8 +21,9 @@ from uavbridge.scenario import Scenario
 
 DEFAULT_SCENARIO = "symmetric-trap"
 AUTOPILOTS = ("px4", "ardupilot")
-#: what a flight flies: the bundled SITL (started as a child process) is the only target so far
-TARGETS = ("sitl",)
+#: what a flight flies: the bundled SITL (started and stopped as a child process), or
+#: vehicles something else started (``connect``: a PX4/ArduPilot SITL swarm, real vehicles)
+TARGETS = ("sitl", "connect")
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,11 @@ class FlightPlan:
     signing_key_file: str | None = None
     chaos: list[ChaosEvent] = field(default_factory=list)
     target: str = "sitl"
+    #: target ``connect``: vehicle i's MAVLink URL is ``connect[i - 1]``
+    connect: tuple[str, ...] = ()
+    #: target ``connect``: the UDP port this process listens on as the swarm's ground
+    #: station (the final landing of vehicles still armed), None: no ground station
+    gcs_port: int | None = None
 
     @property
     def deployment(self) -> str:
@@ -111,14 +117,18 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
                 lockstep: bool | None = None, speed: float | None = None, log_dir: str | Path | None = None,
                 processes: bool = False, autopilot: str = "px4", status: bool = True, plot: bool | str | Path = True,
                 signing_key_file: str | None = None, chaos: str | None = None,
-                bus_cfg: BusConfig | None = None, target: str = "sitl") -> FlightPlan:
+                bus_cfg: BusConfig | None = None, target: str = "sitl", connect: tuple[str, ...] | list[str] = (),
+                gcs_port: int | None = None) -> FlightPlan:
     """A checked :class:`FlightPlan`; a bad value is a one-line :class:`UserError`.
 
     ``lockstep`` None: lockstep unless a ``speed`` is given (then real time x speed);
     with lockstep, ``speed`` is the speed of takeoff/landing. ``log_dir`` None:
     ``flight-logs/<UTC time>`` (created here, after every check). ``plot``: True for
     LOG/flight.png, False for none, or a path. ``chaos``: the ``--chaos`` drill text.
-    ``bus_cfg`` None: loopback Zenoh, a fresh swarm name. ``target``: one of :data:`TARGETS`."""
+    ``bus_cfg`` None: loopback Zenoh, a fresh swarm name. ``target``: one of :data:`TARGETS`;
+    ``connect``: with target ``connect``, one MAVLink URL per vehicle in system-id order
+    (real time unless ``lockstep`` is asked for: the far end must then run the bundled
+    SITL's lockstep protocol, ``uavbridge sitl --lockstep --lockstep-expect N``)."""
     cfg = cfg or Config()
     if speed is not None and not (0 < speed <= 1000):
         raise UserError("--speed must be in (0, 1000]")
@@ -126,10 +136,22 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
         raise UserError(f"target {target!r}: one of {', '.join(TARGETS)}")
     if autopilot not in AUTOPILOTS:
         raise UserError(f"--autopilot {autopilot!r}: one of {', '.join(AUTOPILOTS)}")
+    mission = Mission.from_scenario(sc, cfg)
+    connect = tuple(connect)
+    if target == "connect":
+        connect = check_connect_urls(connect, mission.consensus.n_uav)
+        if chaos:
+            raise UserError("--chaos needs the bundled SITL (--sitl)")
+        # vehicles started elsewhere keep their own clock: real time unless asked
+        lockstep = bool(lockstep)
+        speed = speed if speed is not None else 1.0
+    elif connect or gcs_port is not None:
+        raise UserError("MAVLink URLs and --gcs-port are for --connect only (--sitl picks its own ports)")
+    if gcs_port is not None and not 1 <= gcs_port <= 65535:
+        raise UserError(f"--gcs-port {gcs_port}: not a UDP port")
     lockstep = bool(lockstep) or speed is None
     resolved_speed = speed if speed is not None else (LOCKSTEP_FREE_SPEED if lockstep else 1.0)
     key = P.signing_key_from_flag(signing_key_file, "--signing-key") if signing_key_file else None
-    mission = Mission.from_scenario(sc, cfg)
     events = parse_chaos(chaos, mission.consensus.n_uav, processes)
     if bus_cfg is None:
         # the ground station's {id} identity in --processes; one process hosts every
@@ -145,4 +167,24 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
     return FlightPlan(cfg, sc, mission, controller, controller_spec, faults or FaultConfig(), out_dir, bus_cfg,
                       lockstep=lockstep, speed=resolved_speed, use_kf=use_kf, processes=processes,
                       autopilot=autopilot, status=status, plot=png, signing_key=key,
-                      signing_key_file=signing_key_file, chaos=events, target=target)
+                      signing_key_file=signing_key_file, chaos=events, target=target, connect=connect,
+                      gcs_port=gcs_port)
+
+
+def check_connect_urls(urls: tuple[str, ...], n: int) -> tuple[str, ...]:
+    """``--connect``'s URLs, checked: one per vehicle of the mission (vehicle i = system
+    id i is the i-th URL), each a MAVLink URL the link can open, no two the same."""
+    from uavbridge.mavlink.link import parse_url
+
+    urls = tuple(u.strip() for u in urls if u.strip())
+    if len(urls) != n:
+        raise UserError(f"--connect: {len(urls)} URL(s) for a mission of {n} vehicles (one per vehicle, "
+                        "system ids 1..N in order)")
+    for u in urls:
+        try:
+            parse_url(u)
+        except ValueError as exc:
+            raise UserError(f"--connect: {exc}") from None
+    if len(set(urls)) != len(urls):
+        raise UserError("--connect: the same URL twice (each vehicle needs its own link)")
+    return urls

@@ -57,28 +57,40 @@ async def _fly(plan: FlightPlan) -> dict:
     error = None
     wall = 0.0
     try:
-        try:
-            base = free_port_block(n)
-        except OSError as exc:
-            raise UserError(str(exc)) from None
-        gcs_port = free_udp_port()
         sc_file = out_dir / "scenario.json"
         sc_file.write_text(json.dumps(plan.sc.to_json(), indent=1))
+        ports_file = out_dir / "sitl_ports.json"
         async with contextlib.AsyncExitStack() as stack:
-            rec = await stack.enter_async_context(TlogRecorder(out_dir, gcs_port))
-            ports_file = out_dir / "sitl_ports.json"
-            flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
-            await stack.enter_async_context(sitl_process(
-                sitl_command(str(sc_file), n, base, gcs_port, plan.lockstep, plan.speed, plan.autopilot, ports_file,
-                             plan.signing_key_file),
-                out_dir / "sitl.log"))
+            if plan.target == "connect":
+                # vehicles something else started: their links as given; a ground station
+                # only where asked for (the port their GCS stream reaches)
+                urls = {i: plan.connect[i - 1] for i in ids}
+                if plan.gcs_port is not None:
+                    try:
+                        rec = await stack.enter_async_context(TlogRecorder(out_dir, plan.gcs_port))
+                    except OSError as exc:
+                        raise UserError(f"--gcs-port {plan.gcs_port}: {exc.strerror}") from None
+                    flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
+            else:
+                try:
+                    base = free_port_block(n)
+                except OSError as exc:
+                    raise UserError(str(exc)) from None
+                urls = {i: f"udpin:127.0.0.1:{base + i}" for i in ids}
+                gcs_port = free_udp_port()
+                rec = await stack.enter_async_context(TlogRecorder(out_dir, gcs_port))
+                flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
+                await stack.enter_async_context(sitl_process(
+                    sitl_command(str(sc_file), n, base, gcs_port, plan.lockstep, plan.speed, plan.autopilot,
+                                 ports_file, plan.signing_key_file),
+                    out_dir / "sitl.log"))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)
-                wall = await swarm.fly(base, sc_file)
+                wall = await swarm.fly(urls, sc_file)
             else:
                 one = flight.deployment = InProcessSwarm(flight)
-                wall = await one.fly(base)
-            if not intr.aborted:
+                wall = await one.fly(urls)
+            if not intr.aborted and flight.gcs is not None:
                 flight.gcs_landing = await flight.gcs.land_armed(list(ids))
     except asyncio.CancelledError:
         if not intr.aborted:

@@ -94,16 +94,40 @@ def _clean_text(text) -> str | None:
     return text
 
 
+URL_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT or tcp:HOST:PORT"
+
+
 def parse_url(url: str) -> tuple[str, str, int]:
-    """("in"|"out", host, port) of ``udpin:H:P`` / ``udpout:H:P`` / ``udp:H:P``."""
+    """("in"|"out"|"tcp", host, port) of ``udpin:H:P`` (listen) / ``udpout:H:P`` or
+    ``udp:H:P`` (send to) / ``tcp:H:P`` or ``tcpout:H:P`` (connect to a TCP server, e.g.
+    ArduPilot SITL's ``tcp:127.0.0.1:5760``). MAVSDK-style ``udpin://H:P`` is accepted."""
     try:
-        scheme, host, port_s = url.split(":")
+        scheme, rest = url.split(":", 1)
+        rest = rest[2:] if rest.startswith("//") else rest
+        host, port_s = rest.rsplit(":", 1)
         port = int(port_s)
     except ValueError:
-        raise ValueError(f"bad MAVLink URL {url!r} (expected udpin:HOST:PORT or udpout:HOST:PORT)") from None
-    if scheme not in ("udpin", "udpout", "udp") or not 0 <= port <= 65535:
-        raise ValueError(f"bad MAVLink URL {url!r} (expected udpin:HOST:PORT or udpout:HOST:PORT)")
-    return ("in" if scheme == "udpin" else "out"), host, port
+        raise ValueError(f"bad MAVLink URL {url!r} (expected {URL_FORMS})") from None
+    if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpout") or not host or not 0 <= port <= 65535:
+        raise ValueError(f"bad MAVLink URL {url!r} (expected {URL_FORMS})")
+    return {"udpin": "in", "tcp": "tcp", "tcpout": "tcp"}.get(scheme, "out"), host, port
+
+
+class _StreamProtocol(asyncio.Protocol):
+    """A TCP connection to the vehicle: chunks of one byte stream (frames may span them)."""
+
+    def __init__(self, link: "MavlinkLink") -> None:
+        self.link = link
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def data_received(self, data: bytes) -> None:
+        self.link._on_datagram(data, self.link._remote)
+
+    def connection_lost(self, exc) -> None:
+        self.link._stream_lost()
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -144,10 +168,11 @@ class MavlinkLink:
         self.tap: Callable[[bytes, bool], None] | None = None
         self._silent_until = 0.0
         self._rx = P.RxCounters()
-        self._stats = {"tx_packets": 0, "tx_errors": 0, "reconnects": 0, "link_lost": 0,
+        self._stats = {"tx_packets": 0, "tx_errors": 0, "reconnects": 0, "link_lost": 0, "stream_closed": 0,
                        "setpoints_sent": 0, "watchdog_holds": 0, "acks": 0, "silenced_rx": 0,
                        "silenced_tx": 0, "tap_errors": 0, "rx_foreign_heartbeats": 0, "rx_unknown_mode": 0}
         self._mode_dir = "out"
+        self._stream = False  # TCP: one byte stream (parse_stream), not datagrams
         self._remote: tuple[str, int] | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._mav = P.new_codec(self._send_bytes, source_system, source_component)
@@ -188,6 +213,13 @@ class MavlinkLink:
         loop = asyncio.get_running_loop()
         if direction == "in":
             transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=(host, port))
+        elif direction == "tcp":
+            try:
+                transport, _ = await loop.create_connection(lambda: _StreamProtocol(self), host, port)
+            except OSError as exc:
+                raise LinkError(f"{url}: cannot connect ({exc.strerror or exc})") from None
+            self._remote = (host, port)
+            self._stream = True
         else:
             transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=("127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
             self._remote = (host, port)
@@ -267,7 +299,12 @@ class MavlinkLink:
         if self.silenced:
             self._stats["silenced_tx"] += 1
             return
-        self._transport.sendto(buf, self._remote)
+        if self._stream:
+            if self._transport.is_closing():
+                return
+            self._transport.write(buf)
+        else:
+            self._transport.sendto(buf, self._remote)
         self._stats["tx_packets"] += 1
         self._tap(buf, True)
 
@@ -277,7 +314,7 @@ class MavlinkLink:
             return
         self._tap(data, False)
         before = self._rx.rx_packets
-        msgs = P.parse_datagram(self._mav, data, self._rx)
+        msgs = (P.parse_stream if self._stream else P.parse_datagram)(self._mav, data, self._rx)
         if not msgs:
             return
         if self._mode_dir == "in" and self._rx.rx_packets > before:
@@ -294,6 +331,13 @@ class MavlinkLink:
                 continue
             if ok and self.target_system is not None and m.get_srcSystem() == self.target_system:
                 self.last_rx_mono = time.monotonic()
+
+    def _stream_lost(self) -> None:
+        """The TCP connection closed (the vehicle went away): nothing more is sent; the
+        liveness check reports the link lost when its heartbeats stop."""
+        if not self._closed:
+            self._stats["stream_closed"] += 1
+            log.warning("TCP connection to %s closed", self._remote)
 
     def _bad(self) -> bool:
         self._rx.rx_bad_values += 1

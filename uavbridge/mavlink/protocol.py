@@ -312,10 +312,22 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
     truncated frame cannot corrupt the next datagram. Never raises.
     """
     counters.rx_datagrams += 1
-    sig_before = dict(mav.sig_rejected) if isinstance(mav, Codec) else None
     if len(data) > MAX_DATAGRAM_BYTES:
         counters.rx_oversized += 1
         return []
+    return _decode(mav, data, counters, stream=False)
+
+
+def parse_stream(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> list:
+    """Decode the complete frames of one chunk of a byte stream (TCP, serial): a frame
+    cut at the end of the chunk stays in the codec's buffer and completes with the next
+    chunk. Garbage is skipped and counted as on UDP. Never raises."""
+    counters.rx_datagrams += 1
+    return _decode(mav, data, counters, stream=True)
+
+
+def _decode(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters, stream: bool) -> list:
+    sig_before = dict(mav.sig_rejected) if isinstance(mav, Codec) else None
     out = []
     try:
         msgs = mav.parse_buffer(data) or []
@@ -341,11 +353,12 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
             continue
         counters.rx_packets += 1
         out.append(m)
-    if mav.buf_len() > 0:  # a frame was cut short at the end of the datagram
-        counters.rx_truncated += 1
-    mav.buf = bytearray()
-    mav.buf_index = 0
-    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    if not stream:
+        if mav.buf_len() > 0:  # a frame was cut short at the end of the datagram
+            counters.rx_truncated += 1
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
     if sig_before is not None:
         sig = mav.sig_rejected  # type: ignore[attr-defined]
         counters.rx_unsigned_rejected += sig[SIG_UNSIGNED] - sig_before[SIG_UNSIGNED]

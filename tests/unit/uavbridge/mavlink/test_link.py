@@ -12,6 +12,9 @@ def test_parse_url():
     assert parse_url("udpin:127.0.0.1:14541") == ("in", "127.0.0.1", 14541)
     assert parse_url("udpout:127.0.0.1:5") == ("out", "127.0.0.1", 5)
     assert parse_url("udp:10.0.0.2:14550") == ("out", "10.0.0.2", 14550)
-    for bad in ("tcp:1.2.3.4:5", "udpin:127.0.0.1", "udpin:127.0.0.1:99999", "udpin:h:p"):
+    assert parse_url("tcp:127.0.0.1:5760") == ("tcp", "127.0.0.1", 5760)  # ArduPilot SITL, MAVProxy's form
+    assert parse_url("tcpout://127.0.0.1:5770") == ("tcp", "127.0.0.1", 5770)  # MAVSDK's form
+    assert parse_url("udpin://0.0.0.0:14540") == ("in", "0.0.0.0", 14540)
+    for bad in ("serial:/dev/ttyUSB0:57600", "udpin:127.0.0.1", "udpin:127.0.0.1:99999", "udpin:h:p", "tcp::5760"):
         with pytest.raises(ValueError):
             parse_url(bad)

@@ -1,0 +1,86 @@
+"""End to end: `uavbridge fly --connect` flies a swarm that something else started — here
+`uavbridge sitl` on its own, exactly as a user would point the agents at a PX4 or
+ArduPilot SITL swarm: no SITL is started by fly, the vehicles are found from their
+MAVLink URLs (or the SITL's ports file)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from uavbridge.mavlink.ports import free_port_block
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str) -> tuple[subprocess.Popen, dict, Path]:
+    """The SITL (`python -m sim_sitl`, what `uavbridge sitl` runs) as its own process on free
+    ports, flying `several`; returns (process, ports, its ports file) once it listens."""
+    base = free_port_block(n + 1)
+    proc, ports = sitl_process("-n", str(n), "--scenario", "several", "--api-port-base", str(base),
+                               "--gcs-port", str(base + n + 1), *flags, timeout_s=60)
+    return proc, ports, tmp_path / "ports0.json"
+
+
+def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 180.0):
+    out = tmp_path / "log"
+    p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--connect", connect, "-s", "several",
+                        "--log", str(out), "--no-status", "--no-plot", *flags],
+                       capture_output=True, text=True, timeout=timeout_s)
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    return p, summary, out
+
+
+def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
+    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "4")
+    urls = ",".join(f"udpin:127.0.0.1:{v['api_port']}" for v in sorted(ports["vehicles"], key=lambda v: v["sysid"]))
+    p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]))
+    assert proc.poll() is None, "fly must not stop a SITL it did not start"
+    # real time on a shared machine is not reproducible (the lockstep test below is): the
+    # flight must be a whole one, whatever its outcome
+    assert p.returncode in (0, 1), p.stderr[-3000:]
+    assert summary["target"] == "connect" and summary["connect"] == urls.split(",")
+    assert summary["outcome"] in ("success", "collision", "vehicle_crashed", "out_of_bounds", "timeout"), summary
+    assert summary["steps"] > 100 and not summary["errors"], summary.get("errors")
+    assert not (out / "sitl.log").exists(), "no SITL is started with --connect"
+    assert len(summary["landed"]) == 6 and all(summary["landed"].values()), summary["landed"]
+    assert set(summary["tlogs"]) == {str(i) for i in range(1, 7)}
+    assert (out / "gcs.tlog").stat().st_size > 0  # the ground station heard the swarm's GCS stream
+
+
+def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_process, tmp_path):
+    """Pointed at `uavbridge sitl --lockstep --lockstep-expect 6` through its ports file, the
+    same agents fly the same lockstep flight `fly --sitl` flies (same steps)."""
+    proc, ports, ports_file = start_sitl(sitl_process, tmp_path, 6, "--lockstep", "--lockstep-expect", "6", "--speed", "20")
+    assert ports_file.is_file()
+    p, summary, _ = fly_connect(tmp_path, str(ports_file), "--lockstep", "--gcs-port", str(ports["gcs_port"]))
+    assert p.returncode == 0, p.stderr[-3000:]
+    ref_out = tmp_path / "ref"
+    ref = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--sitl", "-s", "several", "--log", str(ref_out),
+                          "--no-status", "--no-plot"], capture_output=True, text=True, timeout=180)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    ref_summary = json.loads((ref_out / "summary.json").read_text())
+    assert summary["lockstep"] and summary["outcome"] == ref_summary["outcome"] == "success"
+    assert summary["steps"] == ref_summary["steps"]
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (["--connect", "udpin:127.0.0.1:1"], "1 URL(s) for a mission of 6 vehicles"),
+    (["--connect", ",".join(["udpin:127.0.0.1:2"] * 6)], "the same URL twice"),
+    (["--connect", ",".join(f"serial:/dev/x{i}" for i in range(6))], "bad MAVLink URL"),
+    (["--connect", ",".join(f"udpin:127.0.0.1:{40000 + i}" for i in range(6)), "--chaos", "reboot:2@10"],
+     "--chaos needs the bundled SITL"),
+    (["--gcs-port", "14550"], "are for --connect only"),
+    (["--connect", "{tmp}/missing-ports.json"], "missing-ports.json"),
+])
+def test_fly_connect_bad_flags_are_one_line(tmp_path, flags, needle):
+    flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
+    p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "-s", "several", "--log", str(tmp_path / "l"),
+                        *flags], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("uavbridge: error:") and needle in lines[0], p.stderr
