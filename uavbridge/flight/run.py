@@ -51,7 +51,7 @@ async def _fly(plan: FlightPlan) -> dict:
     ids = tuple(range(1, n + 1))
     acs = [AgentConfig(i, mission, cfg, use_kf=plan.use_kf, faults=plan.faults, lockstep=plan.lockstep,
                        expected_ids=ids) for i in ids]
-    monitor = StatusMonitor(mission, cfg, enabled=plan.status)
+    monitor = StatusMonitor(mission, cfg, enabled=plan.status, realtime_speed=None if plan.lockstep else plan.speed)
     clock = SwarmClock(mission.consensus.leader_id, int(round(cfg.kin.dt_s * 1000)))
     flight = Flight(plan, acs, monitor, clock, stop, intr)
     error = None

@@ -47,7 +47,7 @@ def build_summary(flight: Flight, t0: float, cpu0: float, wall: float, error: st
                     "log_dir": str(out_dir), "tlogs": tlogs, "gcs_tlog": str(out_dir / "gcs.tlog"),
                     "jsonl": {str(i): str(out_dir / f"agent_{i}.jsonl") for i in range(1, n + 1)
                               if (out_dir / f"agent_{i}.jsonl").exists()},
-                    "target": plan.target, "connect": list(plan.connect), "deployment": plan.deployment, "stopped": flight.stop.is_set(), "aborted": intr.aborted,
+                    "target": plan.target, "connect": list(plan.connect), "realtime_lag": flight.monitor.lag_report(), "deployment": plan.deployment, "stopped": flight.stop.is_set(), "aborted": intr.aborted,
                     "error": error, "signed": plan.signing_key is not None, "cpu_s": cpu_s() - cpu0,
                     "chaos": flight.chaos_records, "gcs_landing": flight.gcs_landing,
                     "log_write_errors": {k: w.errors for k, w in flight.writers.items() if w.errors},
