@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from uavbridge.errors import UserError
 from uavbridge.mavlink import ports
+from uavbridge.mavlink.endpoints import PortPlan
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,10 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
 
 
-def _free_block(n: int) -> int:
-    """Base B with B+1..B+n+1 free (n vehicles' API ports and one more for the GCS)."""
+def _free_plan(n: int) -> PortPlan:
+    """A PX4 port plan of n vehicles on free ports."""
     try:
-        return ports.free_port_block(n + 1)
+        return ports.free_port_plan("px4", n)
     except OSError as exc:
         raise UserError(str(exc)) from None
 
@@ -56,11 +57,11 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _spawn(n: int, base: int, *extra: str) -> tuple[subprocess.Popen, Path]:
+def _spawn(plan: PortPlan, *extra: str) -> tuple[subprocess.Popen, Path]:
     tmp = Path(tempfile.mkdtemp(prefix="uavbridge-bench-"))
     ports = tmp / "ports.json"
-    proc = subprocess.Popen([sys.executable, "-m", "sim_sitl", "-n", str(n), "--api-port-base", str(base),
-                             "--gcs-port", str(base + n + 1), "--scenario", "open", "--ports-file", str(ports), *extra],
+    proc = subprocess.Popen([sys.executable, "-m", "sim_sitl", "-n", str(plan.n_vehicles), *plan.to_argv(),
+                             "--scenario", "open", "--ports-file", str(ports), *extra],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 30
     while not ports.exists():
@@ -94,9 +95,9 @@ async def _realtime(n: int, seconds: float, sp_hz: float, bar: tqdm) -> dict:
 
     if not Path("/proc/self/stat").exists():
         raise UserError("the CPU figure needs /proc (Linux)")
-    base = _free_block(n)
+    plan = _free_plan(n)
     # baseline: the same SITL with nobody listening or sending
-    proc, _ = _spawn(n, base)
+    proc, _ = _spawn(plan)
     try:
         await asyncio.sleep(2.0)
         c0, t0 = _cpu_s(proc.pid), time.monotonic()
@@ -106,10 +107,10 @@ async def _realtime(n: int, seconds: float, sp_hz: float, bar: tqdm) -> dict:
         _stop(proc)
     bar.update(1)
 
-    proc, _ = _spawn(n, base)
+    proc, _ = _spawn(plan)
     links = []
     try:
-        links = [await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", stream_hz=sp_hz, stale_s=5.0)
+        links = [await MavlinkLink.open(plan.agent_url(i), target_system=i, stream_hz=sp_hz, stale_s=5.0)
                  for i in range(1, n + 1)]
         await _prepare(links)
         for link in links:
@@ -221,7 +222,7 @@ class _MinimalAgent(asyncio.DatagramProtocol):
             ln = data[i + 1]
             sig = 13 if data[i + 2] & 1 else 0
             msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-            if msgid == self.LPN_ID:
+            if msgid == self.LPN_ID and data[i + 5] == self.sysid:  # a shared API port carries others' too
                 pay = bytes(data[i + 10:i + 10 + min(ln, 4)]).ljust(4, b"\0")
                 ms = int.from_bytes(pay, "little")
                 if ms > self.last_ms:
@@ -242,8 +243,8 @@ async def _lockstep_run(n: int, steps: int, minimal: bool) -> tuple[float, int]:
     to be "live" (the machine's load cannot refuse OFFBOARD)."""
     from uavbridge.mavlink.link import MavlinkLink
 
-    base = _free_block(n)
-    proc, _ = _spawn(n, base, "--lockstep", "--lockstep-expect", str(n), "--speed", "20")
+    plan = _free_plan(n)
+    proc, _ = _spawn(plan, "--lockstep", "--lockstep-expect", str(n), "--speed", "20")
     links = []
     agents: list[_MinimalAgent] = []
     transports = []
@@ -251,7 +252,7 @@ async def _lockstep_run(n: int, steps: int, minimal: bool) -> tuple[float, int]:
     done = asyncio.Event()
     flying = asyncio.Event()
     try:
-        links = [await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", stale_s=30.0) for i in range(1, n + 1)]
+        links = [await MavlinkLink.open(plan.agent_url(i), target_system=i, stale_s=30.0) for i in range(1, n + 1)]
 
         async def answer(link) -> None:  # every step, from power-on: zero until flying
             link.stream_enabled = False

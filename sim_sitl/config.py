@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from uavbridge.config import Config, ConfigError
+from uavbridge.mavlink.endpoints import AUTO, GCS_PORT, PortPlan, PortPlanError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4
 
 #: clock modes
@@ -27,14 +28,19 @@ DEFAULT_RATES_HZ: dict[str, dict[str, float]] = {
 
 @dataclass(frozen=True)
 class SitlConfig:
-    """Everything one SITL process needs. Ports: vehicle i (1..N) sends to
-    ``host:api_port_base + i`` and ``host:gcs_port``; ``None`` disables the GCS link."""
+    """Everything one SITL process needs. Ports: :attr:`ports`, the personality's port
+    plan (:mod:`uavbridge.mavlink.endpoints`) with these bases of instance 0: a base left
+    :data:`AUTO` is the stack's own port, None turns that endpoint off (GCS stream, TCP
+    server) or makes its socket ephemeral (bound API/GCS sockets)."""
 
     n_vehicles: int = 6
     autopilot: str = PX4
     host: str = "127.0.0.1"
-    api_port_base: int = 14540
-    gcs_port: int | None = 14550
+    api_port_base: int = AUTO  # API stream of instance 0 (PX4 14540, ArduPilot 14551)
+    gcs_port: int | None = GCS_PORT  # the shared GCS port (None: no GCS stream)
+    api_local_port_base: int | None = AUTO  # bound API socket of instance 0 (PX4 14580; ArduPilot ephemeral)
+    gcs_local_port_base: int | None = AUTO  # bound GCS socket of instance 0 (PX4 18570; ArduPilot ephemeral)
+    tcp_port_base: int | None = AUTO  # MAVLink TCP server of instance 0 (ArduPilot 5760; PX4 none)
     clock: str = REALTIME
     speed: float = 1.0  # sim seconds per wall second (realtime; lockstep outside setpoint control)
     #: lockstep watchdog: a step that waits this long (wall clock) for an attached vehicle's
@@ -71,11 +77,18 @@ class SitlConfig:
             raise ConfigError("lockstep_expect must be in 0..n_vehicles")
         if not 0 <= self.lockstep_start_grace_s <= 600:
             raise ConfigError("lockstep_start_grace_s must be in [0, 600]")
-        if not 0 <= self.api_port_base <= 65535 - self.n_vehicles:
-            raise ConfigError("api_port_base out of range")
-        if self.gcs_port is not None and not 0 < self.gcs_port <= 65535:
-            raise ConfigError("gcs_port out of range")
+        try:
+            self.ports
+        except PortPlanError as exc:
+            raise ConfigError(str(exc)) from None
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ConfigError("signing key must be 32 bytes")
         if self.climb_rate_m_s <= 0 or self.descent_rate_m_s <= 0:
             raise ConfigError("climb/descent rates must be > 0")
+
+    @property
+    def ports(self) -> PortPlan:
+        """Where every vehicle's endpoints are (the one port plan)."""
+        return PortPlan.of(self.autopilot, self.n_vehicles, host=self.host, api_port_base=self.api_port_base,
+                           gcs_port=self.gcs_port, api_local_port_base=self.api_local_port_base,
+                           gcs_local_port_base=self.gcs_local_port_base, tcp_port_base=self.tcp_port_base)

@@ -1,11 +1,15 @@
 """The SITL swarm process: one shared world, N vehicles, MAVLink endpoints and the clock.
 
-Port convention (PX4 multi-vehicle SITL style): vehicle i (sysid i, component 1) owns two
-UDP sockets bound to ephemeral ports on ``host``; its API socket sends to
-``host:api_port_base + i`` (an agent listens there: ``udpin:127.0.0.1:14540+i``), its GCS
-socket to ``host:gcs_port`` (QGroundControl / MAVProxy see the whole swarm there).
-Replies and commands come back to the socket they were addressed to; on the GCS port a
-message naming another vehicle's sysid is routed to that vehicle.
+Ports: the personality's port plan (:mod:`uavbridge.mavlink.endpoints`, ``cfg.ports``),
+as PX4's and ArduPilot's SITL do it. Vehicle sysid i = instance k + 1 (component 1) owns
+an API and a GCS UDP socket; the API socket sends to the plan's API port (PX4 14540+k,
+14549 for every k >= 10; ArduPilot 14551+10k), the GCS socket to the GCS port 14550
+(QGroundControl / MAVProxy see the whole swarm there). PX4 binds them to the fixed ports
+14580+k / 18570+k, ArduPilot to ephemeral ones; ArduPilot also serves MAVLink on TCP
+5760+10k (:mod:`sim_sitl.tcp_link`, a transport of the GCS link). A client that sends to
+a socket from another address becomes a destination of that link too. Replies and
+commands come back to the socket they were addressed to; on the GCS port a message naming
+another vehicle's sysid is routed to that vehicle.
 
 Per world step k (Δt = 0.1 s, simulated time t = k·Δt, ``time_boot_ms = k·100``) the
 offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
@@ -85,6 +89,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl.config import LOCKSTEP, SitlConfig
 from sim_sitl.physics import Physics
+from sim_sitl.tcp_link import TcpServer
 from sim_sitl.vehicle import (ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Setpoint,
                               Vehicle)
 from uavbridge.config import UINT16_MAX
@@ -152,9 +157,11 @@ class _Proto(asyncio.DatagramProtocol):
 
 
 class VehicleLink:
-    """One UDP MAVLink link of one vehicle (kind ``api`` or ``gcs``)."""
+    """One UDP MAVLink link of one vehicle (kind ``api`` or ``gcs``). ``dest``: where its
+    stream goes (None: only to who sent to it); ``peers``: more transports of this link
+    (a TCP server: everything sent is written to them too)."""
 
-    def __init__(self, server: "SitlServer", vehicle: Vehicle, kind: str, dest: tuple[str, int]) -> None:
+    def __init__(self, server: "SitlServer", vehicle: Vehicle, kind: str, dest: tuple[str, int] | None) -> None:
         self.server = server
         self.vehicle = vehicle
         self.kind = kind
@@ -164,6 +171,7 @@ class VehicleLink:
         self.tx_packets = 0
         self.tx_errors = 0
         self.reply_to: tuple[str, int] | None = None
+        self.peers: list = []
         self._burst: list[bytes] | None = None
         self.mav = P.new_codec(self._write, vehicle.sysid, 1)
         key = server.cfg.signing_key
@@ -179,9 +187,10 @@ class VehicleLink:
         """0 Hz (or less) disables; faster than 1/Δt is served once per step."""
         self.every_steps[name] = 0 if hz <= 0 else max(1, int(round(1.0 / (hz * dt_s))))
 
-    async def start(self, host: str) -> None:
+    async def start(self, host: str, port: int = 0) -> None:
+        """Bind to ``host:port`` (0: an ephemeral port)."""
         loop = asyncio.get_running_loop()
-        self.transport, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), local_addr=(host, 0))
+        self.transport, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), local_addr=(host, port))
 
     @property
     def local_port(self) -> int:
@@ -205,10 +214,13 @@ class VehicleLink:
         if self.kind == "api" and self.server.silenced(self.vehicle.sysid):
             self.server.silenced_tx += 1
             return
-        self.transport.sendto(data, self.dest)
+        if self.dest is not None:
+            self.transport.sendto(data, self.dest)
         self.tx_packets += 1
         if self.reply_to is not None and self.reply_to != self.dest:
             self.transport.sendto(data, self.reply_to)
+        for peer in self.peers:
+            peer.write(data)
 
     def begin_burst(self) -> None:
         self._burst = []
@@ -243,6 +255,10 @@ class VehicleLink:
             # a client that does not listen on the convention port; with signing on only an
             # authenticated one (an unsigned HEARTBEAT must not redirect the telemetry)
             self.reply_to = tuple(addr[:2])
+        self.deliver(msgs)
+
+    def deliver(self, msgs: list) -> None:
+        """Handle decoded messages that came in on this link (any of its transports)."""
         for m in msgs:
             try:
                 self.server.handle(self, m)
@@ -266,6 +282,9 @@ class SitlServer:
         for v in self.vehicles:
             v.lockstep = cfg.clock == LOCKSTEP
         self.links: list[tuple[VehicleLink, VehicleLink | None]] = []
+        #: where every vehicle's endpoints are (:mod:`uavbridge.mavlink.endpoints`)
+        self.plan = cfg.ports
+        self.tcp_servers: list[TcpServer] = []
         self.step_index = 0
         self._stop = asyncio.Event()
         self._setpoint_event = asyncio.Event()
@@ -319,22 +338,40 @@ class SitlServer:
         return self.step_index * int(round(self.kin.dt_s * 1000))
 
     def api_port(self, sysid: int) -> int:
-        return self.cfg.api_port_base + sysid
+        """The remote port vehicle ``sysid``'s API stream goes to."""
+        return self.plan.api_port(sysid)
 
     async def start(self) -> None:
-        host = self.cfg.host
+        host, plan = self.cfg.host, self.plan
         for v in self.vehicles:
-            api = VehicleLink(self, v, "api", (host, self.api_port(v.sysid)))
-            await api.start(host)
+            e = plan.endpoint(v.sysid)
+            api = VehicleLink(self, v, "api", (host, e.api_port))
             gcs = None
-            if self.cfg.gcs_port is not None:
-                gcs = VehicleLink(self, v, "gcs", (host, self.cfg.gcs_port))
-                await gcs.start(host)
+            if e.gcs_port is not None or e.tcp_port is not None:  # the TCP server is a GCS transport
+                gcs = VehicleLink(self, v, "gcs", None if e.gcs_port is None else (host, e.gcs_port))
             self.links.append((api, gcs))
+            await self._bind(api.start(host, e.api_local_port or 0), f"UDP {host}:{e.api_local_port or 0}",
+                             f"vehicle {v.sysid}'s API socket")
+            if gcs is not None:
+                await self._bind(gcs.start(host, e.gcs_local_port or 0), f"UDP {host}:{e.gcs_local_port or 0}",
+                                 f"vehicle {v.sysid}'s GCS socket")
+            if gcs is not None and e.tcp_port is not None:
+                tcp = TcpServer(gcs)
+                self.tcp_servers.append(tcp)
+                await self._bind(tcp.start(host, e.tcp_port), f"TCP {host}:{e.tcp_port}",
+                                 f"vehicle {v.sysid}'s MAVLink TCP server")
         self._tasks = [asyncio.create_task(self._heartbeat_loop(), name="sitl-heartbeat"),
                        asyncio.create_task(self._physics_loop(), name="sitl-physics")]
-        log.info("SITL up: %d %s vehicles, %s clock, API ports %d.., GCS port %s", len(self.vehicles),
-                 self.cfg.autopilot, self.cfg.clock, self.api_port(1), self.cfg.gcs_port)
+        log.info("SITL up: %d %s vehicles, %s clock, API ports %d.., GCS port %s, TCP ports %s", len(self.vehicles),
+                 self.cfg.autopilot, self.cfg.clock, self.api_port(1), plan.gcs_port, plan.tcp_port(1))
+
+    async def _bind(self, aw, where: str, what: str) -> None:
+        """Await a socket's bind; on failure close what is open and say which port."""
+        try:
+            await aw
+        except OSError as exc:
+            await self.close()
+            raise OSError(exc.errno, f"{what} on {where}: {exc.strerror or exc}") from None
 
     async def run(self) -> None:
         """Until :meth:`stop` (or a task fails: its exception propagates)."""
@@ -359,6 +396,9 @@ class SitlServer:
             except (asyncio.CancelledError, Exception):
                 pass
         self._tasks = []
+        for tcp in reversed(self.tcp_servers):
+            tcp.close()
+        self.tcp_servers = []
         for api, gcs in reversed(self.links):
             if gcs is not None:
                 gcs.close()

@@ -37,7 +37,7 @@ from policies.networks import LeaderPolicy
 from sim_sitl.config import SitlConfig
 from sim_sitl.server import SitlServer
 from uavbridge.config import DEFAULT, Config
-from uavbridge.mavlink.ports import free_port_block, free_udp_port
+from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.scenario import Scenario, builtin, generate
 
@@ -108,12 +108,12 @@ def fake_sitl():
 # ------------------------------------------------------------------- real SITL
 @pytest.fixture
 async def sitl_factory():
-    """``await make(n=1, **SitlConfig kwargs, scenario=...) -> SitlServer`` (ports free)."""
+    """``await make(n=1, **SitlConfig kwargs, scenario=...) -> SitlServer`` (on a free port
+    plan of its personality: never the stacks' fixed ports)."""
     servers: list[SitlServer] = []
 
     async def make(n: int = 1, scenario: Scenario | None = None, **kw) -> SitlServer:
-        kw.setdefault("api_port_base", free_port_block(n))
-        kw.setdefault("gcs_port", free_udp_port())
+        kw = {**free_port_plan(kw.get("autopilot", "px4"), n).bases(), **kw}
         cfg = SitlConfig(n_vehicles=n, **kw)
         srv = SitlServer(cfg, scenario or open_scenario())
         await srv.start()

@@ -74,7 +74,7 @@ def offline_sitl(n: int = 1, *, autopilot: str = "px4", clock: str = "realtime",
                  state: str = "ground") -> OfflineSitl:
     """``state``: "ground" (disarmed), "armed" (on the ground), "offboard" (airborne at
     3 m under setpoint control, flying 1 m/s north with a 0.1 rad/s yaw rate)."""
-    cfg = SitlConfig(n_vehicles=n, autopilot=autopilot, clock=clock, api_port_base=1, gcs_port=2, signing_key=key)
+    cfg = SitlConfig(n_vehicles=n, autopilot=autopilot, clock=clock, signing_key=key)  # its ports are never bound
     srv = SitlServer(cfg, open_scenario())
     off = OfflineSitl(srv)
     for v in srv.vehicles:
@@ -188,14 +188,13 @@ def link_snapshot(link) -> dict:
 
 # ----------------------------------------------------------------------------- over sockets
 class running_sitl:
-    """``async with running_sitl(n, **SitlConfig kwargs) as srv``: a SITL on free loopback
-    ports, closed on exit."""
+    """``async with running_sitl(n, **SitlConfig kwargs) as srv``: a SITL on a free port
+    plan of its personality (loopback), closed on exit."""
 
     def __init__(self, n: int = 1, scenario: Scenario | None = None, **kw) -> None:
-        from uavbridge.mavlink.ports import free_port_block, free_udp_port
+        from uavbridge.mavlink.ports import free_port_plan
 
-        kw.setdefault("api_port_base", free_port_block(n))
-        kw.setdefault("gcs_port", free_udp_port())
+        kw = {**free_port_plan(kw.get("autopilot", "px4"), n).bases(), **kw}
         self.srv = SitlServer(SitlConfig(n_vehicles=n, **kw), scenario or open_scenario())
 
     async def __aenter__(self) -> SitlServer:

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from uavbridge.mavlink.ports import free_port_block
+from uavbridge.mavlink.ports import free_port_plan
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -19,18 +19,20 @@ def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 
 def test_python_m_sim_sitl_runs_and_prints_stats(tmp_path):
-    base = free_port_block(3)
+    plan = free_port_plan("px4", 2)
     ports = tmp_path / "ports.json"
-    r = _run("-m", "sim_sitl", "-n", "2", "--api-port-base", str(base), "--gcs-port", str(base + 3),
-             "--duration", "1.5", "--stats-interval", "0.5", "--speed", "2", "--ports-file", str(ports))
+    r = _run("-m", "sim_sitl", "-n", "2", *plan.to_argv(), "--duration", "1.5", "--stats-interval", "0.5", "--speed", "2", "--ports-file", str(ports))
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("sitl stats ")]
     assert len(lines) >= 2
     final = json.loads(lines[-1][len("sitl stats "):])
     assert final["steps"] >= 15 and final["tx_packets"] > 0 and final["rx_bad_crc"] == 0
     info = json.loads(ports.read_text())
-    assert [v["api_port"] for v in info["vehicles"]] == [base + 1, base + 2]
-    assert info["gcs_port"] == base + 3
+    base = plan.api_port_base  # instance 0 (sysid 1) streams to the base itself, as PX4's 14540
+    assert [v["api_port"] for v in info["vehicles"]] == [base, base + 1]
+    assert [v["api_local_port"] for v in info["vehicles"]] == [plan.api_local_port_base, plan.api_local_port_base + 1]
+    assert [v["gcs_local_port"] for v in info["vehicles"]] == [plan.gcs_local_port_base, plan.gcs_local_port_base + 1]
+    assert info["gcs_port"] == plan.gcs_port and info["autopilot"] == "px4"
     assert "Traceback" not in r.stderr
 
 
@@ -55,8 +57,8 @@ def test_bad_input_is_one_line(args, needle, tmp_path):
 
 
 def test_unwritable_ports_file_is_one_line(tmp_path):
-    base = free_port_block(1)
-    r = _run("-m", "sim_sitl", "-n", "1", "--api-port-base", str(base), "--gcs-port", "0", "--duration", "0.5",
+    plan = free_port_plan("px4", 1)
+    r = _run("-m", "sim_sitl", "-n", "1", *plan.to_argv(), "--gcs-port", "0", "--duration", "0.5",
              "--ports-file", str(tmp_path / "no" / "such" / "dir" / "ports.json"))
     assert r.returncode == 2 and "--ports-file" in r.stderr and "Traceback" not in r.stderr
 

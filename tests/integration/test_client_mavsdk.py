@@ -9,7 +9,9 @@ import math
 
 import pytest
 
-from uavbridge.mavlink.ports import free_port_block
+from dataclasses import replace
+
+from uavbridge.mavlink.ports import free_port_plan
 
 import mavsdk  # noqa: E402  a declared dev dependency (mavsdk>=4.0): missing fails collection, never skips
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -40,12 +42,12 @@ async def _until(get, pred, timeout_s: float, what: str):
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 async def test_mavsdk_flies_both_personalities(sitl_process, autopilot):
-    base = free_port_block(1)
-    _proc, ports = sitl_process("-n", "1", "--autopilot", autopilot, "--api-port-base", str(base),
-                                "--gcs-port", "0", "--scenario", "open", "--home", "%f,%f,%f" % HOME)
+    plan = replace(free_port_plan(autopilot, 1), gcs_port=None)
+    _proc, ports = sitl_process("-n", "1", "--autopilot", autopilot, *plan.to_argv(), "--scenario", "open",
+                                "--home", "%f,%f,%f" % HOME)
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{base + 1}")
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{plan.api_port(1)}")
         system = await sdk.first_autopilot(timeout_s=10.0)
         assert system is not None, "MAVSDK saw no autopilot"
         assert await system.get_system_id() == 1

@@ -12,7 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_helpers import RawClient
-from uavbridge.mavlink.ports import free_port_block
+from uavbridge.mavlink.ports import free_udp_port
 from uavbridge.mavlink.link import LinkError, MavlinkLink
 
 pytestmark = pytest.mark.timeout(60)
@@ -74,9 +74,9 @@ async def test_signed_link_flies_and_unsigned_is_rejected(sitl_factory):
 
 
 async def test_reconnect_after_link_loss(sitl_factory):
-    base = free_port_block(1)
+    base = free_udp_port()
     srv = await sitl_factory(1, api_port_base=base)
-    link = await MavlinkLink.open(f"udpin:127.0.0.1:{base + 1}", link_timeout_s=1.0)
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}", link_timeout_s=1.0)
     try:
         await link.wait_heartbeat(5)
         await srv.close()  # the vehicle goes away

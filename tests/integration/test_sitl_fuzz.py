@@ -108,7 +108,7 @@ def _mangle(frame: bytes, how: str, data: st.DataObject) -> bytes:
 def _offline_sitl(kind: str = "api") -> tuple[SitlServer, VehicleLink]:
     """A 2-vehicle SITL with no sockets: datagrams go straight into vehicle 1's ``kind``
     link's receive path (the GCS link routes frames naming vehicle 2 to it)."""
-    srv = SitlServer(SitlConfig(n_vehicles=2, gcs_port=2, api_port_base=1), open_scenario())
+    srv = SitlServer(SitlConfig(n_vehicles=2, gcs_port=3, api_port_base=1), open_scenario())
     for v in srv.vehicles:
         srv.links.append((VehicleLink(srv, v, "api", ("127.0.0.1", 9)), VehicleLink(srv, v, "gcs", ("127.0.0.1", 10))))
     api, gcs = srv.links[0]

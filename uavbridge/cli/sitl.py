@@ -1,7 +1,10 @@
 """`uavbridge sitl` (also ``python -m sim_sitl``): run the bundled MAVLink SITL swarm.
 
-Vehicle i (sysid i) sends to 127.0.0.1:<api-port-base + i> (connect an agent with
-``udpin:127.0.0.1:14541``) and to the GCS port 14550 (QGroundControl, MAVProxy).
+Ports are the personality's own (:mod:`uavbridge.mavlink.endpoints`): PX4 instance k
+(sysid k+1) streams to UDP 14540+k (14549 from k = 10 on; a stock MAVSDK program on
+``udpin://0.0.0.0:14540`` sees the first vehicle), is bound to 14580+k (API) and 18570+k
+(GCS); ArduPilot instance k streams to 14551+10k and serves TCP 5760+10k; both send to
+the GCS port 14550 (QGroundControl, MAVProxy).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from sim_sitl.config import LOCKSTEP, REALTIME, SitlConfig
 from sim_sitl.server import SitlServer
 from uavbridge.config import ConfigError
 from uavbridge.errors import UserError
+from uavbridge.mavlink.endpoints import AUTO, PortPlanError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4, signing_key_from_flag
 from uavbridge.scenario import ScenarioError, resolve_one
 
@@ -30,8 +34,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-n", "--vehicles", type=int, default=6, help="number of vehicles (default 6)")
     p.add_argument("--autopilot", choices=(PX4, ARDUPILOT), default=PX4, help="personality (default px4)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind and send to (default 127.0.0.1)")
-    p.add_argument("--api-port-base", type=int, default=14540, help="vehicle i sends to this + i (default 14540)")
+    p.add_argument("--api-port-base", type=int, default=AUTO, metavar="PORT",
+                   help="API stream port of instance 0 (sysid 1); instance k: +k (PX4; 14549+ shared from k = 10) "
+                        "or +10k (ArduPilot) (default: PX4 14540, ArduPilot 14551)")
     p.add_argument("--gcs-port", type=int, default=14550, help="GCS port every vehicle sends to; 0 = none (default 14550)")
+    p.add_argument("--api-local-port-base", type=int, default=AUTO, metavar="PORT",
+                   help="port instance 0's API socket is bound to, +k per instance; 0 = ephemeral "
+                        "(default: PX4 14580, ArduPilot ephemeral)")
+    p.add_argument("--gcs-local-port-base", type=int, default=AUTO, metavar="PORT",
+                   help="port instance 0's GCS socket is bound to, +k per instance; 0 = ephemeral "
+                        "(default: PX4 18570, ArduPilot ephemeral)")
+    p.add_argument("--tcp-port-base", type=int, default=AUTO, metavar="PORT",
+                   help="MAVLink TCP server of instance 0, +10k per instance; 0 = none "
+                        "(default: ArduPilot 5760, PX4 none)")
     p.add_argument("--lockstep", action="store_true", help="lockstep clock (deterministic; see docs)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--lockstep-grace", type=float, default=30.0, metavar="S",
@@ -47,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
                    help="print a JSON stats line to stderr every S seconds (0 = only at exit)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="exit after S wall seconds (0 = run until Ctrl-C)")
-    p.add_argument("--ports-file", metavar="FILE", help="write the vehicles' ports as JSON once up")
+    p.add_argument("--ports-file", metavar="FILE", help="write every endpoint of every vehicle as JSON once up")
     p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                    help="stop once process PID is no longer this one's parent "
                         "(uavbridge fly passes its own: a killed fly leaves no orphan SITL)")
@@ -64,6 +79,8 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
     try:
         return SitlConfig(n_vehicles=args.vehicles, autopilot=args.autopilot, host=args.host,
                           api_port_base=args.api_port_base, gcs_port=args.gcs_port or None,
+                          api_local_port_base=args.api_local_port_base or None,
+                          gcs_local_port_base=args.gcs_local_port_base or None, tcp_port_base=args.tcp_port_base or None,
                           clock=LOCKSTEP if args.lockstep else REALTIME, speed=args.speed,
                           lockstep_grace_s=args.lockstep_grace, lockstep_expect=args.lockstep_expect, home_lat_deg=lat, home_lon_deg=lon,
                           home_alt_m=alt, signing_key=key)
@@ -93,13 +110,8 @@ async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
         except (NotImplementedError, RuntimeError):
             pass
     if args.ports_file:
-        ports = {"vehicles": [{"sysid": v.sysid, "api_port": server.api_port(v.sysid),
-                               "api_local_port": api.local_port,
-                               "gcs_local_port": gcs.local_port if gcs else None}
-                              for v, (api, gcs) in zip(server.vehicles, server.links)],
-                 "gcs_port": cfg.gcs_port}
         try:
-            Path(args.ports_file).write_text(json.dumps(ports))
+            Path(args.ports_file).write_text(json.dumps(ports_json(server)))
         except OSError as exc:
             await server.close()
             raise UserError(f"--ports-file: cannot write {args.ports_file}: {exc.strerror or exc}") from None
@@ -121,6 +133,24 @@ async def _serve(cfg: SitlConfig, scenario, args: argparse.Namespace) -> int:
             t.cancel()
         print("sitl stats " + json.dumps(server.stats(), sort_keys=True), file=sys.stderr, flush=True)
     return 0
+
+
+def ports_json(server: SitlServer) -> dict:
+    """The plan (``uavbridge.mavlink.endpoints.PortPlan.to_json``) with the ports actually
+    bound (ephemeral ones included): per vehicle ``sysid``, ``instance``, ``api_port`` (its
+    API stream goes there), ``api_local_port``, ``gcs_port``, ``gcs_local_port``,
+    ``tcp_port``, ``api_shared`` and ``agent_url`` (where its own agent connects)."""
+    out = server.plan.to_json()
+    tcp = {t.link.vehicle.sysid: t.port for t in server.tcp_servers}
+    for row, (api, gcs) in zip(out["vehicles"], server.links):
+        row["api_local_port"] = api.local_port
+        row["gcs_local_port"] = gcs.local_port if gcs is not None else None
+        row["tcp_port"] = tcp.get(row["sysid"])
+        try:
+            row["agent_url"] = server.plan.agent_url(row["sysid"])
+        except PortPlanError:  # a shared API port and an ephemeral API socket: the one bound
+            row["agent_url"] = f"udpout:{server.plan.host}:{api.local_port}"
+    return out
 
 
 async def _watch_parent(pid: int, stop, period_s: float = 0.5) -> None:

@@ -22,6 +22,7 @@ from uavbridge.flight.chaos import ChaosEvent
 from uavbridge.flight.monitor import StatusMonitor
 from uavbridge.flight.state import Flight
 from uavbridge.leader import LeaderController
+from uavbridge.mavlink.endpoints import PortPlan
 from uavbridge.mavlink.link import MavlinkLink
 from uavbridge.runtime.agents import Agent, AgentConfig, AgentResult
 from uavbridge.runtime.bus import Bus, BusConfig
@@ -123,8 +124,8 @@ class InProcessSwarm:
             raise RuntimeError(f"the SITL refused the silence of vehicle {e.uav} from step {first}: {res}")
         return f"link of vehicle {e.uav} silent for {n} steps from vehicle step {first} ({e.arg_s:g} s)"
 
-    async def fly(self, base: int) -> float:
-        """Fly every agent here; vehicle i's link listens on UDP ``base + i``. Returns the
+    async def fly(self, ports: PortPlan) -> float:
+        """Fly every agent here; vehicle i's link is ``ports.agent_url(i)``. Returns the
         flight's wall time."""
         flight = self.flight
         plan = flight.plan
@@ -132,7 +133,7 @@ class InProcessSwarm:
 
         async def open_link(i: int) -> MavlinkLink:
             w = flight.writers[f"tlog{i}"] = TlogWriter(out_dir / f"vehicle_{i}.tlog")
-            link = await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", target_system=i,
+            link = await MavlinkLink.open(ports.agent_url(i), target_system=i,
                                           signing_key=plan.signing_key, tap=w.tap)
             self.links[i] = link
             return link

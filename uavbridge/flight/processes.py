@@ -20,6 +20,7 @@ from uavbridge.flight.chaos import ChaosEvent
 from uavbridge.flight.logs import log_from_jsonl
 from uavbridge.flight.sitl import terminate
 from uavbridge.flight.state import Flight
+from uavbridge.mavlink.endpoints import PortPlan
 from uavbridge.mavlink.ports import free_tcp_port
 from uavbridge.runtime.agents import AgentConfig, AgentResult, FlightLog
 from uavbridge.runtime.bus import Bus
@@ -31,14 +32,14 @@ log = logging.getLogger(__name__)
 STOP_LAND_TIMEOUT_S = 90.0
 
 
-def agent_argv(flight: Flight, ac: AgentConfig, base: int, sc_file: Path, hub: int, agent_ports: list[int],
+def agent_argv(flight: Flight, ac: AgentConfig, ports: PortPlan, sc_file: Path, hub: int, agent_ports: list[int],
                k: int) -> list[str]:
     """The `uavbridge agent` command of agent ``ac`` (the ``k``-th started)."""
     plan = flight.plan
     out_dir = plan.out_dir
     i = ac.uav_id
     cmd = [sys.executable, "-m", "uavbridge", "agent", "--id", str(i), "--role", ac.role,
-           "--mavlink", f"udpin:127.0.0.1:{base + i}", "--scenario", str(sc_file),
+           "--mavlink", ports.agent_url(i), "--scenario", str(sc_file),
            "--swarm", plan.bus_cfg.swarm, "--result", str(out_dir / f"agent_{i}.json"),
            "--tlog", str(out_dir / f"vehicle_{i}.tlog"), "--jsonl", str(out_dir / f"agent_{i}.jsonl"),
            "--expected", ",".join(str(a.uav_id) for a in flight.acs),
@@ -118,8 +119,8 @@ class ProcessSwarm:
                 if p.returncode is None:
                     p.kill()
 
-    async def fly(self, base: int, sc_file: Path) -> float:
-        """Start every agent (vehicle i's on UDP ``base + i``, the mission in ``sc_file``),
+    async def fly(self, ports: PortPlan, sc_file: Path) -> float:
+        """Start every agent (vehicle i's on ``ports.agent_url(i)``, the mission in ``sc_file``),
         wait for all to exit; returns the wall time."""
         flight = self.flight
         plan = flight.plan
@@ -135,7 +136,7 @@ class ProcessSwarm:
             try:
                 for k, ac in enumerate(flight.acs):
                     # the argv is kept: a --chaos restart starts the agent again with it
-                    self.argv[ac.uav_id] = agent_argv(flight, ac, base, sc_file, hub, agent_ports, k)
+                    self.argv[ac.uav_id] = agent_argv(flight, ac, ports, sc_file, hub, agent_ports, k)
                     await self._spawn(ac.uav_id)
                 await self._watch()
             finally:

@@ -21,7 +21,7 @@ from uavbridge.flight.signals import Interrupts
 from uavbridge.flight.sitl import sitl_command, sitl_process
 from uavbridge.flight.state import Flight
 from uavbridge.flight.summary import build_summary, cpu_s, minimal_summary
-from uavbridge.mavlink.ports import free_port_block, free_udp_port
+from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.runtime.agents import AgentConfig
 from uavbridge.runtime.bus import BusError
 from uavbridge.runtime.tlog import TlogRecorder
@@ -58,10 +58,10 @@ async def _fly(plan: FlightPlan) -> dict:
     wall = 0.0
     try:
         try:
-            base = free_port_block(n)
+            ports = free_port_plan(plan.autopilot, n)
         except OSError as exc:
             raise UserError(str(exc)) from None
-        gcs_port = free_udp_port()
+        gcs_port = ports.gcs_port
         sc_file = out_dir / "scenario.json"
         sc_file.write_text(json.dumps(plan.sc.to_json(), indent=1))
         async with contextlib.AsyncExitStack() as stack:
@@ -69,15 +69,14 @@ async def _fly(plan: FlightPlan) -> dict:
             ports_file = out_dir / "sitl_ports.json"
             flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
             await stack.enter_async_context(sitl_process(
-                sitl_command(str(sc_file), n, base, gcs_port, plan.lockstep, plan.speed, plan.autopilot, ports_file,
-                             plan.signing_key_file),
+                sitl_command(str(sc_file), ports, plan.lockstep, plan.speed, ports_file, plan.signing_key_file),
                 out_dir / "sitl.log"))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)
-                wall = await swarm.fly(base, sc_file)
+                wall = await swarm.fly(ports, sc_file)
             else:
                 one = flight.deployment = InProcessSwarm(flight)
-                wall = await one.fly(base)
+                wall = await one.fly(ports)
             if not intr.aborted:
                 flight.gcs_landing = await flight.gcs.land_armed(list(ids))
     except asyncio.CancelledError:

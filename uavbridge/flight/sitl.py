@@ -10,18 +10,21 @@ import subprocess
 import sys
 from pathlib import Path
 
+from uavbridge.mavlink.endpoints import PortPlan
+
 #: lockstep: sim speed while no agent is attached (the SITL's free run: before the first
 #: agent and after the last landing; from power-on to disarm the agents are the clock)
 LOCKSTEP_FREE_SPEED = 20.0
 
 
-def sitl_command(sc_spec: str, n: int, base: int, gcs_port: int, lockstep: bool, speed: float,
-                 autopilot: str, ports_file: Path, signing_key_file: str | None = None) -> list[str]:
-    """The argv of a SITL of ``n`` vehicles flying ``sc_spec``: vehicle i sends to UDP
-    ``base + i`` and to the GCS port (0: none); it writes its ports to ``ports_file`` and
-    stops when this process is gone (``--parent-pid``)."""
-    cmd = [sys.executable, "-m", "sim_sitl", "--scenario", sc_spec, "-n", str(n), "--api-port-base", str(base),
-           "--gcs-port", str(gcs_port), "--speed", str(speed), "--autopilot", autopilot,
+def sitl_command(sc_spec: str, ports: PortPlan, lockstep: bool, speed: float, ports_file: Path,
+                 signing_key_file: str | None = None) -> list[str]:
+    """The argv of a SITL of ``ports.n_vehicles`` vehicles of ``ports.autopilot`` flying
+    ``sc_spec`` on the port plan ``ports``; it writes its ports to ``ports_file`` and stops
+    when this process is gone (``--parent-pid``)."""
+    n = ports.n_vehicles
+    cmd = [sys.executable, "-m", "sim_sitl", "--scenario", sc_spec, "-n", str(n), "--autopilot", ports.autopilot,
+           "--host", ports.host, *ports.to_argv(), "--speed", str(speed),
            "--ports-file", str(ports_file), "--parent-pid", str(os.getpid())]
     if signing_key_file:
         cmd += ["--signing-key-file", str(signing_key_file)]

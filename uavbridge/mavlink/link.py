@@ -4,7 +4,9 @@ pymavlink's generated codec only (``parse_buffer`` + a file-like writer), UDP th
 ``loop.create_datagram_endpoint``; nothing here blocks the event loop.
 
 * ``udpin:HOST:PORT`` listens (the vehicle sends to us, PX4 API-port style; replies go to
-  the last sender); ``udpout:HOST:PORT`` and ``udp:HOST:PORT`` send to HOST:PORT from an
+  the last sender, with ``target_system`` set the last address that system spoke from:
+  PX4 instances >= 10 share one API port, so other vehicles' traffic arrives there too and
+  is ignored, ``stats["rx_other_system"]``); ``udpout:HOST:PORT`` and ``udp:HOST:PORT`` send to HOST:PORT from an
   ephemeral port (NB: mavutil reads ``udp:`` as listen; this link follows its contract).
 * A setpoint streamer re-sends the latest velocity + yaw-rate setpoint at ``stream_hz``;
   a watchdog replaces it with a zero-velocity hold when it was not refreshed for
@@ -146,7 +148,8 @@ class MavlinkLink:
         self._rx = P.RxCounters()
         self._stats = {"tx_packets": 0, "tx_errors": 0, "reconnects": 0, "link_lost": 0,
                        "setpoints_sent": 0, "watchdog_holds": 0, "acks": 0, "silenced_rx": 0,
-                       "silenced_tx": 0, "tap_errors": 0, "rx_foreign_heartbeats": 0, "rx_unknown_mode": 0}
+                       "silenced_tx": 0, "tap_errors": 0, "rx_foreign_heartbeats": 0, "rx_unknown_mode": 0,
+                       "rx_other_system": 0}
         self._mode_dir = "out"
         self._remote: tuple[str, int] | None = None
         self._transport: asyncio.DatagramTransport | None = None
@@ -280,7 +283,14 @@ class MavlinkLink:
         msgs = P.parse_datagram(self._mav, data, self._rx)
         if not msgs:
             return
-        if self._mode_dir == "in" and self._rx.rx_packets > before:
+        tgt = self.target_system
+        if tgt is not None:
+            other = sum(1 for m in msgs if m.get_srcSystem() != tgt)
+            self._stats["rx_other_system"] += other
+            ours = other < len(msgs)
+        else:
+            ours = True  # the first HEARTBEAT picks the system
+        if self._mode_dir == "in" and self._rx.rx_packets > before and ours:
             if self._remote != tuple(addr[:2]):
                 if self._remote is not None:
                     self._stats["reconnects"] += 1

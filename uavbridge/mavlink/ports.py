@@ -1,13 +1,16 @@
-"""Free loopback ports: one UDP or TCP port, or a PX4-style block (base + i).
+"""Free loopback ports: one UDP or TCP port, a block, or a whole SITL port plan.
 
-The one home of these helpers: the flight (SITL API block, GCS port, Zenoh endpoints of
-``--processes``) and the benchmarks use them. A port found free can be taken by another
+The one home of these helpers: the flight (the SITL's port plan, Zenoh endpoints of
+``--processes``), the benchmarks and the tests use them. A port found free can be taken by another
 process before it is bound again: callers bind soon after."""
 
 from __future__ import annotations
 
+import contextlib
 import random
 import socket
+
+from uavbridge.mavlink.endpoints import PortPlan
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -44,3 +47,35 @@ def free_port_block(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:
             for s in socks:
                 s.close()
     raise OSError(f"no free block of {n} UDP ports on {host}")
+
+
+#: where a free plan's ports are looked for (below the usual Linux ephemeral range start
+#: is not required: the search checks every port it hands out)
+FREE_PLAN_RANGE = (10000, 60000)
+
+
+def free_port_plan(autopilot: str, n: int, host: str = "127.0.0.1", tries: int = 200) -> PortPlan:
+    """The personality's port plan for ``n`` vehicles moved to where every one of its
+    ports (UDP and TCP) is free on ``host`` right now (same layout as the defaults).
+
+    Raises OSError when no such plan is found in ``tries`` attempts."""
+    plan = PortPlan.default(autopilot, n, host)
+    lo, hi = FREE_PLAN_RANGE
+    ports = plan.udp_ports() + plan.tcp_ports()
+    rng = random.Random()
+    for _ in range(tries):
+        cand = plan.shifted(rng.randrange(lo - min(ports), hi - max(ports)))
+        if _all_free(host, cand.udp_ports(), socket.SOCK_DGRAM) and _all_free(host, cand.tcp_ports(), socket.SOCK_STREAM):
+            return cand
+    raise OSError(f"no free {autopilot} port plan for {n} vehicles on {host}")
+
+
+def _all_free(host: str, ports: list[int], kind: int) -> bool:
+    with contextlib.ExitStack() as stack:
+        for p in ports:
+            s = stack.enter_context(socket.socket(socket.AF_INET, kind))
+            try:
+                s.bind((host, p))
+            except OSError:
+                return False
+    return True

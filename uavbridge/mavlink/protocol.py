@@ -312,10 +312,28 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
     truncated frame cannot corrupt the next datagram. Never raises.
     """
     counters.rx_datagrams += 1
-    sig_before = dict(mav.sig_rejected) if isinstance(mav, Codec) else None
     if len(data) > MAX_DATAGRAM_BYTES:
         counters.rx_oversized += 1
         return []
+    out = _decode(mav, data, counters)
+    if mav.buf_len() > 0:  # a frame was cut short at the end of the datagram
+        counters.rx_truncated += 1
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    return out
+
+
+def parse_stream(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> list:
+    """Decode every frame that ``data`` completes on a byte stream (TCP): a frame may span
+    segments, so an unfinished one stays in ``mav``'s buffer for the next call (one codec
+    per connection). Never raises."""
+    return _decode(mav, data, counters)
+
+
+def _decode(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> list:
+    """The valid messages ``data`` completes in ``mav``'s parser; the rest counted."""
+    sig_before = dict(mav.sig_rejected) if isinstance(mav, Codec) else None
     out = []
     try:
         msgs = mav.parse_buffer(data) or []
@@ -341,11 +359,6 @@ def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> 
             continue
         counters.rx_packets += 1
         out.append(m)
-    if mav.buf_len() > 0:  # a frame was cut short at the end of the datagram
-        counters.rx_truncated += 1
-    mav.buf = bytearray()
-    mav.buf_index = 0
-    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
     if sig_before is not None:
         sig = mav.sig_rejected  # type: ignore[attr-defined]
         counters.rx_unsigned_rejected += sig[SIG_UNSIGNED] - sig_before[SIG_UNSIGNED]
@@ -360,4 +373,4 @@ def finite(*values: float) -> bool:
 
 __all__ = [n for n in dir() if n.isupper() or n in (
     "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "Codec", "new_codec", "setup_signing",
-    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "finite", "integral")]
+    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "parse_stream", "finite", "integral")]

@@ -35,7 +35,7 @@ import random
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +48,7 @@ from uavbridge.flight.in_process import run_swarm
 from uavbridge.flight.metrics import flight_summary
 from uavbridge.flight.sitl import sitl_command, sitl_process
 from uavbridge.mavlink.link import MavlinkLink
-from uavbridge.mavlink.ports import free_port_block
+from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.runtime.agents import AgentConfig
 from uavbridge.runtime.bus import Bus, BusConfig
 from uavbridge.runtime.cores import Mission
@@ -297,13 +297,13 @@ async def _one_flight(args, cfg: Config, sc, controller, bus, bus_cfg, on_row, s
         d = Path(tmp)
         sc_file = d / "scenario.json"
         sc_file.write_text(json.dumps(sc.to_json()))
-        base = free_port_block(n)
-        cmd = sitl_command(str(sc_file), n, base, 0, False, args.speed, "px4", d / "ports.json")
+        ports = replace(free_port_plan("px4", n), gcs_port=None)
+        cmd = sitl_command(str(sc_file), ports, False, args.speed, d / "ports.json")
         async with sitl_process(cmd, d / "sitl.log") as proc:
             state["sitl"] = proc
 
             async def open_link(i: int):
-                return await MavlinkLink.open(f"udpin:127.0.0.1:{base + i}", target_system=i)
+                return await MavlinkLink.open(ports.agent_url(i), target_system=i)
 
             def on_agent(agent) -> None:
                 agent.step_listeners.append(on_row)
