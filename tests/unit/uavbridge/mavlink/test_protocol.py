@@ -72,3 +72,21 @@ def test_key_file_formats(tmp_path):
     (tmp_path / "empty").write_text("")
     with pytest.raises(ValueError):
         load_key_file(str(tmp_path / "empty"))
+
+
+def test_parse_stream_keeps_a_frame_across_segments():
+    """TCP: a frame split at any byte is decoded once complete (a datagram parser drops it)."""
+    from uavbridge.mavlink import protocol as P
+
+    tx = P.new_codec(lambda b: None, 7, 1)
+    frames = b"".join(m.pack(tx) for m in (
+        mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3),
+        mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)))
+    for cut in range(1, len(frames)):
+        rx, counters = P.new_codec(lambda b: None, 1, 1), P.RxCounters()
+        got = P.parse_stream(rx, frames[:cut], counters) + P.parse_stream(rx, frames[cut:], counters)
+        assert [m.get_type() for m in got] == ["HEARTBEAT", "COMMAND_LONG"], cut
+        assert counters.rx_packets == 2 and counters.rx_bad_crc == 0
+    rx, counters = P.new_codec(lambda b: None, 1, 1), P.RxCounters()
+    got = [m for b in frames for m in P.parse_stream(rx, bytes([b]), counters)]  # a byte per segment
+    assert [m.get_srcSystem() for m in got] == [7, 7]
