@@ -81,6 +81,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import time
 from typing import Callable
 
@@ -371,7 +372,8 @@ class SitlServer:
             await aw
         except OSError as exc:
             await self.close()
-            raise OSError(exc.errno, f"{what} on {where}: {exc.strerror or exc}") from None
+            reason = os.strerror(exc.errno) if exc.errno else str(exc)
+            raise OSError(exc.errno, f"{what} on {where}: {reason}") from None
 
     async def run(self) -> None:
         """Until :meth:`stop` (or a task fails: its exception propagates)."""

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 
@@ -46,6 +47,8 @@ def test_python_m_sim_sitl_runs_and_prints_stats(tmp_path):
     (["--speed", "-1"], "speed"),
     (["--signing-key-file", "missing.key"], "signing"),
     (["--api-port-base", "70000"], "api_port_base"),
+    (["-n", "12", "--gcs-port", "14549"], "UDP port 14549 is both"),  # where PX4 instances >= 10 stream
+    (["--autopilot", "ardupilot", "--tcp-port-base", "65500"], "tcp_port_base"),
 ])
 def test_bad_input_is_one_line(args, needle, tmp_path):
     r = subprocess.run([sys.executable, "-m", "uavbridge", "sitl", *args, "--duration", "0.1"], capture_output=True,
@@ -61,6 +64,20 @@ def test_unwritable_ports_file_is_one_line(tmp_path):
     r = _run("-m", "sim_sitl", "-n", "1", *plan.to_argv(), "--gcs-port", "0", "--duration", "0.5",
              "--ports-file", str(tmp_path / "no" / "such" / "dir" / "ports.json"))
     assert r.returncode == 2 and "--ports-file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_taken_port_is_one_line_naming_it():
+    plan = free_port_plan("ardupilot", 2)
+    for kind, proto, port in ((socket.SOCK_DGRAM, "UDP", None), (socket.SOCK_STREAM, "TCP", plan.tcp_port(2))):
+        with socket.socket(socket.AF_INET, kind) as taken:
+            taken.bind(("127.0.0.1", port or 0))
+            port = taken.getsockname()[1]
+            flags = ["--api-local-port-base", str(port)] if proto == "UDP" else []
+            r = _run("-m", "sim_sitl", "-n", "2", "--autopilot", "ardupilot", *plan.to_argv(), *flags,
+                     "--duration", "0.5")
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert f"{proto} 127.0.0.1:{port}" in err[0] and "in use" in err[0], err[0]
 
 
 def test_bad_scenario_file_is_one_line(tmp_path):
