@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--role", choices=("leader", "follower"), default=None,
                    help="checked against the mission's leader id (default: from the mission)")
     p.add_argument("--mavlink", required=True, metavar="URL",
-                   help="udpin:127.0.0.1:14541 (listen, PX4 API port) or udpout:HOST:PORT")
+                   help="udpin:127.0.0.1:14540 (listen on PX4 vehicle 1's API port; 14540+k for instance k) "
+                        "or udpout:HOST:PORT (connect out, e.g. to PX4's 14580+k)")
     A.add_scenario_arguments(p, DEFAULT_SCENARIO)
     A.add_controller_arguments(p)
     A.add_fault_arguments(p)

@@ -14,7 +14,7 @@ mTLS and access control: deploy/zenoh) on a host every computer reaches, and sta
 agent with a Zenoh client configuration, e.g.
 ``router.json5`` = ``{mode: "client", connect: {endpoints: ["tcp/ROUTER_HOST:7447"]}}``::
 
-    uavbridge agent --id 5 --mavlink udpin:0.0.0.0:14545 --scenario mission.json \\
+    uavbridge agent --id 5 --mavlink udpin:0.0.0.0:14544 --scenario mission.json \\
         --swarm alpha --zenoh-config router.json5
 
 TLS / mTLS and access control are Zenoh's own settings in that same file
