@@ -10,7 +10,7 @@ import contextlib
 import random
 import socket
 
-from uavbridge.mavlink.endpoints import PortPlan
+from uavbridge.mavlink.endpoints import ARDUPILOT, PX4, PortPlan
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -49,9 +49,21 @@ def free_port_block(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:
     raise OSError(f"no free block of {n} UDP ports on {host}")
 
 
-#: where a free plan's ports are looked for (below the usual Linux ephemeral range start
-#: is not required: the search checks every port it hands out)
+#: where a free plan's ports are looked for: below the kernel's ephemeral range when the
+#: plan fits there (a socket bound to port 0 elsewhere can then never take one of them
+#: between this search and the SITL's bind), else anywhere in this range
 FREE_PLAN_RANGE = (10000, 60000)
+EPHEMERAL_RANGE_FILE = "/proc/sys/net/ipv4/ip_local_port_range"
+
+
+def _plan_range(span: int) -> tuple[int, int]:
+    lo, hi = FREE_PLAN_RANGE
+    try:
+        with open(EPHEMERAL_RANGE_FILE) as f:
+            eph_lo = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return lo, hi
+    return (lo, eph_lo) if eph_lo - lo > 2 * span else (lo, hi)
 
 
 def free_port_plan(autopilot: str, n: int, host: str = "127.0.0.1", tries: int = 200) -> PortPlan:
@@ -60,11 +72,16 @@ def free_port_plan(autopilot: str, n: int, host: str = "127.0.0.1", tries: int =
 
     Raises OSError when no such plan is found in ``tries`` attempts."""
     plan = PortPlan.default(autopilot, n, host)
-    lo, hi = FREE_PLAN_RANGE
     ports = plan.udp_ports() + plan.tcp_ports()
+    lo, hi = _plan_range(max(ports) - min(ports))
+    # never the stacks' own ports (a stock client or SITL on this machine may use them)
+    stock = {p for ap in (PX4, ARDUPILOT) for p in PortPlan.default(ap, n, host).udp_ports()}
+    stock_tcp = {p for ap in (PX4, ARDUPILOT) for p in PortPlan.default(ap, n, host).tcp_ports()}
     rng = random.Random()
     for _ in range(tries):
         cand = plan.shifted(rng.randrange(lo - min(ports), hi - max(ports)))
+        if stock.intersection(cand.udp_ports()) or stock_tcp.intersection(cand.tcp_ports()):
+            continue
         if _all_free(host, cand.udp_ports(), socket.SOCK_DGRAM) and _all_free(host, cand.tcp_ports(), socket.SOCK_STREAM):
             return cand
     raise OSError(f"no free {autopilot} port plan for {n} vehicles on {host}")

@@ -45,3 +45,21 @@ def test_a_busy_port_is_never_handed_out(monkeypatch):
         assert port not in p.udp_ports() and p.api_port_base == port + 7
     finally:
         busy.close()
+
+
+@pytest.mark.parametrize("autopilot,n", [("px4", 6), ("ardupilot", 6), ("px4", 250)])
+def test_free_plans_avoid_the_stock_ports_and_the_ephemeral_range(autopilot, n):
+    from uavbridge.mavlink import ports
+
+    stock = set(PortPlan.default("px4", n).udp_ports()) | set(PortPlan.default("ardupilot", n).udp_ports())
+    lo, hi = ports._plan_range(1)
+    for _ in range(20):
+        p = free_port_plan(autopilot, n)
+        assert not stock & set(p.udp_ports()) and 5760 not in p.tcp_ports()
+        assert all(lo <= x < hi for x in p.udp_ports() + p.tcp_ports())
+    try:
+        with open(ports.EPHEMERAL_RANGE_FILE) as f:
+            eph_lo = int(f.read().split()[0])
+    except OSError:
+        return
+    assert hi <= eph_lo  # a kernel-chosen port (bind to 0) can never take one of them
