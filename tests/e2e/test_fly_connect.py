@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from uavbridge.mavlink.ports import free_port_block
+from uavbridge.mavlink.ports import free_port_plan
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -20,9 +20,8 @@ pytestmark = pytest.mark.timeout(240)
 def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str) -> tuple[subprocess.Popen, dict, Path]:
     """The SITL (`python -m sim_sitl`, what `uavbridge sitl` runs) as its own process on free
     ports, flying `several`; returns (process, ports, its ports file) once it listens."""
-    base = free_port_block(n + 1)
-    proc, ports = sitl_process("-n", str(n), "--scenario", "several", "--api-port-base", str(base),
-                               "--gcs-port", str(base + n + 1), *flags, timeout_s=60)
+    plan = free_port_plan("px4", n)
+    proc, ports = sitl_process("-n", str(n), "--scenario", "several", *plan.to_argv(), *flags, timeout_s=60)
     return proc, ports, tmp_path / "ports0.json"
 
 
@@ -37,7 +36,7 @@ def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 18
 
 def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
     proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "4")
-    urls = ",".join(f"udpin:127.0.0.1:{v['api_port']}" for v in sorted(ports["vehicles"], key=lambda v: v["sysid"]))
+    urls = ",".join(v["agent_url"] for v in sorted(ports["vehicles"], key=lambda v: v["sysid"]))
     p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]))
     assert proc.poll() is None, "fly must not stop a SITL it did not start"
     # real time on a shared machine is not reproducible (the lockstep test below is): the

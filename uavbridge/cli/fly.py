@@ -109,13 +109,17 @@ def connect_urls(spec: str) -> tuple[str, ...]:
     if not spec.endswith(".json") and not path.is_file():
         return tuple(spec.split(","))
     try:
-        vehicles = json.loads(path.read_text())["vehicles"]
-        by_id = {int(v["sysid"]): int(v["api_port"]) for v in vehicles}
+        doc = json.loads(path.read_text())
+        host = doc.get("host", "127.0.0.1")
+        # agent_url: where the vehicle's own agent connects (PX4 instances >= 10 share the
+        # API port: their agents connect out to the vehicle's bound socket)
+        by_id = {int(v["sysid"]): str(v.get("agent_url") or f"udpin:{host}:{int(v['api_port'])}")
+                 for v in doc["vehicles"]}
     except OSError as exc:
         raise UserError(f"--connect {spec}: {exc.strerror or exc}") from None
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, AttributeError):
         raise UserError(f"--connect {spec}: not a SITL ports file (a JSON object with vehicles[].sysid/api_port)") from None
-    return tuple(f"udpin:127.0.0.1:{by_id[i]}" if i in by_id else "" for i in range(1, max(by_id, default=0) + 1))
+    return tuple(by_id.get(i, "") for i in range(1, max(by_id, default=0) + 1))
 
 
 def run(args: argparse.Namespace) -> int:

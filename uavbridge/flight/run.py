@@ -21,7 +21,7 @@ from uavbridge.flight.signals import Interrupts
 from uavbridge.flight.sitl import sitl_command, sitl_process
 from uavbridge.flight.state import Flight
 from uavbridge.flight.summary import build_summary, cpu_s, minimal_summary
-from uavbridge.mavlink.ports import free_port_block, free_udp_port
+from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.runtime.agents import AgentConfig
 from uavbridge.runtime.bus import BusError
 from uavbridge.runtime.tlog import TlogRecorder
@@ -73,16 +73,14 @@ async def _fly(plan: FlightPlan) -> dict:
                     flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
             else:
                 try:
-                    base = free_port_block(n)
+                    ports = free_port_plan(plan.autopilot, n)
                 except OSError as exc:
                     raise UserError(str(exc)) from None
-                urls = {i: f"udpin:127.0.0.1:{base + i}" for i in ids}
-                gcs_port = free_udp_port()
-                rec = await stack.enter_async_context(TlogRecorder(out_dir, gcs_port))
+                urls = {i: ports.agent_url(i) for i in ids}
+                rec = await stack.enter_async_context(TlogRecorder(out_dir, ports.gcs_port))
                 flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
                 await stack.enter_async_context(sitl_process(
-                    sitl_command(str(sc_file), n, base, gcs_port, plan.lockstep, plan.speed, plan.autopilot,
-                                 ports_file, plan.signing_key_file),
+                    sitl_command(str(sc_file), ports, plan.lockstep, plan.speed, ports_file, plan.signing_key_file),
                     out_dir / "sitl.log"))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)
