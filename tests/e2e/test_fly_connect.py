@@ -35,7 +35,7 @@ def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 18
 
 
 def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
-    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "4")
+    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2")
     urls = ",".join(v["agent_url"] for v in sorted(ports["vehicles"], key=lambda v: v["sysid"]))
     p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]))
     assert proc.poll() is None, "fly must not stop a SITL it did not start"
