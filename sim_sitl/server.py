@@ -83,10 +83,14 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim_sitl import command_int, ftp, geodesy
 from sim_sitl.config import LOCKSTEP, SitlConfig
+from sim_sitl.fence import FenceState, in_breach
+from sim_sitl.mission import RETRY_S as MISSION_RETRY_S
+from sim_sitl.mission import MissionProtocol, Out
 from sim_sitl.physics import Physics
-from sim_sitl.vehicle import (ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Setpoint,
-                              Vehicle)
+from sim_sitl.setpoints import Pose, decode_global, decode_local
+from sim_sitl.vehicle import ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Vehicle
 from uavbridge.config import UINT16_MAX
 from uavbridge.mavlink import protocol as P
 from uavbridge.models.world import World
@@ -94,11 +98,11 @@ from uavbridge.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-EARTH_RADIUS_M = 6378137.0
+EARTH_RADIUS_M = geodesy.EARTH_RADIUS_M
 #: messages a client may stream with SET_MESSAGE_INTERVAL, in send order within a step
 STREAM_ORDER = ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
                 "POSITION_TARGET_LOCAL_NED", "SYS_STATUS", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
-                "HOME_POSITION")
+                "HOME_POSITION", "MISSION_CURRENT", "FENCE_STATUS")
 STREAM_IDS = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}"): n for n in STREAM_ORDER}
 LOCKSTEP_TRIO = ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED")
 #: SYS_STATUS sensor bits this SITL reports present, enabled and healthy
@@ -108,12 +112,20 @@ SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENS
            | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink2.MAV_SYS_STATUS_SENSOR_YAW_POSITION
            | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
            | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY | mavlink2.MAV_SYS_STATUS_SENSOR_PROXIMITY)
+#: the arena is a geofence (sim_sitl.fence): always present and enabled, healthy unless in breach
+GEOFENCE = mavlink2.MAV_SYS_STATUS_GEOFENCE
 PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
-FRAMES_NED = (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_OFFSET_NED)
-FRAMES_BODY = (mavlink2.MAV_FRAME_BODY_NED, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mavlink2.MAV_FRAME_BODY_FRD)
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+#: capabilities this SITL does not have (never announced): FTP (answered with a NAK,
+#: sim_sitl.ftp), fence and rally missions (sim_sitl.mission), terrain, parameter unions
+NOT_CAPABLE = (mavlink2.MAV_PROTOCOL_CAPABILITY_FTP | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+               | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY | mavlink2.MAV_PROTOCOL_CAPABILITY_TERRAIN
+               | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+MISSION_MESSAGES = ("MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_REQUEST_INT", "MISSION_REQUEST",
+                    "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT")
 #: MAVLink 2 message ids are 24 bits
 MAX_MSG_ID = 0xFFFFFF
 #: longest SET_MESSAGE_INTERVAL accepted (about 2.8 h); beyond is malformed
@@ -132,12 +144,6 @@ REEMIT_S = 0.25
 
 def _f(x: float) -> float | None:
     return float(x) if isinstance(x, (int, float)) and math.isfinite(x) else None
-
-
-def _bounded(x: float, bound: float) -> float | None:
-    """``x`` if finite and |x| <= bound, else None (malformed)."""
-    f = _f(x)
-    return f if f is not None and abs(f) <= bound else None
 
 
 class _Proto(asyncio.DatagramProtocol):
@@ -165,6 +171,7 @@ class VehicleLink:
         self.tx_errors = 0
         self.reply_to: tuple[str, int] | None = None
         self._burst: list[bytes] | None = None
+        self.mission_tick: asyncio.TimerHandle | None = None  # a mission transfer's retry timer
         self.mav = P.new_codec(self._write, vehicle.sysid, 1)
         key = server.cfg.signing_key
         if key is not None:
@@ -386,8 +393,9 @@ class SitlServer:
                 out[k] = out.get(k, 0) + val
             out["tx_packets"] = out.get("tx_packets", 0) + link.tx_packets
         for v in self.vehicles:
-            for k, val in v.counters.items():
+            for k, val in (*v.counters.items(), *v.mission.counters.items()):
                 out[k] = out.get(k, 0) + val
+            out["fence_breaches"] = out.get("fence_breaches", 0) + v.fence.count
         out["steps"] = self.step_index
         out["lockstep_timeouts"] = self.lockstep_timeouts
         out["lockstep_stragglers"] = self.lockstep_stragglers
@@ -553,19 +561,36 @@ class SitlServer:
         rate = np.zeros(n)
         has_rate = np.zeros(n, bool)
         flying = np.zeros(n, bool)
+        vz: list[float | None] = [None] * n
         for i, v in enumerate(self.vehicles):
-            vv, wr = v.flown_velocity(float(self.state[i, 2]))
+            vv, wr, vz[i] = v.flown(self._pose(i))
             vel[i] = vv
             if wr is not None:
                 rate[i] = wr
                 has_rate[i] = True
             flying[i] = v.phase == AIR and not v.crashed
         self.physics.step(vel, rate, has_rate, flying)
-        for v in self.vehicles:
-            v.vertical_step(kin.dt_s, self.cfg.climb_rate_m_s, self.cfg.descent_rate_m_s, now + kin.dt_s)
+        for i, v in enumerate(self.vehicles):
+            v.vertical_step(kin.dt_s, self.cfg.climb_rate_m_s, self.cfg.descent_rate_m_s, now + kin.dt_s, vz[i])
         self.step_index += 1
         self.steps_done += 1
         self._collisions()
+        self._fence_check()
+
+    def _pose(self, i: int) -> Pose:
+        """What vehicle row i's flight stack knows of itself now (true state: no estimator)."""
+        st = self.state[i]
+        return Pose(float(st[0]), float(st[1]), self.vehicles[i].down_m, float(st[2]))
+
+    def _fence_check(self) -> None:
+        """The arena as geofence (:mod:`sim_sitl.fence`): breach state per vehicle, a
+        STATUSTEXT at each new breach of an airborne vehicle."""
+        lo, hi = self.world.arena_min_m[0], self.world.arena_max_m[0]
+        lo, hi = (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))
+        for i, v in enumerate(self.vehicles):
+            x, y = float(self.state[i, 0]), float(self.state[i, 1])
+            if v.fence.update(v.airborne and in_breach(x, y, lo, hi), self.time_boot_ms):
+                v.text(mavlink2.MAV_SEVERITY_WARNING, "Geofence breach: stopped at the arena edge")
 
     def _collisions(self) -> None:
         airborne = np.array([v.airborne for v in self.vehicles])
@@ -644,8 +669,7 @@ class SitlServer:
         """(lat e7, lon e7, alt AMSL mm, relative alt mm) of vehicle row i."""
         cfg = self.cfg
         x, y = self._step_values()[i][:2]
-        lat = cfg.home_lat_deg + math.degrees(x / EARTH_RADIUS_M)
-        lon = cfg.home_lon_deg + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
+        lat, lon = geodesy.ned_to_geo(x, y, cfg.home_lat_deg, cfg.home_lon_deg)
         down = self.vehicles[i].down_m
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((cfg.home_alt_m - down) * 1000)), int(round(-down * 1000))
 
@@ -677,13 +701,18 @@ class SitlServer:
             mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vn * 100)), int(round(ve * 100)), 0,
                                          int(round(math.degrees(hdg) * 100)) % 36000)
         elif name == "POSITION_TARGET_LOCAL_NED":
-            vv, wr = v.flown_velocity(hdg)
+            vv, wr, vz = v.flown(self._pose(i))
             mask = P.TYPEMASK_VELOCITY_YAW_RATE if wr is not None else P.TYPEMASK_VELOCITY
             mav.position_target_local_ned_send(ms, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0, 0.0, float(vv[0]),
-                                               float(vv[1]), 0.0, 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))
+                                               float(vv[1]), float(vz or 0.0), 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))
         elif name == "SYS_STATUS":
-            health = SENSORS | (PREARM if v.prearm_ok() or v.armed else 0)
-            mav.sys_status_send(SENSORS | PREARM, SENSORS | PREARM, health, 100, 16200, 500, 90, 0, 0, 0, 0, 0, 0)
+            health = SENSORS | (PREARM if v.prearm_ok() or v.armed else 0) | (0 if v.fence.breached else GEOFENCE)
+            mav.sys_status_send(SENSORS | PREARM | GEOFENCE, SENSORS | PREARM | GEOFENCE, health, 100, 16200, 500, 90,
+                                0, 0, 0, 0, 0, 0)
+        elif name == "MISSION_CURRENT":
+            self._send_out(link, [v.mission.current_message()])
+        elif name == "FENCE_STATUS":
+            mav.fence_status_send(**v.fence.status_fields())
         elif name == "EXTENDED_SYS_STATE":
             mav.extended_sys_state_send(mavlink2.MAV_VTOL_STATE_UNDEFINED, v.landed_state())
         elif name == "BATTERY_STATUS":
@@ -697,8 +726,7 @@ class SitlServer:
         v = self.vehicles[i]
         hx, hy = v.home_xy_m
         cfg = self.cfg
-        lat = cfg.home_lat_deg + math.degrees(hx / EARTH_RADIUS_M)
-        lon = cfg.home_lon_deg + math.degrees(hy / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
+        lat, lon = geodesy.ned_to_geo(hx, hy, cfg.home_lat_deg, cfg.home_lon_deg)
         link.mav.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(cfg.home_alt_m * 1000)),
                                     float(hx), float(hy), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                                     (self.time_boot_ms * 1000) & 0xFFFFFFFFFFFFFFFF)
@@ -722,6 +750,17 @@ class SitlServer:
             return
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(link, v, m)
+        elif t == "SET_POSITION_TARGET_GLOBAL_INT":
+            self._on_setpoint(link, v, m, global_int=True)
+        elif t in MISSION_MESSAGES:
+            if m.target_system == v.sysid:
+                self._send_out(link, v.mission.on_message(m, time.monotonic()))
+                self._mission_timer(link)
+        elif t == "FILE_TRANSFER_PROTOCOL":
+            if m.target_system in (0, v.sysid):
+                payload = ftp.nak(m.payload)
+                if payload is not None:
+                    link.mav.file_transfer_protocol_send(0, m.get_srcSystem(), m.get_srcComponent(), payload)
         elif t == "COMMAND_LONG":
             if m.target_system not in (0, v.sysid):
                 return
@@ -730,7 +769,7 @@ class SitlServer:
         elif t == "COMMAND_INT":
             if m.target_system not in (0, v.sysid):
                 return
-            res = self._command(link, v, m.command, (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z))
+            res = self._command(link, v, m.command, command_int.params_of(m))
             self._ack(link, m, res)
         elif t == "SET_MODE":
             if m.target_system != v.sysid:
@@ -774,6 +813,27 @@ class SitlServer:
     def _param_value(self, link: VehicleLink, v: Vehicle, name: str, idx: int) -> None:
         link.mav.param_value_send(name.encode("ascii"), float(v.params[name]), mavlink2.MAV_PARAM_TYPE_REAL32,
                                   len(v.params), idx)
+
+    def _send_out(self, link: VehicleLink, outs: list[Out]) -> None:
+        """Send the messages a pure protocol module returned (:class:`sim_sitl.mission.Out`)."""
+        for o in outs:
+            getattr(link.mav, o.name.lower() + "_send")(**o.fields)
+
+    def _mission_timer(self, link: VehicleLink) -> None:
+        """While a mission transfer is in progress, its retries and timeout every
+        MISSION_RETRY_S (wall clock, on the link the transfer came from)."""
+        v = link.vehicle
+        if not v.mission.busy or link.mission_tick is not None:
+            return
+
+        def tick() -> None:
+            link.mission_tick = None
+            if link.transport is None or link.transport.is_closing():
+                return
+            self._send_out(link, v.mission.tick(time.monotonic()))
+            self._mission_timer(link)
+
+        link.mission_tick = asyncio.get_running_loop().call_later(MISSION_RETRY_S, tick)
 
     def _ack(self, link: VehicleLink, m, res: int) -> None:
         link.mav.command_ack_send(m.command, res, 0, 0, m.get_srcSystem(), m.get_srcComponent())
@@ -853,6 +913,12 @@ class SitlServer:
                 self._answered.pop(v.sysid, None)
                 self._set_attachment(v.sysid, LOCK_EXPECTED, "agent expected")
             return ACCEPTED
+        if cmd == mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT:
+            seq = P.integral(fin[0], -1, 0xFFFF)
+            if seq is None or (seq >= 0 and not v.mission.set_current(seq)):
+                return DENIED  # -1 (keep the current item) is accepted as is
+            self._send_out(link, [v.mission.current_message()])
+            return ACCEPTED
         if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request_message(link, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         v.counters["commands_unsupported"] += 1
@@ -918,27 +984,19 @@ class SitlServer:
             return ACCEPTED
         return DENIED
 
-    def _on_setpoint(self, link: VehicleLink, v: Vehicle, m) -> None:
+    def _on_setpoint(self, link: VehicleLink, v: Vehicle, m, global_int: bool = False) -> None:
         if m.target_system != v.sysid:
             v.counters["setpoints_ignored"] += 1
             return
-        mask = int(m.type_mask)
-        vel_used = not mask & P.VELOCITY_IGNORE & ~P.POSITION_TARGET_TYPEMASK_VZ_IGNORE
-        pos_ignored = (mask & P.POSITION_IGNORE) == P.POSITION_IGNORE
-        acc_ignored = (mask & P.ACCEL_IGNORE) == P.ACCEL_IGNORE
-        frame = int(m.coordinate_frame)
-        vx, vy = _f(m.vx), _f(m.vy)
-        if (not (vel_used and pos_ignored and acc_ignored) or frame not in FRAMES_NED + FRAMES_BODY or vx is None
-                or vy is None or max(abs(vx), abs(vy)) > P.MAX_ABS_VEL_M_S):
+        cfg = self.cfg
+        if global_int:
+            sp = decode_global(m, lambda lat, lon: geodesy.geo_to_ned(lat, lon, cfg.home_lat_deg, cfg.home_lon_deg),
+                               cfg.home_alt_m)
+        else:
+            sp = decode_local(m, self._pose(v.sysid - 1))
+        if sp is None:
             v.counters["setpoints_rejected"] += 1
             return
-        yaw_rate = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else _bounded(m.yaw_rate, P.MAX_ABS_RATE_RAD_S)
-        yaw = None if mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE else _bounded(m.yaw, P.MAX_ABS_ANGLE_RAD)
-        if (not mask & P.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE and yaw_rate is None) or \
-                (not mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE and yaw is None):
-            v.counters["setpoints_rejected"] += 1
-            return
-        sp = Setpoint((vx, vy), frame in FRAMES_BODY, yaw_rate, yaw, int(m.time_boot_ms))
         lock_ms = self.time_boot_ms if self.cfg.clock == LOCKSTEP else None
         v.on_setpoint(sp, self.now_s, lock_ms)
         if lock_ms is not None and sp.stamp_ms == lock_ms and link.kind == "api":

@@ -21,12 +21,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
-
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sim_sitl.fence import FenceState
+from sim_sitl.mission import MissionProtocol
+from sim_sitl.setpoints import Limits, Pose, Setpoint, resolve
 from uavbridge.mavlink import protocol as P
+
+__all__ = ["Setpoint", "Vehicle", "PARAMS", "PARAM_RANGES"]
 
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 TEMP_REJECTED = mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
@@ -47,9 +50,17 @@ BOOT_S = 1.0
 #: personality -> {param name: default}; all REAL32 on the wire
 PARAMS: dict[str, dict[str, float]] = {
     P.PX4: {"COM_OF_LOSS_T": 1.0, "MIS_TAKEOFF_ALT": 2.5, "MPC_XY_VEL_MAX": 30.0, "MPC_Z_VEL_MAX_UP": 3.0,
-            "MPC_LAND_SPEED": 1.5, "COM_DISARM_PRFLT": 10.0, "MAV_SYS_ID": 1.0},
+            "MPC_LAND_SPEED": 1.5, "COM_DISARM_PRFLT": 10.0, "MAV_SYS_ID": 1.0,
+            # position setpoints (sim_sitl.setpoints): P gains, descent limit
+            "MPC_XY_P": 0.95, "MPC_Z_P": 1.0, "MPC_Z_VEL_MAX_DN": 1.5,
+            # the arena is the geofence (read-only: see FIXED_PARAMS): warn only (the arena
+            # walls stop the vehicle), no circular / height limit
+            "GF_ACTION": 1.0, "GF_MAX_HOR_DIST": 0.0, "GF_MAX_VER_DIST": 0.0},
     P.ARDUPILOT: {"GUID_TIMEOUT": 3.0, "PILOT_TKOFF_ALT": 250.0, "WPNAV_SPEED": 3000.0, "PILOT_SPEED_UP": 300.0,
-                  "LAND_SPEED": 150.0, "DISARM_DELAY": 10.0, "SYSID_THISMAV": 1.0},
+                  "LAND_SPEED": 150.0, "DISARM_DELAY": 10.0, "SYSID_THISMAV": 1.0,
+                  "PSC_POSXY_P": 1.0, "PSC_POSZ_P": 1.0, "WPNAV_SPEED_UP": 250.0, "WPNAV_SPEED_DN": 150.0,
+                  # the arena is the geofence (read-only): enabled, polygon type, report only
+                  "FENCE_ENABLE": 1.0, "FENCE_TYPE": 4.0, "FENCE_ACTION": 0.0},
 }
 #: accepted PARAM_SET range per parameter (a value outside is refused, the value kept)
 PARAM_RANGES: dict[str, tuple[float, float]] = {
@@ -58,21 +69,22 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "MAV_SYS_ID": (1.0, 250.0), "GUID_TIMEOUT": (0.1, 60.0), "PILOT_TKOFF_ALT": (0.0, 100000.0),
     "WPNAV_SPEED": (20.0, 10000.0), "PILOT_SPEED_UP": (50.0, 1000.0), "LAND_SPEED": (30.0, 200.0),
     "DISARM_DELAY": (0.0, 127.0), "SYSID_THISMAV": (1.0, 255.0),
+    "MPC_XY_P": (0.0, 2.0), "MPC_Z_P": (0.0, 1.5), "MPC_Z_VEL_MAX_DN": (0.5, 4.0),
+    "PSC_POSXY_P": (0.5, 2.0), "PSC_POSZ_P": (1.0, 3.0), "WPNAV_SPEED_UP": (10.0, 1000.0),
+    "WPNAV_SPEED_DN": (10.0, 500.0),
 }
+#: parameters that describe what the SITL does and cannot be changed (PARAM_SET keeps the
+#: value): the arena is the geofence, always on, and only reported
+FIXED_PARAMS = ("GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION")
+for _name in FIXED_PARAMS:
+    _value = PARAMS[P.PX4].get(_name, PARAMS[P.ARDUPILOT].get(_name))
+    PARAM_RANGES[_name] = (_value, _value)
+#: lowest altitude (m above the ground) a vertical setpoint can take an airborne vehicle to
+#: (below it the flight stack would have to land: use LAND)
+MIN_AGL_M = 0.5
 _LOSS_PARAM = {P.PX4: "COM_OF_LOSS_T", P.ARDUPILOT: "GUID_TIMEOUT"}
 _DISARM_PARAM = {P.PX4: "COM_DISARM_PRFLT", P.ARDUPILOT: "DISARM_DELAY"}
 _INITIAL_MODE = {P.PX4: "hold", P.ARDUPILOT: "stabilize"}
-
-
-@dataclass
-class Setpoint:
-    """A velocity setpoint as received (frame still unresolved)."""
-
-    vel_m_s: tuple[float, float]  # in ``frame`` (NED, or body forward/right)
-    body: bool  # BODY_NED / BODY_OFFSET_NED: rotate by the current heading
-    yaw_rate_rad_s: float | None  # used when the mask asks for it
-    yaw_rad: float | None  # absolute yaw target (VELOCITY_YAW mask)
-    stamp_ms: int
 
 
 def _finite(*v: float) -> bool:
@@ -89,6 +101,7 @@ class Vehicle:
         self.params["MAV_SYS_ID" if personality == P.PX4 else "SYSID_THISMAV"] = float(sysid)
         self.home_xy_m = home_xy_m
         self.setpoint: Setpoint | None = None
+        self.mission = MissionProtocol(sysid)  # stored like the parameters: kept by a reboot
         self.locked_step_ms: int | None = None  # lockstep: stamp already accepted for this step
         #: lockstep (set by the server): PX4's OFFBOARD entry check is on simulated time only
         #: (the wall-clock alternative would make it depend on the machine's speed)
@@ -165,6 +178,7 @@ class Vehicle:
         self.failsafe = False  # setpoint loss latched until a fresh setpoint
         self.ground_since_s = now_s
         self.locked_step_ms = None
+        self.fence = FenceState()
 
     def check_boot(self, now_s: float) -> None:
         if self.booting_until_s is not None and now_s >= self.booting_until_s - 1e-9:
@@ -314,27 +328,39 @@ class Vehicle:
             self.disarm()
             self.text(mavlink2.MAV_SEVERITY_INFO, "Auto-disarmed on ground")
 
-    def flown_velocity(self, heading_rad: float) -> tuple[np.ndarray, float | None]:
-        """(NED velocity setpoint (2,), yaw rate or None) this step; zero velocity and zero
-        yaw rate when not under setpoint control (Hold, Brake, failsafe, collision)."""
+    def limits(self) -> Limits:
+        """The position controller's gains and speed limits, from the parameters."""
+        p = self.params
+        if self.personality == P.PX4:
+            return Limits(p["MPC_XY_P"], p["MPC_Z_P"], p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
+                          p["MPC_Z_VEL_MAX_DN"])
+        return Limits(p["PSC_POSXY_P"], p["PSC_POSZ_P"], p["WPNAV_SPEED"] / 100.0, p["WPNAV_SPEED_UP"] / 100.0,
+                      p["WPNAV_SPEED_DN"] / 100.0)
+
+    def flown(self, pose: Pose) -> tuple[np.ndarray, float | None, float | None]:
+        """(NED velocity setpoint (2,), yaw rate or None, vertical speed (positive down) or
+        None = hold altitude) this step (:func:`sim_sitl.setpoints.resolve`); zero velocity
+        and zero yaw rate when not under setpoint control (Hold, Brake, failsafe, collision)."""
         sp = self.setpoint
         if (sp is None or self.failsafe or self.crashed or self.phase != AIR
                 or self.mode != self.offboard_mode):
-            return np.zeros(2), 0.0
-        v = np.asarray(sp.vel_m_s, float)
-        if sp.body:
-            c, s = math.cos(heading_rad), math.sin(heading_rad)
-            v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
-        if sp.yaw_rate_rad_s is not None:
-            return v, sp.yaw_rate_rad_s
-        if sp.yaw_rad is not None:
-            err = (sp.yaw_rad - heading_rad + math.pi) % (2 * math.pi) - math.pi
-            return v, 4.0 * err  # clipped to Ω_max by setpoint_to_command
-        return v, None
+            return np.zeros(2), 0.0, None
+        return resolve(sp, pose, self.limits())
+
+    def flown_velocity(self, heading_rad: float, x_m: float = 0.0, y_m: float = 0.0) -> tuple[np.ndarray, float | None]:
+        """:meth:`flown` without the vertical part (the position is needed only by
+        position setpoints)."""
+        v, wr, _ = self.flown(Pose(x_m, y_m, self.down_m, heading_rad))
+        return v, wr
 
     # ------------------------------------------------------------------ vertical channel
-    def vertical_step(self, dt_s: float, climb_m_s: float, descent_m_s: float, now_s: float) -> None:
-        if self.phase == TAKEOFF:
+    def vertical_step(self, dt_s: float, climb_m_s: float, descent_m_s: float, now_s: float,
+                      vz_m_s: float | None = None) -> None:
+        """Takeoff climb, landing descent, and in the air the setpoint's vertical speed
+        ``vz_m_s`` (positive down; None holds the altitude), never below :data:`MIN_AGL_M`."""
+        if self.phase == AIR and vz_m_s is not None and vz_m_s != 0.0:
+            self.down_m = min(-MIN_AGL_M, self.down_m + vz_m_s * dt_s)
+        elif self.phase == TAKEOFF:
             self.down_m = max(-self.takeoff_alt_m, self.down_m - climb_m_s * dt_s)
             if -self.down_m >= self.takeoff_alt_m - 1e-9:
                 self.phase = AIR
