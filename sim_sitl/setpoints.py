@@ -17,7 +17,9 @@ Frames (MAVLink common.xml, as PX4 and ArduCopter read them):
 
 Position setpoints are flown by a P controller on the position error (gain ``kp_xy`` /
 ``kp_z``) plus the velocity as feed-forward, clipped to the vehicle's horizontal / vertical
-speed limits; the result goes down the same velocity path as a velocity setpoint.
+speed limits; the result goes down the same velocity path as a velocity setpoint. A
+position setpoint's yaw is taken within :data:`YAW_AT_TARGET_M` of the target (on the way
+the heading follows the path: the unicycle cannot fly sideways).
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ FRAMES_GLOBAL = (mavlink2.MAV_FRAME_GLOBAL_INT, mavlink2.MAV_FRAME_GLOBAL_RELATI
                  mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
 #: gain of the absolute-yaw servo, 1/s (the rate is clipped to Ω_max by setpoint_to_command)
 YAW_GAIN = 4.0
+#: a position setpoint's absolute yaw is flown only within this horizontal distance of the
+#: target, m: the airframe (the paper's unicycle, eq 7) flies along its heading, so on the
+#: way the heading follows the path
+YAW_AT_TARGET_M = 0.25
 _XY = P.POSITION_TARGET_TYPEMASK_X_IGNORE | P.POSITION_TARGET_TYPEMASK_Y_IGNORE
 _VXY = P.POSITION_TARGET_TYPEMASK_VX_IGNORE | P.POSITION_TARGET_TYPEMASK_VY_IGNORE
 
@@ -176,8 +182,12 @@ def resolve(sp: Setpoint, pose: Pose, lim: Limits) -> tuple[np.ndarray, float | 
     if sp.body:
         c, s = math.cos(pose.heading_rad), math.sin(pose.heading_rad)
         v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+    yaw = sp.yaw_rad
     if sp.pos_ned_m is not None:
-        v = v + lim.kp_xy * np.array([sp.pos_ned_m[0] - pose.x_m, sp.pos_ned_m[1] - pose.y_m])
+        err = np.array([sp.pos_ned_m[0] - pose.x_m, sp.pos_ned_m[1] - pose.y_m])
+        if math.hypot(err[0], err[1]) > YAW_AT_TARGET_M:
+            yaw = None
+        v = v + lim.kp_xy * err
         speed = math.hypot(v[0], v[1])
         if speed > lim.max_xy_m_s:
             v = v * (lim.max_xy_m_s / speed)
@@ -188,7 +198,7 @@ def resolve(sp: Setpoint, pose: Pose, lim: Limits) -> tuple[np.ndarray, float | 
         vz = min(max(vz, -lim.max_up_m_s), lim.max_down_m_s)
     if sp.yaw_rate_rad_s is not None:
         return v, sp.yaw_rate_rad_s, vz
-    if sp.yaw_rad is not None:
-        err = (sp.yaw_rad - pose.heading_rad + math.pi) % (2 * math.pi) - math.pi
+    if yaw is not None:
+        err = (yaw - pose.heading_rad + math.pi) % (2 * math.pi) - math.pi
         return v, YAW_GAIN * err, vz  # clipped to Ω_max by setpoint_to_command
     return v, None, vz

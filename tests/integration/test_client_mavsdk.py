@@ -14,7 +14,9 @@ from uavbridge.mavlink.ports import free_port_block
 import mavsdk  # noqa: E402  a declared dev dependency (mavsdk>=4.0): missing fails collection, never skips
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed, VelocityNedYaw  # noqa: E402
+from mavsdk.asyncio.plugins.mission_raw import MissionItem, MissionRawAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import (OffboardAsync, PositionNedYaw, VelocityBodyYawspeed,  # noqa: E402
+                                             VelocityNedYaw)
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(150)]
@@ -90,3 +92,56 @@ async def test_mavsdk_flies_both_personalities(sitl_process, autopilot):
         await act.land()
         await _until(tel.armed, lambda a: not a, 20, "disarmed after landing")
         await _until(tel.landed_state, lambda s: s == LandedState.ON_GROUND, 5, "on ground")
+
+
+async def test_mavsdk_mission_position_and_climb(sitl_process):
+    """MissionRaw upload/download/clear, then offboard PositionNedYaw and a climb with
+    VelocityNedYaw's down_m_s (PX4 personality)."""
+    from pymavlink.dialects.v20 import common as M
+
+    base = free_port_block(1)
+    _proc, ports = sitl_process("-n", "1", "--autopilot", "px4", "--api-port-base", str(base), "--gcs-port", "0",
+                                "--scenario", "open", "--home", "%f,%f,%f" % HOME)
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{base + 1}")
+        system = await sdk.first_autopilot(timeout_s=10.0)
+        assert system is not None, "MAVSDK saw no autopilot"
+        tel, act, off, mis = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system), MissionRawAsync(system)
+        await _until(tel.health, lambda h: h.is_armable and h.is_global_position_ok, 10, "health")
+
+        assert await mis.download_mission() == []  # MISSION_COUNT 0
+        items = [MissionItem(seq=k, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command=M.MAV_CMD_NAV_WAYPOINT,
+                             current=int(k == 0), autocontinue=1, param1=0.0, param2=1.0, param3=0.0,
+                             param4=float("nan"), x=int(round((HOME[0] + 1e-4 * k) * 1e7)),
+                             y=int(round((HOME[1] + 2e-4 * k) * 1e7)), z=10.0 + k, mission_type=0)
+                 for k in range(4)]
+        await mis.upload_mission(items)
+        back = await mis.download_mission()
+        assert [(b.seq, b.frame, b.command, b.x, b.y, b.z) for b in back] == \
+            [(i.seq, i.frame, i.command, i.x, i.y, i.z) for i in items]
+        await mis.clear_mission()
+        assert await mis.download_mission() == []
+
+        await act.arm()
+        await _until(tel.armed, bool, 5, "armed")
+        await act.set_takeoff_altitude(5.0)
+        await act.takeoff()
+        await _until(tel.position, lambda p: p.relative_altitude_m > 4.7, 15, "takeoff altitude")
+        here = (await tel.position_velocity_ned()).position
+        target = (here.north_m + 15.0, here.east_m - 10.0, -8.0)
+        await off.set_position_ned(PositionNedYaw(*target, 0.0))
+        await off.start()
+        await _until(tel.flight_mode, lambda m: m == FlightMode.OFFBOARD, 5, "offboard mode")
+        await _until(tel.position_velocity_ned,
+                     lambda pv: math.dist((pv.position.north_m, pv.position.east_m), target[:2]) < 0.5
+                     and abs(pv.position.down_m - target[2]) < 0.1, 40, "position setpoint reached")
+        # climb at 1.5 m/s with VelocityNedYaw (down negative): the altitude changes, the
+        # horizontal position does not
+        await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.5, 0.0))
+        pv = await _until(tel.position_velocity_ned, lambda pv: pv.position.down_m < -13.0, 15, "climb with vz")
+        assert math.dist((pv.position.north_m, pv.position.east_m), target[:2]) < 1.0
+        await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+        await off.stop()
+        await act.land()
+        await _until(tel.armed, lambda a: not a, 30, "disarmed after landing")

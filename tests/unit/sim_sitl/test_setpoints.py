@@ -135,3 +135,11 @@ def test_geodesy_round_trip():
         lat, lon = geodesy.ned_to_geo(n, e, 47.4, 8.5)
         assert geodesy.geo_to_ned(lat, lon, 47.4, 8.5) == pytest.approx((n, e), abs=1e-6)
 
+
+
+def test_position_yaw_is_taken_at_the_target():
+    pos_yaw = 0x09F8  # position + yaw
+    far = S.decode_local(_local(pos_yaw, pos=(110.0, 200.0, -10.0), yaw=0.0), POSE)
+    assert S.resolve(far, POSE, LIM)[1] is None  # on the way: the heading follows the path
+    near = S.decode_local(_local(pos_yaw, pos=(100.1, 200.0, -10.0), yaw=0.0), POSE)
+    assert S.resolve(near, POSE, LIM)[1] == pytest.approx(S.YAW_GAIN * -math.pi / 2)
