@@ -85,6 +85,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl import command_int, ftp, geodesy
 from sim_sitl.config import LOCKSTEP, SitlConfig
+from sim_sitl.dedupe import Deduper
 from sim_sitl.fence import FenceState, in_breach
 from sim_sitl.mission import RETRY_S as MISSION_RETRY_S
 from sim_sitl.mission import MissionProtocol, Out
@@ -301,6 +302,7 @@ class SitlServer:
         self.silenced_tx = 0  # datagrams not sent on a silenced API link
         self.silenced_rx = 0  # datagrams dropped from a silenced API link
         self.started_wall = time.monotonic()
+        self._gcs_copies = Deduper()  # a broadcasting ground station's copies (sim_sitl.dedupe)
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
 
     # ------------------------------------------------------------------ physics (sim_sitl.physics)
@@ -737,16 +739,20 @@ class SitlServer:
                                 v.custom_mode(), v.system_status())
 
     # ------------------------------------------------------------------ rx handling
-    def handle(self, link: VehicleLink, m) -> None:
+    def handle(self, link: VehicleLink, m, routed: bool = False) -> None:
         t = m.get_type()
         v = link.vehicle
         tgt = getattr(m, "target_system", 0)
-        if link.kind == "gcs" and isinstance(tgt, int) and tgt != v.sysid and 1 <= tgt <= len(self.vehicles):
+        named = isinstance(tgt, int) and 1 <= tgt <= len(self.vehicles)
+        if link.kind == "gcs" and not routed and self._gcs_copies.is_copy(tgt if named else v.sysid,
+                                                                          bytes(m.get_msgbuf()), time.monotonic()):
+            return  # the copy a broadcasting ground station sent to another vehicle's socket (sim_sitl.dedupe)
+        if link.kind == "gcs" and named and tgt != v.sysid:
             # a ground station on one port answers whichever vehicle spoke last: route its
             # message to the vehicle it names (like a MAVLink router)
             other = self.links[tgt - 1][1]
             if other is not None:
-                self.handle(other, m)
+                self.handle(other, m, routed=True)
             return
         if t == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(link, v, m)
