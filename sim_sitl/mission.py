@@ -92,14 +92,23 @@ def _finite(x: float) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
 
 
+INT32_MAX = 2**31 - 1
+
+
+def _int32(v: float, scale: float = 1.0) -> int:
+    """``v × scale`` as an int32 field; INT32_MAX (MAVLink's "unused") when it is not
+    finite or does not fit."""
+    if not _finite(v):
+        return INT32_MAX
+    r = round(v * scale)
+    return int(r) if -INT32_MAX <= r <= INT32_MAX else INT32_MAX
+
+
 def _item_of(m) -> Item:
     """MISSION_ITEM_INT as is; MISSION_ITEM's degrees (global frames) to degE7."""
-    if m.get_type() == "MISSION_ITEM" and m.frame in GLOBAL_FRAMES:
-        x = int(round(m.x * 1e7)) if _finite(m.x) and abs(m.x) <= 90 else 2**31
-        y = int(round(m.y * 1e7)) if _finite(m.y) and abs(m.y) <= 180 else 2**31
-    elif m.get_type() == "MISSION_ITEM":
-        x = int(round(m.x)) if _finite(m.x) else 2**31
-        y = int(round(m.y)) if _finite(m.y) else 2**31
+    if m.get_type() == "MISSION_ITEM":
+        scale = 1e7 if m.frame in GLOBAL_FRAMES else 1.0
+        x, y = _int32(m.x, scale), _int32(m.y, scale)
     else:
         x, y = int(m.x), int(m.y)
     return Item(int(m.frame), int(m.command), int(m.autocontinue), float(m.param1), float(m.param2),

@@ -86,9 +86,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim_sitl import command_int, ftp, geodesy
 from sim_sitl.config import LOCKSTEP, SitlConfig
 from sim_sitl.dedupe import Deduper
-from sim_sitl.fence import FenceState, in_breach
+from sim_sitl.fence import in_breach
 from sim_sitl.mission import RETRY_S as MISSION_RETRY_S
-from sim_sitl.mission import MissionProtocol, Out
+from sim_sitl.mission import Out
 from sim_sitl.physics import Physics
 from sim_sitl.setpoints import Pose, decode_global, decode_local
 from sim_sitl.vehicle import ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Vehicle
@@ -125,6 +125,7 @@ CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCO
 NOT_CAPABLE = (mavlink2.MAV_PROTOCOL_CAPABILITY_FTP | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
                | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY | mavlink2.MAV_PROTOCOL_CAPABILITY_TERRAIN
                | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+assert not CAPABILITIES & NOT_CAPABLE
 MISSION_MESSAGES = ("MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_REQUEST_INT", "MISSION_REQUEST",
                     "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT")
 #: MAVLink 2 message ids are 24 bits

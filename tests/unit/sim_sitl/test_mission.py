@@ -160,3 +160,23 @@ def test_set_current():
     assert _names(out) == ["MISSION_CURRENT"] and out[0].fields["seq"] == 2 and mp.current == 2
     out = mp.on_message(_msg(M.MAVLink_mission_set_current_message, 1, 1, 3), 0.0)
     assert _ack_type(out) == M.MAV_MISSION_INVALID_SEQUENCE and mp.current == 2
+
+
+def test_float_items_are_converted_and_stay_servable():
+    mp = MS.MissionProtocol(1)
+    mp.on_message(_count(2), 0.0)
+    wp = _msg(M.MAVLink_mission_item_message, 1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
+              0.0, 0.0, 0.0, math.nan, 47.3977421, 8.5455941, 12.0, MS.MISSION)
+    assert _names(mp.on_message(wp, 0.0)) == ["MISSION_REQUEST_INT"]
+    # a DO item whose x/y are not finite or do not fit an int32: stored as "unused"
+    jump = _msg(M.MAVLink_mission_item_message, 1, 1, 1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_JUMP, 0, 1,
+                0.0, 3.0, 0.0, 0.0, math.nan, 1e12, 0.0, MS.MISSION)
+    assert _ack_type(mp.on_message(jump, 0.0)) == M.MAV_MISSION_ACCEPTED
+    assert (mp.items[0].x, mp.items[0].y) == (473977421, 85455941)
+    assert (mp.items[1].x, mp.items[1].y) == (MS.INT32_MAX, MS.INT32_MAX)
+    out = mp.item_message(1, GCS)
+    M.MAVLink_mission_item_int_message(**out.fields).pack(M.MAVLink(None))  # packs: valid int32 fields
+    bad = _msg(M.MAVLink_mission_item_message, 1, 1, 0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
+               0.0, 0.0, 0.0, 0.0, math.nan, 8.5, 10.0, MS.MISSION)
+    mp.on_message(_count(1), 1.0)
+    assert _ack_type(mp.on_message(bad, 1.0)) == M.MAV_MISSION_INVALID_PARAM5_X
