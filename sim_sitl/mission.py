@@ -148,6 +148,16 @@ class MissionProtocol:
         self._acked_last: tuple[tuple[int, int], int] | None = None  # (partner, seq) of the last ACCEPTED
         self.counters = {"mission_uploads": 0, "mission_downloads": 0, "mission_errors": 0, "mission_timeouts": 0}
 
+    def _state(self) -> tuple:
+        return (self.sysid, self.capacity, self.items, self.current, self.state, self.partner, self._count,
+                self._buffer, self._acked_last)
+
+    def __eq__(self, other: object) -> bool:
+        """Same stored mission and transfer (counters and wall-clock stamps aside)."""
+        return isinstance(other, MissionProtocol) and self._state() == other._state()
+
+    __hash__ = None  # type: ignore[assignment]  # mutable
+
     # ------------------------------------------------------------------ helpers
     @property
     def busy(self) -> bool:

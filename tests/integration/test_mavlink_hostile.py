@@ -62,9 +62,12 @@ FLOWN_MASKS = sorted({base | extra for base in (P.TYPEMASK_VELOCITY, P.TYPEMASK_
 
 
 def _used(mask: int, name: str) -> bool:
-    """Fields the SITL's 2-D model reads under ``mask`` (vz never: altitude is held)."""
+    """Fields the SITL reads under ``mask`` (vz unless the mask ignores it: the vertical
+    channel follows it; with VZ_IGNORE the altitude is held)."""
     if name in ("vx", "vy"):
         return True
+    if name == "vz":
+        return not mask & P.POSITION_TARGET_TYPEMASK_VZ_IGNORE
     if name == "yaw":
         return not mask & P.POSITION_TARGET_TYPEMASK_YAW_IGNORE
     if name == "yaw_rate":
@@ -199,7 +202,8 @@ def test_unknown_commands_and_request_message_ids_are_refused():
     served = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_HEARTBEAT,
               *(getattr(M, f"MAVLINK_MSG_ID_{n}") for n in ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED",
                                                            "GLOBAL_POSITION_INT", "POSITION_TARGET_LOCAL_NED",
-                                                           "SYS_STATUS", "EXTENDED_SYS_STATE", "BATTERY_STATUS"))}
+                                                           "SYS_STATUS", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
+                                                           "MISSION_CURRENT", "FENCE_STATUS"))}
     unknown = [i for i in M.mavlink_map if i not in served] + [9999, 0xFFFFFF, (1 << 24) - 2]
     for msg_id in unknown:
         off.feed(frame(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, float(msg_id), 0, 0, 0, 0, 0, 0)))

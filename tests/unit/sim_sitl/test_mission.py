@@ -180,3 +180,12 @@ def test_float_items_are_converted_and_stay_servable():
                0.0, 0.0, 0.0, 0.0, math.nan, 8.5, 10.0, MS.MISSION)
     mp.on_message(_count(1), 1.0)
     assert _ack_type(mp.on_message(bad, 1.0)) == M.MAV_MISSION_INVALID_PARAM5_X
+
+
+def test_equality_is_the_stored_mission_and_transfer():
+    a, b = MS.MissionProtocol(1), MS.MissionProtocol(1)
+    assert a == b
+    a.on_message(_item(0), 0.0)  # refused (no upload): only a counter changes
+    assert a == b and a.counters != b.counters
+    _upload(a, 1)
+    assert a != b
