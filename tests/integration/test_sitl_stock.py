@@ -41,6 +41,15 @@ async def _stream(cl: RawClient, seconds: float, send) -> None:
         await asyncio.sleep(0.03)
 
 
+async def _until(pred, timeout_s: float, what: str) -> None:
+    """Until ``pred()`` holds (checked as the loop runs), or fail after ``timeout_s``."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not pred():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
 async def _offboard(cl: RawClient, send) -> None:
     await _stream(cl, 0.2, send)
     assert await cl.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_ACCEPTED
@@ -206,7 +215,7 @@ async def test_position_offset_and_vz_setpoints_fly(sitl_factory):
         down0 = srv.vehicles[0].down_m
         cl.mav.set_position_target_local_ned_send(0, 1, 1, M.MAV_FRAME_LOCAL_OFFSET_NED, 0x0DF8, 10.0, 5.0, 2.0,
                                                   0, 0, 0, 0, 0, 0, 0, 0)
-        await asyncio.sleep(0.05)
+        await _until(lambda: srv.vehicles[0].setpoint.pos_ned_m is not None, 5, "the position setpoint")
         sp = srv.vehicles[0].setpoint
         assert sp.pos_ned_m[0] == pytest.approx(x0 + 10.0, abs=0.5) and sp.down_m == pytest.approx(down0 + 2.0)
         target = sp.pos_ned_m
