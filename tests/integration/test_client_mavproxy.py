@@ -124,6 +124,7 @@ async def test_mavproxy_ground_station_session(sitl_factory, tmp_path):
         t_params, m = await con.until(r"Received (\d+) parameters", 30)
         assert int(m.group(1)) == len(srv.vehicles[0].params)
         # FTP is NAKed at once (sim_sitl.ftp): no FTP timeout before the PARAM protocol
+        print(f"MAVProxy: {m.group(1)} parameters {t_params - t_seen:.1f} s after it detected vehicle 1")
         assert t_params - t_seen < 5.0, f"parameters after {t_params - t_seen:.1f} s"
         await con.until(r"fence present", 5)
 
