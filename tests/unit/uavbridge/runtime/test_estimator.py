@@ -69,3 +69,41 @@ def test_injected_loss_depends_only_on_which_sample_of_the_flight_it_is():
     kb = [b.admit(s(150 + k, (0, 0), (0, 0)), 15_000) for k in range(200)]
     assert ka == kb
     assert 0.2 < 1 - np.mean(ka) < 0.4
+
+
+def test_kf_states_are_filterpys_bit_for_bit():
+    """The filter is filterpy's KalmanFilter arithmetic with a shared covariance chain:
+    the posterior state and covariance after every sample equal filterpy's exactly, for
+    irregular sample times (dt 0, 100 ms, 300 ms ...) and two estimators on one chain."""
+    from filterpy.kalman import KalmanFilter
+
+    from uavbridge.runtime.estimator import KfConfig, _process_noise, _transition
+
+    cfg = KfConfig()
+    rng = np.random.default_rng(3)
+    ref = KalmanFilter(dim_x=4, dim_z=4)
+    ref.H = np.eye(4)
+    ref.R = np.diag([cfg.pos_std_m ** 2] * 2 + [cfg.vel_std_m_s ** 2] * 2)
+    ests = [NeighbourEstimator(cfg), NeighbourEstimator(cfg)]
+    t_ms, last = 0, None
+    for k in range(80):
+        t_ms += int(rng.choice([0, 100, 100, 100, 200, 300]))
+        z = rng.uniform(-300, 300, 4)
+        smp = StateSample(2, k + 1, t_ms, 0, (float(z[0]), float(z[1])), (float(z[2]), float(z[3])), 0.0, 0.0)
+        t = smp.stamp_s
+        if last is None:
+            ref.x, ref.P = z.copy(), ref.R.copy()
+        else:
+            dt = max(0.0, t - last)
+            if dt > 0:
+                ref.F, ref.Q = _transition(dt), _process_noise(dt, cfg.accel_std_m_s2)
+                ref.predict()
+            ref.update(z)
+        last = t
+        for e in ests:
+            e.update(smp)
+            assert e.x.tobytes() == ref.x.tobytes()
+            assert e.P.tobytes() == ref.P.tobytes()
+        p, v = ests[0].predict_to(t + 0.25)
+        x = _transition((t + 0.25) - t) @ ref.x
+        assert p.tobytes() == x[:2].tobytes() and v.tobytes() == x[2:].tobytes()

@@ -1,0 +1,184 @@
+"""One measured window of a ``uavbridge fly``-like swarm, printed as one JSON line.
+
+Run as a script by :mod:`uavbridge.tools.runtime_bench`, once against this tree and once
+against the baseline tree (``PYTHONPATH`` picks which ``uavbridge`` is imported), so this
+file only uses what both have: ``plan_flight``, the flight loop ``_fly`` and its
+one-process deployment ``InProcessSwarm`` (the agents here, the SITL a child process).
+
+The flight is the one ``uavbridge fly --sitl --vehicles N`` flies (``several``, a wedge of
+N, the ``apf-escape`` leader): lockstep (the power-on protocol) or real time
+(``--speed 1``). The window opens at the first controlled step (the leader agent's
+``k0_ms``) or after ``--warmup-max`` s, and closes after ``--seconds`` s or when the
+leader's flight ends. Figures of the window: world steps/s (vehicle 1's telemetry clock,
+100 ms a step), the CPU of this process + the SITL process (/proc, % of one core), the
+agents' tick latency (telemetry in -> setpoint out) p50/p99 over the window's ticks.
+Then the process exits at once (SIGKILL to the SITL, or SIGTERM with ``--profile``, so
+that its profile is written): the landing is not part of a measurement.
+
+``--profile DIR``: cProfile of this process over the window (agents.prof) and of the
+SITL over its whole run (sitl.prof).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int | str) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICKS
+
+
+def _children() -> list[int]:
+    me = os.getpid()
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == me:
+                out.append(int(d))
+    return out
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    if not xs:
+        return None
+    ys = sorted(xs)
+    return ys[min(len(ys) - 1, int(round(q / 100.0 * (len(ys) - 1))))]
+
+
+async def _main(a: argparse.Namespace) -> dict:
+    from uavbridge.cli import args as A
+    from uavbridge.config import Config
+    from uavbridge.flight import ControllerSpec, plan_flight
+    from uavbridge.flight import in_process, run
+    from uavbridge.flight.plan import with_vehicles
+    from uavbridge.scenario import builtin
+
+    swarms: list = []
+    init = in_process.InProcessSwarm.__init__
+
+    def capture(self, flight):
+        init(self, flight)
+        swarms.append(self)
+
+    in_process.InProcessSwarm.__init__ = capture
+    if a.profile:
+        cmd = run.sitl_command
+
+        def profiled(*args, **kw):
+            c = cmd(*args, **kw)
+            return [c[0], "-m", "cProfile", "-o", str(Path(a.profile) / "sitl.prof"), *c[1:]]
+
+        run.sitl_command = profiled
+    cfg = Config()
+    sc = with_vehicles(builtin(a.scenario), a.vehicles)
+    ctl = A.make_onboard_controller("apf-escape", None, None, None, cfg)
+    plan = plan_flight(sc, ctl, ControllerSpec("apf-escape"), cfg=cfg,
+                       speed=None if a.mode == "lockstep" else a.speed,
+                       log_dir=Path(a.log), status=False, plot=False)
+    flight = asyncio.ensure_future(run._fly(plan))
+    t_start = time.monotonic()
+    leader = None
+    while time.monotonic() - t_start < a.warmup_max and not flight.done():
+        if swarms and swarms[0].agents:
+            leader = swarms[0].agents.get(1)
+            if leader is not None and leader.k0_ms is not None:
+                break
+        await asyncio.sleep(0.01)
+    if flight.done():
+        flight.result()
+        raise RuntimeError("the flight ended before the window")
+    sw = swarms[0]
+    leader = sw.agents.get(1)
+    sitl = _children()
+    link = sw.links[1]
+    t0, c0 = time.monotonic(), _cpu_s("self") + sum(_cpu_s(p) for p in sitl)
+    ms0 = link.latest.time_boot_ms
+    if a.prof is not None:
+        a.prof.enable()
+    n0 = {i: len(ag.tick_latency_us) for i, ag in sw.agents.items()}
+    while time.monotonic() - t0 < a.seconds and not leader.done.is_set() and not flight.done():
+        await asyncio.sleep(0.01)
+    t1, c1 = time.monotonic(), _cpu_s("self") + sum(_cpu_s(p) for p in sitl)
+    if a.prof is not None:
+        a.prof.disable()
+    ms1 = link.latest.time_boot_ms
+    ticks = [x for i, ag in sw.agents.items() for x in ag.tick_latency_us[n0.get(i, 0):]]
+    wall = t1 - t0
+    return {"vehicles": a.vehicles, "mode": a.mode, "window_s": wall, "steps": (ms1 - ms0) // 100,
+            "steps_per_s": (ms1 - ms0) / 100.0 / wall, "cpu_pct_one_core": 100.0 * (c1 - c0) / wall,
+            "tick_p50_ms": None if not ticks else _pct(ticks, 50) / 1000.0,
+            "tick_p99_ms": None if not ticks else _pct(ticks, 99) / 1000.0, "ticks": len(ticks),
+            "warmup_s": t0 - t_start, "sitl_pids": sitl}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--vehicles", type=int, required=True)
+    p.add_argument("--mode", choices=("lockstep", "realtime"), required=True)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--warmup-max", type=float, default=120.0)
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--scenario", default="several")
+    p.add_argument("--log", default=None)
+    p.add_argument("--profile", default=None)
+    a = p.parse_args()
+    a.log = a.log or tempfile.mkdtemp(prefix="uavbridge-probe-")
+    import logging
+
+    logging.basicConfig(level=logging.ERROR)
+    asyncio.run(_entry(a))
+
+
+async def _entry(a: argparse.Namespace) -> None:
+    """Measure, stop the SITL, print, exit at once: the flight's own teardown (landing
+    every vehicle) is never waited for."""
+    prof = None
+    if a.profile:
+        import cProfile
+
+        Path(a.profile).mkdir(parents=True, exist_ok=True)
+        prof = cProfile.Profile()
+    a.prof = prof
+    try:
+        out = await _main(a)
+    except Exception as exc:  # one line for the bench, never a traceback
+        out = {"error": f"{type(exc).__name__}: {exc}"}
+    if prof is not None:
+        prof.dump_stats(str(Path(a.profile) / "agents.prof"))
+    sig = signal.SIGTERM if a.profile else signal.SIGKILL
+    kids = _children()
+    for pid in kids:
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + (30 if a.profile else 5)
+    for pid in kids:
+        while time.monotonic() < deadline:
+            try:
+                if os.waitpid(pid, os.WNOHANG)[0]:
+                    break
+            except ChildProcessError:
+                break
+            time.sleep(0.05)
+    print(json.dumps(out), flush=True)
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()
