@@ -18,6 +18,11 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+try:  # pymavlink uses it too when installed (pyproject lists it)
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - then every datagram takes the decoding path
+    _mcrf4xx = None
+
 # ----------------------------------------------------------------------------- type mask
 # SET_POSITION_TARGET_LOCAL_NED.type_mask: a set bit means "ignore this field"
 # (MAVLink common.xml POSITION_TARGET_TYPEMASK).
@@ -305,12 +310,63 @@ MAX_FRAME_BYTES = 280
 MAX_DATAGRAM_BYTES = 8192
 
 
+def split_clean_frames(data: bytes) -> list[bytes] | None:
+    """The frames of a datagram made only of whole, unsigned MAVLink 2 frames of known
+    messages with a good CRC (what the bundled SITL and this bridge send), without
+    decoding a field; None for anything else (signed, MAVLink 1, garbage, a bad CRC, an
+    unknown message, a cut frame, no fast CRC): :func:`parse_datagram` then decodes and
+    counts it. A frame's bytes are what ``m.get_msgbuf()`` of its decoded message gives."""
+    n = len(data)
+    if _mcrf4xx is None or n > MAX_DATAGRAM_BYTES:
+        return None
+    out = []
+    i = 0
+    msgmap = mavlink2.mavlink_map
+    while i < n:
+        if i + 12 > n or data[i] != 0xFD or data[i + 2] != 0:
+            return None
+        end = i + 12 + data[i + 1]
+        if end > n:
+            return None
+        cls = msgmap.get(data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16))
+        if cls is None or data[i + 1] > cls.unpacker.size:
+            return None
+        if _mcrf4xx(bytes(data[i + 1:end - 2]) + bytes((cls.crc_extra,)), 0xFFFF) != data[end - 2] | (data[end - 1] << 8):
+            return None
+        out.append(bytes(data[i:end]))
+        i = end
+    return out
+
+
+def _decode_clean(mav: mavlink2.MAVLink, data: bytes) -> list | None:
+    """The messages of a datagram of clean frames (:func:`split_clean_frames`), each
+    decoded by the codec as its byte-by-byte parser would (same ``decode`` of the same
+    frame bytes), without that parser's per-byte bookkeeping; None: not clean, or a frame
+    the codec refuses (the caller's full parse then counts why)."""
+    frames = split_clean_frames(data)
+    if frames is None:
+        return None
+    try:
+        out = [mav.decode(bytearray(f)) for f in frames]
+    except Exception:  # noqa: BLE001 - the full parse says what it was
+        return None
+    mav.total_bytes_received += len(data)
+    mav.total_packets_received += len(out)
+    return out
+
+
 def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> list:
     """Decode every complete frame in one UDP payload; count and drop the rest.
 
     Each datagram is parsed on its own (a frame never spans datagrams on UDP), so a
     truncated frame cannot corrupt the next datagram. Never raises.
     """
+    if mav.signing.secret_key is None:
+        fast = _decode_clean(mav, data)
+        if fast is not None:
+            counters.rx_datagrams += 1
+            counters.rx_packets += len(fast)
+            return fast
     counters.rx_datagrams += 1
     sig_before = dict(mav.sig_rejected) if isinstance(mav, Codec) else None
     if len(data) > MAX_DATAGRAM_BYTES:

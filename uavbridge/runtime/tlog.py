@@ -102,8 +102,18 @@ class TlogWriter(_AppendFile):
         return msgs
 
     def tap(self, raw: bytes, outbound: bool) -> None:
-        """``MavlinkLink.open(..., tap=writer.tap)``: both directions into one log."""
-        self.write_datagram(raw)
+        """``MavlinkLink.open(..., tap=writer.tap)``: both directions into one log. A
+        datagram of clean frames is split by their headers, not decoded (the link
+        decodes it); anything else goes through :meth:`write_datagram`."""
+        frames = P.split_clean_frames(raw)
+        if frames is None:
+            self.write_datagram(raw)
+            return
+        self._rx.rx_datagrams += 1
+        self._rx.rx_packets += len(frames)
+        stamp = struct.pack(">Q", _now_us())
+        for f in frames:
+            self._write(stamp + f)
 
 
 def _json_default(x: Any):

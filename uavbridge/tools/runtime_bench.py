@@ -8,6 +8,12 @@
    steps/s for the same flight as the baseline measured in this run;
 4. `several` with 30 % sample loss + 150 ms delay, with and without the Kalman filter,
    against the fault-free flight (max RMSE ratio, inter-vehicle collisions).
+
+``--vehicles 6,12,24,48`` runs the scaling table instead (:func:`run_scaling`): per size, a
+``fly``-like swarm (``several`` flown by a wedge of N, the SITL process + the agents in one
+process) measured by :mod:`uavbridge.tools.swarm_probe` over a ``--seconds`` window, in
+lockstep and in real time, for this tree and for the baseline tree (``--baseline-rev``,
+checked out in a temporary ``git worktree``), interleaved size by size in the same run.
 """
 
 from __future__ import annotations
@@ -37,7 +43,18 @@ from uavbridge.sim import run_episodes
 BENCH_CONTROLLER = "apf-escape"
 
 
+#: "today's code" of issue 13 item 4: the commit the performance work started from
+BASELINE_REV = "5e26b5d"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", metavar="N,N,...", help="scaling table for these swarm sizes (e.g. 6,12,24,48) "
+                   "instead of the 6-vehicle suite")
+    p.add_argument("--seconds", type=float, default=8.0, help="scaling table: measurement window per flight, s "
+                   "(default 8)")
+    p.add_argument("--baseline-rev", default=BASELINE_REV, help="scaling table: the git revision measured as the "
+                   f"baseline in the same run (default {BASELINE_REV}, the code before issue 13's performance work)")
+    p.add_argument("--no-baseline", action="store_true", help="scaling table: measure this tree only")
     p.add_argument("--quick", action="store_true", help="skip the x1 real-time flight")
     p.add_argument("--controller", default=BENCH_CONTROLLER, choices=A.CONTROLLERS,
                    help=f"leader controller (default {BENCH_CONTROLLER})")
@@ -89,6 +106,10 @@ def _offline_steps_per_s(scenario: str, controller: str) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.vehicles is not None:
+        from uavbridge.tools.scaling_bench import run_scaling
+
+        return run_scaling(args)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="uavbridge-bench-"))
     c = args.controller
     fig: dict = {}

@@ -106,21 +106,25 @@ async def _main(a: argparse.Namespace) -> dict:
     leader = sw.agents.get(1)
     sitl = _children()
     link = sw.links[1]
-    t0, c0 = time.monotonic(), _cpu_s("self") + sum(_cpu_s(p) for p in sitl)
+    t0, a0, s0 = time.monotonic(), _cpu_s("self"), sum(_cpu_s(p) for p in sitl)
     ms0 = link.latest.time_boot_ms
     if a.prof is not None:
         a.prof.enable()
     n0 = {i: len(ag.tick_latency_us) for i, ag in sw.agents.items()}
     while time.monotonic() - t0 < a.seconds and not leader.done.is_set() and not flight.done():
         await asyncio.sleep(0.01)
-    t1, c1 = time.monotonic(), _cpu_s("self") + sum(_cpu_s(p) for p in sitl)
+    t1, a1, s1 = time.monotonic(), _cpu_s("self"), sum(_cpu_s(p) for p in sitl)
     if a.prof is not None:
         a.prof.disable()
     ms1 = link.latest.time_boot_ms
     ticks = [x for i, ag in sw.agents.items() for x in ag.tick_latency_us[n0.get(i, 0):]]
     wall = t1 - t0
-    return {"vehicles": a.vehicles, "mode": a.mode, "window_s": wall, "steps": (ms1 - ms0) // 100,
-            "steps_per_s": (ms1 - ms0) / 100.0 / wall, "cpu_pct_one_core": 100.0 * (c1 - c0) / wall,
+    steps = (ms1 - ms0) // 100
+    cpu = (a1 - a0) + (s1 - s0)
+    return {"vehicles": a.vehicles, "mode": a.mode, "window_s": wall, "steps": steps,
+            "steps_per_s": steps / wall, "cpu_pct_one_core": 100.0 * cpu / wall,
+            "agents_cpu_pct": 100.0 * (a1 - a0) / wall, "sitl_cpu_pct": 100.0 * (s1 - s0) / wall,
+            "cpu_ms_per_step": 1000.0 * cpu / steps if steps else None,
             "tick_p50_ms": None if not ticks else _pct(ticks, 50) / 1000.0,
             "tick_p99_ms": None if not ticks else _pct(ticks, 99) / 1000.0, "ticks": len(ticks),
             "warmup_s": t0 - t_start, "sitl_pids": sitl}
@@ -152,7 +156,7 @@ async def _entry(a: argparse.Namespace) -> None:
         import cProfile
 
         Path(a.profile).mkdir(parents=True, exist_ok=True)
-        prof = cProfile.Profile()
+        prof = cProfile.Profile(time.process_time)  # CPU time: the machine may be busy
     a.prof = prof
     try:
         out = await _main(a)

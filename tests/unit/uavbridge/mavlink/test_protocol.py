@@ -72,3 +72,33 @@ def test_key_file_formats(tmp_path):
     (tmp_path / "empty").write_text("")
     with pytest.raises(ValueError):
         load_key_file(str(tmp_path / "empty"))
+
+
+def test_split_clean_frames_gives_the_decoded_frames_bytes_or_none():
+    """The tlog tap's fast path: a datagram of clean frames (zero-truncated MAVLink 2
+    payloads included) splits into exactly the bytes each decoded message carries;
+    every kind of unclean datagram is refused (None), so the decoding path counts it."""
+    mav = mavlink2.MAVLink(None, srcSystem=3, srcComponent=1)
+    msgs = [M.MAVLink_local_position_ned_message(1200, 1.0, -2.5, -3.0, 0.0, 0.0, 0.0),  # zeros: truncated
+            M.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
+            M.MAVLink_obstacle_distance_message(5, 0, [1000] * 72, 5, 20, 3000, 5.0, 0.0, 12)]
+    frames = [bytes(m.pack(mav)) for m in msgs]
+    data = b"".join(frames)
+    rx = P.new_codec(lambda b: None, 1, 1)
+    decoded = [bytes(m.get_msgbuf()) for m in P.parse_datagram(rx, data, P.RxCounters())]
+    assert P.split_clean_frames(data) == decoded == frames
+    # parse_datagram's fast path decodes exactly what pymavlink's byte parser does
+    ref = P.new_codec(lambda b: None, 1, 1).parse_buffer(data)
+    fast = P.parse_datagram(P.new_codec(lambda b: None, 1, 1), data, P.RxCounters())
+    assert [(m.get_type(), m.to_dict(), m.get_srcSystem(), m.get_seq()) for m in fast] == \
+        [(m.get_type(), m.to_dict(), m.get_srcSystem(), m.get_seq()) for m in ref]
+    bad_crc = bytearray(data)
+    bad_crc[len(frames[0]) - 1] ^= 0x01
+    unknown = bytearray(frames[1])
+    unknown[7:10] = (0xF0, 0xFF, 0xFF)
+    signed = bytearray(frames[1])
+    signed[2] = 0x01
+    for dirty in (bytes(bad_crc), data[:-1], b"\x00" + data, bytes(unknown), bytes(signed),
+                  data + b"\xfd", b"\x00" * (P.MAX_DATAGRAM_BYTES + 1)):
+        assert P.split_clean_frames(dirty) is None
+    assert P.split_clean_frames(b"") == []
