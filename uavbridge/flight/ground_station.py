@@ -34,6 +34,8 @@ class GroundStation:
             P.setup_signing(self._mav, signing_key, sign_outgoing=True, link_id=3)
         self._acks: dict[tuple[int, int], asyncio.Future] = {}
         rec.on_message.append(self._on_message)
+        # all this station reads (the recorder's HEARTBEAT bookkeeping, our COMMAND_ACKs)
+        rec.decoded_ids = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_COMMAND_ACK})
 
     def _write(self, buf: bytes) -> None:
         if self._dest is not None:

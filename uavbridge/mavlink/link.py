@@ -164,12 +164,26 @@ class MavlinkLink:
         self._sp: tuple[float, float, float, int] | None = None  # vn, ve, yaw_rate, stamp
         self._sp_mono = 0.0
         self._sp_watchdog = False
-        #: lockstep: the agent answers every step itself (send_velocity_setpoint); the
-        #: streamer then sends nothing (a re-send could answer a step it was not made for)
+        self._stream_on = asyncio.Event()  # the streamer sleeps on it while streaming is off
         self.stream_enabled = True
         self._tasks: list[asyncio.Task] = []
         self._closed = False
         self._boot_mono = time.monotonic()
+
+    @property
+    def stream_enabled(self) -> bool:
+        """Lockstep: the agent answers every step itself (send_velocity_setpoint); the
+        streamer then sends nothing (a re-send could answer a step it was not made for)
+        and does not wake up either."""
+        return self._stream_enabled
+
+    @stream_enabled.setter
+    def stream_enabled(self, on: bool) -> None:
+        self._stream_enabled = bool(on)
+        if on:
+            self._stream_on.set()
+        else:
+            self._stream_on.clear()
 
     # ------------------------------------------------------------------ lifecycle
     @classmethod
@@ -409,8 +423,10 @@ class MavlinkLink:
     async def _streamer(self) -> None:
         period = 1.0 / self.stream_hz
         while True:
+            if not self._stream_enabled:
+                await self._stream_on.wait()
             await asyncio.sleep(period)
-            if self._sp is None or not self.stream_enabled:
+            if self._sp is None or not self._stream_enabled:
                 continue
             vn, ve, wr, stamp = self._sp
             if time.monotonic() - self._sp_mono > self.stale_s:

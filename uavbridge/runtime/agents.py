@@ -78,6 +78,8 @@ __all__ = ["LEADER", "Agent", "AgentConfig", "AgentConfigError", "AgentResult", 
 
 log = logging.getLogger(__name__)
 
+_READY, _LEADER, _DONE = int(Flags.READY), int(Flags.LEADER), int(Flags.DONE)
+
 #: lockstep: the one wall-clock limit (a hung agent or link), everything else is in steps
 LOCKSTEP_WALL_WATCHDOG_S = 30.0
 
@@ -195,9 +197,10 @@ class Agent:
         self.heard_flags[s.sender_id] = (s.stamp_ms, s.flags)
         self.heard_stamp[s.sender_id] = max(self.heard_stamp.get(s.sender_id, -1), s.stamp_ms)
         self.laggards.discard(s.sender_id)
-        if s.flags & Flags.READY:
+        fv = int(s.flags)  # int arithmetic: IntFlag's operators cost microseconds, N^2 times a step
+        if fv & _READY:
             self.ready_ids.add(s.sender_id)
-        if s.flags & Flags.LEADER and s.flags & Flags.DONE:
+        if fv & _LEADER and fv & _DONE:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
         self._heard_event.set()
@@ -281,7 +284,8 @@ class Agent:
                 return
             self._heard_event.clear()
             try:
-                await asyncio.wait_for(self._heard_event.wait(), left)
+                async with asyncio.timeout(left):  # no task per wait (wait_for makes one)
+                    await self._heard_event.wait()
             except TimeoutError:
                 pass
 

@@ -108,7 +108,11 @@ class TlogWriter(_AppendFile):
         frames = P.split_clean_frames(raw)
         if frames is None:
             self.write_datagram(raw)
-            return
+        else:
+            self.write_frames(frames)
+
+    def write_frames(self, frames: list[bytes]) -> None:
+        """Write the frames of one clean datagram (:func:`~uavbridge.mavlink.protocol.split_clean_frames`)."""
         self._rx.rx_datagrams += 1
         self._rx.rx_packets += len(frames)
         stamp = struct.pack(">Q", _now_us())
@@ -193,8 +197,9 @@ class TlogRecorder:
     every vehicle, and what this ground station sends through :meth:`send`).
 
     ``on_message(msg, addr)`` listeners see every decoded inbound message (the fly
-    process's ground-station commander waits for COMMAND_ACKs there); ``armed`` and
-    ``seen`` track each system id's last HEARTBEAT."""
+    process's ground-station commander waits for COMMAND_ACKs there; it sets
+    ``decoded_ids`` to what it needs, so the rest of the stream is written, not decoded);
+    ``armed`` and ``seen`` track each system id's last HEARTBEAT."""
 
     def __init__(self, directory: str | Path, port: int, host: str = "127.0.0.1", name: str = "gcs.tlog"):
         self.dir = Path(directory)
@@ -206,6 +211,10 @@ class TlogRecorder:
         self.armed: dict[int, bool] = {}
         self.addr_of: dict[int, tuple[str, int]] = {}  # sysid -> the GCS socket it sends from
         self.on_message: list[Callable[[Any, tuple], None]] = []
+        #: message ids decoded for ``armed``/``addr_of`` and the listeners (None: every
+        #: message); the others of a clean datagram are only written (and counted)
+        self.decoded_ids: frozenset[int] | None = None
+        self._mav = P.new_codec(lambda _b: None, 0, 0)
         self._transport: asyncio.DatagramTransport | None = None
 
     async def __aenter__(self) -> "TlogRecorder":
@@ -237,8 +246,15 @@ class TlogRecorder:
     def on_datagram(self, data: bytes, addr=None) -> None:
         if self.writer is None:
             return
-        msgs = self.writer.write_datagram(data)
-        self.messages += len(msgs)
+        frames = P.split_clean_frames(data) if self.decoded_ids is not None else None
+        if frames is None:
+            msgs = self.writer.write_datagram(data)
+            self.messages += len(msgs)
+        else:
+            self.writer.write_frames(frames)
+            self.messages += len(frames)
+            want = self.decoded_ids
+            msgs = [self._mav.decode(bytearray(f)) for f in frames if f[7] | (f[8] << 8) | (f[9] << 16) in want]
         for m in msgs:
             sysid = m.get_srcSystem()
             if m.get_type() == "HEARTBEAT" and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:

@@ -69,3 +69,29 @@ def test_a_write_error_is_counted_not_raised(tmp_path):
     w.write({"k": 1})
     assert w.errors == 1 and w.records == 0
     w._fd = None
+
+
+def test_the_gcs_recorder_writes_every_frame_and_decodes_only_what_is_read(tmp_path):
+    """gcs.tlog gets every frame of a clean datagram; with ``decoded_ids`` (the fly
+    ground station's HEARTBEAT + COMMAND_ACK) only those are decoded for ``armed`` and
+    the listeners; an unclean datagram still goes through the decoding path."""
+    from uavbridge.runtime.tlog import TlogRecorder
+
+    mav = mavlink2.MAVLink(None, srcSystem=4, srcComponent=1)
+    hb = bytes(mavlink2.MAVLink_heartbeat_message(2, 12, mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4, 3).pack(mav))
+    ack = bytes(mavlink2.MAVLink_command_ack_message(400, 0, 0, 0, 255, 190).pack(mav))
+    lpn = _frames(2)
+    for ids, seen in ((None, ["LOCAL_POSITION_NED", "HEARTBEAT", "COMMAND_ACK", "LOCAL_POSITION_NED"]),
+                      (frozenset({0, 77}), ["HEARTBEAT", "COMMAND_ACK"])):
+        rec = TlogRecorder(tmp_path, 0, name=f"gcs{ids is None}.tlog")
+        rec.writer = TlogWriter(rec.path)
+        rec.decoded_ids = ids
+        got = []
+        rec.on_message.append(lambda m, addr: got.append(m.get_type()))
+        rec.on_datagram(lpn[0] + hb + ack + lpn[1], ("127.0.0.1", 5))
+        rec.on_datagram(b"\x00junk" + hb, ("127.0.0.1", 5))  # unclean: decoded in full
+        rec.writer.close()
+        assert got == seen + ["HEARTBEAT"]
+        assert rec.messages == 5 and rec.armed == {4: True} and rec.addr_of == {4: ("127.0.0.1", 5)}
+        frames, trailing = tlog_frames(rec.path)
+        assert frames == [lpn[0], hb, ack, lpn[1], hb] and trailing == 0
