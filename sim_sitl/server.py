@@ -126,11 +126,8 @@ LOCK_FREE, LOCK_EXPECTED, LOCK_ATTACHED, LOCK_BLOCKED = "free", "expected", "att
 LOCK_GONE, LOCK_EXPECT, LOCK_SILENCE = 0, 1, 2  # MAV_CMD_LOCKSTEP param1
 #: the longest scheduled API-link outage, steps
 MAX_SILENCE_STEPS = 10_000
-#: lockstep: a waiting step's telemetry is re-sent to who has not answered after this
-#: (wall s), then after twice as long each time up to REEMIT_MAX_S (a swarm slowed down by
-#: a busy machine is not made slower still by decoding re-sends of a step it has)
+#: lockstep: a waiting step's telemetry is re-sent this often (wall s) to who has not answered
 REEMIT_S = 0.25
-REEMIT_MAX_S = 2.0
 
 
 def _f(x: float) -> float | None:
@@ -493,11 +490,9 @@ class SitlServer:
 
     async def _wait_answers(self) -> None:
         """Lockstep: until every expected or attached vehicle answered this step; the
-        step's telemetry is re-sent to who has not (after REEMIT_S, backing off to
-        REEMIT_MAX_S); after the watchdog
+        step's telemetry is re-sent to who has not every REEMIT_S; after the watchdog
         (``lockstep_grace_s``) the silent ones are reported and detached."""
         t0 = time.monotonic()
-        reemit_s = REEMIT_S
         await asyncio.sleep(0)
         while True:
             missing = self._missing()
@@ -515,11 +510,10 @@ class SitlServer:
                 return
             self._setpoint_event.clear()
             try:
-                async with asyncio.timeout(min(reemit_s, self.cfg.lockstep_grace_s - waited)):
+                async with asyncio.timeout(min(REEMIT_S, self.cfg.lockstep_grace_s - waited)):
                     await self._setpoint_event.wait()
             except TimeoutError:
                 self._emit_step(resend=set(missing))
-                reemit_s = min(2 * reemit_s, REEMIT_MAX_S)
 
     def _hovering(self) -> list[Vehicle]:
         """Armed, airborne vehicles not (yet) under setpoint control."""

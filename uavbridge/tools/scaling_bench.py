@@ -36,8 +36,8 @@ from uavbridge.errors import UserError
 ROOT = Path(__file__).resolve().parents[2]  # this tree (the directory holding uavbridge/)
 PROBE = Path(__file__).resolve().with_name("swarm_probe.py")
 MODES = ("lockstep", "realtime")
-#: the first controlled step must come within this (a 48-vehicle baseline takes ~15-30 s)
-WARMUP_MAX_S = 120.0
+#: the first controlled step must come within this (a 48-vehicle baseline takes ~15-30 s on a busy machine; past it the window opens anyway)
+WARMUP_MAX_S = 60.0
 
 
 def parse_sizes(text: str) -> list[int]:
