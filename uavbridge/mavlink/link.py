@@ -613,6 +613,9 @@ class MavlinkLink:
             if left <= 0:
                 raise LinkError(f"no new LOCAL_POSITION_NED within {timeout_s} s")
             try:
+                if left > 1e8:  # the telemetry stream (no deadline): no timer per sample
+                    await ev.wait()
+                    continue
                 async with asyncio.timeout(left):  # (3.11's wait_for can swallow a cancel)
                     await ev.wait()
             except TimeoutError:
