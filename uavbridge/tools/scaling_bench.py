@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -113,6 +114,8 @@ def run_scaling(args: argparse.Namespace) -> int:
         raise UserError("--seconds must be > 0")
     if not Path("/proc/self/stat").exists():
         raise UserError("the CPU figures need /proc (Linux)")
+    # SIGTERM (a `timeout`, a CI limit) unwinds like Ctrl-C: the baseline worktree is removed
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     work = Path(tempfile.mkdtemp(prefix="uavbridge-scaling-"))
     probe_file = work / "swarm_probe.py"
     shutil.copyfile(PROBE, probe_file)  # the baseline tree has no probe of its own
@@ -122,6 +125,11 @@ def run_scaling(args: argparse.Namespace) -> int:
         if not args.no_baseline:
             trees["baseline"], commit = baseline_tree(args.baseline_rev, work)
         order = ["baseline", "this"] if "baseline" in trees else ["this"]
+        print(f"uavbridge bench runtime --vehicles {args.vehicles} --seconds {args.seconds:g}: `several`, wedge of "
+              f"N, apf-escape; baseline = {commit or 'none'}")
+        print("lockstep: world steps/s and CPU (SITL + agents) per world step; real time (--speed 1): CPU of "
+              "SITL + agents, % of one core, and the agents' tick latency")
+        print(table([], order)[0], flush=True)
         rows = []
         bar = tqdm(total=len(sizes) * len(order) * len(MODES), desc="bench runtime --vehicles", file=sys.stderr,
                    leave=False)
@@ -134,18 +142,14 @@ def run_scaling(args: argparse.Namespace) -> int:
                     row[t][mode] = probe(trees[t], probe_file, n, mode, args.seconds)
                     bar.update(1)
             rows.append(row)
+            bar.clear()
+            print("\n".join(table([row], order)[1:]), flush=True)  # each size as soon as it is measured
         bar.close()
     finally:
         if "baseline" in trees:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees["baseline"])],
                            capture_output=True, timeout=120)
         shutil.rmtree(work, ignore_errors=True)
-    print(f"uavbridge bench runtime --vehicles {args.vehicles} --seconds {args.seconds:g}: `several`, wedge of N, "
-          f"apf-escape; baseline = {commit or 'none'}")
-    print("lockstep: world steps/s and CPU (SITL + agents) per world step; real time (--speed 1): CPU of SITL + "
-          "agents, % of one core, and the agents' tick latency")
-    for line in table(rows, order):
-        print(line)
     if args.json:
         print(json.dumps({"baseline_commit": commit, "seconds": args.seconds, "rows": rows}, sort_keys=True))
     return 0
