@@ -94,8 +94,8 @@ def _num(x, fmt: str) -> str:
 
 def table(rows: list[dict], trees: list[str]) -> list[str]:
     """The printed table: one line per (size, tree)."""
-    out = [f"{'N':>3} {'code':<9} {'lockstep steps/s':>16} {'CPU ms/step':>11} {'real-time CPU %':>15} "
-           f"{'tick p50 ms':>11} {'tick p99 ms':>11}"]
+    out = [f"{'N':>3} {'code':<9} {'lockstep steps/s':>16} {'CPU ms/step':>11} {'RT steps/s':>10} "
+           f"{'RT CPU ms/step':>14} {'real-time CPU %':>15} {'tick p50 ms':>11} {'tick p99 ms':>11}"]
     for r in rows:
         for t in trees:
             ls, rt = r[t]["lockstep"], r[t]["realtime"]
@@ -103,7 +103,8 @@ def table(rows: list[dict], trees: list[str]) -> list[str]:
                 out.append(f"{r['vehicles']:>3} {t:<9} error: {ls.get('error') or rt.get('error')}")
                 continue
             out.append(f"{r['vehicles']:>3} {t:<9} {_num(ls['steps_per_s'], '16.1f')} "
-                       f"{_num(ls['cpu_ms_per_step'], '11.1f')} {_num(rt['cpu_pct_one_core'], '15.1f')} "
+                       f"{_num(ls['cpu_ms_per_step'], '11.1f')} {_num(rt.get('steps_per_s'), '10.1f')} "
+                       f"{_num(rt.get('cpu_ms_per_step'), '14.1f')} {_num(rt['cpu_pct_one_core'], '15.1f')} "
                        f"{_num(rt['tick_p50_ms'], '11.2f')} {_num(rt['tick_p99_ms'], '11.2f')}")
     return out
 
@@ -127,8 +128,8 @@ def run_scaling(args: argparse.Namespace) -> int:
         order = ["baseline", "this"] if "baseline" in trees else ["this"]
         print(f"uavbridge bench runtime --vehicles {args.vehicles} --seconds {args.seconds:g}: `several`, wedge of "
               f"N, apf-escape; baseline = {commit or 'none'}")
-        print("lockstep: world steps/s and CPU (SITL + agents) per world step; real time (--speed 1): CPU of "
-              "SITL + agents, % of one core, and the agents' tick latency")
+        print("lockstep: world steps/s and CPU (SITL + agents) per world step; real time (--speed 1, RT): steps/s "
+              "(10 = real time kept), CPU per step, CPU of SITL + agents (% of one core), the agents' tick latency")
         print(table([], order)[0], flush=True)
         rows = []
         bar = tqdm(total=len(sizes) * len(order) * len(MODES), desc="bench runtime --vehicles", file=sys.stderr,
