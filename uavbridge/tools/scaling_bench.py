@@ -99,13 +99,13 @@ def table(rows: list[dict], trees: list[str]) -> list[str]:
     for r in rows:
         for t in trees:
             ls, rt = r[t]["lockstep"], r[t]["realtime"]
-            if "error" in ls or "error" in rt:
-                out.append(f"{r['vehicles']:>3} {t:<9} error: {ls.get('error') or rt.get('error')}")
-                continue
-            out.append(f"{r['vehicles']:>3} {t:<9} {_num(ls['steps_per_s'], '16.1f')} "
-                       f"{_num(ls['cpu_ms_per_step'], '11.1f')} {_num(rt.get('steps_per_s'), '10.1f')} "
-                       f"{_num(rt.get('cpu_ms_per_step'), '14.1f')} {_num(rt['cpu_pct_one_core'], '15.1f')} "
-                       f"{_num(rt['tick_p50_ms'], '11.2f')} {_num(rt['tick_p99_ms'], '11.2f')}")
+            a = (f"{_num(ls.get('steps_per_s'), '16.1f')} {_num(ls.get('cpu_ms_per_step'), '11.1f')}"
+                 if "error" not in ls else f"{'error':>16} {'':>11}")
+            b = (f"{_num(rt.get('steps_per_s'), '10.1f')} {_num(rt.get('cpu_ms_per_step'), '14.1f')} "
+                 f"{_num(rt.get('cpu_pct_one_core'), '15.1f')} {_num(rt.get('tick_p50_ms'), '11.2f')} "
+                 f"{_num(rt.get('tick_p99_ms'), '11.2f')}" if "error" not in rt else f"{'error':>10}")
+            errs = "; ".join(f"{m}: {x['error']}" for m, x in (("lockstep", ls), ("real time", rt)) if "error" in x)
+            out.append(f"{r['vehicles']:>3} {t:<9} {a} {b}" + (f"  ({errs})" if errs else ""))
     return out
 
 

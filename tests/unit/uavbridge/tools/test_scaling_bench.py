@@ -32,8 +32,9 @@ def test_table_has_a_row_per_size_and_tree_and_shows_errors():
     ok = {"lockstep": {"steps_per_s": 412.0, "cpu_ms_per_step": 2.4},
           "realtime": {"cpu_pct_one_core": 21.5, "tick_p50_ms": 0.8, "tick_p99_ms": 3.9}}
     rows = [{"vehicles": 6, "baseline": ok, "this": ok},
-            {"vehicles": 48, "baseline": {"lockstep": {"error": "timed out"}, "realtime": ok}, "this": ok}]
+            {"vehicles": 48, "baseline": {"lockstep": {"error": "timed out"}, "realtime": ok["realtime"]}, "this": ok}]
     lines = SB.table(rows, ["baseline", "this"])
     assert len(lines) == 5
     assert lines[1].split()[:3] == ["6", "baseline", "412.0"] and lines[2].split()[-1] == "3.90"
-    assert "error: timed out" in lines[3] and lines[4].split()[:2] == ["48", "this"]
+    assert "(lockstep: timed out)" in lines[3]
+    assert lines[3].split()[2] == "error" and "3.90" in lines[3] and lines[4].split()[:2] == ["48", "this"]
