@@ -22,6 +22,7 @@ import torch
 from uavbridge import step as S
 from uavbridge.config import DEFAULT, Config
 from uavbridge.leader import LeaderContext, StagnationDetector
+from uavbridge.models.airframe import airframe_of
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import nearest_obstacle, scan_cm
 from uavbridge.models.world import World, out_of_bounds
@@ -88,7 +89,7 @@ class VecLeaderEnv:
         self.rng = np.random.default_rng(seed)
         self.m = max_obstacles
         b, m = n_envs, max_obstacles
-        self.state = np.zeros((b, 4))
+        self.state = np.zeros((b, airframe_of(cfg.kin).width))  # the unicycle's 4 for training
         self.goal = np.zeros((b, 2))
         self.goal_r = np.ones(b)
         self.max_steps = np.ones(b, dtype=int)
@@ -134,7 +135,7 @@ class VecLeaderEnv:
         self.omask[row, :k] = True
         self.arena[row] = sc.arena_max_m
         self.arena_lo[row] = sc.arena_min_m
-        self.state[row] = (sc.start_m[0], sc.start_m[1], sc.heading_rad, 0.0)
+        self.state[row] = airframe_of(self.cfg.kin).spawn(np.array([sc.start_m[0], sc.start_m[1], sc.heading_rad, 0.0]))
         self.goal[row] = sc.goal_m
         self.goal_r[row] = sc.goal_radius_m
         self.max_steps[row] = sc.max_steps
@@ -158,7 +159,7 @@ class VecLeaderEnv:
 
     def _context(self) -> LeaderContext:
         """What the onboard computer knows: the MAVLink view of its vehicle, the mission."""
-        return LeaderContext(S.telemetry_view(self.state), self.goal, self.rel, self.mask, self.arena, self.arena_lo,
+        return LeaderContext(S.telemetry_view(self.state, kin=self.cfg.kin), self.goal, self.rel, self.mask, self.arena, self.arena_lo,
                              self.max_steps)
 
     def _observe(self, rows: np.ndarray | None = None) -> np.ndarray:

@@ -19,21 +19,24 @@ import numpy as np
 
 from uavbridge import step as S
 from uavbridge.config import Config
-from uavbridge.models import kinematics as kin_mod
+from uavbridge.models.airframe import airframe_of
+from uavbridge.models.kinematics import wrap_pi
 from uavbridge.models.sensor import scan_cm
 from uavbridge.models.world import World
 from uavbridge.scenario import Scenario
 
 
 class Physics:
-    """World + N vehicle bodies. ``state`` (N, 4) [x_north, y_east, heading, speed]."""
+    """World + N vehicle bodies. ``state`` (N, W) of the airframe (``model.kin.airframe``,
+    :mod:`uavbridge.models.airframe`): [x_north, y_east, heading, speed, ...]."""
 
     def __init__(self, scenario: Scenario, n: int, model: Config, hold_movers: bool = False) -> None:
         self.model = model
         self.kin = model.kin
+        self.airframe = airframe_of(model.kin)
         self.world: World = scenario.world()
-        self.state = S.spawn_states(scenario, n, model)
-        self.last_cmd = np.zeros((n, 2))
+        self.state = self.airframe.spawn(S.spawn_states(scenario, n, model))
+        self.last_cmd = np.zeros((n, self.airframe.cmd_width))
         self.touching = np.zeros((n, n), bool)
         self.movers_running = not hold_movers
         self.scan = self._scan()
@@ -77,7 +80,7 @@ class Physics:
 
     def stop(self, i: int) -> None:
         """Vehicle row i stops dead (a crash, a reboot): zero speed, no command, no contact."""
-        self.state[i, 3] = 0.0
+        self.state[i] = self.airframe.still(self.state[i])
         self.last_cmd[i] = 0.0
         self.touching[i, :] = False
         self.touching[:, i] = False
@@ -86,8 +89,8 @@ class Physics:
         """Per vehicle, the floats its telemetry carries: (x, y, heading, vn, ve, yaw in
         [-π, π), yaw rate)."""
         st = self.state
-        vel = kin_mod.velocity_ned(st)
-        yaw = kin_mod.wrap_pi(st[:, 2])
-        rate = self.last_cmd[:, 1] * self.kin.k_omega
+        vel = self.airframe.velocity_ned(st)
+        yaw = wrap_pi(st[:, 2])
+        rate = self.airframe.yaw_rate(self.last_cmd, self.kin)
         return list(zip(st[:, 0].tolist(), st[:, 1].tolist(), st[:, 2].tolist(), vel[:, 0].tolist(),
                         vel[:, 1].tolist(), yaw.tolist(), rate.tolist()))

@@ -25,9 +25,48 @@ def _require(cond: bool, msg: str) -> None:
         raise ConfigError(msg)
 
 
+#: the airframe models of :mod:`uavbridge.models.airframe` (``--airframe``)
+UNICYCLE = "unicycle"
+MULTICOPTER = "multicopter"
+AIRFRAMES = (UNICYCLE, MULTICOPTER)
+
+
+@dataclass(frozen=True)
+class MulticopterConfig:
+    """The holonomic multicopter airframe (not in the paper; docs/models.md "Airframes").
+
+    The velocity setpoint is tracked through a first-order response whose acceleration is
+    norm-limited and whose change of acceleration is jerk-limited; yaw is independent of the
+    velocity. Flight-stack defaults the values are weighed against: PX4 mc_pos_control
+    MPC_XY_VEL_P_ACC 1.8 1/s, MPC_ACC_HOR 3 m/s^2 (range 2-15), MPC_ACC_HOR_MAX 5 m/s^2,
+    MPC_JERK_AUTO 4 m/s^3 (range 1-80), MPC_JERK_MAX 8 m/s^3; ArduCopter WPNAV_ACCEL
+    2.5 m/s^2, PSC_JERK_XY 5 m/s^3.
+    """
+
+    #: CHOICE: time constant of the velocity response, s: 1 / PX4's MPC_XY_VEL_P_ACC (1.8 1/s,
+    #: the velocity loop an offboard velocity setpoint drives directly).
+    tau_s: float = 1.0 / 1.8
+    #: CHOICE: horizontal acceleration limit, m/s^2: Table I's maximum acceleration (10 m/s^2),
+    #: so both airframes share the paper's envelope; inside PX4's MPC_ACC_HOR range (2-15).
+    acc_max_m_s2: float = 10.0
+    #: CHOICE: jerk limit, m/s^3: full acceleration reached in 0.5 s, ArduCopter's
+    #: WPNAV_ACCEL / PSC_JERK_XY ratio (2.5 / 5); inside PX4's MPC_JERK_AUTO range (1-80).
+    jerk_max_m_s3: float = 20.0
+    #: CHOICE: horizontal speed limit, m/s: Table I's maximum speed (30 m/s).
+    v_max_m_s: float = 30.0
+    #: CHOICE: yaw-rate limit, rad/s: Table I's Ω_max (2 rad/s), as the unicycle's turn rate.
+    yaw_rate_max_rad_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        _require(self.tau_s > 0, "tau_s must be > 0")
+        _require(self.acc_max_m_s2 > 0 and self.jerk_max_m_s3 > 0, "acceleration and jerk limits must be > 0")
+        _require(self.v_max_m_s > 0 and self.yaw_rate_max_rad_s > 0, "speed and yaw-rate limits must be > 0")
+
+
 @dataclass(frozen=True)
 class KinematicsConfig:
-    """Unicycle kinematics, eqs 3-9 and Table I."""
+    """Unicycle kinematics, eqs 3-9 and Table I; ``airframe`` picks the vehicle model the
+    flight stack side flies (:mod:`uavbridge.models.airframe`)."""
 
     dt_s: float = 0.1  # §IV.A: simulation step Δt = 0.1 s
     v_min_m_s: float = 0.0  # eq 3/8. CHOICE: 0 (Table I starts at 0 m/s; multirotors hover)
@@ -45,8 +84,13 @@ class KinematicsConfig:
     k_heading: float = 4.0
     #: CHOICE: physical radius of a vehicle for collision checks, m.
     vehicle_radius_m: float = 1.0
+    #: CHOICE (not in the paper): the airframe of the vehicle side (SITL, offline world):
+    #: "unicycle" = eqs 3-9 (the paper's, training's and parity's), "multicopter" = holonomic.
+    airframe: str = UNICYCLE
+    multicopter: MulticopterConfig = field(default_factory=MulticopterConfig)
 
     def __post_init__(self) -> None:
+        _require(self.airframe in AIRFRAMES, f"airframe must be one of {', '.join(AIRFRAMES)}")
         _require(self.dt_s > 0, "dt_s must be > 0")
         _require(0 <= self.v_min_m_s < self.v_max_m_s, "need 0 <= v_min < v_max")
         _require(self.a_max_m_s2 > 0 and self.omega_max_rad_s > 0, "limits must be > 0")
@@ -231,6 +275,10 @@ DEFAULT = Config()
 __all__ = [
     "UINT16_MAX",
     "ConfigError",
+    "UNICYCLE",
+    "MULTICOPTER",
+    "AIRFRAMES",
+    "MulticopterConfig",
     "KinematicsConfig",
     "SensorConfig",
     "ApfConfig",

@@ -20,6 +20,8 @@ from uavbridge.config import Config
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
+from uavbridge.models.airframe import Unicycle, airframe_of
+from uavbridge.models.control import setpoint_to_command
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
 from uavbridge.models.sensor import distances_to_cm, max_runs, scan_m_from_surface
 from uavbridge.models.world import World, out_of_bounds, stack_worlds, surface_distance
@@ -95,11 +97,12 @@ class EpisodeResults:
 
 
 def _initial_states(scenarios: list[Scenario], formation: bool, cfg: Config) -> tuple[np.ndarray, int]:
-    """(B, V, 4) states (:func:`uavbridge.step.spawn_states`) and the leader's row."""
+    """(B, V, W) states of the airframe (:func:`uavbridge.step.spawn_states`) and the leader's row."""
+    spawn = airframe_of(cfg.kin).spawn
     if not formation:
-        return np.stack([S.spawn_states(sc, 1, cfg) for sc in scenarios]), 0
+        return spawn(np.stack([S.spawn_states(sc, 1, cfg) for sc in scenarios])), 0
     ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
-    return np.stack([S.spawn_states(sc, c.n_uav, cfg) for sc, c in zip(scenarios, ccs)]), ccs[0].leader_id - 1
+    return spawn(np.stack([S.spawn_states(sc, c.n_uav, cfg) for sc, c in zip(scenarios, ccs)])), ccs[0].leader_id - 1
 
 
 def run_episodes(
@@ -135,6 +138,7 @@ def run_episodes(
     goal_r = np.array([sc.goal_radius_m for sc in scenarios], float)
     max_steps = np.array([sc.max_steps for sc in scenarios])
     kin = cfg.kin
+    unicycle = airframe_of(kin) is Unicycle
     controller.reset(b)
 
     if formation:
@@ -183,7 +187,7 @@ def run_episodes(
             scan[sd_rows] = distances_to_cm(d_m)
             rel[sd_rows], mask[sd_rows] = S.perception(scan[sd_rows], cfg.sensor)
         # what each onboard computer knows of its own vehicle: MAVLink telemetry (float32)
-        view = S.telemetry_view(state, mavlink_float32)
+        view = S.telemetry_view(state, mavlink_float32, kin)
         ctx = LeaderContext(view[:, lead], goal, rel[:, lead], mask[:, lead], world.arena_max_m, world.arena_min_m,
                             max_steps)
         others = followers_heard = None
@@ -199,7 +203,7 @@ def run_episodes(
         cmd = np.zeros((b, v, 2))
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard)
         if formation and settling.any():  # an arrived leader holds at the goal
-            hold = S.inner_loop(view[:, lead], np.zeros((b, 2)), np.zeros(b), kin)
+            hold = setpoint_to_command(view[:, lead], np.zeros((b, 2)), kin, np.zeros(b))
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])
         if formation:
             cmd_f = S.follower_command(
@@ -207,11 +211,12 @@ def run_episodes(
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
                 omask, cc, kin)
             cmd[:, followers] = cmd_f[:, followers]
-        if mavlink_float32:
+        onboard_cmd = cmd
+        if mavlink_float32 or not unicycle:
             # the setpoint crosses MAVLink; the vehicle's inner loop (the SITL's) turns it
-            # back into [a_c, ω_c] against its true state (without float32 that round trip
-            # is exact: control.command_to_setpoint)
-            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin), kin)
+            # into its airframe's command against its true state (the unicycle's [a_c, ω_c]:
+            # without float32 that round trip is exact, control.command_to_setpoint)
+            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin, mavlink_float32), kin)
         state, world = S.advance(state, cmd, world, kin, active, follower_dead if formation else None)
         t += 1
         steps = np.where(flying, steps + 1, steps)
@@ -250,7 +255,7 @@ def run_episodes(
         outcome = np.where(flying, new, outcome)
         if record:
             trace.pos.append(pos.copy())
-            trace.cmd.append(cmd.copy())
+            trace.cmd.append((cmd if unicycle else onboard_cmd).copy())  # [a_c, ω_c]
             trace.speed.append(state[..., 3].copy())
             trace.rmse.append(formation_rmse(pos, off, topo.edges) if formation else np.zeros(b))
             trace.gains.append(np.stack([fo.k_att * np.ones(b), fo.k_rep * np.ones(b), fo.theta * np.ones(b)], -1))

@@ -4,7 +4,8 @@ Everything that flies calls these functions and nothing else re-implements a par
 them: the offline simulator (:mod:`uavbridge.sim`), the RL environment
 (:mod:`policies.env`), the SITL's physics (:mod:`sim_sitl.physics`) and the agents'
 decision cores (:mod:`uavbridge.runtime.cores`). Shapes: B batch rows (scenarios), V
-vehicles per row; a row is ``(..., 4)`` state ``[x_north, y_east, heading, speed]``.
+vehicles per row; a row is ``(..., 4)`` state ``[x_north, y_east, heading, speed]`` (the
+unicycle; the multicopter airframe appends columns, :mod:`uavbridge.models.airframe`).
 
 One step k, onboard side (what each vehicle's computer runs, from its own telemetry):
 
@@ -19,8 +20,10 @@ One step k, onboard side (what each vehicle's computer runs, from its own teleme
 
 Vehicle side (the flight stack's inner loop and the world; what the SITL runs):
 
-4. :func:`inner_loop` — the setpoint against the vehicle's true state -> [a_c, ω_c];
-5. :func:`advance` — kinematics (eqs 3-9, clipped to the arena's bounds) and the movers;
+4. :func:`inner_loop` — the setpoint against the vehicle's true state -> [a_c, ω_c] (the
+   airframe's command: ``KinematicsConfig.airframe``, :mod:`uavbridge.models.airframe`);
+5. :func:`advance` — the airframe's kinematics (the unicycle's eqs 3-9; clipped to the
+   arena's bounds) and the movers;
 6. :func:`contacts` / :func:`touching` — obstacle and inter-vehicle contact;
 7. :func:`outcome` — the leader's verdict in the one priority
    (collision > success > out of bounds > timeout).
@@ -41,9 +44,8 @@ import numpy as np
 from uavbridge.config import Config, ConsensusConfig, KinematicsConfig, SensorConfig
 from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
-from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import (command_to_setpoint, force_to_velocity, mavlink_setpoint, mavlink_state_view,
-                                      setpoint_to_command)
+from uavbridge.models.airframe import Unicycle, airframe_of
+from uavbridge.models.control import command_to_setpoint, force_to_velocity, mavlink_setpoint, setpoint_to_command
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import perceive
 from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
@@ -76,10 +78,11 @@ def spawn_states(sc: Scenario, n: int, cfg: Config) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- onboard side
-def telemetry_view(state: np.ndarray, float32: bool = True) -> np.ndarray:
-    """The state an onboard computer reconstructs from its telemetry (float32 fields), or
-    the true state when ``float32`` is off."""
-    return mavlink_state_view(state) if float32 else np.asarray(state, dtype=float)
+def telemetry_view(state: np.ndarray, float32: bool = True, kin: KinematicsConfig | None = None) -> np.ndarray:
+    """The (..., 4) state an onboard computer reconstructs from its telemetry (float32
+    fields), or the true one when ``float32`` is off, of ``kin``'s airframe (None: the
+    unicycle)."""
+    return (Unicycle if kin is None else airframe_of(kin)).telemetry_view(state, float32)
 
 
 def perception(scan_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -131,33 +134,31 @@ def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
 # ---------------------------------------------------------------------------- vehicle side
 def inner_loop(state: np.ndarray, vel_ned_m_s: np.ndarray, yaw_rate_rad_s: np.ndarray | None,
                kin: KinematicsConfig, has_rate: np.ndarray | None = None) -> np.ndarray:
-    """The flight stack's tracking of a velocity setpoint against the true state: [a_c, ω_c].
+    """The flight stack's tracking of a velocity setpoint against the true state: the
+    command of ``kin``'s airframe (:func:`uavbridge.models.airframe.airframe_of`; the
+    unicycle's [a_c, ω_c]).
 
     ``yaw_rate_rad_s`` None: every heading servoes onto its velocity; with ``has_rate``
     (bool (...,)) only those rows fly their yaw rate, the others servo."""
-    if yaw_rate_rad_s is None or (has_rate is not None and not np.any(has_rate)):
-        return setpoint_to_command(state, vel_ned_m_s, kin)
-    with_rate = setpoint_to_command(state, vel_ned_m_s, kin, yaw_rate_rad_s)
-    if has_rate is None or np.all(has_rate):
-        return with_rate
-    return np.where(np.asarray(has_rate)[..., None], with_rate, setpoint_to_command(state, vel_ned_m_s, kin))
+    return airframe_of(kin).inner_loop(state, vel_ned_m_s, yaw_rate_rad_s, kin, has_rate)
 
 
 def advance(state: np.ndarray, cmd: np.ndarray, world: World, kin: KinematicsConfig,
             active: np.ndarray | None = None, still: np.ndarray | None = None,
             movers: np.ndarray | bool = True) -> tuple[np.ndarray, World]:
-    """One Δt of B rows of V vehicles: kinematics (eqs 3-9) clipped to each row's arena,
-    then the movers.
+    """One Δt of B rows of V vehicles: the airframe's kinematics (the unicycle's eqs 3-9)
+    clipped to each row's arena, then the movers.
 
     ``active`` (B,): rows that step (an ended row is frozen, state and world); ``still``
     (B, V): vehicles that do not fly this step (on the ground, crashed: they keep position
     and heading at zero speed); ``movers`` (B,) or bool: rows whose obstacles move."""
+    frame = airframe_of(kin)
     state = np.asarray(state, dtype=float)
     lo = world.arena_min_m[:, None, :]
     hi = world.arena_max_m[:, None, :]
-    new = kin_mod.step(state, cmd, kin, lo, hi)
+    new = frame.step(state, cmd, kin, lo, hi)
     if still is not None and np.any(still):
-        new[still] = state[still] * np.array([1.0, 1.0, 1.0, 0.0])
+        new[still] = frame.still(state[still])
     b = state.shape[0]
     act = np.ones(b, bool) if active is None else np.asarray(active, bool)
     new = np.where(act[:, None, None], new, state)

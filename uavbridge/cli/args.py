@@ -20,6 +20,7 @@ from importlib import resources
 from pathlib import Path
 
 
+from uavbridge.cli import airframe_flag
 from uavbridge.config import Config
 from uavbridge.errors import UserError
 from uavbridge.leader import ApfController, EscapeController, LeaderController
@@ -175,6 +176,11 @@ def make_onboard_controller(name: str, k_att: float | None, k_rep: float | None,
     if torch is not None and torch.get_num_threads() != ONBOARD_TORCH_THREADS:
         torch.set_num_threads(ONBOARD_TORCH_THREADS)
     return ctl
+
+
+# ---------------------------------------------------------------------------- airframe
+add_airframe_argument = airframe_flag.add_airframe_argument
+config_with_airframe = airframe_flag.config_with_airframe
 
 
 # ---------------------------------------------------------------------------- fault injection

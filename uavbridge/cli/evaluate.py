@@ -21,6 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     A.add_scenario_arguments(p, sets=True)
     A.add_controller_arguments(p, multiple=True)
     p.add_argument("--formation", action="store_true", help="fly the six-UAV formation (leader + consensus followers)")
+    A.add_airframe_argument(p)
     p.add_argument("--batch", type=int, default=256, help="episodes per batch (default 256)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
     p.add_argument("--plot", metavar="FILE", help="also fly the first scenario recorded and write a PNG")
@@ -30,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.batch <= 0:
         raise UserError("--batch must be > 0")
-    cfg = DEFAULT
+    cfg = A.config_with_airframe(DEFAULT, args.airframe)
     scenarios = A.scenarios_from_args(args)
     names = A.controller_names(args)
     summaries = {}

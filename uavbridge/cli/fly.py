@@ -61,6 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
     p.add_argument("--processes", action="store_true", help="one agent per process (`uavbridge agent`), each with its own Zenoh session")
     p.add_argument("--autopilot", choices=AUTOPILOTS, default="px4", help="SITL personality (default px4)")
+    A.add_airframe_argument(p)
     p.add_argument("--no-status", action="store_true", help="no live status line")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line on stdout")
     p.add_argument("--signing-key", metavar="FILE",
@@ -72,7 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def plan_from_args(args: argparse.Namespace) -> FlightPlan:
     """The flight of `uavbridge fly` ARGS, every flag checked (a bad one: UserError)."""
-    cfg = Config()
+    cfg = A.config_with_airframe(Config(), args.airframe)
     sc = with_vehicles(A.load_one_scenario(args.scenario), args.vehicles)
     faults = A.fault_config(args)
     name = A.controller_name(args)

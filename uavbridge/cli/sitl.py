@@ -17,7 +17,8 @@ from pathlib import Path
 
 from sim_sitl.config import LOCKSTEP, REALTIME, SitlConfig
 from sim_sitl.server import SitlServer
-from uavbridge.config import ConfigError
+from uavbridge.cli import airframe_flag as A
+from uavbridge.config import Config, ConfigError
 from uavbridge.errors import UserError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4, signing_key_from_flag
 from uavbridge.scenario import ScenarioError, resolve_one
@@ -29,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="several", help="built-in name or JSON file (default: several)")
     p.add_argument("-n", "--vehicles", type=int, default=6, help="number of vehicles (default 6)")
     p.add_argument("--autopilot", choices=(PX4, ARDUPILOT), default=PX4, help="personality (default px4)")
+    A.add_airframe_argument(p)
     p.add_argument("--host", default="127.0.0.1", help="address to bind and send to (default 127.0.0.1)")
     p.add_argument("--api-port-base", type=int, default=14540, help="vehicle i sends to this + i (default 14540)")
     p.add_argument("--gcs-port", type=int, default=14550, help="GCS port every vehicle sends to; 0 = none (default 14550)")
@@ -66,7 +68,7 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
                           api_port_base=args.api_port_base, gcs_port=args.gcs_port or None,
                           clock=LOCKSTEP if args.lockstep else REALTIME, speed=args.speed,
                           lockstep_grace_s=args.lockstep_grace, lockstep_expect=args.lockstep_expect, home_lat_deg=lat, home_lon_deg=lon,
-                          home_alt_m=alt, signing_key=key)
+                          home_alt_m=alt, signing_key=key, model=A.config_with_airframe(Config(), args.airframe))
     except ConfigError as exc:
         raise UserError(str(exc)) from None
 

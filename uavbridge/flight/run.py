@@ -70,7 +70,7 @@ async def _fly(plan: FlightPlan) -> dict:
             flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
             await stack.enter_async_context(sitl_process(
                 sitl_command(str(sc_file), n, base, gcs_port, plan.lockstep, plan.speed, plan.autopilot, ports_file,
-                             plan.signing_key_file),
+                             plan.signing_key_file, cfg.kin.airframe),
                 out_dir / "sitl.log"))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)

@@ -19,6 +19,7 @@ from uavbridge import step as S
 from uavbridge.config import Config, ConsensusConfig
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
+from uavbridge.models.control import setpoint_to_command
 from uavbridge.models.world import empty_world, out_of_bounds
 from uavbridge.scenario import Scenario
 
@@ -200,7 +201,7 @@ class FollowerCore:
 def hold_decision(state: np.ndarray, cfg: Config) -> Decision:
     """Zero velocity, zero yaw rate (a follower with no usable leader state), and the
     command the vehicle flies for it (``setpoint_to_command``: brake, keep heading)."""
-    cmd = S.inner_loop(state[None, :], np.zeros((1, 2)), np.zeros(1), cfg.kin)
+    cmd = setpoint_to_command(state[None, :], np.zeros((1, 2)), cfg.kin, np.zeros(1))  # onboard: [a_c, ω_c]
     return Decision((0.0, 0.0), 0.0, (float(cmd[0, 0]), float(cmd[0, 1])))
 
 

@@ -1,0 +1,22 @@
+"""``--airframe`` of the commands that fly (sitl, fly, eval, plot), defined once; a light
+module so that ``uavbridge sitl`` does not import what only the agents need."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from uavbridge.config import AIRFRAMES, UNICYCLE, Config
+
+
+def add_airframe_argument(p: argparse.ArgumentParser) -> None:
+    """``--airframe unicycle|multicopter`` (:mod:`uavbridge.models.airframe`)."""
+    p.add_argument("--airframe", choices=AIRFRAMES, default=UNICYCLE,
+                   help="vehicle model of the simulated flight stack: unicycle = the paper's kinematics (eqs 3-9, "
+                        "what the policy was trained on; the default), multicopter = holonomic, velocity tracked "
+                        "with acceleration/jerk limits, yaw independent of it")
+
+
+def config_with_airframe(cfg: Config, airframe: str) -> Config:
+    """``cfg`` whose vehicle side flies ``airframe``."""
+    return cfg if cfg.kin.airframe == airframe else replace(cfg, kin=replace(cfg.kin, airframe=airframe))
