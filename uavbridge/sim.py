@@ -216,7 +216,11 @@ def run_episodes(
             # the setpoint crosses MAVLink; the vehicle's inner loop (the SITL's) turns it
             # into its airframe's command against its true state (the unicycle's [a_c, ω_c]:
             # without float32 that round trip is exact, control.command_to_setpoint)
-            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin, mavlink_float32), kin)
+            tvel = None
+            if not unicycle:  # the telemetry's velocity (LOCAL_POSITION_NED vx, vy)
+                tvel = airframe_of(kin).velocity_ned(state)
+                tvel = tvel.astype(np.float32).astype(float) if mavlink_float32 else tvel
+            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin, mavlink_float32, tvel), kin)
         state, world = S.advance(state, cmd, world, kin, active, follower_dead if formation else None)
         t += 1
         steps = np.where(flying, steps + 1, steps)

@@ -41,10 +41,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from uavbridge.config import Config, ConsensusConfig, KinematicsConfig, SensorConfig
+from uavbridge.config import MULTICOPTER, Config, ConsensusConfig, KinematicsConfig, SensorConfig
 from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
-from uavbridge.models.airframe import Unicycle, airframe_of
+from uavbridge.models.airframe import Unicycle, airframe_of, lead_setpoint
+from uavbridge.models.kinematics import velocity_ned as kin_velocity_ned
 from uavbridge.models.control import command_to_setpoint, force_to_velocity, mavlink_setpoint, setpoint_to_command
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import perceive
@@ -124,10 +125,17 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
 
 
 def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
-             float32: bool = True) -> tuple[np.ndarray, np.ndarray]:
+             float32: bool = True, vel_ned_m_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The velocity + yaw-rate setpoint (SET_POSITION_TARGET_LOCAL_NED, mask 0x05C7) that
-    reproduces ``cmd`` from the onboard view, as MAVLink carries it (float32)."""
+    reproduces ``cmd`` from the onboard view, as MAVLink carries it (float32).
+
+    A vehicle configured as a multicopter (``kin.airframe``) is sent the setpoint that
+    makes its velocity loop start with ``cmd``'s acceleration
+    (:func:`uavbridge.models.airframe.lead_setpoint`), from the telemetry's velocity
+    ``vel_ned_m_s`` (..., 2) (None: the view's, along its heading)."""
     vel, rate = command_to_setpoint(view, cmd, kin)
+    if kin.airframe == MULTICOPTER:
+        vel = lead_setpoint(vel, kin_velocity_ned(view) if vel_ned_m_s is None else vel_ned_m_s, kin)
     return mavlink_setpoint(vel, rate) if float32 else (vel, rate)
 
 

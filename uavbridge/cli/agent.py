@@ -56,10 +56,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jsonl", metavar="FILE", help="per-step rows and events, one JSON line each (appended)")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase)")
+    A.add_airframe_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = Config()
+    cfg = A.config_with_airframe(Config(), args.airframe)
     sc = A.load_one_scenario(args.scenario)
     mission = Mission.from_scenario(sc, cfg)
     n = mission.consensus.n_uav

@@ -16,6 +16,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from uavbridge.config import UNICYCLE
 from uavbridge.flight.chaos import ChaosEvent
 from uavbridge.flight.logs import log_from_jsonl
 from uavbridge.flight.sitl import terminate
@@ -56,6 +57,8 @@ def agent_argv(flight: Flight, ac: AgentConfig, base: int, sc_file: Path, hub: i
         cmd += ["--zenoh-config", str(plan.bus_cfg.zenoh_config_file)]
     if plan.signing_key_file:
         cmd += ["--signing-key", plan.signing_key_file]
+    if plan.cfg.kin.airframe != UNICYCLE:  # the setpoint mapping of the vehicle's airframe
+        cmd += ["--airframe", plan.cfg.kin.airframe]
     return cmd
 
 

@@ -188,6 +188,16 @@ class Multicopter:
         return out
 
 
+def lead_setpoint(vel_next: np.ndarray, vel_now: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """Onboard (CHOICE, docs/models.md "Airframes"): the velocity setpoint (..., 2) under which
+    a multicopter's first-order velocity loop (τ) starts with the acceleration the unicycle
+    command asks for, (vel_next − vel_now)/Δt: vel_now + (vel_next − vel_now)·τ/Δt. Without
+    it the vehicle gets Δt/τ (0.18) of every commanded acceleration. ``vel_now``: the
+    telemetry's velocity (LOCAL_POSITION_NED vx, vy)."""
+    vel_now = np.asarray(vel_now, dtype=float)
+    return vel_now + (np.asarray(vel_next, dtype=float) - vel_now) * (kin.multicopter.tau_s / kin.dt_s)
+
+
 _MODELS = {UNICYCLE: Unicycle, MULTICOPTER: Multicopter}
 
 
@@ -196,4 +206,4 @@ def airframe_of(kin: KinematicsConfig) -> type[Unicycle] | type[Multicopter]:
     return _MODELS[kin.airframe]
 
 
-__all__ = ["Unicycle", "Multicopter", "airframe_of", "clip_norm", "VN", "VE", "AN", "AE"]
+__all__ = ["Unicycle", "Multicopter", "airframe_of", "clip_norm", "lead_setpoint", "VN", "VE", "AN", "AE"]

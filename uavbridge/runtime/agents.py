@@ -56,6 +56,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from uavbridge.config import MULTICOPTER
 from uavbridge.leader import LeaderController
 from uavbridge.models.kinematics import velocity_ned
 from uavbridge.models.metrics import OUTCOME_NAMES, RUNNING, SUCCESS
@@ -440,8 +441,10 @@ class Agent:
         return True
 
     def _decide(self, step: _Step) -> None:
+        # a multicopter's setpoint is made from the telemetry's velocity (step.crossing)
+        kw = {"vel_ned": step.tel.vel_ned_m_s} if self.cfg.kin.airframe == MULTICOPTER else {}
         step.dec = (hold_decision(step.state, self.cfg) if step.holding
-                    else self.core.decide(step.state, step.dist_cm, step.heard, step.others))
+                    else self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw))
 
     async def _send(self, step: _Step) -> None:
         dec = step.dec

@@ -133,9 +133,10 @@ class LeaderCore:
         controller.reset(1)
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
-               others: Heard | None = None) -> Decision:
+               others: Heard | None = None, vel_ned: tuple[float, float] | None = None) -> Decision:
         """``heard``: fresh neighbour estimates; ``others`` (default ``heard``): every vehicle
-        to keep clear of, stale ones included at their last prediction."""
+        to keep clear of, stale ones included at their last prediction; ``vel_ned``: the
+        telemetry's velocity (a multicopter's setpoint, :func:`uavbridge.step.crossing`)."""
         cfg = self.cfg
         st = state[None, :]
         rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
@@ -146,7 +147,7 @@ class LeaderCore:
             o = (p_o[None], v_o[None], o_mask[None])
         cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc,
                                    self._followers(heard))
-        vel, yaw_rate = S.crossing(st, cmd, cfg.kin)
+        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float))
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])), g)
@@ -175,9 +176,11 @@ class FollowerCore:
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
 
-    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None) -> Decision:
+    def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
+               vel_ned: tuple[float, float] | None = None) -> Decision:
         """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
-        ``heard``): every vehicle to keep clear of (separation only)."""
+        ``heard``): every vehicle to keep clear of (separation only); ``vel_ned``: as the
+        leader's."""
         cfg, cc, topo = self.cfg, self.cc, self.topo
         st = state[None, :]
         nb = [(j, w) for j, w in self.neighbours if (j + 1) in heard]
@@ -193,7 +196,7 @@ class FollowerCore:
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
                                  rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
-        vel, yaw_rate = S.crossing(st, cmd, cfg.kin)
+        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])))
 

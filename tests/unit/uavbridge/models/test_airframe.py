@@ -153,3 +153,36 @@ def test_telemetry_view_reports_the_true_velocity_and_yaw():
         assert view[3] == pytest.approx(math.hypot(0.1, -3.0), abs=1e-6)
     assert np.array_equal(S.telemetry_view(st[:4], True), S.telemetry_view(st[:4], True, KIN))
     assert Multicopter.yaw_rate(np.array([0.0, 0.0, 7.0]), MC) == MC.multicopter.yaw_rate_max_rad_s
+
+
+def test_a_multicopter_is_sent_the_setpoint_that_starts_the_commanded_acceleration():
+    """step.crossing for a multicopter: lead_setpoint makes the velocity loop's first
+    acceleration (v_sp - v)/τ equal the command's (v_next - v)/Δt; the unicycle's crossing
+    is command_to_setpoint's, untouched."""
+    from uavbridge.models.airframe import lead_setpoint
+    from uavbridge.models.control import command_to_setpoint
+
+    view = np.array([[0.0, 0.0, 0.3, 5.0]])
+    cmd = np.array([[4.0, 0.5]])  # a_c 4 m/s^2, turning
+    v_next, _ = command_to_setpoint(view, cmd, KIN)
+    assert np.array_equal(S.crossing(view, cmd, KIN, False)[0], v_next)
+    measured = np.array([[4.0, 2.0]])  # the telemetry's velocity, not along the heading
+    vel, rate = S.crossing(view, cmd, MC, False, measured)
+    assert np.allclose((vel - measured) / MC.multicopter.tau_s, (v_next - measured) / KIN.dt_s)
+    assert np.array_equal(vel, lead_setpoint(v_next, measured, MC))
+    assert rate == pytest.approx(0.5)
+    # without a measured velocity the view's (speed along the heading) is used
+    assert np.allclose(S.crossing(view, cmd, MC, False)[0], lead_setpoint(v_next, km.velocity_ned(view), MC))
+    # flown: after one step the multicopter has the command's acceleration (within its limits)
+    st = Multicopter.spawn(np.array([0.0, 0.0, 0.3, 0.0]))
+    st[VN:VE + 1] = measured[0]
+    st[3] = np.linalg.norm(measured)
+    st[AN:AE + 1] = (v_next[0] - measured[0]) / KIN.dt_s  # already accelerating: no jerk ramp
+    nxt = Multicopter.step(st, Multicopter.inner_loop(st, vel[0], rate[0], MC), MC, LO, HI)
+    want = clip_norm_ref((v_next[0] - measured[0]) / KIN.dt_s, MC.multicopter.acc_max_m_s2)
+    assert nxt[AN:AE + 1] == pytest.approx(want, abs=1e-9)
+
+
+def clip_norm_ref(vec, limit):
+    n = float(np.linalg.norm(vec))
+    return vec if n <= limit else vec * (limit / n)
