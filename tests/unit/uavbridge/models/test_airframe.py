@@ -186,3 +186,52 @@ def test_a_multicopter_is_sent_the_setpoint_that_starts_the_commanded_accelerati
 def clip_norm_ref(vec, limit):
     n = float(np.linalg.norm(vec))
     return vec if n <= limit else vec * (limit / n)
+
+
+def test_offline_simulator_and_sitl_physics_fly_the_multicopter_alike():
+    """The multicopter through the shared pipeline: the offline simulator and the SITL's
+    physics flown by the agents' LeaderCore (from float32 telemetry, its vx, vy included)
+    see the same observation sequence, bit for bit, and reach the same verdict."""
+    from sim_sitl.physics import Physics
+    from uavbridge.config import DEFAULT
+    from uavbridge.leader import ApfController
+    from uavbridge.models.metrics import RUNNING
+    from uavbridge.runtime.cores import LeaderCore, Mission, onboard_outcome
+    from uavbridge.scenario import builtin
+    from uavbridge.sim import run_episodes
+
+    cfg = replace(DEFAULT, kin=MC)
+    sc = replace(builtin("several"), max_steps=250)
+
+    class Spy:
+        """The apf leader (escape gains would do as well), recording its onboard view."""
+
+        def __init__(self):
+            self.inner = ApfController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)
+            self.name, self.seen = "apf", []
+
+        def reset(self, batch, rows=None):
+            self.inner.reset(batch, rows)
+
+        def act(self, ctx):
+            self.seen.append(np.array(ctx.state, copy=True))
+            return self.inner.act(ctx)
+
+    off = Spy()
+    res = run_episodes([sc], off, cfg)
+    on = Spy()
+    mission = Mission.from_scenario(sc, cfg)
+    core = LeaderCore(cfg, mission, on)
+    phys = Physics(sc, 1, cfg)
+    assert phys.state.shape == (1, 8)
+    for k in range(1, sc.max_steps + 1):
+        view = S.telemetry_view(phys.state, True, MC)[0]
+        vn, ve = phys.telemetry_values()[0][3:5]
+        dec = core.decide(view, phys.scan[0].astype(np.int64),
+                          vel_ned=(float(np.float32(vn)), float(np.float32(ve))))
+        phys.step(np.array([dec.vel_ned_m_s]), np.array([dec.yaw_rate_rad_s]), np.ones(1, bool), np.ones(1, bool))
+        out = onboard_outcome(S.telemetry_view(phys.state, True, MC)[0], phys.scan[0], k, mission, cfg)
+        if out != RUNNING:
+            break
+    assert (out, k) == (int(res.outcome[0]), int(res.steps[0]))
+    assert len(on.seen) == len(off.seen) and all(np.array_equal(a[0], b[0]) for a, b in zip(on.seen, off.seen))
