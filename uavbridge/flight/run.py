@@ -80,7 +80,8 @@ async def _fly(plan: FlightPlan) -> dict:
                 rec = await stack.enter_async_context(TlogRecorder(out_dir, ports.gcs_port))
                 flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
                 await stack.enter_async_context(sitl_process(
-                    sitl_command(str(sc_file), ports, plan.lockstep, plan.speed, ports_file, plan.signing_key_file),
+                    sitl_command(str(sc_file), ports, plan.lockstep, plan.speed, ports_file, plan.signing_key_file,
+                                 cfg.kin.airframe),
                     out_dir / "sitl.log"))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)

@@ -18,14 +18,14 @@ LOCKSTEP_FREE_SPEED = 20.0
 
 
 def sitl_command(sc_spec: str, ports: PortPlan, lockstep: bool, speed: float, ports_file: Path,
-                 signing_key_file: str | None = None) -> list[str]:
+                 signing_key_file: str | None = None, airframe: str = "unicycle") -> list[str]:
     """The argv of a SITL of ``ports.n_vehicles`` vehicles of ``ports.autopilot`` flying
-    ``sc_spec`` on the port plan ``ports``; it writes its ports to ``ports_file`` and stops
-    when this process is gone (``--parent-pid``)."""
+    ``sc_spec`` on the port plan ``ports`` with ``airframe``; it writes its ports to
+    ``ports_file`` and stops when this process is gone (``--parent-pid``)."""
     n = ports.n_vehicles
     cmd = [sys.executable, "-m", "sim_sitl", "--scenario", sc_spec, "-n", str(n), "--autopilot", ports.autopilot,
            "--host", ports.host, *ports.to_argv(), "--speed", str(speed),
-           "--ports-file", str(ports_file), "--parent-pid", str(os.getpid())]
+           "--ports-file", str(ports_file), "--parent-pid", str(os.getpid()), "--airframe", airframe]
     if signing_key_file:
         cmd += ["--signing-key-file", str(signing_key_file)]
     # lockstep: every vehicle's agent is attached from power-on (the world waits for all n)
