@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 from uavbridge.config import Config, ConfigError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4
+from uavbridge.models.geodesy import DEFAULT_ORIGIN
+from uavbridge.runtime.frames import DEFAULT_EPOCH_UNIX_MS
 
 #: clock modes
 REALTIME, LOCKSTEP = "realtime", "lockstep"
@@ -18,11 +20,17 @@ REALTIME, LOCKSTEP = "realtime", "lockstep"
 DEFAULT_RATES_HZ: dict[str, dict[str, float]] = {
     "api": {"OBSTACLE_DISTANCE": 10.0, "ATTITUDE": 10.0, "LOCAL_POSITION_NED": 10.0,
             "GLOBAL_POSITION_INT": 10.0, "POSITION_TARGET_LOCAL_NED": 10.0, "SYS_STATUS": 2.0,
-            "EXTENDED_SYS_STATE": 2.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5},
+            "EXTENDED_SYS_STATE": 2.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5,
+            "SYSTEM_TIME": 10.0, "GPS_GLOBAL_ORIGIN": 1.0},
     "gcs": {"OBSTACLE_DISTANCE": 2.0, "ATTITUDE": 5.0, "LOCAL_POSITION_NED": 5.0,
             "GLOBAL_POSITION_INT": 5.0, "POSITION_TARGET_LOCAL_NED": 2.0, "SYS_STATUS": 1.0,
-            "EXTENDED_SYS_STATE": 1.0, "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.2},
+            "EXTENDED_SYS_STATE": 1.0, "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.2,
+            "SYSTEM_TIME": 1.0, "GPS_GLOBAL_ORIGIN": 0.2},
 }
+#: ``stagger_boot``: vehicle i (1-based) has been powered for this long at the world's step 0
+#: (deterministic, different per vehicle, not a multiple of the step)
+def boot_offset_ms(sysid: int) -> int:
+    return 4000 + 1733 * sysid
 
 
 @dataclass(frozen=True)
@@ -47,9 +55,17 @@ class SitlConfig:
     #: lockstep: longest wall-clock wait for the rest of the swarm to enter setpoint control
     #: once the first vehicle did (the world does not step meanwhile)
     lockstep_start_grace_s: float = 10.0
-    home_lat_deg: float = 47.397742  # PX4 SITL's default home (Zurich)
-    home_lon_deg: float = 8.545594
-    home_alt_m: float = 488.0
+    home_lat_deg: float = DEFAULT_ORIGIN[0]  # the world's NED origin (PX4 SITL's default home, Zurich)
+    home_lon_deg: float = DEFAULT_ORIGIN[1]
+    home_alt_m: float = DEFAULT_ORIGIN[2]
+    #: every vehicle's LOCAL_POSITION_NED about its own EKF origin (its spawn point, as
+    #: GPS_GLOBAL_ORIGIN announces it); False: about the world's origin (home) for all
+    separate_origins: bool = False
+    #: every vehicle its own boot time (time_boot_ms = boot_offset_ms(sysid) + sim time,
+    #: restarting at 0 on a reboot); False: one clock, time_boot_ms = sim time for all
+    stagger_boot: bool = False
+    #: simulated UTC at step 0 (SYSTEM_TIME.time_unix_usec = this + sim time, common to all)
+    utc_start_unix_ms: int = DEFAULT_EPOCH_UNIX_MS
     climb_rate_m_s: float = 3.0  # vertical channel (not in the paper's 2-D model)
     descent_rate_m_s: float = 1.5
     signing_key: bytes | None = field(default=None, repr=False)

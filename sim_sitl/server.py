@@ -7,11 +7,15 @@ socket to ``host:gcs_port`` (QGroundControl / MAVProxy see the whole swarm there
 Replies and commands come back to the socket they were addressed to; on the GCS port a
 message naming another vehicle's sysid is routed to that vehicle.
 
-Per world step k (Δt = 0.1 s, simulated time t = k·Δt, ``time_boot_ms = k·100``) the
-offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
+Per world step k (Δt = 0.1 s, simulated time t = k·Δt) the offline simulator's order is kept (:func:`uavbridge.sim.run_episodes`):
     scan(state_k, world_k) -> [sent: OBSTACLE_DISTANCE, ATTITUDE, LOCAL_POSITION_NED]
     -> setpoint_to_command(state_k, setpoint) -> kinematics.step -> step_obstacles
     -> collisions(state_{k+1}, world_{k+1}).
+
+Frames and clocks (:mod:`sim_sitl.frames`): vehicle i's step-k stamp is ITS
+``time_boot_ms`` (``k·100`` with one shared clock; ``boot_offset_ms(i) + k·100``, restarting
+at a reboot, with ``stagger_boot``), and its LOCAL_POSITION_NED is about its own origin with
+``separate_origins`` (GPS_GLOBAL_ORIGIN); SYSTEM_TIME carries the common simulated UTC.
 
 Clock: ``realtime`` advances one step every Δt/speed wall seconds. ``lockstep`` is an
 attach/answer protocol, from power-on to disarm:
@@ -19,14 +23,14 @@ attach/answer protocol, from power-on to disarm:
 * every vehicle is ``free``, ``expected``, ``attached`` or ``blocked``. Vehicles
   1..``lockstep_expect`` start ``expected`` (the flight starts that many agents); the
   others ``free``.
-* An agent answers step k's telemetry (LOCAL_POSITION_NED stamped ``time_boot_ms =
-  k·100``) with one SET_POSITION_TARGET_LOCAL_NED stamped k·100: the decided setpoint in
+* An agent answers step k's telemetry (LOCAL_POSITION_NED stamped with its vehicle's
+  ``time_boot_ms`` of step k) with one SET_POSITION_TARGET_LOCAL_NED stamped the same: the decided setpoint in
   flight, a zero-velocity one otherwise (outside OFFBOARD/GUIDED it is ignored for flight,
   as on PX4/ArduPilot, and only counts as the answer). It sends any lifecycle command for
   step k (arm, takeoff, mode, land) BEFORE that answer; datagrams are handled in arrival
   order (one loopback socket keeps it), so the command is applied before step k+1.
-* The world (and ``time_boot_ms``) advances k -> k+1 only when every ``expected`` or
-  ``attached`` vehicle answered step k. A ``free`` vehicle's answer for the current step
+* The world advances k -> k+1 only when every ``expected`` or ``attached`` vehicle
+  answered step k with its own stamp of step k. A ``free`` vehicle's answer for the current step
   attaches it. Within a step the first answer is the one flown; re-sends only refresh
   liveness.
 * Detached (no longer waited for): on disarm (landed, disarm command, auto-disarm:
@@ -84,6 +88,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl.config import LOCKSTEP, SitlConfig
+from sim_sitl.frames import SitlFrames
 from sim_sitl.physics import Physics
 from sim_sitl.vehicle import (ACCEPTED, AIR, DENIED, FAILED, FORCE_MAGIC, REBOOT_FORCE_MAGIC, UNSUPPORTED, Setpoint,
                               Vehicle)
@@ -94,9 +99,9 @@ from uavbridge.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-EARTH_RADIUS_M = 6378137.0
 #: messages a client may stream with SET_MESSAGE_INTERVAL, in send order within a step
-STREAM_ORDER = ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+#: (the clock and the frame first: an agent has them when the step's position arrives)
+STREAM_ORDER = ("SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
                 "POSITION_TARGET_LOCAL_NED", "SYS_STATUS", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
                 "HOME_POSITION")
 STREAM_IDS = {getattr(mavlink2, f"MAVLINK_MSG_ID_{n}"): n for n in STREAM_ORDER}
@@ -265,6 +270,8 @@ class SitlServer:
                          for i in range(n)]
         for v in self.vehicles:
             v.lockstep = cfg.clock == LOCKSTEP
+        #: each vehicle's own origin and clock (sim_sitl.frames)
+        self.frames = SitlFrames(cfg, [v.home_xy_m for v in self.vehicles])
         self.links: list[tuple[VehicleLink, VehicleLink | None]] = []
         self.step_index = 0
         self._stop = asyncio.Event()
@@ -283,6 +290,7 @@ class SitlServer:
         self._swarm_started = False
         self._values_step = -1
         self._values: list[tuple] = []
+        self._world_xy: list[tuple[float, float]] = []
         self._scan_lists: list[list[int]] = []  # lockstep: vehicles active when this step's telemetry went out
         self.steps_done = 0
         self.heartbeats_sent = 0  # by the 1 Hz timer
@@ -316,7 +324,12 @@ class SitlServer:
 
     @property
     def time_boot_ms(self) -> int:
+        """Simulated time of this step, ms (every vehicle's time_boot_ms with one shared clock)."""
         return self.step_index * int(round(self.kin.dt_s * 1000))
+
+    def vehicle_ms(self, sysid: int) -> int:
+        """Vehicle ``sysid``'s own time_boot_ms at this step (its lockstep stamp)."""
+        return self.frames.time_boot_ms(sysid - 1, self.time_boot_ms)
 
     def api_port(self, sysid: int) -> int:
         return self.cfg.api_port_base + sysid
@@ -436,8 +449,7 @@ class SitlServer:
         return span is not None and span[0] <= self.step_index < span[1]
 
     def _missing(self) -> list[int]:
-        want = self.time_boot_ms
-        return [i for i in self.gated() if self._answered.get(i) != want]
+        return [i for i in self.gated() if self._answered.get(i) != self.vehicle_ms(i)]
 
     def _set_attachment(self, sysid: int, state: str, why: str) -> None:
         old = self.attachment.get(sysid)
@@ -642,18 +654,20 @@ class SitlServer:
 
     def _geo(self, i: int) -> tuple[int, int, int, int]:
         """(lat e7, lon e7, alt AMSL mm, relative alt mm) of vehicle row i."""
-        cfg = self.cfg
-        x, y = self._step_values()[i][:2]
-        lat = cfg.home_lat_deg + math.degrees(x / EARTH_RADIUS_M)
-        lon = cfg.home_lon_deg + math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
-        down = self.vehicles[i].down_m
-        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((cfg.home_alt_m - down) * 1000)), int(round(-down * 1000))
+        self._step_values()
+        x, y = self._world_xy[i]
+        return self.frames.global_int(x, y, self.vehicles[i].down_m)
 
     def _step_values(self) -> list[tuple]:
         """Per vehicle, the floats every stream of this step needs (computed once per step):
-        (x, y, heading, vn, ve, yaw_wrapped, yaw_rate)."""
+        (x, y, heading, vn, ve, yaw_wrapped, yaw_rate), x and y in the vehicle's own local
+        frame (sim_sitl.frames; the world's with shared origins)."""
         if self._values_step != self.step_index:
-            self._values = self.physics.telemetry_values()
+            vals = self.physics.telemetry_values()
+            self._world_xy = [(x, y) for x, y, *_ in vals]
+            if self.frames.separate:
+                vals = [(*self.frames.local_xy(i, x, y), *rest) for i, (x, y, *rest) in enumerate(vals)]
+            self._values = vals
             self._scan_lists = self.scan.tolist()
             self._values_step = self.step_index
         return self._values
@@ -662,8 +676,13 @@ class SitlServer:
         v = self.vehicles[i]
         mav = link.mav
         x, y, hdg, vn, ve, yaw, rate = self._step_values()[i]
-        ms = self.time_boot_ms & 0xFFFFFFFF
-        if name == "OBSTACLE_DISTANCE":
+        ms = self.vehicle_ms(v.sysid) & 0xFFFFFFFF
+        if name == "SYSTEM_TIME":
+            mav.system_time_send(self.frames.unix_us(self.time_boot_ms), ms)
+        elif name == "GPS_GLOBAL_ORIGIN":
+            lat, lon, alt = self.frames.origin_int(i)
+            mav.gps_global_origin_send(lat, lon, alt, (ms * 1000) & 0xFFFFFFFFFFFFFFFF)
+        elif name == "OBSTACLE_DISTANCE":
             sensor = self.cfg.model.sensor
             mav.obstacle_distance_send(ms * 1000, mavlink2.MAV_DISTANCE_SENSOR_LASER, self._scan_lists[i], 0,
                                        sensor.min_distance_cm, sensor.max_distance_cm, float(sensor.increment_deg),
@@ -695,13 +714,9 @@ class SitlServer:
 
     def _send_home(self, link: VehicleLink, i: int) -> None:
         v = self.vehicles[i]
-        hx, hy = v.home_xy_m
-        cfg = self.cfg
-        lat = cfg.home_lat_deg + math.degrees(hx / EARTH_RADIUS_M)
-        lon = cfg.home_lon_deg + math.degrees(hy / (EARTH_RADIUS_M * math.cos(math.radians(cfg.home_lat_deg))))
-        link.mav.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(cfg.home_alt_m * 1000)),
-                                    float(hx), float(hy), 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                    (self.time_boot_ms * 1000) & 0xFFFFFFFFFFFFFFFF)
+        lat, lon, alt, hx, hy, hz = self.frames.home_fields(i, v.home_xy_m)
+        link.mav.home_position_send(lat, lon, alt, float(hx), float(hy), hz, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                    (self.vehicle_ms(v.sysid) * 1000) & 0xFFFFFFFFFFFFFFFF)
 
     def _send_heartbeat(self, link: VehicleLink) -> None:
         v = link.vehicle
@@ -887,6 +902,7 @@ class SitlServer:
         v = self.vehicles[i]
         was = "airborne" if v.airborne else "on the ground"
         v.reboot(self.now_s)
+        self.frames.reboot(i, self.time_boot_ms)
         self.physics.stop(i)
         if self.attachment.get(sysid) == LOCK_ATTACHED:
             self._set_attachment(sysid, LOCK_FREE, "rebooted")
@@ -939,7 +955,7 @@ class SitlServer:
             v.counters["setpoints_rejected"] += 1
             return
         sp = Setpoint((vx, vy), frame in FRAMES_BODY, yaw_rate, yaw, int(m.time_boot_ms))
-        lock_ms = self.time_boot_ms if self.cfg.clock == LOCKSTEP else None
+        lock_ms = self.vehicle_ms(v.sysid) if self.cfg.clock == LOCKSTEP else None
         v.on_setpoint(sp, self.now_s, lock_ms)
         if lock_ms is not None and sp.stamp_ms == lock_ms and link.kind == "api":
             # the answer to this step (whatever the mode: outside OFFBOARD/GUIDED it is not flown)

@@ -87,6 +87,11 @@ class FakeLink:
         self.offboard_failures = 0  # start_offboard raises this many times first
         self.closed = False
         self.stream_enabled = True  # (a Link member; the fake has no streamer of its own)
+        # -- the vehicle's frame and clock (Link members): none announced, so the agent
+        # takes its local frame and clock as the mission's (set them to test the mapping)
+        self.gps_origin = None
+        self.home = None
+        self.system_time: tuple[int, int] | None = None
         self._queue: asyncio.Queue = asyncio.Queue()
         self._beside: set[asyncio.Task] = set()
 

@@ -54,6 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--result", metavar="FILE", help="write the agent's result (JSON) here")
     p.add_argument("--tlog", metavar="FILE", help="MAVLink log of this link, both directions (appended)")
     p.add_argument("--jsonl", metavar="FILE", help="per-step rows and events, one JSON line each (appended)")
+    A.add_origin_argument(p)
+    p.add_argument("--epoch-ms", type=int, default=None, metavar="MS",
+                   help="the swarm clock's epoch, UTC ms since 1970 (every agent the same; default: the SITL's "
+                        "simulated UTC at its step 0); swarm time = the vehicle's SYSTEM_TIME UTC - epoch")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase)")
 
@@ -79,8 +83,11 @@ def run(args: argparse.Namespace) -> int:
     controller = None
     if role == LEADER:
         controller = A.make_onboard_controller(A.controller_name(args), args.k_att, args.k_rep, args.policy, cfg)
+    if args.epoch_ms is not None and args.epoch_ms < 0:
+        raise UserError(f"--epoch-ms {args.epoch_ms}: must be >= 0")
     ac = AgentConfig(args.id, mission, cfg, use_kf=not args.no_kf, faults=A.fault_config(args),
-                     lockstep=args.lockstep, expected_ids=expected)
+                     lockstep=args.lockstep, expected_ids=expected, origin=A.origin_from_args(args),
+                     **({"epoch_unix_ms": args.epoch_ms} if args.epoch_ms is not None else {}))
     # this session's {id} identity: the agent's UAV id
     bus_cfg = A.bus_config(args.zenoh_config, args.swarm or "default",
                            tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)), tuple(args.zenoh_connect),

@@ -225,3 +225,21 @@ def bus_config(zenoh_config_file: str | None, swarm: str, listen: tuple[str, ...
         except BusError as exc:
             raise UserError(str(exc)) from None
     return bc
+
+
+# ---------------------------------------------------------------------------- mission frame
+def add_origin_argument(p: argparse.ArgumentParser) -> None:
+    from uavbridge.models.geodesy import DEFAULT_ORIGIN
+    p.add_argument("--origin", default=",".join(str(x) for x in DEFAULT_ORIGIN), metavar="LAT,LON,ALT",
+                   help="the mission frame's origin (every agent the same): positions are published and decided "
+                        "about it, each vehicle's LOCAL_POSITION_NED converted through its GPS_GLOBAL_ORIGIN "
+                        "(default: the SITL's home, PX4 SITL's Zurich)")
+
+
+def origin_from_args(args: argparse.Namespace):
+    """The ``--origin`` GeoPoint; a bad one is a one-line UserError."""
+    from uavbridge.models.geodesy import GeodesyError, parse_geopoint
+    try:
+        return parse_geopoint(args.origin, "--origin")
+    except GeodesyError as exc:
+        raise UserError(str(exc)) from None

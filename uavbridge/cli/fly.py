@@ -65,6 +65,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line on stdout")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase) for every link")
+    A.add_origin_argument(p)
+    p.add_argument("--realistic-frames", action="store_true",
+                   help="the SITL gives each vehicle its own EKF origin (its spawn point) and boot clock, as on a real "
+                        "swarm; the agents convert to the mission frame and swarm clock (default: one shared origin "
+                        "and clock, bit-exact with the offline simulator; measured difference: docs/models.md)")
     p.add_argument("--chaos", metavar="EVENTS", default=None,
                    help="fault drill, comma-separated ACTION:UAV@STEP[:ARG]: kill:3@80, restart:3@130 "
                         "(--processes), silence:2@100:2.0 (one process), reboot:4@120; STEP = controlled-flight step")
@@ -84,7 +89,7 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
                        log_dir=args.log, processes=args.processes, autopilot=args.autopilot,
                        status=not args.no_status, plot=False if args.no_plot else (args.plot or True),
                        signing_key_file=args.signing_key, chaos=args.chaos, bus_cfg=bus_cfg,
-                       target=args.target)
+                       target=args.target, origin=A.origin_from_args(args), realistic_frames=args.realistic_frames)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -42,6 +42,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "first answers before its first step; default 0: attach with the first stamped setpoint)")
     p.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
                    help="geodetic position of the world's NED origin (default PX4 SITL's Zurich home)")
+    frames = p.add_mutually_exclusive_group()
+    frames.add_argument("--separate-origins", dest="separate_origins", action="store_true", default=True,
+                        help="each vehicle's LOCAL_POSITION_NED about its own EKF origin, its spawn point, announced "
+                             "by GPS_GLOBAL_ORIGIN (the default, as on a real swarm)")
+    frames.add_argument("--shared-origin", dest="separate_origins", action="store_false",
+                        help="every vehicle's LOCAL_POSITION_NED about the one --home origin")
+    clocks = p.add_mutually_exclusive_group()
+    clocks.add_argument("--stagger-boot", dest="stagger_boot", action="store_true", default=True,
+                        help="each vehicle its own boot time: time_boot_ms differs per vehicle and restarts at a "
+                             "reboot; SYSTEM_TIME carries the common simulated UTC (the default)")
+    clocks.add_argument("--no-stagger-boot", dest="stagger_boot", action="store_false",
+                        help="one clock: every vehicle's time_boot_ms is the simulated time")
     p.add_argument("--signing-key-file", metavar="FILE",
                    help="MAVLink 2 signing key (32 raw bytes, 64 hex digits or a passphrase)")
     p.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
@@ -66,7 +78,8 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
                           api_port_base=args.api_port_base, gcs_port=args.gcs_port or None,
                           clock=LOCKSTEP if args.lockstep else REALTIME, speed=args.speed,
                           lockstep_grace_s=args.lockstep_grace, lockstep_expect=args.lockstep_expect, home_lat_deg=lat, home_lon_deg=lon,
-                          home_alt_m=alt, signing_key=key)
+                          home_alt_m=alt, signing_key=key, separate_origins=args.separate_origins,
+                          stagger_boot=args.stagger_boot)
     except ConfigError as exc:
         raise UserError(str(exc)) from None
 

@@ -14,6 +14,7 @@ from uavbridge.flight.chaos import ChaosEvent, parse_chaos
 from uavbridge.flight.sitl import LOCKSTEP_FREE_SPEED
 from uavbridge.leader import LeaderController
 from uavbridge.mavlink import protocol as P
+from uavbridge.models.geodesy import GeoPoint
 from uavbridge.runtime.bus import BusConfig
 from uavbridge.runtime.cores import Mission
 from uavbridge.runtime.faults import FaultConfig
@@ -67,6 +68,10 @@ class FlightPlan:
     signing_key_file: str | None = None
     chaos: list[ChaosEvent] = field(default_factory=list)
     target: str = "sitl"
+    #: the mission frame's origin (the SITL's home); None: the default
+    origin: GeoPoint | None = None
+    #: the SITL gives each vehicle its own origin and boot clock (else shared: bit-exact)
+    realistic_frames: bool = False
 
     @property
     def deployment(self) -> str:
@@ -111,7 +116,8 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
                 lockstep: bool | None = None, speed: float | None = None, log_dir: str | Path | None = None,
                 processes: bool = False, autopilot: str = "px4", status: bool = True, plot: bool | str | Path = True,
                 signing_key_file: str | None = None, chaos: str | None = None,
-                bus_cfg: BusConfig | None = None, target: str = "sitl") -> FlightPlan:
+                bus_cfg: BusConfig | None = None, target: str = "sitl", origin: GeoPoint | None = None,
+                realistic_frames: bool = False) -> FlightPlan:
     """A checked :class:`FlightPlan`; a bad value is a one-line :class:`UserError`.
 
     ``lockstep`` None: lockstep unless a ``speed`` is given (then real time x speed);
@@ -145,4 +151,5 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
     return FlightPlan(cfg, sc, mission, controller, controller_spec, faults or FaultConfig(), out_dir, bus_cfg,
                       lockstep=lockstep, speed=resolved_speed, use_kf=use_kf, processes=processes,
                       autopilot=autopilot, status=status, plot=png, signing_key=key,
-                      signing_key_file=signing_key_file, chaos=events, target=target)
+                      signing_key_file=signing_key_file, chaos=events, target=target, origin=origin,
+                      realistic_frames=realistic_frames)

@@ -56,6 +56,8 @@ def agent_argv(flight: Flight, ac: AgentConfig, base: int, sc_file: Path, hub: i
         cmd += ["--zenoh-config", str(plan.bus_cfg.zenoh_config_file)]
     if plan.signing_key_file:
         cmd += ["--signing-key", plan.signing_key_file]
+    o = ac.origin
+    cmd += ["--origin", f"{o.lat_deg!r},{o.lon_deg!r},{o.alt_m!r}", "--epoch-ms", str(ac.epoch_unix_ms)]
     return cmd
 
 

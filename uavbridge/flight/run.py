@@ -49,8 +49,9 @@ async def _fly(plan: FlightPlan) -> dict:
     stop = asyncio.Event()
     intr = Interrupts(stop).install()
     ids = tuple(range(1, n + 1))
+    frame = {"origin": plan.origin} if plan.origin is not None else {}
     acs = [AgentConfig(i, mission, cfg, use_kf=plan.use_kf, faults=plan.faults, lockstep=plan.lockstep,
-                       expected_ids=ids) for i in ids]
+                       expected_ids=ids, **frame) for i in ids]
     monitor = StatusMonitor(mission, cfg, enabled=plan.status)
     clock = SwarmClock(mission.consensus.leader_id, int(round(cfg.kin.dt_s * 1000)))
     flight = Flight(plan, acs, monitor, clock, stop, intr)
@@ -70,7 +71,9 @@ async def _fly(plan: FlightPlan) -> dict:
             flight.gcs = GroundStation(rec, plan.signing_key, ports_file)
             await stack.enter_async_context(sitl_process(
                 sitl_command(str(sc_file), n, base, gcs_port, plan.lockstep, plan.speed, plan.autopilot, ports_file,
-                             plan.signing_key_file),
+                             plan.signing_key_file, plan.realistic_frames,
+                             None if plan.origin is None else f"{plan.origin.lat_deg},{plan.origin.lon_deg},"
+                                                              f"{plan.origin.alt_m}"),
                 out_dir / "sitl.log"))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)

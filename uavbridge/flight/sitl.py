@@ -16,13 +16,19 @@ LOCKSTEP_FREE_SPEED = 20.0
 
 
 def sitl_command(sc_spec: str, n: int, base: int, gcs_port: int, lockstep: bool, speed: float,
-                 autopilot: str, ports_file: Path, signing_key_file: str | None = None) -> list[str]:
+                 autopilot: str, ports_file: Path, signing_key_file: str | None = None,
+                 realistic_frames: bool = False, home: str | None = None) -> list[str]:
     """The argv of a SITL of ``n`` vehicles flying ``sc_spec``: vehicle i sends to UDP
     ``base + i`` and to the GCS port (0: none); it writes its ports to ``ports_file`` and
-    stops when this process is gone (``--parent-pid``)."""
+    stops when this process is gone (``--parent-pid``). ``realistic_frames``: each vehicle
+    its own origin and boot clock (else one shared origin and clock: bit-exact with the
+    offline simulator); ``home``: ``LAT,LON,ALT`` of the world's origin (the mission origin)."""
     cmd = [sys.executable, "-m", "sim_sitl", "--scenario", sc_spec, "-n", str(n), "--api-port-base", str(base),
            "--gcs-port", str(gcs_port), "--speed", str(speed), "--autopilot", autopilot,
            "--ports-file", str(ports_file), "--parent-pid", str(os.getpid())]
+    cmd += ["--separate-origins", "--stagger-boot"] if realistic_frames else ["--shared-origin", "--no-stagger-boot"]
+    if home is not None:
+        cmd += ["--home", home]
     if signing_key_file:
         cmd += ["--signing-key-file", str(signing_key_file)]
     # lockstep: every vehicle's agent is attached from power-on (the world waits for all n)

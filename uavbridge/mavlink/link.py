@@ -35,6 +35,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from uavbridge.mavlink import protocol as P
+from uavbridge.models.geodesy import GeodesyError, GeoPoint, from_e7
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +137,12 @@ class MavlinkLink:
         self.mode = "unknown"
         self.system_status = 0
         self.amsl_offset_m: float | None = None  # GLOBAL_POSITION_INT alt - relative_alt
+        #: the vehicle's EKF origin (GPS_GLOBAL_ORIGIN), None until announced
+        self.gps_origin: GeoPoint | None = None
+        #: HOME_POSITION: (its geodetic point, its local x, y, z), None until announced
+        self.home: tuple[GeoPoint, tuple[float, float, float]] | None = None
+        #: latest SYSTEM_TIME with a UTC: (time_unix_usec, time_boot_ms), None until then
+        self.system_time: tuple[int, int] | None = None
         self.landed_state = 0
         #: (monotonic s, MAV_SEVERITY, text) of STATUSTEXT from the target, oldest first
         self.status_texts: deque[tuple[float, int, str]] = deque(maxlen=STATUS_TEXTS_MAXLEN)
@@ -170,6 +177,7 @@ class MavlinkLink:
         self._tasks: list[asyncio.Task] = []
         self._closed = False
         self._boot_mono = time.monotonic()
+        self._frame_asked = False
 
     # ------------------------------------------------------------------ lifecycle
     @classmethod
@@ -324,6 +332,8 @@ class MavlinkLink:
             if self.target_system is None:
                 self.target_system = src
             self.target_component = comp
+            if not self._frame_asked:
+                self._ask_frame()
             self.autopilot = ap
             self.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
             self.mode = mode
@@ -377,6 +387,22 @@ class MavlinkLink:
                     and abs(m.relative_alt) <= 1000 * MAX_ABS_POS_M):
                 return self._bad()
             self.amsl_offset_m = offset_m
+        elif t == "GPS_GLOBAL_ORIGIN":
+            try:
+                self.gps_origin = from_e7(int(m.latitude), int(m.longitude), int(m.altitude))
+            except GeodesyError:
+                return self._bad()
+        elif t == "HOME_POSITION":
+            if not (P.finite(m.x, m.y, m.z) and max(abs(m.x), abs(m.y), abs(m.z)) <= MAX_ABS_POS_M):
+                return self._bad()
+            try:
+                self.home = (from_e7(int(m.latitude), int(m.longitude), int(m.altitude)),
+                             (float(m.x), float(m.y), float(m.z)))
+            except GeodesyError:
+                return self._bad()
+        elif t == "SYSTEM_TIME":
+            if m.time_unix_usec:  # 0: the vehicle has no UTC (no GPS time yet)
+                self.system_time = (int(m.time_unix_usec), int(m.time_boot_ms))
         elif t == "EXTENDED_SYS_STATE":
             if m.landed_state > mavlink2.MAV_LANDED_STATE_LANDING:
                 return self._bad()
@@ -388,6 +414,15 @@ class MavlinkLink:
             self.status_texts.append((time.monotonic(), int(m.severity), text))
         return True
 
+
+    def _ask_frame(self) -> None:
+        """Once, at the first HEARTBEAT: ask for the vehicle's EKF origin and clock
+        (MAV_CMD_REQUEST_MESSAGE, not awaited: the messages themselves are the answer), so a
+        link opened mid-flight need not wait for their next periodic send."""
+        self._frame_asked = True
+        for msg_id in (mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME):
+            self._mav.command_long_send(self.target_system, self.target_component, mavlink2.MAV_CMD_REQUEST_MESSAGE,
+                                        0, float(msg_id), 0, 0, 0, 0, 0, 0)
 
     # ------------------------------------------------------------------ background tasks
     async def _gcs_heartbeat(self) -> None:

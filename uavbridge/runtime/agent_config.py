@@ -15,7 +15,9 @@ from uavbridge.config import Config
 from uavbridge.errors import UserError
 from uavbridge.runtime.cores import Mission
 from uavbridge.runtime.estimator import KfConfig
+from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint
 from uavbridge.runtime.faults import FaultConfig
+from uavbridge.runtime.frames import DEFAULT_EPOCH_UNIX_MS
 
 
 class AgentConfigError(UserError, ValueError):
@@ -57,6 +59,11 @@ class AgentConfig:
     link_silent_s: float = 1.5
     #: offboard re-engage attempts after a failsafe during a link outage
     failsafe_retries: int = 3
+    #: the mission frame's origin (every agent the same): positions are published and
+    #: decided about it (docs/models.md "Frames and clocks")
+    origin: GeoPoint = GeoPoint(*DEFAULT_ORIGIN)
+    #: the swarm clock's epoch, UTC ms (every agent the same): swarm time = UTC - epoch
+    epoch_unix_ms: int = DEFAULT_EPOCH_UNIX_MS
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str, value) -> AgentConfigError:
@@ -89,6 +96,10 @@ class AgentConfig:
             raise bad("start_barrier_s", "must be >= 0 s", self.start_barrier_s)
         if not _is_int(self.failsafe_retries) or self.failsafe_retries < 0:
             raise bad("failsafe_retries", "must be an integer >= 0", self.failsafe_retries)
+        if not isinstance(self.origin, GeoPoint):
+            raise bad("origin", "must be a GeoPoint", self.origin)
+        if not _is_int(self.epoch_unix_ms) or self.epoch_unix_ms < 0:
+            raise bad("epoch_unix_ms", "must be an integer >= 0 ms", self.epoch_unix_ms)
 
     @property
     def role(self) -> str:

@@ -66,6 +66,7 @@ from uavbridge.runtime.cores import (LEADER, Decision, FollowerCore, LeaderCore,
                                      state_from_telemetry)
 from uavbridge.runtime.estimator import make_estimator
 from uavbridge.runtime.faults import FaultInjector
+from uavbridge.runtime.frames import MissionFrame, VehicleClock
 from uavbridge.runtime.link_api import Link, TelemetryView
 from uavbridge.runtime.results import AgentResult, FlightLog
 from uavbridge.runtime.supervision import (MAV_CMD_REQUEST_MESSAGE, MAVLINK_MSG_ID_HEARTBEAT, OFFBOARD_MODES,
@@ -80,6 +81,9 @@ log = logging.getLogger(__name__)
 
 #: lockstep: the one wall-clock limit (a hung agent or link), everything else is in steps
 LOCKSTEP_WALL_WATCHDOG_S = 30.0
+#: real time: telemetry stamped this much before the previous one means the vehicle's
+#: clock restarted (less is a reordered datagram); lockstep: any step back does
+CLOCK_RESTART_JUMP_MS = 1000
 
 
 @dataclass
@@ -144,7 +148,12 @@ class Agent:
         self.outcome = "running"
         self.steps = 0
         self.k0_ms: int | None = None
+        #: swarm time of the current step (ms since the mission epoch, the clock every agent
+        #: shares: wire stamps, ages, sync) and the vehicle's own time_boot_ms (the answers)
         self.now_ms = 0
+        self.boot_ms = -1
+        self.frame = MissionFrame(ac.origin)
+        self.clock = VehicleClock(ac.epoch_unix_ms)
         self.flags = Flags.LEADER if self.role == LEADER else Flags(0)
         self.ready_ids: set[int] = set()
         self.leader_done: StateSample | None = None
@@ -296,7 +305,7 @@ class Agent:
             flags |= Flags.ARMED
         if tel.mode == "offboard" or tel.mode == "guided":
             flags |= Flags.OFFBOARD
-        self.pub.put(StateSample(self.ac.uav_id, self.pub.next_seq(), int(tel.time_boot_ms),
+        self.pub.put(StateSample(self.ac.uav_id, self.pub.next_seq(), self.now_ms,
                                  time.time_ns() // 1000, (float(state[0]), float(state[1])),
                                  (float(vel[0]), float(vel[1])), float(state[2]), float(state[3]),
                                  clearance_m, flags))
@@ -304,8 +313,11 @@ class Agent:
     # -- control: one telemetry, one step ---------------------------------------------
     async def _on_telemetry(self, tel: TelemetryView) -> None:
         """publish -> (flying) start -> outcome checks -> neighbours / estimates -> decide
-        -> send -> log."""
-        self.now_ms = int(tel.time_boot_ms)
+        -> send -> log. The telemetry is first put on the swarm's clock and into the mission
+        frame (:mod:`uavbridge.runtime.frames`)."""
+        self.boot_ms = int(tel.time_boot_ms)
+        self.now_ms = self.clock.swarm_ms(self.boot_ms, self.link.system_time)
+        tel = self.frame.to_mission(tel, MissionFrame.vehicle_origin(self.link.gps_origin, self.link.home))
         self._apply(self.sup.on_telemetry(self.now_ms, time.monotonic(), self.active), self.steps)
         step = self._sense(tel)
         self._publish(tel, step.clearance_m)
@@ -608,10 +620,11 @@ class Agent:
                             sorted(t.get_name() for t in pending))
 
     async def _answer(self, vel_ned_m_s, yaw_rate_rad_s: float) -> None:
-        """This step's setpoint, stamped with its telemetry (lockstep: THE answer)."""
-        await self.link.send_velocity_setpoint(vel_ned_m_s, yaw_rate_rad_s, self.now_ms)
-        self._answered_ms = self.now_ms
-        self._last_answer = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), self.now_ms)
+        """This step's setpoint, stamped with its telemetry's time_boot_ms (the vehicle's own
+        clock; lockstep: THE answer)."""
+        await self.link.send_velocity_setpoint(vel_ned_m_s, yaw_rate_rad_s, self.boot_ms)
+        self._answered_ms = self.boot_ms
+        self._last_answer = (tuple(vel_ned_m_s), float(yaw_rate_rad_s), self.boot_ms)
 
     async def _telemetry_loop(self) -> None:
         last_ms = -1
@@ -619,12 +632,17 @@ class Agent:
             if self._closing:
                 return
             stamp = int(tel.time_boot_ms)
-            if self.ac.lockstep and stamp <= last_ms:
+            if self.ac.lockstep and stamp == last_ms:
                 # the SITL re-sent a step it still waits on: the same answer again
                 if self._last_answer is not None and self._last_answer[2] == stamp:
                     await self.link.send_velocity_setpoint(*self._last_answer)
                 continue
+            if 0 <= stamp < last_ms and (self.ac.lockstep or last_ms - stamp > CLOCK_RESTART_JUMP_MS):
+                # the vehicle clock went backwards: it restarted (a reboot); the swarm clock
+                # holds until the vehicle's next SYSTEM_TIME (no stale-forever step)
+                self._event("vehicle_clock_restarted", f"{last_ms} -> {stamp} ms")
             last_ms = stamp
+            self.boot_ms = stamp
             try:
                 await self._on_telemetry(tel)
                 if self.ac.lockstep and self._lc_running and self.done.is_set() and not self._lc_over:
@@ -634,7 +652,7 @@ class Agent:
                 self.error = f"control: {type(exc).__name__}: {exc}"
                 self.stop("error")
             finally:
-                if self.ac.lockstep and self._answered_ms != self.now_ms and not self._closing:
+                if self.ac.lockstep and self._answered_ms != self.boot_ms and not self._closing:
                     await self._answer((0.0, 0.0), 0.0)  # every step is answered (zero: not flying)
 
     # -- lockstep turns ------------------------------------------------------------------

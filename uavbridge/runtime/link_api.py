@@ -48,6 +48,11 @@ class Link(Protocol):
     status_texts: Sequence[tuple[float, int, str]]
     #: the link's own setpoint streamer (off in lockstep: the agent answers every step)
     stream_enabled: bool
+    #: the vehicle's frame and clock (None until heard): GPS_GLOBAL_ORIGIN (a GeoPoint),
+    #: HOME_POSITION (GeoPoint, local (x, y, z)), SYSTEM_TIME (time_unix_usec, time_boot_ms)
+    gps_origin: object | None
+    home: object | None
+    system_time: tuple[int, int] | None
 
     @property
     def stats(self) -> Mapping[str, int]: ...
