@@ -349,3 +349,40 @@ async def test_a_failing_helper_ends_the_flight_not_the_agent():
     assert res.outcome == "error" and res.error == "telemetry: ConnectionError: stream gone"
     assert "land" in link.calls and res.landed
     assert all(t.done() for t in a._tasks) and len(a._tasks) == 3
+
+
+# ---------------------------------------------------------------------------- frames and clocks
+async def test_own_origin_and_clock_are_put_on_the_mission_frame_and_swarm_clock():
+    """A vehicle with its own EKF origin and boot clock (issue 14): the agent publishes and
+    judges ages on the swarm clock and in the mission frame, answers on its vehicle's clock,
+    and a reboot (time_boot_ms restarting) neither stalls it nor makes an age negative."""
+    from uavbridge.models.geodesy import GeoPoint, rounded, to_geodetic, to_ned
+    from uavbridge.runtime.frames import DEFAULT_EPOCH_UNIX_MS as EPOCH
+
+    a, link, bus = follower(1)
+    a.pub = bus.declare_vehicle(1)
+    origin = a.ac.origin
+    own = rounded(to_geodetic(80.0, 110.0, 0.0, GeoPoint(origin.lat_deg, origin.lon_deg, origin.alt_m)))
+    link.gps_origin = own
+    boot0 = 7321  # the vehicle had been on this long at swarm time 0
+
+    def tel(swarm_ms: int, boot_ms: int):
+        link.system_time = ((EPOCH + swarm_ms) * 1000, boot_ms)
+        local = to_ned(to_geodetic(95.0, 120.0, 0.0, origin), own)[:2]  # at (95, 120) of the mission frame
+        return link.tel(boot_ms, pos_ned_m=local)
+
+    for k in range(12):
+        hear_all(a, k * STEP_MS)
+        await a._on_telemetry(tel(k * STEP_MS, boot0 + k * STEP_MS))
+    pub = a.pub.sent
+    assert [s.stamp_ms for s in pub] == [k * STEP_MS for k in range(12)]
+    assert pub[-1].pos_ned_m == pytest.approx((95.0, 120.0), abs=1e-6)
+    assert [sp[2] for sp in link.setpoints[-3:]] == [boot0 + k * STEP_MS for k in (9, 10, 11)]
+    assert not any(a.log.holding) and set(a.log.leader_age_ms) == {0}  # the leader is fresh, not 7 s old
+    # reboot: time_boot_ms restarts at 0, its SYSTEM_TIME with it; the swarm clock goes on
+    for k in range(12, 20):
+        hear_all(a, k * STEP_MS)
+        await a._on_telemetry(tel(k * STEP_MS, (k - 12) * STEP_MS))
+    assert [s.stamp_ms for s in a.pub.sent[12:]] == [k * STEP_MS for k in range(12, 20)]
+    assert a.clock.restarts == 1 and a.clock.relearned == 1
+    assert min(x for x in a.log.leader_age_ms if x is not None) >= 0 and not any(a.log.holding)
