@@ -10,8 +10,9 @@ Parity rule: a sample stamped AT the control instant (age 0) is the neighbour's 
 exactly as the wire carries it, so :meth:`NeighbourEstimator.predict_to` returns that raw
 sample, not the filter's posterior (which, with any measurement noise, is not the sample:
 the offline simulator hears the sample itself). The filter is used only to predict over an
-age > 0 (delayed or lost samples). Ages are in the vehicles' clock (``stamp_ms`` is
-LOCAL_POSITION_NED.time_boot_ms: sim time in lockstep).
+age > 0 (delayed or lost samples). Ages are on the swarm clock (``stamp_ms`` is the sender's
+LOCAL_POSITION_NED.time_boot_ms mapped onto swarm time, :mod:`uavbridge.runtime.frames`:
+sim time in lockstep).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ before it or in which order they arrived, and a lockstep flight with faults is
 reproducible. The generator's draws, in order: loss, jitter, reorder, duplicate (the loss
 draw is the generator's first, as it always was).
 
-Times are the vehicles' clock (``stamp_ms`` is LOCAL_POSITION_NED.time_boot_ms: sim time
+Times are the swarm clock (``stamp_ms``: the sender's time_boot_ms on swarm time, sim time
 in lockstep, where one step takes a few milliseconds of wall time, so a wall-clock delay
 would mean nothing there; in real time the vehicle clock runs with the wall clock):
 

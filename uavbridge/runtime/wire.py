@@ -11,9 +11,11 @@ flags      u8      :class:`Flags` bits (armed, offboard, leader, done, ...)
 sender_id  u16     MAVLink system id = UAV id (1..N)
 reserved   u16     0
 seq        u32     per-sender sequence number, strictly increasing
-stamp_ms   u64     vehicle time of the state (LOCAL_POSITION_NED.time_boot_ms)
+stamp_ms   u64     swarm time of the state, ms since the mission epoch (the sender's
+                   LOCAL_POSITION_NED.time_boot_ms mapped through its SYSTEM_TIME:
+                   uavbridge.runtime.frames; one clock for every sender)
 sent_us    u64     sender's wall clock at publication, µs since the epoch
-pos_ned_m  2×f64   north, east (m)
+pos_ned_m  2×f64   north, east (m) in the mission frame (about the mission origin)
 vel_ned    2×f32   north, east velocity (m/s)
 heading    f32     yaw, rad in [0, 2π)
 speed      f32     |v| (m/s)
@@ -136,7 +138,7 @@ class SequenceGate:
 
     ``accept(sample, now_ms)`` raises :class:`WireError` ("out_of_order", "stale" or
     "implausible") and then leaves the gate unchanged (a forged future stamp cannot lock
-    the sender's real samples out); ``now_ms`` is the receiver's vehicle time (same clock
+    the sender's real samples out); ``now_ms`` is the receiver's swarm time (same clock
     as ``stamp_ms``; None: no age checks). ``forget(id)`` resets a sender (it left; it may
     come back with a fresh sequence).
     """
