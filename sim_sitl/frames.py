@@ -54,6 +54,14 @@ class SitlFrames:
         n, e, _d = to_ned(to_geodetic(x, y, 0.0, self.home), self.origins[i])
         return n, e
 
+    def world_xy(self, i: int, n: float, e: float) -> tuple[float, float]:
+        """Vehicle row i's local NED (a client's local position target) -> world NED: the
+        inverse of :meth:`local_xy`."""
+        if not self.separate:
+            return n, e
+        x, y, _d = to_ned(to_geodetic(n, e, 0.0, self.origins[i]), self.home)
+        return x, y
+
     def global_int(self, x: float, y: float, down_m: float) -> tuple[int, int, int, int]:
         """(lat e7, lon e7, alt AMSL mm, relative alt mm) of world NED (x, y, down)."""
         lat, lon, alt = to_e7(to_geodetic(x, y, down_m, self.home))
