@@ -79,6 +79,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line on stdout")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a passphrase) for every link")
+    A.add_origin_argument(p)
+    p.add_argument("--realistic-frames", action="store_true",
+                   help="the SITL gives each vehicle its own EKF origin (its spawn point) and boot clock, as on a real "
+                        "swarm; the agents convert to the mission frame and swarm clock (default: one shared origin "
+                        "and clock, bit-exact with the offline simulator; measured difference: docs/models.md)")
     p.add_argument("--chaos", metavar="EVENTS", default=None,
                    help="fault drill, comma-separated ACTION:UAV@STEP[:ARG]: kill:3@80, restart:3@130 "
                         "(--processes), silence:2@100:2.0 (one process), reboot:4@120; STEP = controlled-flight step")
@@ -100,7 +105,8 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
                        signing_key_file=args.signing_key, chaos=args.chaos, bus_cfg=bus_cfg,
                        target="connect" if args.connect is not None else "sitl",
                        connect=connect_urls(args.connect) if args.connect is not None else (),
-                       gcs_port=args.gcs_port)
+                       gcs_port=args.gcs_port, origin=A.origin_from_args(args),
+                       realistic_frames=args.realistic_frames)
 
 
 def connect_urls(spec: str) -> tuple[str, ...]:

@@ -14,6 +14,7 @@ from uavbridge.flight.chaos import ChaosEvent, parse_chaos
 from uavbridge.flight.sitl import LOCKSTEP_FREE_SPEED
 from uavbridge.leader import LeaderController
 from uavbridge.mavlink import protocol as P
+from uavbridge.models.geodesy import GeoPoint
 from uavbridge.runtime.bus import BusConfig
 from uavbridge.runtime.cores import Mission
 from uavbridge.runtime.faults import FaultConfig
@@ -73,6 +74,10 @@ class FlightPlan:
     #: target ``connect``: the UDP port this process listens on as the swarm's ground
     #: station (the final landing of vehicles still armed), None: no ground station
     gcs_port: int | None = None
+    #: the mission frame's origin (the SITL's home); None: the default
+    origin: GeoPoint | None = None
+    #: the SITL gives each vehicle its own origin and boot clock (else shared: bit-exact)
+    realistic_frames: bool = False
 
     @property
     def deployment(self) -> str:
@@ -118,7 +123,8 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
                 processes: bool = False, autopilot: str = "px4", status: bool = True, plot: bool | str | Path = True,
                 signing_key_file: str | None = None, chaos: str | None = None,
                 bus_cfg: BusConfig | None = None, target: str = "sitl", connect: tuple[str, ...] | list[str] = (),
-                gcs_port: int | None = None) -> FlightPlan:
+                gcs_port: int | None = None, origin: GeoPoint | None = None,
+                realistic_frames: bool = False) -> FlightPlan:
     """A checked :class:`FlightPlan`; a bad value is a one-line :class:`UserError`.
 
     ``lockstep`` None: lockstep unless a ``speed`` is given (then real time x speed);
@@ -168,7 +174,7 @@ def plan_flight(sc: Scenario, controller: LeaderController, controller_spec: Con
                       lockstep=lockstep, speed=resolved_speed, use_kf=use_kf, processes=processes,
                       autopilot=autopilot, status=status, plot=png, signing_key=key,
                       signing_key_file=signing_key_file, chaos=events, target=target, connect=connect,
-                      gcs_port=gcs_port)
+                      gcs_port=gcs_port, origin=origin, realistic_frames=realistic_frames)
 
 
 def check_connect_urls(urls: tuple[str, ...], n: int) -> tuple[str, ...]:

@@ -59,6 +59,8 @@ def agent_argv(flight: Flight, ac: AgentConfig, url: str, sc_file: Path, hub: in
         cmd += ["--signing-key", plan.signing_key_file]
     if plan.cfg.kin.airframe != UNICYCLE:  # the setpoint mapping of the vehicle's airframe
         cmd += ["--airframe", plan.cfg.kin.airframe]
+    o = ac.origin
+    cmd += ["--origin", f"{o.lat_deg!r},{o.lon_deg!r},{o.alt_m!r}", "--epoch-ms", str(ac.epoch_unix_ms)]
     return cmd
 
 
