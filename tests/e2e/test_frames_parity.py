@@ -1,7 +1,8 @@
 """PARITY with realistic frames: the 50 validation scenarios of tests/e2e/test_parity.py flown
 with ``--realistic-frames`` (every vehicle its own EKF origin and boot clock) keep the
-offline simulator's outcome. A slice of the set for a measurement on a loaded machine:
-``FRAMES_PARITY_START`` / ``FRAMES_PARITY_COUNT`` (default all 50); each flight's row is
+offline simulator's outcome. The suite flies the first :data:`SUITE_COUNT` (the shared-frame
+parity test already flies all 50, and the suite must stay short); the measurement over the
+set is ``FRAMES_PARITY_START`` / ``FRAMES_PARITY_COUNT`` (e.g. 0 / 50); each flight's row is
 appended to ``FRAMES_PARITY_OUT`` (a JSON-lines file) when given."""
 
 import json
@@ -18,12 +19,13 @@ from uavbridge.scenario import generate
 from uavbridge.sim import run_episodes
 
 N_SCENARIOS = 50
+SUITE_COUNT = 8
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(3600)]
 
 
 def test_realistic_frames_keep_the_offline_outcome(tmp_path):
     start = int(os.environ.get("FRAMES_PARITY_START", "0"))
-    count = int(os.environ.get("FRAMES_PARITY_COUNT", str(N_SCENARIOS)))
+    count = int(os.environ.get("FRAMES_PARITY_COUNT", str(SUITE_COUNT)))
     out_file = os.environ.get("FRAMES_PARITY_OUT")
     cfg = Config()
     scs = generate("validation", N_SCENARIOS, 0, formation=True)[start:start + count]

@@ -14,11 +14,12 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from dataclasses import replace
 
 import pytest
 from pymavlink import mavutil
 
-from uavbridge.mavlink.ports import free_port_block
+from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.mavlink.protocol import TYPEMASK_VELOCITY_YAW_RATE
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402  declared dev dependency
@@ -115,10 +116,10 @@ def _leg(port: int, autopilot: str) -> dict:
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 async def test_mavutil_multicopter_holds_a_ned_velocity_while_yawing(sitl_process, autopilot):
-    base = free_port_block(1)
-    sitl_process("-n", "1", "--airframe", "multicopter", "--autopilot", autopilot, "--api-port-base", str(base),
-                 "--gcs-port", "0", "--scenario", "open", "--speed", "2")
-    out = await asyncio.wait_for(asyncio.to_thread(_leg, base + 1, autopilot), 120)
+    plan = replace(free_port_plan(autopilot, 1), gcs_port=None)
+    sitl_process("-n", "1", "--airframe", "multicopter", "--autopilot", autopilot, *plan.to_argv(),
+                 "--scenario", "open", "--speed", "2")
+    out = await asyncio.wait_for(asyncio.to_thread(_leg, plan.api_port(1), autopilot), 120)
     north, east = out["moved"]
     # the leg lasted 4 s of sim time (to a telemetry period: LOCAL_POSITION_NED comes every step)
     assert out["leg_ms"] == pytest.approx(LEG_S * 1000, abs=200)
@@ -142,12 +143,11 @@ async def _until(get, pred, timeout_s: float, what: str):
 
 
 async def test_mavsdk_offboard_ned_velocity_with_a_yaw_sweep_on_multicopter(sitl_process):
-    base = free_port_block(1)
-    sitl_process("-n", "1", "--airframe", "multicopter", "--autopilot", "px4", "--api-port-base", str(base),
-                 "--gcs-port", "0", "--scenario", "open")
+    plan = replace(free_port_plan("px4", 1), gcs_port=None)
+    sitl_process("-n", "1", "--airframe", "multicopter", "--autopilot", "px4", *plan.to_argv(), "--scenario", "open")
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{base + 1}")
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{plan.api_port(1)}")
         system = await sdk.first_autopilot(timeout_s=10.0)
         assert system is not None, "MAVSDK saw no autopilot"
         tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)

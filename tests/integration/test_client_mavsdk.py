@@ -101,12 +101,12 @@ async def test_mavsdk_mission_position_and_climb(sitl_process):
     VelocityNedYaw's down_m_s (PX4 personality)."""
     from pymavlink.dialects.v20 import common as M
 
-    base = free_port_block(1)
-    _proc, ports = sitl_process("-n", "1", "--autopilot", "px4", "--api-port-base", str(base), "--gcs-port", "0",
-                                "--scenario", "open", "--home", "%f,%f,%f" % HOME)
+    plan = replace(free_port_plan("px4", 1), gcs_port=None)
+    _proc, ports = sitl_process("-n", "1", "--autopilot", "px4", *plan.to_argv(), "--scenario", "open",
+                                "--home", "%f,%f,%f" % HOME)
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{base + 1}")
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{plan.api_port(1)}")
         system = await sdk.first_autopilot(timeout_s=10.0)
         assert system is not None, "MAVSDK saw no autopilot"
         tel, act, off, mis = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system), MissionRawAsync(system)

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import replace
 
 import pytest
 from pymavlink import mavutil
 
 from sim_sitl.config import boot_offset_ms
 from uavbridge.mavlink.link import MavlinkLink
-from uavbridge.mavlink.ports import free_port_block
+from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint, from_e7, reframe, to_geodetic, to_ned
 from uavbridge.runtime.frames import VehicleClock
 
@@ -58,12 +59,12 @@ def _read_vehicle(port: int) -> dict:
 
 
 async def test_a_stock_client_reads_consistent_frames_and_clocks(sitl_process):
-    base = free_port_block(4)
-    _p, ports = sitl_process("-n", "3", "--api-port-base", str(base), "--gcs-port", "0", "--speed", "2")
+    plan = replace(free_port_plan("px4", 3), gcs_port=None)
+    _p, ports = sitl_process("-n", "3", *plan.to_argv(), "--speed", "2")
     assert ports["gcs_port"] is None
     seen = {}
     for sysid in (2, 3):
-        seen[sysid] = await asyncio.to_thread(_read_vehicle, base + sysid)
+        seen[sysid] = await asyncio.to_thread(_read_vehicle, plan.api_port(sysid))
     for sysid, g in seen.items():
         assert g["acks"] == {M.MAV_CMD_REQUEST_MESSAGE: M.MAV_RESULT_ACCEPTED}
         o = g["GPS_GLOBAL_ORIGIN"]
