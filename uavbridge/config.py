@@ -214,6 +214,34 @@ class ConsensusConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The safety filter every vehicle flies (not in the paper; docs/models.md "Safety
+    filter"): a braking-distance barrier on [a_c, ω_c] within Table I's a_max, Ω_max and
+    v_max, from what the vehicle knows (its range scan, the vehicles it hears)."""
+
+    #: CHOICE: the switch. On: measured in docs/models.md (swarm success, contacts).
+    enabled: bool = True
+    #: CHOICE: the leader's filter also keeps clear of obstacles. Off: the leader's obstacle
+    #: avoidance is its policy's own (the leader-alone figures stay those of the policy);
+    #: the leader always keeps clear of the vehicles it hears.
+    leader_obstacles: bool = False
+    #: CHOICE: clearance kept to a perceived obstacle point beyond the vehicle radius, m
+    #: (covers the cm flooring of OBSTACLE_DISTANCE and a 5 m/s mover for 0.1 s).
+    margin_obstacle_m: float = 1.5
+    #: CHOICE: disc-to-disc clearance kept between two vehicles, m.
+    margin_vehicle_m: float = 2.0
+    #: half the OBSTACLE_DISTANCE sector (5°/2): the point may lie anywhere in its wedge.
+    sector_half_width_deg: float = 2.5
+    #: CHOICE: turn rates tried across [−Ω_max, Ω_max] when the nominal turn cannot be made safe.
+    turn_candidates: int = 9
+
+    def __post_init__(self) -> None:
+        _require(self.margin_obstacle_m >= 0 and self.margin_vehicle_m >= 0, "safety margins must be >= 0")
+        _require(0 <= self.sector_half_width_deg < 90, "sector_half_width_deg must be in [0, 90)")
+        _require(self.turn_candidates >= 2, "turn_candidates must be >= 2")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole model configuration, built once at an entry point."""
 
@@ -222,6 +250,7 @@ class Config:
     apf: ApfConfig = field(default_factory=ApfConfig)
     escape: EscapeConfig = field(default_factory=EscapeConfig)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     goal_radius_m: float = 10.0  # scenario default (issue schema)
     max_steps: int = 800  # Table III: maximum step length per round
 
@@ -236,6 +265,7 @@ __all__ = [
     "ApfConfig",
     "EscapeConfig",
     "ConsensusConfig",
+    "SafetyConfig",
     "Config",
     "DEFAULT",
 ]

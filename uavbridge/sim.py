@@ -205,7 +205,7 @@ def run_episodes(
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
-                omask, cc, kin)
+                omask, cc, kin, cfg.safety)
             cmd[:, followers] = cmd_f[:, followers]
         if mavlink_float32:
             # the setpoint crosses MAVLink; the vehicle's inner loop (the SITL's) turns it

@@ -38,12 +38,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from uavbridge.config import Config, ConsensusConfig, KinematicsConfig, SensorConfig
+from uavbridge.config import Config, ConsensusConfig, KinematicsConfig, SafetyConfig, SensorConfig
 from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
 from uavbridge.models.control import (command_to_setpoint, force_to_velocity, mavlink_setpoint, mavlink_state_view,
                                       setpoint_to_command)
+from uavbridge.models.safety import safety_filter
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import perceive
 from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
@@ -107,17 +108,25 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     if followers is not None and cc.pace_min < 1.0:
         p_f, off_f, f_mask = followers
         v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc)[..., None]
-    return setpoint_to_command(ctx.state, v_des, cfg.kin), fo
+    cmd = setpoint_to_command(ctx.state, v_des, cfg.kin)
+    sf = cfg.safety
+    if sf.enabled and (others is not None or sf.leader_obstacles):
+        obs = (ctx.rel_m, ctx.mask) if sf.leader_obstacles else (None, None)
+        cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3))
+    return cmd, fo
 
 
 def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off_nbr: np.ndarray, w_nbr: np.ndarray,
                      off_self: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, p_o: np.ndarray, v_o: np.ndarray,
-                     o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig) -> np.ndarray:
+                     o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
+                     safety: SafetyConfig | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
-    eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``)."""
+    eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
+    through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
+    the default :class:`SafetyConfig`)."""
     _u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
                                     cc, kin)
-    return cmd
+    return safety_filter(view, cmd, kin, safety or SafetyConfig(), rel_m, mask, p_o, v_o, o_mask)
 
 
 def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,

@@ -191,7 +191,7 @@ class FollowerCore:
         rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin)
+                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety)
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin)
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])))

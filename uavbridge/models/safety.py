@@ -1,0 +1,156 @@
+"""The safety filter every vehicle flies: a braking-distance barrier on [a_c, ω_c] (CHOICE).
+
+A command [a_c, ω_c] of any law (the formation's, the policy's) is kept when it is safe,
+otherwise replaced by the safe command nearest to it. "Safe" is a discrete-time
+control-barrier condition on the *stopping path*: after this step's turn (heading ψ') and
+speed change (speed v'), the vehicle can still brake at a_max in a straight line to a stop
+without coming within a margin of any hazard it knows of. Its stopping distance from v' is
+bounded by
+
+    s(v') = v'·Δt + v'² / (2 a_max)                   (eq 3's discrete braking, a_c = −a_max)
+
+and for a hazard in the unit direction r̂ (from the vehicle) with budget b, the barrier is
+
+    h = b − s(v')·c ≥ 0,   c = max(0, t̂(ψ')·r̂)
+
+(c is the share of the stopping path that goes toward the hazard: for a convex obstacle
+the distance to it can shrink by no more than the path's projection on the direction to
+its nearest point). The budgets:
+
+* perceived obstacle point at range ρ (the nearest point of a run of OBSTACLE_DISTANCE
+  returns): b = ρ − R − margin_obstacle, with c widened by the sector's half-width;
+* another vehicle heard over Zenoh at disc gap g with velocity v_j (reciprocal split):
+  b = (g − margin_vehicle)/2 − s(|v_j|)·c_j, where c_j = t̂_j·(−r̂) is the other's own
+  stopping path toward this vehicle (negative when it flies away): each vehicle takes half
+  the gap, and the stopping path of a vehicle flying away from it is credited.
+
+Every hazard bounds the speed only, so for one heading they never conflict: v' is the
+smallest bound (v_safe), the nominal speed when it is below. If even full braking
+(v − a_max Δt) breaks a barrier at the nominal turn rate, the filter tries turn rates
+across [−Ω_max, Ω_max] and keeps the feasible one nearest the nominal; when none is
+feasible it takes the one with the most slack and brakes at a_max. The output is always
+within |a_c| ≤ a_max, |ω_c| ≤ Ω_max / K_ω and v' ≤ v_max; a command the filter does not
+need to touch is returned bit for bit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uavbridge.config import KinematicsConfig, SafetyConfig
+from uavbridge.models.kinematics import HEADING, SPEED, clip_command
+
+
+def stopping_distance(v_m_s: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """s(v) = v·Δt + v²/(2 a_max): the distance a vehicle flying v this step covers until it
+    stops, braking at a_max from the next step on (an upper bound of eq 3's discrete stop)."""
+    v = np.maximum(np.asarray(v_m_s, float), 0.0)
+    return v * kin.dt_s + v * v / (2.0 * kin.a_max_m_s2)
+
+
+def speed_for_distance(s_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """The largest v with s(v) ≤ s_m (0 for s_m ≤ 0): inverse of :func:`stopping_distance`."""
+    a, dt = kin.a_max_m_s2, kin.dt_s
+    s = np.maximum(np.asarray(s_m, float), 0.0)
+    return a * (np.sqrt(dt * dt + 2.0 * s / a) - dt)
+
+
+def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray | None,
+             p_o: np.ndarray | None, v_o: np.ndarray | None, o_mask: np.ndarray | None,
+             sf: SafetyConfig, kin: KinematicsConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Directions r̂ (..., H, 2), budgets b (..., H), widening half-angles (..., H) and mask
+    (..., H) of every hazard a vehicle knows of (obstacle points, then vehicles)."""
+    lead = state.shape[:-1]
+    dirs, budgets, widen, masks = [], [], [], []
+    if obs_rel is not None:
+        rho = np.linalg.norm(obs_rel, axis=-1)
+        safe = np.where(rho > 1e-9, rho, 1.0)
+        dirs.append(obs_rel / safe[..., None])
+        budgets.append(rho - kin.vehicle_radius_m - sf.margin_obstacle_m)
+        widen.append(np.full(rho.shape, np.deg2rad(sf.sector_half_width_deg)))
+        masks.append(np.asarray(obs_mask, bool) & (rho > 1e-9))
+    if p_o is not None:
+        rel = p_o - state[..., None, :2]
+        dist = np.linalg.norm(rel, axis=-1)
+        safe = np.where(dist > 1e-9, dist, 1.0)
+        r_hat = rel / safe[..., None]
+        sp_o = np.linalg.norm(v_o, axis=-1)
+        c_o = -np.sum(v_o * r_hat, axis=-1) / np.where(sp_o > 1e-9, sp_o, 1.0)  # the other's path toward us
+        gap = dist - 2.0 * kin.vehicle_radius_m
+        dirs.append(r_hat)
+        budgets.append(0.5 * (gap - sf.margin_vehicle_m) - stopping_distance(sp_o, kin) * c_o)
+        widen.append(np.zeros(dist.shape))
+        masks.append(np.asarray(o_mask, bool) & (dist > 1e-9))
+    if not dirs:
+        z = np.zeros(lead + (0,))
+        return np.zeros(lead + (0, 2)), z, z, z.astype(bool)
+    return (np.concatenate(dirs, axis=-2), np.concatenate(budgets, axis=-1), np.concatenate(widen, axis=-1),
+            np.concatenate(masks, axis=-1))
+
+
+def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, widen: np.ndarray,
+                mask: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """v_safe (..., C) for candidate headings psi_next (..., C): the largest speed whose
+    stopping path keeps every barrier h ≥ 0 (inf when nothing is ahead)."""
+    t = np.stack([np.cos(psi_next), np.sin(psi_next)], axis=-1)  # (..., C, 2)
+    cos_a = np.clip(np.einsum("...cx,...hx->...ch", t, dirs), -1.0, 1.0)  # (..., C, H)
+    # cos(max(angle − widen, 0)): 1 inside the widening, else the cosine of the difference
+    cw, sw = np.cos(widen)[..., None, :], np.sin(widen)[..., None, :]
+    c = np.where(cos_a >= cw, 1.0, cos_a * cw + np.sqrt(1.0 - cos_a * cos_a) * sw)
+    ahead = mask[..., None, :] & (c > 1e-9)
+    limit = np.where(ahead, budgets[..., None, :] / np.where(ahead, c, 1.0), np.inf)
+    s_max = np.min(limit, axis=-1, initial=np.inf)
+    return np.where(np.isfinite(s_max), speed_for_distance(np.where(np.isfinite(s_max), s_max, 0.0), kin), np.inf)
+
+
+def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
+                  obs_rel: np.ndarray | None = None, obs_mask: np.ndarray | None = None,
+                  p_o: np.ndarray | None = None, v_o: np.ndarray | None = None,
+                  o_mask: np.ndarray | None = None) -> np.ndarray:
+    """The safe [a_c, ω_c] (..., 2) nearest ``cmd`` for vehicles in (onboard) ``state`` (..., 4).
+
+    ``obs_rel``/``obs_mask`` (..., K, 2)/(..., K): perceived obstacle points (None: ignore
+    obstacles); ``p_o``/``v_o``/``o_mask`` (..., L, 2)/(..., L): the other vehicles heard
+    (None: ignore vehicles). See the module docstring for the barrier."""
+    state = np.asarray(state, float)
+    cmd = np.asarray(cmd, float)
+    if not sf.enabled:
+        return cmd
+    dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, p_o, v_o, o_mask, sf, kin)
+    if mask.shape[-1] == 0 or not mask.any():
+        return cmd
+    nominal = clip_command(cmd, kin)
+    v = state[..., SPEED]
+    psi = state[..., HEADING]
+    w_lim = kin.omega_max_rad_s / kin.k_omega
+    v_lo = np.clip(v - kin.a_max_m_s2 * kin.k_a, kin.v_min_m_s, kin.v_max_m_s)  # full braking
+    v_nom = np.clip(v + kin.k_a * nominal[..., 0], kin.v_min_m_s, kin.v_max_m_s)
+
+    def turned(w: np.ndarray) -> np.ndarray:
+        return psi[..., None] + np.clip(kin.k_omega * w, -kin.omega_max_rad_s, kin.omega_max_rad_s) * kin.dt_s
+
+    v_safe0 = _safe_speed(turned(nominal[..., 1:2]), dirs, budgets, widen, mask, kin)[..., 0]
+    n_turn = sf.turn_candidates
+    cand_w = np.concatenate([nominal[..., 1:2], np.broadcast_to(np.linspace(-w_lim, w_lim, n_turn),
+                                                                 v.shape + (n_turn,))], axis=-1)  # (..., C)
+    v_safe = np.concatenate([v_safe0[..., None], np.full(v.shape + (n_turn,), -np.inf)], axis=-1)
+    stuck = v_safe0 < v_lo  # the nominal turn cannot be made safe: try the others (rare)
+    if stuck.any():
+        v_safe[stuck, 1:] = _safe_speed(turned(cand_w[..., 1:])[stuck], dirs[stuck], budgets[stuck], widen[stuck],
+                                        mask[stuck], kin)
+    feasible = v_safe >= v_lo[..., None]
+    # pick: the nominal turn if feasible, else the feasible turn nearest it, else most slack
+    dist_w = np.abs(cand_w - nominal[..., 1:2]) + np.where(feasible, 0.0, np.inf)
+    dist_w[..., 0] = np.where(feasible[..., 0], -1.0, np.inf)
+    any_ok = feasible.any(axis=-1)
+    pick = np.where(any_ok, np.argmin(dist_w, axis=-1), np.argmax(v_safe - v_lo[..., None], axis=-1))
+    w_pick = np.take_along_axis(cand_w, pick[..., None], axis=-1)[..., 0]
+    vs_pick = np.take_along_axis(v_safe, pick[..., None], axis=-1)[..., 0]
+    v_new = np.where(any_ok, np.clip(np.minimum(v_nom, vs_pick), v_lo, None), v_lo)
+    out = clip_command(np.stack([(v_new - v) / kin.k_a, w_pick], axis=-1), kin)
+    # untouched where the nominal turn is feasible and its speed is within the bound
+    keep = any_ok & (pick == 0) & (v_nom <= vs_pick)
+    return np.where(keep[..., None], cmd, out)
+
+
+__all__ = ["stopping_distance", "speed_for_distance", "safety_filter"]
