@@ -234,11 +234,17 @@ class SafetyConfig:
     sector_half_width_deg: float = 2.5
     #: CHOICE: turn rates tried across [−Ω_max, Ω_max] when the nominal turn cannot be made safe.
     turn_candidates: int = 9
+    #: CHOICE (uavbridge/spawn.py): a default formation start is free when it is this far (m)
+    #: inside the arena and from every obstacle surface, and this far (m, centre to centre)
+    #: from every vehicle placed before it; a start that is not is moved to the nearest free one.
+    spawn_clearance_m: float = 5.0
+    spawn_spacing_m: float = 6.0
 
     def __post_init__(self) -> None:
         _require(self.margin_obstacle_m >= 0 and self.margin_vehicle_m >= 0, "safety margins must be >= 0")
         _require(0 <= self.sector_half_width_deg < 90, "sector_half_width_deg must be in [0, 90)")
         _require(self.turn_candidates >= 2, "turn_candidates must be >= 2")
+        _require(self.spawn_clearance_m >= 0 and self.spawn_spacing_m >= 0, "spawn clearances must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
 from tqdm import tqdm
 
@@ -21,17 +22,53 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     A.add_scenario_arguments(p, sets=True)
     A.add_controller_arguments(p, multiple=True)
     p.add_argument("--formation", action="store_true", help="fly the six-UAV formation (leader + consensus followers)")
+    p.add_argument("--vehicles", type=int, default=None, metavar="N",
+                   help="fly a formation of N vehicles (2..250; implies --formation): the wedge of `uavbridge fly "
+                        "--vehicles`, leader 1 at its apex, every follower observing it, edges chained 2-3-..-N")
+    p.add_argument("--no-safety-filter", action="store_true",
+                   help="fly without the safety filter (config SafetyConfig.enabled; for before/after figures)")
     p.add_argument("--batch", type=int, default=256, help="episodes per batch (default 256)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
     p.add_argument("--plot", metavar="FILE", help="also fly the first scenario recorded and write a PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _spawn_in_free_space(scenarios: list, vehicles: int | None, cfg) -> tuple[list, dict]:
+    """The scenarios flown by ``vehicles`` (the fly wedge; None: their own formation), with
+    blocked start slots moved to free ones (:func:`uavbridge.spawn.free_starts`); the moves
+    are reported on stderr, one line per scenario."""
+    from uavbridge.flight.plan import with_vehicles  # the one wedge builder (fly's)
+    from uavbridge.scenario import ScenarioError
+    from uavbridge.spawn import free_starts
+    out, moved = [], {}
+    for sc in scenarios:
+        try:
+            sc, mv = free_starts(with_vehicles(sc, vehicles), cfg)
+        except ScenarioError as exc:
+            raise UserError(str(exc)) from None
+        out.append(sc)
+        if mv:
+            moved[sc.name] = mv
+            print(f"{sc.name}: moved {len(mv)} start slot(s) to free space: " + ", ".join(m.text() for m in mv[:4])
+                  + (" ..." if len(mv) > 4 else ""), file=sys.stderr)
+    if moved:
+        print(f"moved start slots in {len(moved)} of {len(scenarios)} scenarios "
+              f"({sum(len(v) for v in moved.values())} slots)", file=sys.stderr)
+    return out, moved
+
+
 def run(args: argparse.Namespace) -> int:
     if args.batch <= 0:
         raise UserError("--batch must be > 0")
     cfg = DEFAULT
+    if args.no_safety_filter:
+        cfg = replace(cfg, safety=replace(cfg.safety, enabled=False))
+    if args.vehicles is not None:
+        args.formation = True
     scenarios = A.scenarios_from_args(args)
+    moved: dict[str, list] = {}
+    if args.formation:
+        scenarios, moved = _spawn_in_free_space(scenarios, args.vehicles, cfg)
     names = A.controller_names(args)
     summaries = {}
     for name in names:
@@ -42,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
         summary = evaluate(scenarios, ctl, cfg, formation=args.formation, batch=args.batch, progress=bar.update)
         bar.close()
         summary["controller"] = name
+        if args.formation:
+            summary["moved_starts"] = {k: [[m.uav_id, list(m.from_m), list(m.to_m)] for m in v] for k, v in moved.items()}
         summary["wall_s"] = round(time.perf_counter() - t0, 3)
         summaries[name] = summary
         line = (f"{name:<10} episodes {summary['episodes']:4d}  success {summary['success']:6.1%}  "
