@@ -56,7 +56,7 @@ def check_explicit_starts(sc: Scenario, cfg: Config) -> None:
     cc = sc.consensus(cfg.consensus)
     pos = np.asarray(f["starts"], float).copy()
     pos[cc.leader_id - 1] = sc.start_m
-    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(len(pos)) * np.inf
+    d = np.where(np.eye(len(pos), dtype=bool), np.inf, np.linalg.norm(pos[:, None] - pos[None], axis=-1))
     i, j = np.unravel_index(int(np.argmin(d)), d.shape)
     if d[i, j] <= 2.0 * cfg.kin.vehicle_radius_m:
         a, b = sorted((int(i), int(j)))

@@ -177,3 +177,39 @@ def test_swarm_success_needs_every_follower_in_its_slot(cfg):
                        formation=True, settle_steps=0)
     assert res.outcome[0] == SUCCESS
     assert bool(res.swarm_success[0]) == bool(res.slot_error_m[0] <= 5.0)
+
+
+def _crossing_wedge(n: int):
+    """An n-vehicle wedge (fly's builder) whose followers start mirrored *ahead* of the
+    leader: to reach their slots every one flies back through the others and the leader."""
+    from uavbridge.flight.plan import wedge_formation
+    from uavbridge.scenario import parse_scenario
+    f = wedge_formation(n)
+    starts = [[300.0 - x, 300.0 - y] for x, y in f["offsets"]]  # mission x = north here
+    return parse_scenario({"name": f"cross{n}", "arena": {"width": 600, "height": 600}, "start": [300, 300],
+                           "goal": [500, 300], "max_steps": 400, "obstacles": [],
+                           "formation": {**f, "starts": starts}})
+
+
+def test_twelve_vehicle_formation_never_touches_by_the_filter_alone(cfg):
+    """A 12-vehicle wedge crossing itself, with the formation law's own separation switched
+    off: the safety filter alone keeps every pair apart (without it, they collide)."""
+    no_sep = replace(cfg, consensus=replace(cfg.consensus, k_sep=0.0, k_damp_separation=0.0,
+                                            leader_separation_scale=0.0))
+    sc = _crossing_wedge(12)
+    on = run_episodes([sc], ApfController(no_sep, 1.5, 100.0), no_sep, formation=True)
+    assert on.inter_vehicle_collisions[0] == 0
+    assert on.min_gap_m[0] >= no_sep.safety.margin_vehicle_m - 0.1
+    off_cfg = replace(no_sep, safety=replace(no_sep.safety, enabled=False))
+    off = run_episodes([sc], ApfController(off_cfg, 1.5, 100.0), off_cfg, formation=True)
+    assert off.inter_vehicle_collisions[0] > 0  # the case is a real one
+
+
+def test_twelve_vehicle_wedge_on_several_has_no_contact(cfg):
+    """The default configuration: `several` flown by fly's 12-wedge, spawned in free space."""
+    from uavbridge.flight.plan import with_vehicles
+    from uavbridge.spawn import free_starts
+    sc, _moved = free_starts(with_vehicles(builtin("several"), 12), cfg)
+    res = run_episodes([sc], EscapeController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default), cfg, formation=True)
+    assert res.outcome[0] == SUCCESS
+    assert res.inter_vehicle_collisions[0] == 0 and res.follower_collisions[0] == 0 and res.min_gap_m[0] > 0.0
