@@ -225,6 +225,11 @@ class SafetyConfig:
     #: avoidance is its policy's own (the leader-alone figures stay those of the policy);
     #: the leader always keeps clear of the vehicles it hears.
     leader_obstacles: bool = False
+    #: CHOICE: with the filter on, the leader's field drops its separation term
+    #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it
+    #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of
+    #: bounds (validation 50: leader 44 % -> 96 %). True keeps the term as well.
+    leader_separation: bool = False
     #: CHOICE: clearance kept to a perceived obstacle point beyond the vehicle radius, m
     #: (covers the cm flooring of OBSTACLE_DISTANCE and a 5 m/s mover for 0.1 s).
     margin_obstacle_m: float = 1.5

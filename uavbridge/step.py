@@ -95,13 +95,15 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     """[a_c, ω_c] (B, 2) of B leaders and the field that produced it.
 
     ``others`` = (p_o (B, L, 2), v_o (B, L, 2), mask (B, L)): the vehicles the leader
-    hears and keeps clear of (separation, ``cc``'s gains); None: flying alone.
+    hears and keeps clear of (the safety filter; the field's separation term, ``cc``'s
+    gains, only with the filter off or ``SafetyConfig.leader_separation``); None: alone.
     ``followers`` = (p_f (B, F, 2), slot offsets from the leader (B, F, 2), mask (B, F)):
     the leader paces itself on their slot errors (:func:`consensus.formation_pace`)."""
     cc = cc or cfg.consensus
+    sf = cfg.safety
     fo = controller.act(ctx)
     force = fo.force
-    if others is not None:
+    if others is not None and (sf.leader_separation or not sf.enabled):
         p_o, v_o, o_mask = others
         force = force + cons.leader_separation_force(ctx.state, p_o, v_o, o_mask, cc, cfg.kin)
     v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
@@ -109,7 +111,6 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
         p_f, off_f, f_mask = followers
         v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc)[..., None]
     cmd = setpoint_to_command(ctx.state, v_des, cfg.kin)
-    sf = cfg.safety
     if sf.enabled and (others is not None or sf.leader_obstacles):
         obs = (ctx.rel_m, ctx.mask) if sf.leader_obstacles else (None, None)
         cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3))
