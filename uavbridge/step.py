@@ -113,7 +113,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     cmd = setpoint_to_command(ctx.state, v_des, cfg.kin)
     if sf.enabled and (others is not None or sf.leader_obstacles):
         obs = (ctx.rel_m, ctx.mask) if sf.leader_obstacles else (None, None)
-        cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3))
+        cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3),
+                            turns=sf.leader_obstacles)  # blind to obstacles here: brake, never steer
     return cmd, fo
 
 

@@ -28,7 +28,8 @@ Every hazard bounds the speed only, so for one heading they never conflict: v' i
 smallest bound (v_safe), the nominal speed when it is below. If even full braking
 (v − a_max Δt) breaks a barrier at the nominal turn rate, the filter tries turn rates
 across [−Ω_max, Ω_max] and keeps the feasible one nearest the nominal; when none is
-feasible it takes the one with the most slack and brakes at a_max. The output is always
+feasible it takes the one with the most slack and brakes at a_max. A vehicle whose filter
+ignores obstacles (the leader, by default) is never turned, only braked. The output is always
 within |a_c| ≤ a_max, |ω_c| ≤ Ω_max / K_ω and v' ≤ v_max; a command the filter does not
 need to touch is returned bit for bit.
 """
@@ -106,12 +107,14 @@ def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, wid
 def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
                   obs_rel: np.ndarray | None = None, obs_mask: np.ndarray | None = None,
                   p_o: np.ndarray | None = None, v_o: np.ndarray | None = None,
-                  o_mask: np.ndarray | None = None) -> np.ndarray:
+                  o_mask: np.ndarray | None = None, turns: bool = True) -> np.ndarray:
     """The safe [a_c, ω_c] (..., 2) nearest ``cmd`` for vehicles in (onboard) ``state`` (..., 4).
 
     ``obs_rel``/``obs_mask`` (..., K, 2)/(..., K): perceived obstacle points (None: ignore
     obstacles); ``p_o``/``v_o``/``o_mask`` (..., L, 2)/(..., L): the other vehicles heard
-    (None: ignore vehicles). See the module docstring for the barrier."""
+    (None: ignore vehicles). ``turns`` False: the nominal turn rate is always kept and the
+    filter only brakes (a vehicle that ignores obstacles here must not be steered into
+    one). See the module docstring for the barrier."""
     state = np.asarray(state, float)
     cmd = np.asarray(cmd, float)
     if not sf.enabled:
@@ -134,7 +137,7 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     cand_w = np.concatenate([nominal[..., 1:2], np.broadcast_to(np.linspace(-w_lim, w_lim, n_turn),
                                                                  v.shape + (n_turn,))], axis=-1)  # (..., C)
     v_safe = np.concatenate([v_safe0[..., None], np.full(v.shape + (n_turn,), -np.inf)], axis=-1)
-    stuck = v_safe0 < v_lo  # the nominal turn cannot be made safe: try the others (rare)
+    stuck = (v_safe0 < v_lo) & turns  # the nominal turn cannot be made safe: try the others (rare)
     if stuck.any():
         v_safe[stuck, 1:] = _safe_speed(turned(cand_w[..., 1:])[stuck], dirs[stuck], budgets[stuck], widen[stuck],
                                         mask[stuck], kin)
