@@ -37,6 +37,12 @@ class MovedSlot:
                 f"({self.to_m[0]:.1f}, {self.to_m[1]:.1f})")
 
 
+def moved_line(name: str, moved: list[MovedSlot], most: int = 4) -> str:
+    """The one line a command prints for a scenario whose start slots moved."""
+    return (f"{name}: moved {len(moved)} start slot(s) to free space: " + ", ".join(m.text() for m in moved[:most])
+            + (" ..." if len(moved) > most else ""))
+
+
 def _search_grid() -> np.ndarray:
     """(P, 2) offsets of the search grid, nearest first (0 first)."""
     k = int(SEARCH_RADIUS_M / SEARCH_STEP_M)
@@ -121,4 +127,4 @@ def _free(points: np.ndarray, world, placed: np.ndarray, lo: np.ndarray, hi: np.
     return ok
 
 
-__all__ = ["MovedSlot", "check_explicit_starts", "free_starts", "SEARCH_RADIUS_M"]
+__all__ = ["MovedSlot", "check_explicit_starts", "free_starts", "moved_line", "SEARCH_RADIUS_M"]

@@ -39,7 +39,7 @@ def _spawn_in_free_space(scenarios: list, vehicles: int | None, cfg) -> tuple[li
     are reported on stderr, one line per scenario."""
     from uavbridge.flight.plan import with_vehicles  # the one wedge builder (fly's)
     from uavbridge.scenario import ScenarioError
-    from uavbridge.spawn import free_starts
+    from uavbridge.spawn import free_starts, moved_line
     out, moved = [], {}
     for sc in scenarios:
         try:
@@ -49,8 +49,7 @@ def _spawn_in_free_space(scenarios: list, vehicles: int | None, cfg) -> tuple[li
         out.append(sc)
         if mv:
             moved[sc.name] = mv
-            print(f"{sc.name}: moved {len(mv)} start slot(s) to free space: " + ", ".join(m.text() for m in mv[:4])
-                  + (" ..." if len(mv) > 4 else ""), file=sys.stderr)
+            print(moved_line(sc.name, mv), file=sys.stderr)
     if moved:
         print(f"moved start slots in {len(moved)} of {len(scenarios)} scenarios "
               f"({sum(len(v) for v in moved.values())} slots)", file=sys.stderr)

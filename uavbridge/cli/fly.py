@@ -35,6 +35,7 @@ import sys
 
 from uavbridge.cli import args as A
 from uavbridge.config import Config
+from uavbridge.errors import UserError
 from uavbridge.flight import (DEFAULT_SCENARIO, ControllerSpec, FlightPlan, fly, fresh_swarm_name, plan_flight,
                               print_summary, succeeded)
 from uavbridge.flight.plan import AUTOPILOTS, with_vehicles
@@ -53,9 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real time x X (without --lockstep); with --lockstep, the speed of takeoff/landing")
     p.add_argument("--vehicles", type=int, default=None, metavar="N",
                    help="fly the scenario with N vehicles (2..250): a wedge, leader 1 at its apex, every follower "
-                        "observing it, follower edges chained 2-3-..-N (default: the scenario's own formation). Measured: "
-                        "`several` as a wedge of 6, 12 or 24 with the shipped td3-apf leader ends out_of_bounds (the "
-                        "leader misses the goal), in the offline simulator too; apf-escape arrives")
+                        "observing it, follower edges chained 2-3-..-N (default: the scenario's own formation). Measured "
+                        "offline (`uavbridge eval -s several --vehicles N`): the shipped td3-apf leader arrives with "
+                        "12, 24 and 48, no contact (README)")
     p.add_argument("--plot", metavar="FILE", help="flight PNG (default LOG/flight.png)")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")
     p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
@@ -70,10 +71,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(--processes), silence:2@100:2.0 (one process), reboot:4@120; STEP = controlled-flight step")
 
 
+def free_starts_or_exit(sc, cfg: Config):
+    """``sc`` spawned in free space (:func:`uavbridge.spawn.free_starts`), each moved start
+    slot reported on stderr; overlapping explicit starts are a one-line UserError."""
+    from uavbridge.scenario import ScenarioError
+    from uavbridge.spawn import free_starts, moved_line
+    try:
+        sc, moved = free_starts(sc, cfg)
+    except ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    if moved:
+        print(moved_line(sc.name, moved, most=len(moved)), file=sys.stderr)
+    return sc
+
+
 def plan_from_args(args: argparse.Namespace) -> FlightPlan:
     """The flight of `uavbridge fly` ARGS, every flag checked (a bad one: UserError)."""
     cfg = Config()
     sc = with_vehicles(A.load_one_scenario(args.scenario), args.vehicles)
+    sc = free_starts_or_exit(sc, cfg)
     faults = A.fault_config(args)
     name = A.controller_name(args)
     # built now: a bad policy is refused before anything starts
