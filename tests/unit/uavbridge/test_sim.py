@@ -157,10 +157,16 @@ def test_formation_settles_after_the_leader_arrives(cfg):
     assert len(res.trace.pos) == res.steps[0] + res.settle_steps[0]  # the settling is flown and recorded
     # arrival figures are the same; settling brings the formation closer
     assert res.rmse_arrival_m[0] == now.rmse_arrival_m[0] == pytest.approx(res.trace.rmse[res.steps[0] - 1][0])
-    assert res.rmse_settled_m[0] < res.rmse_arrival_m[0]
+    lead = sc.consensus(cfg.consensus).leader_id - 1
+    # settling brings the formation closer, unless every follower was in its slot at arrival
+    # already (then it only comes to rest)
+    from uavbridge.step import slot_errors
+    off = np.asarray(sc.consensus(cfg.consensus).offsets_ned_m, float)[None]
+    at_arrival = slot_errors(np.asarray(res.trace.pos[res.steps[0] - 1]), off, lead)[0]
+    in_slot = np.all(np.delete(at_arrival, lead) <= SLOT_TOLERANCE_M)
+    assert res.rmse_settled_m[0] < res.rmse_arrival_m[0] or in_slot
     # settled (in slot, at rest) or the settling ran out of steps
     assert res.slot_error_m[0] <= SLOT_TOLERANCE_M or res.settle_steps[0] == SETTLE_STEPS
-    lead = sc.consensus(cfg.consensus).leader_id - 1
     held = np.asarray(res.trace.pos)[res.steps[0]:, 0, lead]  # the leader holds near the goal
     assert np.all(np.linalg.norm(held - np.asarray(sc.goal_m), axis=-1) <= 2 * sc.goal_radius_m)
     ok = (res.slot_error_m[0] <= SLOT_TOLERANCE_M and res.inter_vehicle_collisions[0] == 0
