@@ -27,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--vehicles`, leader 1 at its apex, every follower observing it, edges chained 2-3-..-N")
     p.add_argument("--no-safety-filter", action="store_true",
                    help="fly without the safety filter (config SafetyConfig.enabled; for before/after figures)")
+    A.add_airframe_argument(p)
     p.add_argument("--batch", type=int, default=256, help="episodes per batch (default 256)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
     p.add_argument("--plot", metavar="FILE", help="also fly the first scenario recorded and write a PNG")
@@ -59,7 +60,7 @@ def _spawn_in_free_space(scenarios: list, vehicles: int | None, cfg) -> tuple[li
 def run(args: argparse.Namespace) -> int:
     if args.batch <= 0:
         raise UserError("--batch must be > 0")
-    cfg = DEFAULT
+    cfg = A.config_with_airframe(DEFAULT, args.airframe)
     if args.no_safety_filter:
         cfg = replace(cfg, safety=replace(cfg.safety, enabled=False))
     if args.vehicles is not None:

@@ -3,8 +3,10 @@ MAVLink and Zenoh, the whole flight (heartbeats, arm, takeoff, offboard, formati
 to the goal, land, disarm); exit 0 when the leader reached the goal and every vehicle
 landed. Arguments -> :class:`FlightPlan` -> :func:`uavbridge.flight.fly` -> the summary.
 
-``--sitl`` selects the bundled SITL, started and stopped by this command: the default and
-the only target so far (flying real vehicles, ``--connect URL``, comes later).
+``--sitl`` (the default) selects the bundled SITL, started and stopped by this command.
+``--connect URL[,URL...]`` flies vehicles something else started (a PX4 or ArduPilot SITL
+swarm, ``uavbridge sitl`` on its own, real vehicles): the same agents, arming and mode logic
+per autopilot (from each vehicle's HEARTBEAT), logs and summary, in real time; no SITL.
 
 Without flags: the built-in ``symmetric-trap`` in lockstep with the shipped policy (or
 apf-escape while no policy ships). Outputs (``--log DIR``, default
@@ -32,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from uavbridge.cli import args as A
 from uavbridge.config import Config
@@ -42,9 +45,18 @@ from uavbridge.flight.plan import AUTOPILOTS, with_vehicles
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--sitl", dest="target", action="store_const", const="sitl", default="sitl",
-                   help="target: the bundled SITL (sim_sitl, started and stopped by this command); the default "
-                        "and, for now, the only target (flying real vehicles over --connect URL comes later)")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--sitl", action="store_true",
+                        help="target: the bundled SITL (sim_sitl, started and stopped by this command); the default")
+    target.add_argument("--connect", metavar="URL[,URL...]", default=None,
+                        help="target: vehicles something else started (a PX4 or ArduPilot SITL swarm, `uavbridge sitl`, "
+                             "real vehicles): one MAVLink URL per vehicle in system-id order, e.g. "
+                             "udpin:127.0.0.1:14540,udpin:127.0.0.1:14541 (PX4 API ports) or tcp:127.0.0.1:5760 "
+                             "(ArduPilot), or the ports file of `uavbridge sitl --ports-file`; real time (--lockstep: the far end "
+                             "runs `uavbridge sitl --lockstep --lockstep-expect N`); no SITL is started")
+    p.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
+                   help="with --connect: listen as the swarm's ground station on this UDP port (e.g. 14550) to land "
+                        "any vehicle still armed at the end; default none")
     A.add_scenario_arguments(p, DEFAULT_SCENARIO)
     A.add_controller_arguments(p)
     A.add_fault_arguments(p)
@@ -62,6 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", metavar="DIR", help="output folder (default flight-logs/<UTC time>)")
     p.add_argument("--processes", action="store_true", help="one agent per process (`uavbridge agent`), each with its own Zenoh session")
     p.add_argument("--autopilot", choices=AUTOPILOTS, default="px4", help="SITL personality (default px4)")
+    A.add_airframe_argument(p)
     p.add_argument("--no-status", action="store_true", help="no live status line")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line on stdout")
     p.add_argument("--signing-key", metavar="FILE",
@@ -87,7 +100,7 @@ def free_starts_or_exit(sc, cfg: Config):
 
 def plan_from_args(args: argparse.Namespace) -> FlightPlan:
     """The flight of `uavbridge fly` ARGS, every flag checked (a bad one: UserError)."""
-    cfg = Config()
+    cfg = A.config_with_airframe(Config(), args.airframe)
     sc = with_vehicles(A.load_one_scenario(args.scenario), args.vehicles)
     sc = free_starts_or_exit(sc, cfg)
     faults = A.fault_config(args)
@@ -100,7 +113,29 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
                        log_dir=args.log, processes=args.processes, autopilot=args.autopilot,
                        status=not args.no_status, plot=False if args.no_plot else (args.plot or True),
                        signing_key_file=args.signing_key, chaos=args.chaos, bus_cfg=bus_cfg,
-                       target=args.target)
+                       target="connect" if args.connect is not None else "sitl",
+                       connect=connect_urls(args.connect) if args.connect is not None else (),
+                       gcs_port=args.gcs_port)
+
+
+def connect_urls(spec: str) -> tuple[str, ...]:
+    """``--connect``: comma-separated MAVLink URLs, or the JSON ports file a SITL wrote
+    (``uavbridge sitl --ports-file``): each vehicle's API stream, in system-id order."""
+    path = Path(spec)
+    if not spec.endswith(".json") and not path.is_file():
+        return tuple(spec.split(","))
+    try:
+        doc = json.loads(path.read_text())
+        host = doc.get("host", "127.0.0.1")
+        # agent_url: where the vehicle's own agent connects (PX4 instances >= 10 share the
+        # API port: their agents connect out to the vehicle's bound socket)
+        by_id = {int(v["sysid"]): str(v.get("agent_url") or f"udpin:{host}:{int(v['api_port'])}")
+                 for v in doc["vehicles"]}
+    except OSError as exc:
+        raise UserError(f"--connect {spec}: {exc.strerror or exc}") from None
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise UserError(f"--connect {spec}: not a SITL ports file (a JSON object with vehicles[].sysid/api_port)") from None
+    return tuple(by_id.get(i, "") for i in range(1, max(by_id, default=0) + 1))
 
 
 def run(args: argparse.Namespace) -> int:

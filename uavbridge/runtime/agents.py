@@ -56,6 +56,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from uavbridge.config import MULTICOPTER
 from uavbridge.leader import LeaderController
 from uavbridge.models.kinematics import velocity_ned
 from uavbridge.models.metrics import OUTCOME_NAMES, RUNNING, SUCCESS
@@ -77,6 +78,8 @@ __all__ = ["LEADER", "Agent", "AgentConfig", "AgentConfigError", "AgentResult", 
            "MAX_FUTURE_MS", "Mission"]
 
 log = logging.getLogger(__name__)
+
+_READY, _LEADER, _DONE = int(Flags.READY), int(Flags.LEADER), int(Flags.DONE)
 
 #: lockstep: the one wall-clock limit (a hung agent or link), everything else is in steps
 LOCKSTEP_WALL_WATCHDOG_S = 30.0
@@ -195,9 +198,10 @@ class Agent:
         self.heard_flags[s.sender_id] = (s.stamp_ms, s.flags)
         self.heard_stamp[s.sender_id] = max(self.heard_stamp.get(s.sender_id, -1), s.stamp_ms)
         self.laggards.discard(s.sender_id)
-        if s.flags & Flags.READY:
+        fv = int(s.flags)  # int arithmetic: IntFlag's operators cost microseconds, N^2 times a step
+        if fv & _READY:
             self.ready_ids.add(s.sender_id)
-        if s.flags & Flags.LEADER and s.flags & Flags.DONE:
+        if fv & _LEADER and fv & _DONE:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
         self._heard_event.set()
@@ -281,7 +285,8 @@ class Agent:
                 return
             self._heard_event.clear()
             try:
-                await asyncio.wait_for(self._heard_event.wait(), left)
+                async with asyncio.timeout(left):  # no task per wait (wait_for makes one)
+                    await self._heard_event.wait()
             except TimeoutError:
                 pass
 
@@ -440,8 +445,10 @@ class Agent:
         return True
 
     def _decide(self, step: _Step) -> None:
+        # a multicopter's setpoint is made from the telemetry's velocity (step.crossing)
+        kw = {"vel_ned": step.tel.vel_ned_m_s} if self.cfg.kin.airframe == MULTICOPTER else {}
         step.dec = (hold_decision(step.state, self.cfg) if step.holding
-                    else self.core.decide(step.state, step.dist_cm, step.heard, step.others))
+                    else self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw))
 
     async def _send(self, step: _Step) -> None:
         dec = step.dec
