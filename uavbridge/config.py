@@ -258,6 +258,45 @@ class ConsensusConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The safety filter every vehicle flies (not in the paper; docs/models.md "Safety
+    filter"): a braking-distance barrier on [a_c, ω_c] within Table I's a_max, Ω_max and
+    v_max, from what the vehicle knows (its range scan, the vehicles it hears)."""
+
+    #: CHOICE: the switch. On: measured in docs/models.md (swarm success, contacts).
+    enabled: bool = True
+    #: CHOICE: the leader's filter also keeps clear of obstacles. Off: the leader's obstacle
+    #: avoidance is its policy's own (the leader-alone figures stay those of the policy);
+    #: the leader always keeps clear of the vehicles it hears.
+    leader_obstacles: bool = False
+    #: CHOICE: with the filter on, the leader's field drops its separation term
+    #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it
+    #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of
+    #: bounds (validation 50: leader 44 % -> 96 %). True keeps the term as well.
+    leader_separation: bool = False
+    #: CHOICE: clearance kept to a perceived obstacle point beyond the vehicle radius, m
+    #: (covers the cm flooring of OBSTACLE_DISTANCE and a 5 m/s mover for 0.1 s).
+    margin_obstacle_m: float = 1.5
+    #: CHOICE: disc-to-disc clearance kept between two vehicles, m.
+    margin_vehicle_m: float = 2.0
+    #: half the OBSTACLE_DISTANCE sector (5°/2): the point may lie anywhere in its wedge.
+    sector_half_width_deg: float = 2.5
+    #: CHOICE: turn rates tried across [−Ω_max, Ω_max] when the nominal turn cannot be made safe.
+    turn_candidates: int = 9
+    #: CHOICE (uavbridge/spawn.py): a default formation start is free when it is this far (m)
+    #: inside the arena and from every obstacle surface, and this far (m, centre to centre)
+    #: from every vehicle placed before it; a start that is not is moved to the nearest free one.
+    spawn_clearance_m: float = 5.0
+    spawn_spacing_m: float = 6.0
+
+    def __post_init__(self) -> None:
+        _require(self.margin_obstacle_m >= 0 and self.margin_vehicle_m >= 0, "safety margins must be >= 0")
+        _require(0 <= self.sector_half_width_deg < 90, "sector_half_width_deg must be in [0, 90)")
+        _require(self.turn_candidates >= 2, "turn_candidates must be >= 2")
+        _require(self.spawn_clearance_m >= 0 and self.spawn_spacing_m >= 0, "spawn clearances must be >= 0")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole model configuration, built once at an entry point."""
 
@@ -266,6 +305,7 @@ class Config:
     apf: ApfConfig = field(default_factory=ApfConfig)
     escape: EscapeConfig = field(default_factory=EscapeConfig)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     goal_radius_m: float = 10.0  # scenario default (issue schema)
     max_steps: int = 800  # Table III: maximum step length per round
 
@@ -284,6 +324,7 @@ __all__ = [
     "ApfConfig",
     "EscapeConfig",
     "ConsensusConfig",
+    "SafetyConfig",
     "Config",
     "DEFAULT",
 ]
