@@ -35,6 +35,8 @@ def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 18
 
 
 def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
+    """Real time, the SITL's own defaults: each vehicle its own EKF origin and boot clock (as
+    a PX4/ArduPilot swarm), which the agents put into one mission frame and swarm clock."""
     proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2")
     urls = ",".join(v["agent_url"] for v in sorted(ports["vehicles"], key=lambda v: v["sysid"]))
     p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]))
@@ -54,7 +56,9 @@ def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
 def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_process, tmp_path):
     """Pointed at `uavbridge sitl --lockstep --lockstep-expect 6` through its ports file, the
     same agents fly the same lockstep flight `fly --sitl` flies (same steps)."""
-    proc, ports, ports_file = start_sitl(sitl_process, tmp_path, 6, "--lockstep", "--lockstep-expect", "6", "--speed", "20")
+    # one shared origin and clock, as fly --sitl starts its SITL: the two flights are then bit-exact
+    proc, ports, ports_file = start_sitl(sitl_process, tmp_path, 6, "--lockstep", "--lockstep-expect", "6", "--speed", "20",
+                                         "--shared-origin", "--no-stagger-boot")
     assert ports_file.is_file()
     p, summary, _ = fly_connect(tmp_path, str(ports_file), "--lockstep", "--gcs-port", str(ports["gcs_port"]))
     assert p.returncode == 0, p.stderr[-3000:]
