@@ -26,28 +26,11 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402  d
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
+from client_helpers import ack as _ack, wait as _wait, until_value as _until
 
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(150)]
 
 LEG_S, VX, YAW_RATE = 4.0, 3.0, 0.3
-
-
-def _ack(master, command: int, timeout_s: float = 5.0) -> int:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = master.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
-        if m is not None and m.command == command:
-            return m.result
-    raise AssertionError(f"no COMMAND_ACK for {command}")
-
-
-def _wait(master, pred, msg_type: str, timeout_s: float):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = master.recv_match(type=msg_type, blocking=True, timeout=0.5)
-        if m is not None and pred(m):
-            return m
-    raise AssertionError(f"timed out waiting for {msg_type}")
 
 
 def _leg(port: int, autopilot: str) -> dict:
@@ -129,17 +112,6 @@ async def test_mavutil_multicopter_holds_a_ned_velocity_while_yawing(sitl_proces
     assert out["vel_leg"] == pytest.approx((VX, 0.0), abs=0.1)
     assert out["turned"] == pytest.approx(YAW_RATE * LEG_S, abs=0.15)
     assert out["yawspeed"] and max(abs(r - YAW_RATE) for r in out["yawspeed"][2:]) < 1e-3
-
-
-async def _until(get, pred, timeout_s: float, what: str):
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while True:
-        val = await get()
-        if pred(val):
-            return val
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}: last {val}")
-        await asyncio.sleep(0.1)
 
 
 async def test_mavsdk_offboard_ned_velocity_with_a_yaw_sweep_on_multicopter(sitl_process):

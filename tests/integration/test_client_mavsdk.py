@@ -20,6 +20,7 @@ from mavsdk.asyncio.plugins.mission_raw import MissionItem, MissionRawAsync  # n
 from mavsdk.asyncio.plugins.offboard import (OffboardAsync, PositionNedYaw, VelocityBodyYawspeed,  # noqa: E402
                                              VelocityNedYaw)
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
+from client_helpers import until_value as _until
 
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(150)]
 
@@ -29,17 +30,6 @@ def test_mavsdk_is_the_4x_binding():
 
 
 HOME = (47.397742, 8.545594, 488.0)
-
-
-async def _until(get, pred, timeout_s: float, what: str):
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while True:
-        val = await get()
-        if pred(val):
-            return val
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}: last {val}")
-        await asyncio.sleep(0.1)
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])

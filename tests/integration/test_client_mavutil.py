@@ -11,26 +11,9 @@ import pytest
 from pymavlink import mavutil
 
 from uavbridge.mavlink.protocol import TYPEMASK_VELOCITY_YAW_RATE
+from client_helpers import ack as _ack, wait as _wait
 
 pytestmark = [pytest.mark.expensive, pytest.mark.timeout(120)]
-
-
-def _ack(master, command: int, timeout_s: float = 5.0) -> int:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = master.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
-        if m is not None and m.command == command:
-            return m.result
-    raise AssertionError(f"no COMMAND_ACK for {command}")
-
-
-def _wait(master, pred, msg_type: str, timeout_s: float):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        m = master.recv_match(type=msg_type, blocking=True, timeout=0.5)
-        if m is not None and pred(m):
-            return m
-    raise AssertionError(f"timed out waiting for {msg_type}")
 
 
 def _fly(port: int, autopilot: str, speed: float) -> dict:

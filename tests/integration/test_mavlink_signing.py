@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import common as M
 
 from uavbridge.mavlink import protocol as P
 from uavbridge.mavlink.link import MavlinkLink
+from client_helpers import until as _until
 
 pytestmark = pytest.mark.timeout(120)
 SIGNING_COUNTERS = ("rx_unsigned_rejected", "rx_bad_signature_rejected", "rx_replay_rejected")
@@ -22,15 +23,6 @@ SIGNING_COUNTERS = ("rx_unsigned_rejected", "rx_bad_signature_rejected", "rx_rep
 
 def _counts(stats: dict) -> tuple[int, int, int]:
     return tuple(int(stats[k]) for k in SIGNING_COUNTERS)  # type: ignore[return-value]
-
-
-async def _until(pred, timeout_s: float, what: str) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not pred():
-        if loop.time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.02)
 
 
 async def test_signed_flight_rejects_unsigned_forged_and_replayed_setpoints():

@@ -15,17 +15,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl_helpers import RawClient
 from uavbridge.mavlink import protocol as P
 from uavbridge.mavlink.link import MavlinkLink
+from client_helpers import until as _until
 
 pytestmark = pytest.mark.timeout(180)
 M = mavlink2
-
-
-async def _until(pred, timeout_s: float, what: str) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while not pred():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.05)
 
 
 async def test_twelve_px4_vehicles_each_agent_hears_and_moves_only_its_own(sitl_factory):

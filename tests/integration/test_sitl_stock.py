@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl import ftp
 from sitl_helpers import RawClient, open_scenario
+from client_helpers import until as _until
 
 pytestmark = pytest.mark.timeout(60)
 M = mavlink2
@@ -39,15 +40,6 @@ async def _stream(cl: RawClient, seconds: float, send) -> None:
     while asyncio.get_running_loop().time() < end:
         send()
         await asyncio.sleep(0.03)
-
-
-async def _until(pred, timeout_s: float, what: str) -> None:
-    """Until ``pred()`` holds (checked as the loop runs), or fail after ``timeout_s``."""
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while not pred():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.01)
 
 
 async def _offboard(cl: RawClient, send) -> None:
