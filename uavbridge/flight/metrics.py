@@ -65,11 +65,22 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
     for t in np.flatnonzero(~present.all(axis=1)):
         keep = [e for e in range(len(topo.edges)) if present[t, topo.edges[e, 0]] and present[t, topo.edges[e, 1]]]
         rmse[t] = formation_rmse(np.nan_to_num(pos[t]), topo.offsets_m, topo.edges[keep]) if keep else 0.0
-    # inter-vehicle collisions: pairs whose discs start touching (as the offline simulator counts)
+    # inter-vehicle collisions: pairs whose discs start touching (as the offline simulator
+    # counts), among the vehicles up there: a rebooted vehicle is on the ground under its
+    # last logged position from its last step (the SITL puts it there), so a follower
+    # passing over that point is no contact (a killed agent's or a crashed vehicle's body
+    # is still airborne and still counts)
+    grounded = np.zeros((t_n, cc.n_uav), bool)
+    st = np.asarray(stamps)
+    for i, r in results.items():
+        if r.outcome == "vehicle_rebooted" and r.log.stamp_ms and 1 <= i <= cc.n_uav:
+            grounded[:, i - 1] = st > max(r.log.stamp_ms)
     iv = 0
     touching = np.zeros((cc.n_uav, cc.n_uav), bool)
     for t in range(t_n):
         d = np.linalg.norm(pos[t, :, None] - pos[t, None, :], axis=-1)
+        d[grounded[t], :] = np.inf
+        d[:, grounded[t]] = np.inf
         np.fill_diagonal(d, np.inf)
         now = d <= 2 * cfg.kin.vehicle_radius_m
         iv += int(np.sum(np.triu(now & ~touching, 1)))

@@ -32,7 +32,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -151,6 +151,9 @@ def row_plan(row: Row, out_dir: Path, scenario: str, speed: float, controller: s
     name = controller or A.default_controller()
     ctl = A.make_onboard_controller(name, None, None, None, cfg)
     if row.name == "collision":
+        # the drill needs a follower that does hit an obstacle: the safety filter (on by
+        # default) keeps followers off them, so this row flies (and predicts) without it
+        cfg = replace(cfg, safety=replace(cfg.safety, enabled=False))
         scenario = str(collision_scenario(out_dir, ctl, cfg))
         ctl.reset(1)
     sc = A.load_one_scenario(scenario)
