@@ -761,10 +761,11 @@ class SitlServer:
         elif name == "ATTITUDE":
             mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, rate)
         elif name == "LOCAL_POSITION_NED":
-            mav.local_position_ned_send(ms, x, y, v.down_m, vn, ve, 0.0)
+            mav.local_position_ned_send(ms, x, y, v.down_m, vn, ve, v.vz_flown_m_s)
         elif name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo(i)
-            mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vn * 100)), int(round(ve * 100)), 0,
+            mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vn * 100)), int(round(ve * 100)),
+                                         int(round(v.vz_flown_m_s * 100)),
                                          int(round(math.degrees(hdg) * 100)) % 36000)
         elif name == "POSITION_TARGET_LOCAL_NED":
             vv, wr, vz = v.flown(self._pose(i))

@@ -170,6 +170,7 @@ class Vehicle:
         self.armed = False
         self.phase = GROUND
         self.down_m = 0.0
+        self.vz_flown_m_s = 0.0  # the vertical speed of the last step (down +), telemetry's vz
         self.takeoff_alt_m = 0.0
         self.crashed = False
         self.setpoint = None
@@ -357,7 +358,14 @@ class Vehicle:
     def vertical_step(self, dt_s: float, climb_m_s: float, descent_m_s: float, now_s: float,
                       vz_m_s: float | None = None) -> None:
         """Takeoff climb, landing descent, and in the air the setpoint's vertical speed
-        ``vz_m_s`` (positive down; None holds the altitude), never below :data:`MIN_AGL_M`."""
+        ``vz_m_s`` (positive down; None holds the altitude), never below :data:`MIN_AGL_M`.
+        ``vz_flown_m_s`` is the vertical speed this step actually flew (telemetry's vz)."""
+        down0 = self.down_m
+        self._vertical(dt_s, climb_m_s, descent_m_s, now_s, vz_m_s)
+        self.vz_flown_m_s = (self.down_m - down0) / dt_s if dt_s > 0 else 0.0
+
+    def _vertical(self, dt_s: float, climb_m_s: float, descent_m_s: float, now_s: float,
+                  vz_m_s: float | None) -> None:
         if self.phase == AIR and vz_m_s is not None and vz_m_s != 0.0:
             self.down_m = min(-MIN_AGL_M, self.down_m + vz_m_s * dt_s)
         elif self.phase == TAKEOFF:

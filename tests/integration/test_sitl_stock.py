@@ -225,3 +225,23 @@ async def test_position_offset_and_vz_setpoints_fly(sitl_factory):
         assert abs(float(srv.state[0, 1]) - y0 - 5.0) < 0.5
     finally:
         await cl.aclose()
+
+
+async def test_telemetry_reports_the_vertical_speed_of_a_climb(sitl_factory):
+    """LOCAL_POSITION_NED.vz and GLOBAL_POSITION_INT.vz carry the climb (negative: up), as a
+    stock client reading its vehicle's climb rate expects, and 0 once the altitude holds."""
+    srv = await sitl_factory(1, speed=4.0, scenario=open_scenario(start_heading_rad=0.0))
+    cl = await _client(srv.api_port(1))
+    try:
+        assert await cl.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        assert await cl.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                                srv.cfg.home_alt_m + 10.0) == M.MAV_RESULT_ACCEPTED
+        m = await cl.wait("LOCAL_POSITION_NED", lambda m: -8.0 < m.z < -2.0, 20)
+        assert m.vz == pytest.approx(-srv.cfg.climb_rate_m_s, abs=1e-3)
+        g = await cl.wait("GLOBAL_POSITION_INT", lambda m: 2000 < m.relative_alt < 8000, 20)  # mm, up +
+        assert g.vz == round(-srv.cfg.climb_rate_m_s * 100)
+        m = await cl.wait("LOCAL_POSITION_NED", lambda m: m.z < -9.99, 20)
+        m = await cl.wait("LOCAL_POSITION_NED", lambda m: True, 5)
+        assert m.vz == 0.0
+    finally:
+        await cl.aclose()

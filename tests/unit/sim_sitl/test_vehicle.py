@@ -30,11 +30,14 @@ def test_vertical_channel_follows_vz_and_stops_above_ground():
     v = _flying()
     v.vertical_step(0.1, 3.0, 1.5, 0.1, -2.0)
     assert v.down_m == pytest.approx(-10.2)
+    assert v.vz_flown_m_s == pytest.approx(-2.0)  # what telemetry reports as vz (down +)
     v.vertical_step(0.1, 3.0, 1.5, 0.2, None)
     assert v.down_m == pytest.approx(-10.2)  # None: altitude held
+    assert v.vz_flown_m_s == 0.0
     for _ in range(200):
         v.vertical_step(0.1, 3.0, 1.5, 0.3, 1.5)
     assert v.down_m == -MIN_AGL_M and v.phase == AIR and v.armed
+    assert v.vz_flown_m_s == 0.0  # stopped above the ground: no vertical speed left
 
 
 def test_fence_parameters_are_read_only():
