@@ -203,7 +203,7 @@ def test_unknown_commands_and_request_message_ids_are_refused():
               *(getattr(M, f"MAVLINK_MSG_ID_{n}") for n in ("OBSTACLE_DISTANCE", "ATTITUDE", "LOCAL_POSITION_NED",
                                                            "GLOBAL_POSITION_INT", "POSITION_TARGET_LOCAL_NED",
                                                            "SYS_STATUS", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
-                                                           "MISSION_CURRENT", "FENCE_STATUS"))}
+                                                           "MISSION_CURRENT", "FENCE_STATUS", "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN"))}
     unknown = [i for i in M.mavlink_map if i not in served] + [9999, 0xFFFFFF, (1 << 24) - 2]
     for msg_id in unknown:
         off.feed(frame(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, float(msg_id), 0, 0, 0, 0, 0, 0)))

@@ -139,9 +139,10 @@ def test_cores_are_the_shared_models():
     topo = cons.Topology.from_config(m.consensus)
     off = topo.offsets_m
     pos = state[None, :, :2]
-    _u, cmd_all = cons.follower_control(state[None], pos[:, topo.nbr], vel_all[None][:, topo.nbr], off[None][:, topo.nbr],
-                                        topo.weight[None], off[None], rel, mask, pos[:, None].repeat(6, axis=1),
-                                        vel_all[None, None].repeat(6, axis=1), omask, m.consensus, cfg.kin)
+    # (through the safety filter, as every follower flies)
+    cmd_all = S.follower_command(state[None], pos[:, topo.nbr], vel_all[None][:, topo.nbr], off[None][:, topo.nbr],
+                                 topo.weight[None], off[None], rel, mask, pos[:, None].repeat(6, axis=1),
+                                 vel_all[None, None].repeat(6, axis=1), omask, m.consensus, cfg.kin, cfg.safety)
     for i in m.consensus.follower_ids:
         dec = FollowerCore(cfg, m, i).decide(state[i - 1], scan[i - 1], heard)
         np.testing.assert_allclose(dec.cmd, cmd_all[0, i - 1], atol=1e-9)
