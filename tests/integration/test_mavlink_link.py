@@ -131,8 +131,21 @@ async def test_hold_and_lockstep_stamp(sitl_factory):
         await link.arm()
         await link.takeoff(3.0)
         await link.start_offboard()
+        link.stream_enabled = False  # from here only the stamped answers below reach the vehicle
+        # a legacy client (lockstep_expect 0) attaches with its first answer to the step that is
+        # current when it arrives: the world may have stepped on since link.latest, so answer
+        # until one is taken (an event, not a wall-clock guess)
         t = link.latest
-        for _ in range(5):  # answering each sample releases exactly one step
+        for _ in range(50):
+            await link.send_velocity_setpoint((3.0, 0.0), 0.0, time_boot_ms=t.time_boot_ms)
+            t2 = await link.next_telemetry(newer_than_ms=t.time_boot_ms)
+            taken = srv.vehicles[0].locked_step_ms == t.time_boot_ms
+            t = t2
+            if taken:
+                break
+        else:
+            raise AssertionError("no answer was taken as a lockstep step's answer")
+        for _ in range(5):  # attached: answering each sample releases exactly one step
             await link.send_velocity_setpoint((3.0, 0.0), 0.0, time_boot_ms=t.time_boot_ms)
             t2 = await link.next_telemetry(newer_than_ms=t.time_boot_ms)
             assert t2.time_boot_ms == t.time_boot_ms + 100
