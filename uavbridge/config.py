@@ -269,6 +269,12 @@ class SafetyConfig:
     #: avoidance is its policy's own (the leader-alone figures stay those of the policy);
     #: the leader always keeps clear of the vehicles it hears.
     leader_obstacles: bool = False
+    #: CHOICE: a multicopter leader's filter keeps clear of obstacles and of its geofence
+    #: (the arena walls) whatever ``leader_obstacles`` says: braking along its velocity is a
+    #: holonomic vehicle's exact stopping path, the turns of the policy's field assume the
+    #: unicycle's (v·Ω_max = 40 m/s² sideways at 20 m/s, against its a_max 10), and without it
+    #: the shipped policy flew it into obstacles and out of bounds (docs/models.md "Airframes").
+    leader_obstacles_multicopter: bool = True
     #: CHOICE: with the filter on, the leader's field drops its separation term
     #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it
     #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of

@@ -21,7 +21,6 @@ from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
 from uavbridge.models.airframe import Unicycle, airframe_of
-from uavbridge.models.control import setpoint_to_command
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
 from uavbridge.models.sensor import distances_to_cm, max_runs, scan_m_from_surface
 from uavbridge.models.world import World, out_of_bounds, stack_worlds, surface_distance
@@ -203,7 +202,7 @@ def run_episodes(
         cmd = np.zeros((b, v, 2))
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard)
         if formation and settling.any():  # an arrived leader holds at the goal
-            hold = setpoint_to_command(view[:, lead], np.zeros((b, 2)), kin, np.zeros(b))
+            hold = S.hold_command(view[:, lead], kin)
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])
         if formation:
             cmd_f = S.follower_command(
@@ -216,11 +215,14 @@ def run_episodes(
             # the setpoint crosses MAVLink; the vehicle's inner loop (the SITL's) turns it
             # into its airframe's command against its true state (the unicycle's [a_c, ω_c]:
             # without float32 that round trip is exact, control.command_to_setpoint)
-            tvel = None
-            if not unicycle:  # the telemetry's velocity (LOCAL_POSITION_NED vx, vy)
+            tvel = tyaw = None
+            if not unicycle:  # the telemetry's velocity (LOCAL_POSITION_NED vx, vy) and yaw (ATTITUDE)
                 tvel = airframe_of(kin).velocity_ned(state)
-                tvel = tvel.astype(np.float32).astype(float) if mavlink_float32 else tvel
-            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin, mavlink_float32, tvel), kin)
+                tyaw = state[..., 2]
+                if mavlink_float32:
+                    tvel = tvel.astype(np.float32).astype(float)
+                    tyaw = np.mod(kin_mod.wrap_pi(tyaw).astype(np.float32).astype(float), 2.0 * np.pi)
+            cmd = S.inner_loop(state, *S.crossing(view, cmd, kin, mavlink_float32, tvel, tyaw), kin)
         state, world = S.advance(state, cmd, world, kin, active, follower_dead if formation else None)
         t += 1
         steps = np.where(flying, steps + 1, steps)

@@ -44,10 +44,9 @@ import numpy as np
 from uavbridge.config import MULTICOPTER, Config, ConsensusConfig, KinematicsConfig, SafetyConfig, SensorConfig
 from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
-from uavbridge.models.airframe import Unicycle, airframe_of, lead_setpoint
-from uavbridge.models.kinematics import velocity_ned as kin_velocity_ned
-from uavbridge.models.control import command_to_setpoint, force_to_velocity, mavlink_setpoint, setpoint_to_command
-from uavbridge.models.safety import safety_filter
+from uavbridge.models.airframe import Unicycle, airframe_of
+from uavbridge.models.control import force_to_velocity, mavlink_setpoint
+from uavbridge.models.safety import fence_points, safety_filter
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import perceive
 from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
@@ -114,11 +113,13 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     if followers is not None and cc.pace_min < 1.0:
         p_f, off_f, f_mask = followers
         v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc)[..., None]
-    cmd = setpoint_to_command(ctx.state, v_des, cfg.kin)
-    if sf.enabled and (others is not None or sf.leader_obstacles):
-        obs = (ctx.rel_m, ctx.mask) if sf.leader_obstacles else (None, None)
+    cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
+    sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)
+    if sf.enabled and (others is not None or sees):
+        obs = fence_points(ctx.pos_m, ctx.rel_m, ctx.mask, ctx.arena_min_m, ctx.arena_max_m, cfg.sensor) \
+            if sees else (None, None)
         cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3),
-                            turns=sf.leader_obstacles)  # blind to obstacles here: brake, never steer
+                            turns=sees)  # blind to obstacles here: brake, never steer
     return cmd, fo
 
 
@@ -130,23 +131,28 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
     the default :class:`SafetyConfig`)."""
-    _u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
-                                    cc, kin)
+    u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
+                                   cc, kin)
+    cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     return safety_filter(view, cmd, kin, safety or SafetyConfig(), rel_m, mask, p_o, v_o, o_mask)
 
 
-def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
-             float32: bool = True, vel_ned_m_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The velocity + yaw-rate setpoint (SET_POSITION_TARGET_LOCAL_NED, mask 0x05C7) that
-    reproduces ``cmd`` from the onboard view, as MAVLink carries it (float32).
+def hold_command(view: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """The onboard command (..., 2) of a zero-velocity hold (an arrived leader, a follower
+    without a leader), of ``kin``'s airframe."""
+    return airframe_of(kin).hold_command(view, kin)
 
-    A vehicle configured as a multicopter (``kin.airframe``) is sent the setpoint that
-    makes its velocity loop start with ``cmd``'s acceleration
-    (:func:`uavbridge.models.airframe.lead_setpoint`), from the telemetry's velocity
-    ``vel_ned_m_s`` (..., 2) (None: the view's, along its heading)."""
-    vel, rate = command_to_setpoint(view, cmd, kin)
-    if kin.airframe == MULTICOPTER:
-        vel = lead_setpoint(vel, kin_velocity_ned(view) if vel_ned_m_s is None else vel_ned_m_s, kin)
+
+def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
+             float32: bool = True, vel_ned_m_s: np.ndarray | None = None,
+             yaw_rad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The velocity + yaw-rate setpoint (SET_POSITION_TARGET_LOCAL_NED, mask 0x05C7) that
+    flies ``cmd`` from the onboard view, as MAVLink carries it (float32): the airframe's
+    ``command_setpoint`` (the unicycle: :func:`command_to_setpoint`'s exact inverse; a
+    multicopter, whose command is its NED acceleration: v + a·τ from the telemetry's
+    velocity ``vel_ned_m_s`` (..., 2) (None: the view's), the yaw rate that turns the
+    ATTITUDE yaw ``yaw_rad`` onto the course, :mod:`uavbridge.models.airframe`)."""
+    vel, rate = airframe_of(kin).command_setpoint(view, cmd, kin, vel_ned_m_s, yaw_rad)
     return mavlink_setpoint(vel, rate) if float32 else (vel, rate)
 
 
@@ -240,6 +246,6 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
     return np.linalg.norm(np.asarray(pos_m) - np.asarray(goal_m), axis=-1) <= np.asarray(goal_radius_m)
 
 
-__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "crossing",
+__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "hold_command", "crossing",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

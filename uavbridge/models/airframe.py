@@ -27,6 +27,22 @@ vehicle can still take back to zero before the error closes), a' = a + clip_norm
 j_max Δt), v' = clip_norm(v + a' Δt, v_max), p' = clip(p + v' Δt) (eq 9); the stored
 acceleration is (v' − v)/Δt. The yaw integrates the yaw rate clipped to its limit,
 independently of the velocity.
+
+Onboard (what each vehicle's computer runs, :mod:`uavbridge.step`): a model also realises the
+controllers' intent as its own command, in the pipeline's command stage, so the unicycle's
+path is the paper's and a multicopter's is holonomic:
+
+* ``velocity_command(view, v_des, kin)``: the leader's (its field's desired velocity);
+* ``accel_command(view, u, cmd, kin, v_cap)``: a follower's (its law's acceleration u;
+  ``cmd`` is the consensus module's unicycle split of it);
+* ``hold_command(view, kin)``: a zero-velocity hold;
+* ``command_setpoint(view, cmd, kin, vel, yaw)``: the velocity + yaw-rate setpoint that
+  flies it (:func:`uavbridge.step.crossing`).
+
+The unicycle's command is [a_c, ω_c] (control.setpoint_to_command / command_to_setpoint,
+consensus.accel_to_command). A multicopter's (CHOICE, docs/models.md "Airframes") is its NED
+acceleration [a_n, a_e], |a| ≤ a_max, sent as the setpoint v + a·τ (its velocity loop then
+flies a, within the jerk ramp); its onboard heading is its course (:func:`course_heading`).
 """
 
 from __future__ import annotations
@@ -35,7 +51,7 @@ import numpy as np
 
 from uavbridge.config import MULTICOPTER, UNICYCLE, KinematicsConfig
 from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.control import mavlink_state_view, setpoint_to_command
+from uavbridge.models.control import command_to_setpoint, mavlink_state_view, setpoint_to_command
 from uavbridge.models.kinematics import HEADING, SPEED, TWO_PI, X, Y, wrap_pi
 
 #: multicopter state columns beyond the common four
@@ -91,6 +107,31 @@ class Unicycle:
     @staticmethod
     def telemetry_view(state: np.ndarray, float32: bool = True) -> np.ndarray:
         return mavlink_state_view(state) if float32 else np.asarray(state, dtype=float)
+
+    # -- onboard: the command the controllers realise (module docstring, "Onboard") --------
+    @staticmethod
+    def velocity_command(view: np.ndarray, v_des: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+        """[a_c, ω_c] that track a desired NED velocity (the leader's field, a hold)."""
+        return setpoint_to_command(view, v_des, kin)
+
+    @staticmethod
+    def hold_command(view: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+        """The command of a zero-velocity, zero-yaw-rate hold: brake, keep the heading."""
+        return setpoint_to_command(view, np.zeros(np.shape(view)[:-1] + (2,)), kin, np.zeros(np.shape(view)[:-1]))
+
+    @staticmethod
+    def accel_command(view: np.ndarray, u: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
+                      v_cap_m_s: float) -> np.ndarray:
+        """A follower's command for its acceleration ``u``: the consensus module's exact
+        unicycle split ``cmd`` (:func:`uavbridge.models.consensus.accel_to_command`), as is."""
+        return cmd
+
+    @staticmethod
+    def command_setpoint(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
+                         vel_ned_m_s: np.ndarray | None = None,
+                         yaw_rad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity + yaw-rate setpoint whose tracking reproduces ``cmd`` exactly."""
+        return command_to_setpoint(view, cmd, kin)
 
 
 class Multicopter:
@@ -172,7 +213,9 @@ class Multicopter:
 
     @staticmethod
     def telemetry_view(state: np.ndarray, float32: bool = True) -> np.ndarray:
-        """(..., 4): x, y, heading = yaw, speed = |(vn, ve)|, as the telemetry carries them."""
+        """(..., 4): x, y, heading = the course (:func:`course_heading` of the velocity and
+        the yaw), speed = |(vn, ve)|, as the telemetry carries them: the view's
+        ``velocity_ned`` is the vehicle's velocity."""
         state = np.asarray(state, dtype=float)
         out = np.empty(state.shape[:-1] + (4,))
         vel = state[..., VN:VE + 1]
@@ -180,22 +223,76 @@ class Multicopter:
             f32 = np.float32
             out[..., X] = state[..., X].astype(f32)
             out[..., Y] = state[..., Y].astype(f32)
-            out[..., HEADING] = np.mod(wrap_pi(state[..., HEADING]).astype(f32).astype(float), TWO_PI)
+            yaw = np.mod(wrap_pi(state[..., HEADING]).astype(f32).astype(float), TWO_PI)
             vel = vel.astype(f32).astype(float)
         else:
-            out[..., :3] = state[..., :3]
+            out[..., :2] = state[..., :2]
+            yaw = state[..., HEADING]
+        out[..., HEADING] = course_heading(yaw, vel)
         out[..., SPEED] = np.hypot(vel[..., 0], vel[..., 1])
         return out
 
+    # -- onboard (CHOICE, docs/models.md "Airframes"): the command is the NED acceleration --
+    @staticmethod
+    def velocity_command(view: np.ndarray, v_des: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+        """[a_n, a_e] toward a desired NED velocity: e = clip_norm(v_des, v_max) − v,
+        a = e/Δt (reach it this step when the envelope allows) with |a| ≤ a_max and
+        |a| ≤ jΔt (√(1/4 + 2|e|/(jΔt²)) − 1/2), j = j_max: the most a vehicle that sheds
+        jΔt of acceleration per step can fly and still be back at 0 when the error closes,
+        a²/(2j) + aΔt/2 ≤ |e| (no overshoot)."""
+        mc = kin.multicopter
+        err = clip_norm(np.asarray(v_des, dtype=float), mc.v_max_m_s) - kin_mod.velocity_ned(view)
+        step_j = mc.jerk_max_m_s3 * kin.dt_s
+        ramp = step_j * (np.sqrt(0.25 + 2.0 * np.linalg.norm(err, axis=-1) / (step_j * kin.dt_s)) - 0.5)
+        return clip_norm(err / kin.dt_s, np.minimum(mc.acc_max_m_s2, ramp))
 
-def lead_setpoint(vel_next: np.ndarray, vel_now: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
-    """Onboard (CHOICE, docs/models.md "Airframes"): the velocity setpoint (..., 2) under which
-    a multicopter's first-order velocity loop (τ) starts with the acceleration the unicycle
-    command asks for, (vel_next − vel_now)/Δt: vel_now + (vel_next − vel_now)·τ/Δt. Without
-    it the vehicle gets Δt/τ (0.18) of every commanded acceleration. ``vel_now``: the
-    telemetry's velocity (LOCAL_POSITION_NED vx, vy)."""
-    vel_now = np.asarray(vel_now, dtype=float)
-    return vel_now + (np.asarray(vel_next, dtype=float) - vel_now) * (kin.multicopter.tau_s / kin.dt_s)
+    @staticmethod
+    def hold_command(view: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+        """The command of a hold: toward zero velocity (:meth:`velocity_command`)."""
+        return Multicopter.velocity_command(view, np.zeros(np.shape(view)[:-1] + (2,)), kin)
+
+    @staticmethod
+    def accel_command(view: np.ndarray, u: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
+                      v_cap_m_s: float) -> np.ndarray:
+        """A follower's acceleration ``u`` itself, within a_max, never speeding up past
+        ``v_cap_m_s`` (the unicycle split ``cmd`` is not needed: the vehicle is holonomic)."""
+        v = kin_mod.velocity_ned(view)
+        a = clip_norm(np.asarray(u, dtype=float), kin.multicopter.acc_max_m_s2)
+        v_next = clip_norm(v + a * kin.dt_s, np.maximum(v_cap_m_s, np.linalg.norm(v, axis=-1)))
+        return (v_next - v) / kin.dt_s
+
+    @staticmethod
+    def command_setpoint(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
+                         vel_ned_m_s: np.ndarray | None = None,
+                         yaw_rad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity setpoint under which the first-order velocity loop (τ) flies the
+        commanded acceleration: v + a·τ (its error over τ is a; within a_max the inner
+        loop's jerk cap never binds), v the telemetry's velocity ``vel_ned_m_s`` (None: the
+        view's). Yaw rate: the yaw ``yaw_rad`` (ATTITUDE) servoed onto the next velocity's
+        direction with k_ψ, within the yaw-rate limit (0 without a yaw or a velocity)."""
+        mc = kin.multicopter
+        v = kin_mod.velocity_ned(view) if vel_ned_m_s is None else np.asarray(vel_ned_m_s, dtype=float)
+        a = clip_norm(np.asarray(cmd, dtype=float)[..., :2], mc.acc_max_m_s2)
+        v_next = v + a * kin.dt_s
+        if yaw_rad is None:
+            rate = np.zeros(v.shape[:-1])
+        else:
+            moving = np.linalg.norm(v_next, axis=-1) > 1e-6
+            course = np.arctan2(v_next[..., 1], v_next[..., 0])
+            rate = np.where(moving, kin.k_heading * wrap_pi(course - np.asarray(yaw_rad, dtype=float)), 0.0)
+            rate = np.clip(rate, -mc.yaw_rate_max_rad_s, mc.yaw_rate_max_rad_s)
+        return v + a * mc.tau_s, rate
+
+
+def course_heading(yaw_rad: np.ndarray, vel_ned_m_s: np.ndarray) -> np.ndarray:
+    """A multicopter's onboard heading (CHOICE): the course over ground atan2(ve, vn) in
+    [0, 2π) where it moves, the yaw where it is at rest. The controllers (the policy's
+    observation, the follower law, the safety filter, what the others hear) read a
+    vehicle's velocity as its speed along its heading; for a holonomic vehicle that is the
+    course, not the yaw."""
+    vel = np.asarray(vel_ned_m_s, dtype=float)
+    moving = (vel[..., 0] != 0.0) | (vel[..., 1] != 0.0)
+    return np.where(moving, np.mod(np.arctan2(vel[..., 1], vel[..., 0]), TWO_PI), np.asarray(yaw_rad, dtype=float))
 
 
 _MODELS = {UNICYCLE: Unicycle, MULTICOPTER: Multicopter}
@@ -206,4 +303,4 @@ def airframe_of(kin: KinematicsConfig) -> type[Unicycle] | type[Multicopter]:
     return _MODELS[kin.airframe]
 
 
-__all__ = ["Unicycle", "Multicopter", "airframe_of", "clip_norm", "lead_setpoint", "VN", "VE", "AN", "AE"]
+__all__ = ["Unicycle", "Multicopter", "airframe_of", "clip_norm", "course_heading", "VN", "VE", "AN", "AE"]

@@ -38,22 +38,39 @@ from __future__ import annotations
 
 import numpy as np
 
-from uavbridge.config import KinematicsConfig, SafetyConfig
-from uavbridge.models.kinematics import HEADING, SPEED, clip_command
+from uavbridge.config import MULTICOPTER, KinematicsConfig, SafetyConfig, SensorConfig
+from uavbridge.models.airframe import clip_norm
+from uavbridge.models.kinematics import HEADING, SPEED, clip_command, velocity_ned
+
+
+def _braking(kin: KinematicsConfig) -> tuple[float, float, float]:
+    """(T, a, s0): the stopping path is s(v) = v·T + v²/(2a) + s0 (s0 for v > 0 only) for
+    ``kin``'s airframe. The unicycle: T = Δt, a = a_max, s0 = 0 (eq 3 brakes at once). A
+    multicopter (CHOICE): its acceleration is jerk-limited (j), so full braking along the
+    velocity starts after the ramp from whatever acceleration it flies, at worst full
+    acceleration a toward the hazard: t_r = 2a/j, T = Δt + t_r, and the speed it gains and
+    sheds again on the ramp adds s0 = (2/3) a³/j²."""
+    if kin.airframe == MULTICOPTER:
+        mc = kin.multicopter
+        a, j = mc.acc_max_m_s2, mc.jerk_max_m_s3
+        return kin.dt_s + 2.0 * a / j, a, 2.0 * a ** 3 / (3.0 * j * j)
+    return kin.dt_s, kin.a_max_m_s2, 0.0
 
 
 def stopping_distance(v_m_s: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
-    """s(v) = v·Δt + v²/(2 a_max): the distance a vehicle flying v this step covers until it
-    stops, braking at a_max from the next step on (an upper bound of eq 3's discrete stop)."""
+    """s(v) = v·T + v²/(2 a) + s0: the distance a vehicle flying v this step covers until it
+    stops, braking at a from the next step on (the unicycle: T = Δt, a = a_max, s0 = 0, an
+    upper bound of eq 3's discrete stop; a multicopter adds its jerk ramp, :func:`_braking`)."""
+    t, a, s0 = _braking(kin)
     v = np.maximum(np.asarray(v_m_s, float), 0.0)
-    return v * kin.dt_s + v * v / (2.0 * kin.a_max_m_s2)
+    return v * t + v * v / (2.0 * a) + np.where(v > 0.0, s0, 0.0)
 
 
 def speed_for_distance(s_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
-    """The largest v with s(v) ≤ s_m (0 for s_m ≤ 0): inverse of :func:`stopping_distance`."""
-    a, dt = kin.a_max_m_s2, kin.dt_s
-    s = np.maximum(np.asarray(s_m, float), 0.0)
-    return a * (np.sqrt(dt * dt + 2.0 * s / a) - dt)
+    """The largest v with s(v) ≤ s_m (0 for s_m ≤ s0): inverse of :func:`stopping_distance`."""
+    t, a, s0 = _braking(kin)
+    s = np.maximum(np.asarray(s_m, float) - s0, 0.0)
+    return a * (np.sqrt(t * t + 2.0 * s / a) - t)
 
 
 def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray | None,
@@ -122,6 +139,8 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, p_o, v_o, o_mask, sf, kin)
     if mask.shape[-1] == 0 or not mask.any():
         return cmd
+    if kin.airframe == MULTICOPTER:
+        return _holonomic_filter(state, cmd, kin, sf, dirs, budgets, widen, mask, turns)
     nominal = clip_command(cmd, kin)
     v = state[..., SPEED]
     psi = state[..., HEADING]
@@ -156,4 +175,73 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     return np.where(keep[..., None], cmd, out)
 
 
-__all__ = ["stopping_distance", "speed_for_distance", "safety_filter"]
+def fence_points(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, arena_min_m: np.ndarray,
+                 arena_max_m: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A leader's obstacle points (..., K, 2) + mask with its geofence's four walls
+    appended (..., K + 4): the nearest point of each wall, relative to ``pos_m`` (..., 2),
+    where it is within the sensor's range (the leader knows its fence, docs/models.md
+    "Geofence"; a clipped leader is out of bounds, so a wall is a hazard like a surface)."""
+    pos = np.asarray(pos_m, float)
+    lo = np.broadcast_to(np.asarray(arena_min_m, float), pos.shape) - pos  # (..., 2) to the S / W walls
+    hi = np.broadcast_to(np.asarray(arena_max_m, float), pos.shape) - pos  # to the N / E walls
+    z = np.zeros(pos.shape[:-1])
+    walls = np.stack([np.stack([lo[..., 0], z], -1), np.stack([hi[..., 0], z], -1),
+                      np.stack([z, lo[..., 1]], -1), np.stack([z, hi[..., 1]], -1)], axis=-2)
+    near = np.linalg.norm(walls, axis=-1) <= sensor.range_m
+    return np.concatenate([rel_m, walls], axis=-2), np.concatenate([np.asarray(mask, bool), near], axis=-1)
+
+
+def _holonomic_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
+                      dirs: np.ndarray, budgets: np.ndarray, widen: np.ndarray, mask: np.ndarray,
+                      turns: bool) -> np.ndarray:
+    """The barrier for a multicopter, whose command is its NED acceleration [a_n, a_e]
+    (CHOICE, docs/models.md "Safety filter"): the candidate next velocity v' = v + a·Δt must
+    keep h = b − s(|v'|)·c(v̂') ≥ 0, the stopping path along v' (a holonomic vehicle brakes
+    in a straight line along its velocity). Kept bit for bit when the nominal v' does;
+    otherwise the feasible candidate nearest the nominal v': the nominal direction at the
+    safe speed (when reachable within a_max·Δt), braking along the velocity, and (with
+    ``turns``) ``2 × turn_candidates`` full-acceleration changes around the disc of
+    reachable velocities; none feasible: the one with the most slack."""
+    mc = kin.multicopter
+    dt = kin.dt_s
+    reach = mc.acc_max_m_s2 * dt
+    v = velocity_ned(state)
+    v_nom = clip_norm(v + clip_norm(cmd, mc.acc_max_m_s2) * dt, mc.v_max_m_s)
+
+    def v_safe(vel: np.ndarray, rows) -> np.ndarray:
+        """(n, C) speed bound along each candidate velocity (..., C, 2) of the rows."""
+        psi = np.arctan2(vel[..., 1], vel[..., 0])
+        return _safe_speed(psi, dirs[rows], budgets[rows], widen[rows], mask[rows], kin)
+
+    lead = v.shape[:-1]
+    every = (slice(None),) * len(lead)
+    bound0 = v_safe(v_nom[..., None, :], every)[..., 0]
+    speed0 = np.linalg.norm(v_nom, axis=-1)
+    bad = speed0 > bound0
+    if not bad.any():
+        return cmd
+    vb, nb, b0 = v[bad], v_nom[bad], bound0[bad]  # (n, 2)
+    n = vb.shape[0]
+    d_nom = nb / np.maximum(speed0[bad], 1e-12)[:, None]
+    scaled = d_nom * np.minimum(speed0[bad], b0)[:, None]
+    brake = vb - clip_norm(vb, reach)
+    cands = [scaled[:, None], brake[:, None]]
+    if turns:
+        phi = np.linspace(0.0, 2.0 * np.pi, 2 * sf.turn_candidates, endpoint=False)
+        ring = np.stack([np.cos(phi), np.sin(phi)], axis=-1) * reach
+        cands.append(clip_norm(vb[:, None, :] + ring[None], mc.v_max_m_s))
+    cand = np.concatenate(cands, axis=1)  # (n, C, 2)
+    sp = np.linalg.norm(cand, axis=-1)
+    bound = v_safe(cand, bad)
+    reachable = np.linalg.norm(cand - vb[:, None, :], axis=-1) <= reach * (1.0 + 1e-9)
+    ok = (sp <= bound) & reachable
+    near = np.where(ok, np.linalg.norm(cand - nb[:, None, :], axis=-1), np.inf)
+    slack = np.where(reachable, bound - sp, -np.inf)
+    pick = np.where(ok.any(axis=-1), np.argmin(near, axis=-1), np.argmax(slack, axis=-1))
+    chosen = cand[np.arange(n), pick]
+    out = np.array(cmd, dtype=float, copy=True)
+    out[bad] = clip_norm((chosen - vb) / dt, mc.acc_max_m_s2)
+    return out
+
+
+__all__ = ["stopping_distance", "speed_for_distance", "safety_filter", "fence_points"]

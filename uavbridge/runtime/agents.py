@@ -303,7 +303,7 @@ class Agent:
     def _publish(self, tel: Any, clearance_m: float) -> None:
         if self.pub is None:
             return
-        state = state_from_telemetry(tel)
+        state = state_from_telemetry(tel, self.cfg.kin)
         vel = velocity_ned(state)
         flags = self.flags
         if tel.armed:
@@ -338,7 +338,7 @@ class Agent:
         if in_offboard is None:
             return
         step.steps = int(round((self.now_ms - self.k0_ms) / (self.cfg.kin.dt_s * 1000)))
-        step.state = state_from_telemetry(tel)
+        step.state = state_from_telemetry(tel, self.cfg.kin)
         if await self._flight_over(step, in_offboard):
             return
         if self.ac.lockstep:
@@ -457,8 +457,9 @@ class Agent:
         return True
 
     def _decide(self, step: _Step) -> None:
-        # a multicopter's setpoint is made from the telemetry's velocity (step.crossing)
-        kw = {"vel_ned": step.tel.vel_ned_m_s} if self.cfg.kin.airframe == MULTICOPTER else {}
+        # a multicopter's setpoint is made from the telemetry's velocity and yaw (step.crossing)
+        kw = ({"vel_ned": step.tel.vel_ned_m_s, "yaw_rad": step.tel.heading_rad}
+              if self.cfg.kin.airframe == MULTICOPTER else {})
         step.dec = (hold_decision(step.state, self.cfg) if step.holding
                     else self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw))
 

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 
 from uavbridge import step as S
-from uavbridge.config import Config, ConsensusConfig
+from uavbridge.config import MULTICOPTER, Config, ConsensusConfig, KinematicsConfig
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
-from uavbridge.models.control import setpoint_to_command
+from uavbridge.models.airframe import course_heading
 from uavbridge.models.world import empty_world, out_of_bounds
 from uavbridge.scenario import Scenario
 
@@ -63,9 +63,15 @@ class Decision:
     gains: tuple[float, float, float] = (math.nan, math.nan, math.nan)  # k_att, k_rep, θ
 
 
-def state_from_telemetry(tel: Any) -> np.ndarray:
-    """(4,) unicycle state [north_m, east_m, heading_rad, speed_m_s] from a Telemetry."""
-    return np.array([tel.pos_ned_m[0], tel.pos_ned_m[1], tel.heading_rad, tel.speed_m_s], float)
+def state_from_telemetry(tel: Any, kin: KinematicsConfig | None = None) -> np.ndarray:
+    """(4,) onboard state [north_m, east_m, heading_rad, speed_m_s] from a Telemetry, as
+    :func:`uavbridge.step.telemetry_view` builds it for ``kin``'s airframe (None: the
+    unicycle's heading = yaw; a multicopter's is its course,
+    :func:`uavbridge.models.airframe.course_heading`)."""
+    heading = tel.heading_rad
+    if kin is not None and kin.airframe == MULTICOPTER:
+        heading = float(course_heading(heading, np.asarray(tel.vel_ned_m_s, float)))
+    return np.array([tel.pos_ned_m[0], tel.pos_ned_m[1], heading, tel.speed_m_s], float)
 
 
 class ScanLayoutError(ValueError):
@@ -133,10 +139,12 @@ class LeaderCore:
         controller.reset(1)
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
-               others: Heard | None = None, vel_ned: tuple[float, float] | None = None) -> Decision:
+               others: Heard | None = None, vel_ned: tuple[float, float] | None = None,
+               yaw_rad: float | None = None) -> Decision:
         """``heard``: fresh neighbour estimates; ``others`` (default ``heard``): every vehicle
         to keep clear of, stale ones included at their last prediction; ``vel_ned``: the
-        telemetry's velocity (a multicopter's setpoint, :func:`uavbridge.step.crossing`)."""
+        telemetry's velocity and ``yaw_rad`` its ATTITUDE yaw (a multicopter's setpoint,
+        :func:`uavbridge.step.crossing`)."""
         cfg = self.cfg
         st = state[None, :]
         rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
@@ -147,7 +155,8 @@ class LeaderCore:
             o = (p_o[None], v_o[None], o_mask[None])
         cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc,
                                    self._followers(heard))
-        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float))
+        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
+                                   yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])), g)
@@ -177,7 +186,7 @@ class FollowerCore:
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
-               vel_ned: tuple[float, float] | None = None) -> Decision:
+               vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
         """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
         ``heard``): every vehicle to keep clear of (separation only); ``vel_ned``: as the
         leader's."""
@@ -196,15 +205,17 @@ class FollowerCore:
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
                                  rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety)
-        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float))
+        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
+                                   yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])))
 
 
 def hold_decision(state: np.ndarray, cfg: Config) -> Decision:
     """Zero velocity, zero yaw rate (a follower with no usable leader state), and the
-    command the vehicle flies for it (``setpoint_to_command``: brake, keep heading)."""
-    cmd = setpoint_to_command(state[None, :], np.zeros((1, 2)), cfg.kin, np.zeros(1))  # onboard: [a_c, ω_c]
+    command the vehicle flies for it (:func:`uavbridge.step.hold_command`: brake; the
+    unicycle keeps its heading)."""
+    cmd = S.hold_command(state[None, :], cfg.kin)  # onboard: the airframe's command
     return Decision((0.0, 0.0), 0.0, (float(cmd[0, 0]), float(cmd[0, 1])))
 
 

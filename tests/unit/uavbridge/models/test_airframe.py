@@ -141,7 +141,9 @@ def test_step_pipeline_flies_the_configured_airframe_and_stills_grounded_rows():
                           km.step(u, ucmd[None], KIN, world.arena_min_m[:, None], world.arena_max_m[:, None]))
 
 
-def test_telemetry_view_reports_the_true_velocity_and_yaw():
+def test_telemetry_view_reports_the_true_velocity_with_the_course_as_heading():
+    """A multicopter's onboard heading is its course (airframe.course_heading): the view's
+    velocity along it is the vehicle's velocity, whatever the yaw; at rest it is the yaw."""
     st = Multicopter.spawn(np.array([10.0, 20.0, 3.5, 0.0]))
     st[VN:VE + 1] = (0.1, -3.0)  # flying west-ish while yawed south
     st[3] = math.hypot(0.1, -3.0)
@@ -149,43 +151,111 @@ def test_telemetry_view_reports_the_true_velocity_and_yaw():
     for f32 in (True, False):
         view = S.telemetry_view(st, f32, MC)
         assert view.shape == (4,)
-        assert view[2] == pytest.approx(3.5, abs=1e-6)
+        assert view[2] == pytest.approx(math.atan2(-3.0, 0.1) + 2 * math.pi, abs=1e-6)
         assert view[3] == pytest.approx(math.hypot(0.1, -3.0), abs=1e-6)
+        assert km.velocity_ned(view) == pytest.approx([0.1, -3.0], abs=1e-6)
+    rest = Multicopter.spawn(np.array([10.0, 20.0, 3.5, 0.0]))
+    assert S.telemetry_view(rest, False, MC)[2] == 3.5
     assert np.array_equal(S.telemetry_view(st[:4], True), S.telemetry_view(st[:4], True, KIN))
     assert Multicopter.yaw_rate(np.array([0.0, 0.0, 7.0]), MC) == MC.multicopter.yaw_rate_max_rad_s
 
 
-def test_a_multicopter_is_sent_the_setpoint_that_starts_the_commanded_acceleration():
-    """step.crossing for a multicopter: lead_setpoint makes the velocity loop's first
-    acceleration (v_sp - v)/τ equal the command's (v_next - v)/Δt; the unicycle's crossing
+def test_the_agents_rebuild_the_simulators_view_from_telemetry():
+    """runtime.cores.state_from_telemetry builds the view step.telemetry_view gives the
+    offline controllers, bit for bit (float32 fields), for both airframes."""
+    from types import SimpleNamespace
+
+    from uavbridge.runtime.cores import state_from_telemetry
+
+    st = Multicopter.spawn(np.array([10.0, 20.0, 3.5, 0.0]))
+    st[VN:VE + 1] = (0.1, -3.0)
+    st[3] = math.hypot(0.1, -3.0)
+    f = lambda x: float(np.float32(x))  # noqa: E731
+    tel = SimpleNamespace(pos_ned_m=(f(st[0]), f(st[1])), vel_ned_m_s=(f(st[VN]), f(st[VE])),
+                          heading_rad=math.fmod(f(km.wrap_pi(st[2])) + 2 * math.pi, 2 * math.pi),
+                          speed_m_s=math.hypot(f(st[VN]), f(st[VE])))
+    assert np.array_equal(state_from_telemetry(tel, MC), S.telemetry_view(st, True, MC))
+    assert state_from_telemetry(tel)[2] == tel.heading_rad  # the unicycle's heading is the yaw
+
+
+def test_a_multicopter_flies_its_commanded_acceleration_and_faces_its_course():
+    """step.crossing for a multicopter: the command is its NED acceleration a, sent as
+    v + a·τ, so its velocity loop's acceleration is a (already flying it: no jerk ramp);
+    the yaw rate servoes the yaw onto the next velocity's direction. The unicycle's crossing
     is command_to_setpoint's, untouched."""
-    from uavbridge.models.airframe import lead_setpoint
     from uavbridge.models.control import command_to_setpoint
 
     view = np.array([[0.0, 0.0, 0.3, 5.0]])
-    cmd = np.array([[4.0, 0.5]])  # a_c 4 m/s^2, turning
-    v_next, _ = command_to_setpoint(view, cmd, KIN)
-    assert np.array_equal(S.crossing(view, cmd, KIN, False)[0], v_next)
-    measured = np.array([[4.0, 2.0]])  # the telemetry's velocity, not along the heading
-    vel, rate = S.crossing(view, cmd, MC, False, measured)
-    assert np.allclose((vel - measured) / MC.multicopter.tau_s, (v_next - measured) / KIN.dt_s)
-    assert np.array_equal(vel, lead_setpoint(v_next, measured, MC))
-    assert rate == pytest.approx(0.5)
-    # without a measured velocity the view's (speed along the heading) is used
-    assert np.allclose(S.crossing(view, cmd, MC, False)[0], lead_setpoint(v_next, km.velocity_ned(view), MC))
-    # flown: after one step the multicopter has the command's acceleration (within its limits)
-    st = Multicopter.spawn(np.array([0.0, 0.0, 0.3, 0.0]))
+    ucmd = np.array([[4.0, 0.5]])  # a_c 4 m/s^2, turning
+    assert np.array_equal(S.crossing(view, ucmd, KIN, False)[0], command_to_setpoint(view, ucmd, KIN)[0])
+    measured = np.array([[4.0, 2.0]])  # the telemetry's velocity
+    acc = np.array([[3.0, -4.0]])
+    yaw = np.array([1.0])
+    vel, rate = S.crossing(view, acc, MC, False, measured, yaw)
+    assert np.allclose(vel, measured + acc * MC.multicopter.tau_s)
+    course = math.atan2(2.0 - 0.4, 4.0 + 0.3)
+    assert rate[0] == pytest.approx(float(np.clip(KIN.k_heading * (course - 1.0), -2.0, 2.0)))
+    assert S.crossing(view, acc, MC, False, measured)[1][0] == 0.0  # no yaw known: hold it
+    st = Multicopter.spawn(np.array([0.0, 0.0, 1.0, 0.0]))
     st[VN:VE + 1] = measured[0]
     st[3] = np.linalg.norm(measured)
-    st[AN:AE + 1] = (v_next[0] - measured[0]) / KIN.dt_s  # already accelerating: no jerk ramp
+    st[AN:AE + 1] = acc[0]
     nxt = Multicopter.step(st, Multicopter.inner_loop(st, vel[0], rate[0], MC), MC, LO, HI)
-    want = clip_norm_ref((v_next[0] - measured[0]) / KIN.dt_s, MC.multicopter.acc_max_m_s2)
-    assert nxt[AN:AE + 1] == pytest.approx(want, abs=1e-9)
+    assert nxt[AN:AE + 1] == pytest.approx(acc[0], abs=1e-9)
+    assert nxt[VN:VE + 1] == pytest.approx(measured[0] + acc[0] * KIN.dt_s, abs=1e-9)
 
 
-def clip_norm_ref(vec, limit):
-    n = float(np.linalg.norm(vec))
-    return vec if n <= limit else vec * (limit / n)
+def _fly_commands(state, kin, command, steps):
+    """Fly ``command(view) -> cmd`` through the onboard pipeline (view, crossing) and the
+    vehicle side (inner loop, kinematics) for ``steps``; the states (T, W)."""
+    frame = airframe_of(kin)
+    out = []
+    for _ in range(steps):
+        view = S.telemetry_view(state[None], False, kin)
+        vel, rate = S.crossing(view, command(view), kin, False, frame.velocity_ned(state[None]), state[None, 2])
+        state = frame.step(state[None], frame.inner_loop(state[None], vel, rate, kin), kin, LO, HI)[0]
+        out.append(state)
+    return np.array(out)
+
+
+def test_a_multicopter_reaches_a_desired_velocity_without_overshoot_and_holds():
+    """The leader's realisation (velocity_command): from rest to 20 m/s east-north-east
+    within the envelope, no overshoot beyond 1 %, then reversing, then the hold to rest."""
+    mc = MC.multicopter
+    target = 20.0 * np.array([math.cos(1.2), math.sin(1.2)])
+    frame = airframe_of(MC)
+    path = _fly_commands(Multicopter.spawn(np.array([0.0, 0.0, 0.0, 0.0])), MC,
+                         lambda v: frame.velocity_command(v, target[None], MC), 60)
+    vel = path[:, VN:VE + 1]
+    assert np.linalg.norm(vel[-1] - target) < 0.05
+    assert np.max(np.linalg.norm(vel, axis=-1)) <= 20.0 * 1.01
+    assert np.all(np.linalg.norm(path[:, AN:AE + 1], axis=-1) <= mc.acc_max_m_s2 + 1e-9)
+    # it got there (within 1 %) sooner than with v_des sent as the setpoint (the bare loop, τ)
+    bare = _fly(Multicopter, MC, Multicopter.spawn(np.array([0.0, 0.0, 0.0, 0.0])), [(target, 0.0, 60)])
+
+    def arrival(p):
+        return int(np.argmax(np.linalg.norm(p[:, VN:VE + 1] - target, axis=-1) < 0.2))
+
+    assert arrival(path) + 5 <= arrival(bare)
+    back = _fly_commands(path[-1], MC, lambda v: frame.velocity_command(v, -target[None], MC), 80)
+    assert np.linalg.norm(back[-1, VN:VE + 1] + target) < 0.05
+    rest = _fly_commands(back[-1], MC, lambda v: S.hold_command(v, MC), 60)
+    assert rest[-1, 3] < 0.01
+    # and the yaw followed the course (it faces where it flies)
+    assert abs(km.wrap_pi(back[-1, 2] - math.atan2(-target[1], -target[0]))) < 0.01
+
+
+def test_a_multicopter_follower_flies_its_acceleration_within_its_caps():
+    """accel_command: the follower law's u itself (norm-limited to a_max), never past the
+    follower speed cap; the unicycle keeps the consensus module's split as is."""
+    view = np.array([[0.0, 0.0, 0.0, 10.0], [0.0, 0.0, 0.0, 24.9]])
+    u = np.array([[3.0, -4.0], [30.0, 0.0]])
+    ucmd = np.array([[1.0, 2.0], [3.0, 4.0]])
+    assert Unicycle.accel_command(view, u, ucmd, KIN, 25.0) is ucmd
+    a = Multicopter.accel_command(view, u, ucmd, MC, 25.0)
+    assert a[0] == pytest.approx([3.0, -4.0])
+    assert np.linalg.norm(km.velocity_ned(view[1]) + a[1] * KIN.dt_s) == pytest.approx(25.0)
+    assert np.all(np.linalg.norm(a, axis=-1) <= MC.multicopter.acc_max_m_s2 + 1e-9)
 
 
 def test_offline_simulator_and_sitl_physics_fly_the_multicopter_alike():
