@@ -273,7 +273,8 @@ class SafetyConfig:
     #: (the arena walls) whatever ``leader_obstacles`` says: braking along its velocity is a
     #: holonomic vehicle's exact stopping path, the turns of the policy's field assume the
     #: unicycle's (v·Ω_max = 40 m/s² sideways at 20 m/s, against its a_max 10), and without it
-    #: the shipped policy flew it into obstacles and out of bounds (docs/models.md "Airframes").
+    #: the shipped policy flew it into obstacles and out of bounds (validation 200 alone: 87.0 %
+    #: -> 95.0 %; docs/models.md "Airframes", "Safety filter").
     leader_obstacles_multicopter: bool = True
     #: CHOICE: with the filter on, the leader's field drops its separation term
     #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it

@@ -32,6 +32,11 @@ feasible it takes the one with the most slack and brakes at a_max. A vehicle who
 ignores obstacles (the leader, by default) is never turned, only braked. The output is always
 within |a_c| ≤ a_max, |ω_c| ≤ Ω_max / K_ω and v' ≤ v_max; a command the filter does not
 need to touch is returned bit for bit.
+
+A multicopter (``kin.airframe``) commands its NED acceleration [a_n, a_e] instead; its
+barrier is the same on the stopping path along its next velocity v' = v + a·Δt, whose length
+adds the jerk ramp to full braking (:func:`_braking`), and the safe command is searched among
+next velocities within a_max·Δt of v (:func:`_holonomic_filter`).
 """
 
 from __future__ import annotations

@@ -114,19 +114,24 @@ def test_limits_always_respected(seed):
 
 
 def test_changes_nothing_far_from_everything():
+    """Returned bit for bit: obstacle points at the sensor's edge for a slow vehicle (its
+    stopping path stays short of them), vehicles far away flying at it."""
     rng = np.random.default_rng(0)
     b = 32
+    rel = rng.uniform(-1, 1, (b, 5, 2))
+    rel = 59.0 * rel / np.linalg.norm(rel, axis=-1, keepdims=True)
+    slow = S.telemetry_view(np.array([_vehicle((0.0, 0.0), (1.0, 0.0))] * b), False, MC)
+    cmd = rng.uniform(-1.0, 1.0, (b, 2))
+    assert np.array_equal(safety_filter(slow, cmd, MC, SF, rel, np.ones((b, 5), bool)), cmd)
     state = np.array([_vehicle(p, v) for p, v in zip(rng.uniform(-10, 10, (b, 2)), rng.uniform(-20, 20, (b, 2)))])
     view = S.telemetry_view(state, False, MC)
     cmd = rng.uniform(-12.0, 12.0, (b, 2))
-    rel = rng.uniform(-1, 1, (b, 5, 2))
-    rel = 59.0 * rel / np.linalg.norm(rel, axis=-1, keepdims=True)  # range's edge: beyond a 20 m/s stop? no:
-    slow = S.telemetry_view(np.array([_vehicle((0.0, 0.0), (1.0, 0.0))] * b), False, MC)
-    assert np.array_equal(safety_filter(slow, np.clip(cmd, -1, 1), MC, SF, rel, np.ones((b, 5), bool)),
-                          np.clip(cmd, -1, 1))
     far = view[:, None, :2] + np.array([[[400.0, 0.0], [0.0, -400.0]]])
     v_far = -np.sign(far - view[:, None, :2]) * 25.0
     assert np.array_equal(safety_filter(view, cmd, MC, SF, None, None, far, v_far, np.ones((b, 2), bool)), cmd)
+    # and a point in the way does change it (the test can fail)
+    ahead = kin_mod.velocity_ned(view)[:, None, :] * 0.3
+    assert not np.array_equal(safety_filter(view, cmd, MC, SF, ahead, np.ones((b, 1), bool)), cmd)
 
 
 def test_the_fence_is_a_hazard_of_the_leaders_filter():
