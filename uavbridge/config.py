@@ -201,7 +201,7 @@ class ConsensusConfig:
     #: CHOICE: followers' own obstacle repulsion, eq-19 form evaluated as an acceleration
     #: (m/s^2) on ρ̃ = ρ/ρ0_f: |u_avd| = k_rep_f (1/ρ̃ − 1)/ρ̃².
     k_rep_follower: float = 5.0
-    rho0_follower_m: float = 25.0
+    rho0_follower_m: float = 12.0  # 25 m made every gap under ~40 m a local minimum (docs/models.md)
     #: CHOICE: inter-vehicle separation, same form on disc-to-disc distance, m/s^2 and m.
     separation_range_m: float = 12.0
     k_sep: float = 8.0
@@ -233,6 +233,15 @@ class ConsensusConfig:
     #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off,
     #: the default for now: with pacing on (0.5 measured best offline) the fake-SITL flight
     #: of `several` drifts 27 steps from the offline one (529 vs 556), not yet explained.
+    #: CHOICE (eq 10 allows obstacle velocities; models/obstacle_motion.py): followers
+    #: estimate each perceived point's closing speed from successive scans and add it to
+    #: their look-ahead and damping. Match gate (m) and cap (m/s) of the estimate.
+    obstacle_motion: bool = True
+    obstacle_gate_m: float = 3.0
+    obstacle_closing_cap_m_s: float = 10.0
+    #: look-ahead (s) on a mover's own closing speed: a vehicle must be out of its way, not
+    #: only stopped, before it arrives
+    obstacle_lookahead_s: float = 1.5
     pace_error_lo_m: float = 5.0
     pace_error_hi_m: float = 80.0
     pace_min: float = 1.0

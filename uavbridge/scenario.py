@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -29,7 +30,11 @@ from uavbridge.models.world import CIRCLE, SQUARE, World, surface_distance
 
 
 class ScenarioError(ValueError):
-    """A scenario file is malformed; the message is one line naming file and field."""
+    """A scenario file is malformed; the message is one line naming file and field (control
+    characters a file's keys or values carry are shown escaped, so it stays one line)."""
+
+    def __init__(self, msg: str) -> None:
+        super().__init__(re.sub(r"[\x00-\x1f\x7f]", lambda m: repr(m.group())[1:-1], str(msg)))
 
 
 @dataclass(frozen=True)

@@ -159,6 +159,7 @@ def run_episodes(
         slot_err = np.full(b, np.nan)
         fmask = np.ones(v, bool)
         fmask[lead] = False
+        obstacle_memory = S.ObstacleMotion()  # every follower's last scan (obstacle closing speeds)
 
     outcome = np.full(b, RUNNING)
     steps = np.zeros(b, int)
@@ -208,7 +209,7 @@ def run_episodes(
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
-                omask, cc, kin, cfg.safety)
+                omask, cc, kin, cfg.safety, S.obstacle_motion(obstacle_memory, view, rel, mask, cfg))
             cmd[:, followers] = cmd_f[:, followers]
         onboard_cmd = cmd
         if mavlink_float32 or not unicycle:

@@ -46,6 +46,7 @@ from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models.airframe import Unicycle, airframe_of
 from uavbridge.models.control import force_to_velocity, mavlink_setpoint
+from uavbridge.models.obstacle_motion import ObstacleMotion
 from uavbridge.models.safety import fence_points, safety_filter
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import perceive
@@ -126,15 +127,29 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
 def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off_nbr: np.ndarray, w_nbr: np.ndarray,
                      off_self: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, p_o: np.ndarray, v_o: np.ndarray,
                      o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
-                     safety: SafetyConfig | None = None) -> np.ndarray:
+                     safety: SafetyConfig | None = None, obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
-    the default :class:`SafetyConfig`)."""
+    the default :class:`SafetyConfig`). ``obs_closing_m_s`` (..., K): the obstacle points'
+    closing speeds of :func:`obstacle_motion` (None: taken as static)."""
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
-                                   cc, kin)
+                                   cc, kin, obs_closing_m_s)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     return safety_filter(view, cmd, kin, safety or SafetyConfig(), rel_m, mask, p_o, v_o, o_mask)
+
+
+def obstacle_motion(memory: ObstacleMotion, view: np.ndarray, rel_m: np.ndarray, mask: np.ndarray,
+                    cfg: Config) -> np.ndarray | None:
+    """The closing speeds (..., K) of a scan's perceived points (after :func:`perception`)
+    from the vehicles' own telemetry ``view`` (..., W) and the last scan ``memory`` holds
+    (:mod:`uavbridge.models.obstacle_motion`); None when ``cfg.consensus.obstacle_motion``
+    is off. Call it once per step, every step, in the step's order."""
+    cc = cfg.consensus
+    if not cc.obstacle_motion:
+        return None
+    return memory.update(rel_m, mask, view[..., :2], cfg.kin.dt_s, cc.obstacle_gate_m, cc.obstacle_closing_cap_m_s,
+                         math.radians(cfg.sensor.increment_deg) / 2)
 
 
 def hold_command(view: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
@@ -246,6 +261,6 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
     return np.linalg.norm(np.asarray(pos_m) - np.asarray(goal_m), axis=-1) <= np.asarray(goal_radius_m)
 
 
-__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "hold_command", "crossing",
+__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "obstacle_motion", "hold_command", "crossing",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

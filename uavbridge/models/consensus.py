@@ -78,17 +78,23 @@ def swarm_consensus(pos_m: np.ndarray, vel_m_s: np.ndarray, topo: Topology, cc: 
     return u
 
 
-def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None) -> np.ndarray:
+def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None,
+                   obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
     """A follower's own eq-19 repulsion from its perceived points, as m/s^2 (..., 2).
 
     With its velocity (..., 2), eq 19 is evaluated on the look-ahead distance
-    ρ − T·max(0, v·r̂) (cc.lookahead_s), never below 5 % of ρ."""
+    ρ − T·max(0, v·r̂) − T_o·c (cc.lookahead_s, cc.obstacle_lookahead_s), never below
+    5 % of ρ, with c (..., K) the
+    points' own closing speed (:mod:`uavbridge.models.obstacle_motion`; None: 0)."""
     rho = np.linalg.norm(rel_m, axis=-1)
     safe = np.where(rho > 1e-9, rho, 1.0)
     rho_eff = rho
     if vel_m_s is not None:
         closing = np.maximum(0.0, np.sum(vel_m_s[..., None, :] * rel_m, axis=-1) / safe)
-        rho_eff = np.maximum(rho - cc.lookahead_s * closing, 0.05 * rho)
+        ahead = cc.lookahead_s * closing
+        if obs_closing_m_s is not None:
+            ahead = ahead + cc.obstacle_lookahead_s * obs_closing_m_s
+        rho_eff = np.maximum(rho - ahead, 0.05 * rho)
     mag = repulsive_magnitude(rho_eff, cc.k_rep_follower, cc.rho0_follower_m, 0.02)
     mag = np.where(mask & (rho > 1e-9), mag, 0.0)
     return np.sum(mag[..., None] * (-rel_m / safe[..., None]), axis=-2)
@@ -167,22 +173,27 @@ def follower_control(
     rel_m: np.ndarray, mask: np.ndarray,
     p_o: np.ndarray, v_o: np.ndarray, o_mask: np.ndarray,
     cc: ConsensusConfig, kin: KinematicsConfig,
+    obs_closing_m_s: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A follower's whole control law: returns (u (..., 2) m/s^2, cmd (..., 2) [a_c, ω_c]).
 
     state_i (..., 4) own state; p_j/v_j/off_j (..., J, 2) + w_ij (..., J) its topology
     neighbours (leader: w = d_i, offset 0) and off_i (..., 2) its δ_i0; rel_m/mask (..., K)
-    its perceived obstacle points; p_o/v_o (..., L, 2) + o_mask every other vehicle heard.
+    its perceived obstacle points and obs_closing_m_s (..., K) their own closing speeds
+    (None: static); p_o/v_o (..., L, 2) + o_mask every other vehicle heard.
 
     u = clip(clip(eq 21, u_form_max) + F_avd + damping + separation + damping, u_max)
     """
     p_i = state_i[..., :2]
     v_i = np.stack([state_i[..., 3] * np.cos(state_i[..., 2]), state_i[..., 3] * np.sin(state_i[..., 2])], axis=-1)
     u_form = clip_norm(consensus_accel(p_i, v_i, off_i, p_j, v_j, off_j, w_ij, cc.k_p, cc.k_v), cc.u_form_max_m_s2)
-    u_avd = obstacle_accel(rel_m, mask, cc, v_i)
+    u_avd = obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s)
     u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
-    u_avd = u_avd + approach_damping(rel_m, mask, np.broadcast_to(v_i[..., None, :], rel_m.shape),
-                                     cc.rho0_follower_m, cc.k_damp_obstacle)
+    rel_v = np.broadcast_to(v_i[..., None, :], rel_m.shape)
+    if obs_closing_m_s is not None:  # a mover closing in adds its speed along the line of sight
+        rho = np.linalg.norm(rel_m, axis=-1, keepdims=True)
+        rel_v = rel_v + obs_closing_m_s[..., None] * rel_m / np.where(rho > 1e-9, rho, 1.0)
+    u_avd = u_avd + approach_damping(rel_m, mask, rel_v, cc.rho0_follower_m, cc.k_damp_obstacle)
     u_sep = separation_accel(p_i, p_o, o_mask, cc, kin, v_i[..., None, :] - v_o)
     rel_o = p_o - p_i[..., None, :]
     u_sep = u_sep + approach_damping(rel_o, o_mask, v_i[..., None, :] - v_o,

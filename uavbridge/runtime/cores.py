@@ -184,6 +184,7 @@ class FollowerCore:
         self.topo = cons.Topology.from_config(self.cc)
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
+        self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
                vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
@@ -203,8 +204,9 @@ class FollowerCore:
             off_j, w = topo.offsets_m[[self.row]], np.zeros(1)
         rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
+        closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety)
+                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing)
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),

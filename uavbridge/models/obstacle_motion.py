@@ -1,0 +1,71 @@
+"""Obstacle motion estimated on board from successive range scans (eq 10 lets a UAV observe
+obstacle velocities; our OBSTACLE_DISTANCE carries distances only).
+
+What a follower needs of a mover is how fast it closes in: the component of its velocity
+along the line of sight. For the nearest point of a convex obstacle the line of sight is the
+surface normal, so that point only slides along the surface as the vehicle moves and the
+range ρ changes by the motion along the normal alone:
+
+    r̂·v_obstacle = dρ/dt + r̂·v_vehicle
+
+Each perceived point (a run's nearest return) is matched to the nearest point of the last
+scan, both in the mission frame (own position + offset), within ``gate`` m; its closing
+speed is c = max(0, −(ρ − ρ' + r̂·(p − p'))/Δt) with ρ' the matched point's range from the
+last own position p' (the own displacement, not the velocity, so a vehicle accelerating
+inside the step adds no error); static obstacles give c ≈ 0, unmatched points 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: OBSTACLE_DISTANCE's resolution (distances in cm, floored)
+RANGE_RESOLUTION_M = 0.01
+
+
+def closing_speed(rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, prev_world_m: np.ndarray,
+                  prev_mask: np.ndarray, prev_pos_m: np.ndarray, dt_s: float, gate_m: float,
+                  cap_m_s: float, bearing_tol_rad: float = 0.0) -> np.ndarray:
+    """(..., K) closing speed (m/s, ≥ 0, ≤ ``cap_m_s``) of the perceived points rel_m
+    (..., K, 2) / mask (..., K) of vehicles at pos_m (..., 2), given the last scan's points
+    in the mission frame prev_world_m (..., K', 2) / prev_mask and the position then.
+    A point's bearing is known to ``bearing_tol_rad`` (half a sector), so the own motion's
+    share is uncertain by |p − p'|·sin(tol), and both ranges are floored to the cm: that
+    much is taken off as noise."""
+    world = pos_m[..., None, :] + rel_m
+    d = np.linalg.norm(world[..., :, None, :] - prev_world_m[..., None, :, :], axis=-1)  # (..., K, K')
+    d = np.where(prev_mask[..., None, :], d, np.inf)
+    j = np.argmin(d, axis=-1)
+    ok = mask & (np.take_along_axis(d, j[..., None], -1)[..., 0] <= gate_m)
+    prev_pt = np.take_along_axis(prev_world_m, j[..., None].repeat(2, -1), axis=-2)
+    rho = np.linalg.norm(rel_m, axis=-1)
+    rho_prev = np.linalg.norm(prev_pt - prev_pos_m[..., None, :], axis=-1)
+    r_hat = rel_m / np.where(rho > 1e-9, rho, 1.0)[..., None]
+    step = pos_m - prev_pos_m
+    own = np.sum(r_hat * step[..., None, :], axis=-1)
+    noise = np.linalg.norm(step, axis=-1)[..., None] * np.sin(bearing_tol_rad) + 2 * RANGE_RESOLUTION_M
+    c = -(rho - rho_prev + own) / dt_s - noise / dt_s
+    return np.where(ok, np.clip(c, 0.0, cap_m_s), 0.0)
+
+
+class ObstacleMotion:
+    """The memory of :func:`closing_speed`: the last scan's points (mission frame) and the
+    position they were seen from, for a batch of vehicles (..., K)."""
+
+    def __init__(self) -> None:
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def update(self, rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, dt_s: float, gate_m: float,
+               cap_m_s: float, bearing_tol_rad: float = 0.0) -> np.ndarray:
+        """This scan's closing speeds (zeros on the first scan, or when the shape changes),
+        then remember it."""
+        prev = self._prev
+        if prev is None or prev[0].shape != rel_m.shape:
+            c = np.zeros(mask.shape)
+        else:
+            c = closing_speed(rel_m, mask, pos_m, prev[0], prev[1], prev[2], dt_s, gate_m, cap_m_s, bearing_tol_rad)
+        self._prev = (pos_m[..., None, :] + rel_m, np.asarray(mask, bool).copy(), np.asarray(pos_m, float).copy())
+        return c
+
+
+__all__ = ["closing_speed", "ObstacleMotion"]
