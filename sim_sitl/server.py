@@ -39,8 +39,10 @@ attach/answer protocol, from power-on to disarm:
   liveness.
 * Detached (no longer waited for): on disarm (landed, disarm command, auto-disarm:
   ``blocked`` until armed again, so the answers of an agent that is about to leave do not
-  attach it again), on a crash or a reboot (``free``: an agent still answering attaches
-  again at once), and on the explicit :data:`MAV_CMD_LOCKSTEP` (``MAV_CMD_USER_1``)
+  attach it again), on a crash (``free``: an agent still answering attaches again at
+  once), on a reboot (``blocked``, as on disarm: the vehicle is disarmed on the ground and
+  its agent's last answers must not attach it again; otherwise the world waits the whole
+  watchdog for an agent that has left), and on the explicit :data:`MAV_CMD_LOCKSTEP` (``MAV_CMD_USER_1``)
   COMMAND_LONG, param1 0 = the agent is gone (``blocked``), 1 = an agent is coming for
   this vehicle (``expected``: the world waits for its first answer), sent by the flight's
   ground station (GCS link) when it sees an agent process exit or restarts one.
@@ -1024,7 +1026,9 @@ class SitlServer:
         self.frames.reboot(i, self.time_boot_ms)
         self.physics.stop(i)
         if self.attachment.get(sysid) == LOCK_ATTACHED:
-            self._set_attachment(sysid, LOCK_FREE, "rebooted")
+            # disarmed on the ground: blocked until armed again (as on disarm), so an answer
+            # its agent sends after the reboot does not attach it again
+            self._set_attachment(sysid, LOCK_BLOCKED, "rebooted")
         self._was_armed[sysid] = False
         for link in self.links[i] if i < len(self.links) else ():
             if link is not None:

@@ -159,3 +159,37 @@ def test_reboot_of_a_gated_vehicle_does_not_stall_lockstep():
     for _ in range(10):
         srv.step()
     assert srv.vehicles[1].system_status() == M.MAV_STATE_STANDBY  # 1 s of sim time later
+
+
+def test_answers_after_a_reboot_do_not_attach_the_vehicle_again():
+    """The agent of a rebooted vehicle may still answer the step of the reboot before it
+    sees the reboot and leaves (`fly --chaos reboot:...`): that answer must not attach the
+    vehicle again, or the world waits the whole watchdog (30 s) for an agent that has gone.
+    Armed again, it attaches on its next answer, as after a disarm."""
+    from mav_helpers import frame, offline_sitl
+    from uavbridge.mavlink import protocol as P
+
+    off = offline_sitl(2, clock="lockstep", state="offboard")
+    srv = off.srv
+
+    def answer(sysid: int) -> None:
+        off.feed(frame(M.MAVLink_set_position_target_local_ned_message(
+            srv.vehicle_ms(sysid), sysid, 1, M.MAV_FRAME_LOCAL_NED, P.TYPEMASK_VELOCITY_YAW_RATE,
+            0, 0, 0, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0.0)), sysid)
+
+    for sysid in (1, 2):
+        answer(sysid)
+    assert srv.attachment == {1: "attached", 2: "attached"}
+    off.steps(1)
+    srv.restart_vehicle(2)
+    answer(2)  # the agent's answer to this step, sent before it saw the reboot
+    assert srv.attachment[2] == "blocked" and srv.gated() == [1]
+    answer(1)
+    assert not srv._missing()  # the step is complete without vehicle 2
+    off.steps(12)  # booted
+    assert srv.vehicles[1].arm(True, False, srv.now_s) == M.MAV_RESULT_ACCEPTED
+    off.steps(1)
+    srv._update_attachment()  # (the physics loop's, after each step)
+    assert srv.attachment[2] == "free"
+    answer(2)
+    assert srv.attachment[2] == "attached" and 2 in srv.gated()
