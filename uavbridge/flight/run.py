@@ -85,7 +85,7 @@ async def _fly(plan: FlightPlan) -> dict:
                                  cfg.kin.airframe, plan.realistic_frames,
                                  None if plan.origin is None else f"{plan.origin.lat_deg},{plan.origin.lon_deg},"
                                                                   f"{plan.origin.alt_m}"),
-                    out_dir / "sitl.log"))
+                    out_dir / "sitl.log", ready_file=ports_file))
             if plan.processes:
                 swarm = flight.deployment = ProcessSwarm(flight)
                 wall = await swarm.fly(urls, sc_file)

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from uavbridge.mavlink.endpoints import PortPlan
@@ -39,16 +40,41 @@ def sitl_command(sc_spec: str, ports: PortPlan, lockstep: bool, speed: float, po
     return cmd + (["--lockstep", "--lockstep-expect", str(n)] if lockstep else [])
 
 
+#: the longest a SITL may take to bind its sockets (a whole loaded machine's worth; on an
+#: idle one it is up in about a second)
+SITL_START_TIMEOUT_S = 120.0
+
+
 @contextlib.asynccontextmanager
-async def sitl_process(cmd: list[str], log_path: Path):
+async def sitl_process(cmd: list[str], log_path: Path, ready_file: Path | None = None):
     """The SITL as a child process (stdout/stderr appended to ``log_path``); SIGTERM
-    (then SIGKILL) on the way out."""
+    (then SIGKILL) on the way out. ``ready_file``: the ``--ports-file`` it writes once its
+    sockets are bound; entering returns only then (see :func:`wait_until_up`)."""
+    if ready_file is not None:
+        ready_file.unlink(missing_ok=True)  # a previous flight's in the same folder
     with open(log_path, "ab") as errf:
         proc = await asyncio.create_subprocess_exec(*cmd, stdout=errf, stderr=errf, stdin=subprocess.DEVNULL)
         try:
+            if ready_file is not None:
+                await wait_until_up(proc, ready_file, log_path)
             yield proc
         finally:
             await terminate(proc)
+
+
+async def wait_until_up(proc: asyncio.subprocess.Process, ready_file: Path, log_path: Path,
+                        timeout_s: float = SITL_START_TIMEOUT_S) -> None:
+    """Until the SITL wrote ``ready_file`` (its sockets are bound), so that the agents'
+    own waits (a HEARTBEAT within 10 s) start when there is a vehicle to hear, however long
+    the start took on a loaded machine. RuntimeError when it exits first or is not up
+    within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not ready_file.exists():
+        if proc.returncode is not None:
+            raise RuntimeError(f"the SITL exited (status {proc.returncode}) before it was up; see {log_path}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the SITL was not up within {timeout_s:.0f} s; see {log_path}")
+        await asyncio.sleep(0.02)
 
 
 async def terminate(proc: asyncio.subprocess.Process, timeout_s: float = 5.0) -> None:
