@@ -1,9 +1,14 @@
 """PARITY: in lockstep the full stack (SITL process + UDP MAVLink + Zenoh + agents) against
 the offline simulator (`uavbridge eval --formation`, i.e. ``run_episodes(..., formation=True)``)
-on 50 generated validation scenarios: same outcome on >= 95 %, mean leader-trajectory
+on the 50 generated validation scenarios: same outcome on >= 95 %, mean leader-trajectory
 deviation < 2 m, no inter-vehicle collision, no follower obstacle collision where the
 leader succeeds (beyond the offline simulator's own). One set of flights (module fixture),
 one test per claim so each failure says which claim broke.
+
+The suite flies the first :data:`SUITE_COUNT` (in shared frames the flight is bit-exact with
+the offline simulator, so a step-order or protocol regression shows in every scenario, and
+the whole set costs ~10 minutes of flights); the measurement over the set is
+``PARITY_START`` / ``PARITY_COUNT`` (e.g. 0 / 50, what docs/faults.md quotes).
 
 The reference set is exactly what `uavbridge eval --formation --generate validation` flies:
 ``generate("validation", 50, 0, formation=True)`` (its keep-outs protect the formation's start
@@ -16,6 +21,7 @@ closed loop turns those ulps into metres, so a 50-row batch is a different refer
 """
 
 import json
+import os
 import sys
 
 import numpy as np
@@ -30,14 +36,19 @@ from uavbridge.scenario import generate
 from uavbridge.sim import run_episodes
 
 N_SCENARIOS = 50
-pytestmark = [pytest.mark.expensive, pytest.mark.timeout(900)]
+SUITE_COUNT = 10
+# xdist_group: one worker flies the module's flights (a module fixture is per worker)
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(900), pytest.mark.xdist_group("parity")]
 
 
 @pytest.fixture(scope="module")
 def parity(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("parity")
     cfg = Config()
-    scs = generate("validation", N_SCENARIOS, 0, formation=True)
+    start = int(os.environ.get("PARITY_START", "0"))
+    count = int(os.environ.get("PARITY_COUNT", str(SUITE_COUNT)))
+    scs = generate("validation", N_SCENARIOS, 0, formation=True)[start:start + count]
+    assert scs, "empty slice"
     name = A.default_controller()
     flights = []
     for sc in tqdm(scs, desc="parity flights", file=sys.stderr):
