@@ -156,6 +156,20 @@ def sitl_process(tmp_path):
                 p.wait()
 
 
+# ------------------------------------------------------------------- the reference flight
+@pytest.fixture(scope="session")
+def several_flight(tmp_path_factory):
+    """The flight `uavbridge fly --sitl -s several` flies (lockstep, the flight's default
+    controller, one shared origin and clock, agents in one process), flown once per session
+    as the fault matrix's baseline row (``none``): (RowResult, summary, {uav: agent_<i>.json}).
+    Read-only. Lockstep makes it bit-reproducible, so every test that needs this reference
+    shares it: the matrix baseline, the `fly --connect --lockstep` comparison, the
+    realistic-frames comparison and the quiet half of the under-load test."""
+    from matrix_helpers import fly_row
+
+    return fly_row("none", tmp_path_factory.mktemp("several-flight"))
+
+
 # ------------------------------------------------------------------- deploy
 # Checkpoints built under tmp_path (never the shipped file), one export per session, and
 # the C++ program built once per session.

@@ -16,6 +16,11 @@ from collections import Counter
 from pathlib import Path
 
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
+#: a short open-field mission (leader ~200 m to its goal, ~140 controlled steps in lockstep
+#: with apf-escape instead of `open`'s ~320) for the tests about protocol, processes,
+#: drills and signing rather than distance; the built-in scenarios are flown by
+#: test_fly_sitl.py and the parity tests
+SHORT_SCENARIO = str(Path(__file__).resolve().parent / "e2e" / "scenarios" / "short.json")
 
 
 def fly_cmd(out: Path, *flags: str) -> list[str]:

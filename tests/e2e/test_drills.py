@@ -1,16 +1,20 @@
 """`uavbridge fly --chaos`: the fault-drill executor (kill / restart / silence / reboot on
-the swarm clock); every drill ends in a defined state with its logs complete."""
+the swarm clock); every drill ends in a defined state with its logs complete. (A killed
+follower restarted with the same arguments and a forced reboot from the GCS port are the
+fault matrix's ``follower_kill`` and ``reboot`` rows: tests/e2e/test_fault_matrix_drills.py
+checks those flights, the same drills through the same flight library.)"""
 
 import json
 
 import pytest
-from logs_helpers import jsonl_complete, run_fly, sitl_stats, tlog_records
+from logs_helpers import SHORT_SCENARIO, jsonl_complete, run_fly, sitl_stats, tlog_records
 
-LOCKSTEP = ["--scenario", "open", "--controller", "apf-escape", "--lockstep"]
+LOCKSTEP = ["--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--lockstep"]
 
 
 def test_bad_chaos_flag_exits_2_with_one_line(tmp_path):
-    p, _ = run_fly(tmp_path / "log", "--chaos", "kill:3@10", timeout_s=60)
+    # apf-escape: the flag is checked after the controller is built, and td3-apf's policy costs a torch import
+    p, _ = run_fly(tmp_path / "log", "--chaos", "kill:3@10", "-c", "apf-escape", timeout_s=60)
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
     assert len(lines) == 1 and "--processes" in lines[0] and "Traceback" not in p.stderr
@@ -43,38 +47,9 @@ def test_killed_agent_process_is_reported_its_logs_complete_and_its_vehicle_land
 
 
 @pytest.mark.expensive
-def test_killed_agent_restarts_with_the_same_arguments(tmp_path):
-    out = tmp_path / "log"
-    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40,restart:3@80", timeout_s=240)
-    assert s, p.stderr[-3000:]
-    assert "Traceback" not in p.stderr
-    kill, restart = s["chaos"]
-    assert kill["done"] and restart["done"] and restart["at_step"] >= 80, s["chaos"]
-    starts = [json.loads(ln) for ln in (out / "agent_3.jsonl").read_text().splitlines()
-              if '"type":"start"' in ln]
-    assert len(starts) == 2 and starts[0]["pid"] != starts[1]["pid"]  # one log, both runs
-    assert "restarted" in s["errors"]["3"]
-    assert any(e[1] == "rejoined" for e in s["events"]["3"]), s["events"]["3"]
-    assert all(s["landed"].values()) and s["inter_vehicle_collisions"] == 0
-
-
-@pytest.mark.expensive
-def test_forced_reboot_from_the_gcs_port(tmp_path):
-    out = tmp_path / "log"
-    p, s = run_fly(out, *LOCKSTEP, "--chaos", "reboot:4@60", timeout_s=240)
-    assert s, p.stderr[-3000:]
-    assert "Traceback" not in p.stderr
-    (c,) = s["chaos"]
-    assert c["done"] and "ACCEPTED" in c["detail"], c
-    assert sitl_stats(out)["reboots"] == 1
-    assert any(e[1:] == ["outcome", "vehicle_rebooted"] for e in s["events"]["4"]), s["events"]["4"]
-    assert s["inter_vehicle_collisions"] == 0 and not s["gcs_landing"].get("4", "").startswith("not")
-
-
-@pytest.mark.expensive
 def test_silenced_link_recovers(tmp_path):
     out = tmp_path / "log"
-    p, s = run_fly(out, "--scenario", "open", "--controller", "apf-escape", "--speed", "4",
+    p, s = run_fly(out, "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--speed", "4",
                    "--chaos", "silence:2@60:2.0", timeout_s=240)
     assert s, p.stderr[-3000:]
     assert "Traceback" not in p.stderr

@@ -15,8 +15,9 @@ def injected(agents, key):
     return sum(a.get("faults", {}).get(key, 0) for a in agents.values())
 
 
-def test_baseline_arrives(tmp_path):
-    res, summary, agents = fly_row("none", tmp_path)
+@pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
+def test_baseline_arrives(several_flight):
+    res, summary, agents = several_flight
     assert_row_basics(res, summary, agents)
     assert summary["outcome"] == "success" and all(o in ("success", "leader_done") for o in summary["outcomes"].values())
     assert all(age == 0 for _i, age, _h in follower_steps(agents))  # lockstep: the leader's state of this very step

@@ -4,6 +4,7 @@ MAVLink link silenced for 2 s, a vehicle rebooted, a vehicle collision. Each: a 
 state, everyone on the ground, no inter-vehicle collision, no follower step on a stale
 leader state, and the row's own story in the agents' events."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -21,7 +22,13 @@ def names(summary, uav):
 def test_follower_killed_and_restarted_rejoins(tmp_path):
     res, summary, agents = fly_row("follower_kill", tmp_path)
     assert_row_basics(res, summary, agents)
-    assert [c["done"] for c in summary["chaos"]] == [True, True]
+    kill, restart = summary["chaos"]
+    assert kill["done"] and restart["done"] and restart["at_step"] >= 110, summary["chaos"]
+    # restarted with the same arguments: one log, both runs, two processes
+    starts = [json.loads(ln) for ln in (Path(res.log_dir) / "agent_3.jsonl").read_text().splitlines()
+              if '"type":"start"' in ln]
+    assert len(starts) == 2 and starts[0]["pid"] != starts[1]["pid"]
+    assert "restarted" in summary["errors"]["3"]
     assert "rejoined" in names(summary, 3) and summary["outcomes"]["3"] == "leader_done"
     for i in (1, 2, 4, 5, 6):  # the others saw it go and come back, and flew on
         ev = [e[1:] for e in summary["events"][str(i)]]
@@ -59,6 +66,12 @@ def test_link_silenced_failsafe_holds_agent_re_engages(tmp_path):
 def test_vehicle_reboot_is_an_outcome(tmp_path):
     res, summary, agents = fly_row("reboot", tmp_path)
     assert_row_basics(res, summary, agents)
+    (c,) = summary["chaos"]
+    assert c["done"] and "ACCEPTED" in c["detail"], c  # forced from the GCS port
+    st = sitl_stats(Path(res.log_dir))
+    # the world did not wait for the rebooted vehicle's agent once it had gone (no watchdog)
+    assert st["reboots"] == 1 and st["lockstep_timeouts"] == 0, st
+    assert not summary["gcs_landing"].get("4", "").startswith("not")
     assert summary["outcomes"]["4"] == "vehicle_rebooted" and not summary["errors"]
     assert "vehicle_rebooted" in names(summary, 4)
     assert summary["outcome"] == "success"

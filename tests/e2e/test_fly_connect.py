@@ -11,23 +11,25 @@ import sys
 from pathlib import Path
 
 import pytest
+from logs_helpers import SHORT_SCENARIO
 
 from uavbridge.mavlink.ports import free_port_plan
 
 pytestmark = pytest.mark.timeout(240)
 
 
-def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str) -> tuple[subprocess.Popen, dict, Path]:
+def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str, scenario: str = "several"
+               ) -> tuple[subprocess.Popen, dict, Path]:
     """The SITL (`python -m sim_sitl`, what `uavbridge sitl` runs) as its own process on free
-    ports, flying `several`; returns (process, ports, its ports file) once it listens."""
+    ports, flying ``scenario``; returns (process, ports, its ports file) once it listens."""
     plan = free_port_plan("px4", n)
-    proc, ports = sitl_process("-n", str(n), "--scenario", "several", *plan.to_argv(), *flags, timeout_s=60)
+    proc, ports = sitl_process("-n", str(n), "--scenario", scenario, *plan.to_argv(), *flags, timeout_s=60)
     return proc, ports, tmp_path / "ports0.json"
 
 
-def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 180.0):
+def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 180.0, scenario: str = "several"):
     out = tmp_path / "log"
-    p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--connect", connect, "-s", "several",
+    p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--connect", connect, "-s", scenario,
                         "--log", str(out), "--no-status", "--no-plot", *flags],
                        capture_output=True, text=True, timeout=timeout_s)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
@@ -36,10 +38,11 @@ def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 18
 
 def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
     """Real time, the SITL's own defaults: each vehicle its own EKF origin and boot clock (as
-    a PX4/ArduPilot swarm), which the agents put into one mission frame and swarm clock."""
-    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2")
+    a PX4/ArduPilot swarm), which the agents put into one mission frame and swarm clock.
+    (The short mission: this test is about finding and flying the vehicles, not distance.)"""
+    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2", scenario=SHORT_SCENARIO)
     urls = ",".join(v["agent_url"] for v in sorted(ports["vehicles"], key=lambda v: v["sysid"]))
-    p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]))
+    p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]), scenario=SHORT_SCENARIO)
     assert proc.poll() is None, "fly must not stop a SITL it did not start"
     # real time on a shared machine is not reproducible (the lockstep test below is): the
     # flight must be a whole one, whatever its outcome
@@ -53,20 +56,18 @@ def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
     assert (out / "gcs.tlog").stat().st_size > 0  # the ground station heard the swarm's GCS stream
 
 
-def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_process, tmp_path):
+@pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
+def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_process, tmp_path, several_flight):
     """Pointed at `uavbridge sitl --lockstep --lockstep-expect 6` through its ports file, the
-    same agents fly the same lockstep flight `fly --sitl` flies (same steps)."""
+    same agents fly the same lockstep flight `fly --sitl` flies (same steps; the reference
+    is the session's flight of `several`, conftest.several_flight)."""
     # one shared origin and clock, as fly --sitl starts its SITL: the two flights are then bit-exact
     proc, ports, ports_file = start_sitl(sitl_process, tmp_path, 6, "--lockstep", "--lockstep-expect", "6", "--speed", "20",
                                          "--shared-origin", "--no-stagger-boot")
     assert ports_file.is_file()
     p, summary, _ = fly_connect(tmp_path, str(ports_file), "--lockstep", "--gcs-port", str(ports["gcs_port"]))
     assert p.returncode == 0, p.stderr[-3000:]
-    ref_out = tmp_path / "ref"
-    ref = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--sitl", "-s", "several", "--log", str(ref_out),
-                          "--no-status", "--no-plot"], capture_output=True, text=True, timeout=180)
-    assert ref.returncode == 0, ref.stderr[-3000:]
-    ref_summary = json.loads((ref_out / "summary.json").read_text())
+    _res, ref_summary, _agents = several_flight
     assert summary["lockstep"] and summary["outcome"] == ref_summary["outcome"] == "success"
     assert summary["steps"] == ref_summary["steps"]
 
@@ -82,8 +83,9 @@ def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_proce
 ])
 def test_fly_connect_bad_flags_are_one_line(tmp_path, flags, needle):
     flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
-    p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "-s", "several", "--log", str(tmp_path / "l"),
-                        *flags], capture_output=True, text=True, timeout=60)
+    # apf-escape: the flag is checked after the controller is built, and td3-apf's policy costs a torch import
+    p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "-s", "several", "-c", "apf-escape",
+                        "--log", str(tmp_path / "l"), *flags], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("uavbridge: error:") and needle in lines[0], p.stderr

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from logs_helpers import SHORT_SCENARIO
 from pymavlink import mavutil
 
 
@@ -71,8 +72,8 @@ def test_default_flight_is_quick(tmp_path):
     assert s["outcome"] == "success"
 
 
-def test_one_process_per_agent_flies_open(tmp_path):
-    p, s = fly(tmp_path, "--scenario", "open", "--controller", "apf-escape", "--lockstep", "--processes")
+def test_one_process_per_agent_flies(tmp_path):
+    p, s = fly(tmp_path, "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--lockstep", "--processes")
     assert p.returncode == 0, p.stderr[-2000:]
     assert s["deployment"] == "processes" and s["outcome"] == "success" and all(s["landed"].values())
     check_outputs(s)
@@ -81,7 +82,7 @@ def test_one_process_per_agent_flies_open(tmp_path):
 @pytest.mark.parametrize("flags, msg", [
     (["--inject-loss", "1.5"], "inject-loss"),
     (["--scenario", "no-such-scenario"], "no-such-scenario"),
-    (["--speed", "-1"], "speed"),
+    (["--speed", "-1", "-c", "apf-escape"], "speed"),  # (apf-escape: no torch import before the check)
     (["--controller", "td3-apf", "--policy", "missing.onnx"], "missing.onnx"),
 ])
 def test_bad_flags_are_one_line(tmp_path, flags, msg):
@@ -111,12 +112,15 @@ def _fly_library(tmp_path: Path, name: str) -> tuple[dict, dict[int, list]]:
     return s, pos
 
 
-@pytest.mark.timeout(200)
-def test_lockstep_flight_is_bit_identical_under_cpu_load(tmp_path):
-    """The same lockstep flight, quiet and with a CPU-bound process beside it: same steps,
-    same logged positions of every vehicle to the bit (the agents are the clock from
-    power-on to disarm; no wall-clock grace decides anything)."""
-    quiet, pos_quiet = _fly_library(tmp_path, "quiet")
+@pytest.mark.timeout(300)
+@pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
+def test_lockstep_flight_is_bit_identical_under_cpu_load(tmp_path, several_flight):
+    """The same lockstep flight, quiet (the session's reference flight of `several`) and
+    with a CPU-bound process beside it: same steps, same logged positions of every vehicle
+    to the bit (the agents are the clock from power-on to disarm; no wall-clock grace
+    decides anything)."""
+    _res, quiet, agents = several_flight
+    pos_quiet = {i: agents[i]["log"]["pos_m"] for i in range(1, 7)}
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
         loaded, pos_loaded = _fly_library(tmp_path, "loaded")

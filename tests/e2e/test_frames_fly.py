@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
-from logs_helpers import run_fly, sitl_stats
+from logs_helpers import SHORT_SCENARIO, run_fly, sitl_stats
 from pymavlink import mavutil
 
 FLIGHT = ["--scenario", "several", "--lockstep"]
@@ -28,11 +28,12 @@ def _rows(path: str) -> dict[int, dict]:
 
 
 @pytest.mark.expensive
-def test_realistic_frames_fly_the_shared_flight(tmp_path):
-    p1, shared = run_fly(tmp_path / "shared", *FLIGHT, timeout_s=300)
+@pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
+def test_realistic_frames_fly_the_shared_flight(tmp_path, several_flight):
+    _res, shared, _agents = several_flight  # `fly --sitl -s several --lockstep`, flown once per session
     p2, real = run_fly(tmp_path / "real", *FLIGHT, "--realistic-frames", timeout_s=300)
-    assert shared and real, (p1.stderr[-2000:], p2.stderr[-2000:])
-    assert "Traceback" not in p1.stderr + p2.stderr
+    assert real, p2.stderr[-2000:]
+    assert "Traceback" not in p2.stderr
     assert real["outcome"] == shared["outcome"] == "success" and real["outcomes"] == shared["outcomes"]
     assert all(real["landed"].values()) and not real["errors"] and real["sync_timeouts"] == 0
     assert abs(real["steps"] - shared["steps"]) <= 5
@@ -56,13 +57,14 @@ def test_realistic_frames_fly_the_shared_flight(tmp_path):
 @pytest.mark.expensive
 def test_a_reboot_restarting_its_clock_is_handled(tmp_path):
     out = tmp_path / "log"
-    p, s = run_fly(out, "--scenario", "open", "--controller", "apf-escape", "--lockstep", "--realistic-frames",
+    p, s = run_fly(out, "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--lockstep", "--realistic-frames",
                    "--chaos", "reboot:4@60", timeout_s=240)
     assert s, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     (c,) = s["chaos"]
     assert c["done"] and "ACCEPTED" in c["detail"], c
-    assert sitl_stats(out)["reboots"] == 1
+    st = sitl_stats(out)
+    assert st["reboots"] == 1 and st["lockstep_timeouts"] == 0, st  # nobody waited on the gone agent
     ev4 = s["events"]["4"]
     assert any(e[1:] == ["outcome", "vehicle_rebooted"] for e in ev4), ev4
     # the rest of the swarm flies on, on the swarm clock: nobody waits on the restarted clock

@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from logs_helpers import SHORT_SCENARIO
 from zenoh_helpers import make_deployment, router_process
 from uavbridge.mavlink.ports import free_tcp_port
 
@@ -24,7 +25,7 @@ def test_fly_processes_through_an_mtls_acl_router(tmp_path):
     out = tmp_path / "log"
     with router_process(dep["router_conf"], tmp_path / "router.log", port):
         p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--sitl", "--processes", "--lockstep",
-                            "--scenario", "open", "--controller", "apf-escape", "--no-status", "--no-plot",
+                            "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--no-status", "--no-plot",
                             "--log", str(out), "--zenoh-config", str(dep["agent_conf"])],
                            capture_output=True, text=True, timeout=240)
     s = json.loads((out / "summary.json").read_text())

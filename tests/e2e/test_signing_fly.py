@@ -10,7 +10,7 @@ import socket
 import time
 
 import pytest
-from logs_helpers import fly_process, run_fly, sitl_stats, tlog_frames, wait_for_steps
+from logs_helpers import SHORT_SCENARIO, fly_process, run_fly, sitl_stats, tlog_frames, wait_for_steps
 from pymavlink.dialects.v20 import common as mavlink2
 
 K = 5  # forged and replayed setpoints each
@@ -47,7 +47,9 @@ def _forged_setpoint(target: int, stamp_ms: int) -> bytes:
 @pytest.mark.expensive
 def test_signed_flight_rejects_unsigned_and_replayed_setpoints(tmp_path):
     out = tmp_path / "log"
-    with fly_process(out, "--scenario", "open", "--controller", "apf-escape", "--speed", "4",
+    # lockstep: the forged and replayed frames arrive mid-flight whatever the machine's load
+    # (at --speed 4 a loaded machine starved the real-time flight into a timeout)
+    with fly_process(out, "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--lockstep",
                      "--signing-key", str(_key(tmp_path))) as p:
         wait_for_steps(p, out / "agent_1.jsonl", 10)
         replay = _captured_signed_setpoint(out / "vehicle_1.tlog", 1)
@@ -76,7 +78,8 @@ def test_bad_signing_key_file_is_one_line(tmp_path, content):
     f = tmp_path / "key"
     if content is not None:
         f.write_bytes(content)
-    p, _ = run_fly(tmp_path / "log", "--signing-key", str(f), timeout_s=60)
+    # apf-escape: the flag is checked after the controller is built, and td3-apf's policy costs a torch import
+    p, _ = run_fly(tmp_path / "log", "--signing-key", str(f), "-c", "apf-escape", timeout_s=60)
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
     assert len(lines) == 1 and "--signing-key" in lines[0] and "Traceback" not in p.stderr
