@@ -13,6 +13,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
+# two pytest-xdist workers (a dev extra); tests that share a fixed port or a session build
+# are pinned to one worker by xdist_group marks (--dist loadgroup). PYTEST_XDIST= runs serially.
+PYTEST_XDIST ?= -n 2 --dist loadgroup
 
 .PHONY: setup setup-test cpp-toolchain fly test bench clean
 
@@ -43,7 +46,7 @@ fly: setup
 	$(VENV)/bin/uavbridge fly --sitl
 
 test: setup-test
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest $(PYTEST_XDIST) $(PYTEST_ARGS)
 
 # exports and times the ONNX artefact too: needs the onnx packages of the dev extras
 bench: setup-test

@@ -7,9 +7,13 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 
 from deploy.export import PARITY_TOL, deflection_norm, parity
 from deploy.loader import load_policy_artifact
+
+# with xdist, one worker builds deploy/cpp (a session fixture) and runs every test that needs it
+pytestmark = pytest.mark.xdist_group("cpp")
 
 RANGES = {"k_att": [0.3, 1.5], "k_rep": [50.0, 300.0]}
 

@@ -18,7 +18,8 @@ from uavbridge.mavlink.endpoints import PortPlan
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402  a declared dev dependency
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 
-pytestmark = [pytest.mark.expensive, pytest.mark.timeout(120)]
+# the stacks' fixed ports: with xdist, these tests run in one worker, one after the other
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(120), pytest.mark.xdist_group("default-ports")]
 
 HOME = (47.397742, 8.545594, 488.0)  # the SITL's default home
 

@@ -177,6 +177,7 @@ def test_quiet_jit_hides_only_the_torchscript_deprecation(exported, tmp_path):
     assert "something else" in messages
 
 
+@pytest.mark.xdist_group("cpp")  # one worker builds deploy/cpp (session fixture), not each
 def test_bench_export_smoke(exported, cpp_program, capsys):
     from uavbridge.cli import main
 
