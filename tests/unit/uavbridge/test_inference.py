@@ -3,6 +3,8 @@ scenario the same outcome, whether it is flown in a batch or alone."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -41,10 +43,18 @@ def test_the_row_invariant_actor_is_the_trained_actor(shipped):
     np.testing.assert_allclose(shipped.gains(obs), ref, rtol=1e-5, atol=1e-4)
 
 
+#: validation scenarios flown in one batch and each alone; the suite's count compares whole
+#: leader paths to the bit, which a batch-dependent forward pass breaks in any scenario
+#: (INFERENCE_BATCH_COUNT=50 is the former outcome-and-steps measurement's size)
+BATCH_COUNT = int(os.environ.get("INFERENCE_BATCH_COUNT", "10"))
+
+
 @pytest.mark.expensive
-def test_fifty_scenarios_fly_the_same_in_a_batch_and_alone():
-    scs = generate("validation", 50, 0)
-    batch = run_episodes(scs, load_leader_controller(None, DEFAULT), DEFAULT)
+def test_scenarios_fly_the_same_in_a_batch_and_alone():
+    scs = generate("validation", 50, 0)[:BATCH_COUNT]
+    batch = run_episodes(scs, load_leader_controller(None, DEFAULT), DEFAULT, record=True)
     for i, sc in enumerate(scs):
-        alone = run_episodes([sc], load_leader_controller(None, DEFAULT), DEFAULT)
+        alone = run_episodes([sc], load_leader_controller(None, DEFAULT), DEFAULT, record=True)
         assert (int(alone.outcome[0]), int(alone.steps[0])) == (int(batch.outcome[i]), int(batch.steps[i])), sc.name
+        k = int(alone.steps[0])
+        assert np.array_equal(alone.leader_path[:k, 0], batch.leader_path[:k, i]), sc.name
