@@ -49,6 +49,24 @@ def draw_map(ax, sc: Scenario, pos: np.ndarray, obstacles_t: np.ndarray | None, 
     ax.legend(fontsize=6, loc="best")
 
 
+def _draw_slots(ax, pos: np.ndarray, offsets_m: np.ndarray, leader: int) -> None:
+    """Each follower's slot at the end (the leader's last position + δ_i0 − δ_leader) and
+    the line from where the follower is to it."""
+    slot = pos[-1, leader] + (offsets_m - offsets_m[leader])
+    for i in range(pos.shape[1]):
+        if i == leader:
+            continue
+        ax.plot([pos[-1, i, 1], slot[i, 1]], [pos[-1, i, 0], slot[i, 0]], "-", color="0.3", lw=0.6)
+        ax.plot(slot[i, 1], slot[i, 0], "x", color="k", ms=5, label="slots at the end" if i == (leader == 0) else None)
+
+
+def _min_gaps(pos: np.ndarray, radius_m: float) -> np.ndarray:
+    """(T,) smallest disc-to-disc gap between two vehicles at each step."""
+    d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
+    d[:, np.arange(pos.shape[1]), np.arange(pos.shape[1])] = np.inf
+    return d.min(axis=(1, 2)) - 2 * radius_m
+
+
 def plot_flight(sc: Scenario, res, cfg: Config, out: str | Path, title: str | None = None) -> list[str]:
     """One PNG: map, formation error (eq 32), control accelerations and turn rates, gains."""
     tr = res.trace.arrays()
@@ -66,9 +84,23 @@ def plot_flight(sc: Scenario, res, cfg: Config, out: str | Path, title: str | No
     t = np.arange(pos.shape[0])
     ax = axes[0, 1]
     if formation:
-        ax.plot(t, tr["rmse"][:, 0], color="k")
+        _draw_slots(axes[0, 0], pos, np.asarray(sc.consensus(cfg.consensus).offsets_ned_m, float), leader)
+        axes[0, 0].legend(fontsize=6, loc="best")
+        ax.plot(t, tr["rmse"][:, 0], color="k", label="RMSE (eq 32)")
         ax.set_ylabel("formation RMSE, eq 32 (m)")
-        ax.set_title("formation error")
+        ax.set_title("formation error; settling after the leader's end")
+        end = int(res.steps[0])
+        if end < t[-1]:
+            ax.axvspan(end, t[-1], color="tab:blue", alpha=0.08, label="settling")
+        ax.axvline(end, color="tab:blue", ls="--", lw=0.8)
+        gap = _min_gaps(pos, cfg.kin.vehicle_radius_m)
+        k = int(np.argmin(gap))
+        ax2 = ax.twinx()
+        ax2.plot(t, gap, color="tab:orange", lw=0.8)
+        ax2.plot(t[k], gap[k], "v", color="tab:orange", ms=6)
+        ax2.set_ylabel(f"min inter-vehicle gap (m); lowest {gap[k]:.2f} m at step {k}", color="tab:orange")
+        ax2.set_ylim(0, max(10.0, float(np.percentile(gap, 90))))
+        ax.legend(fontsize=7, loc="upper left")
     else:
         g = tr["gains"][:, 0]
         ax.plot(t, g[:, 0], label="k_att")

@@ -7,15 +7,17 @@ import sys
 import time
 from dataclasses import replace
 
+import numpy as np
 from tqdm import tqdm
 
 from uavbridge.cli import args as A
 from uavbridge.cli.parser import print_json_line
 from uavbridge.config import DEFAULT
 from uavbridge.errors import UserError
-from uavbridge.evaluation import evaluate
+from uavbridge.evaluation import evaluate_results
+from uavbridge.models.metrics import SUCCESS
 from uavbridge.plotting import plot_flight
-from uavbridge.sim import run_episodes
+from uavbridge.sim import EpisodeResults, run_episodes, summarize
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,7 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     A.add_airframe_argument(p)
     p.add_argument("--batch", type=int, default=256, help="episodes per batch (default 256)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
-    p.add_argument("--plot", metavar="FILE", help="also fly the first scenario recorded and write a PNG")
+    p.add_argument("--plot", metavar="FILE", help="also fly one scenario again, recorded, and write a PNG")
+    p.add_argument("--plot-episode", choices=("first", "worst"), default="first",
+                   help="which scenario --plot draws: the first of the set (default) or the worst episode (a "
+                        "formation's: swarm failure first, then contacts, then the largest slot error at the end; "
+                        "alone: a leader failure first, then the smallest clearance)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -57,6 +63,18 @@ def _spawn_in_free_space(scenarios: list, vehicles: int | None, cfg) -> tuple[li
     return out, moved
 
 
+def worst_episode(res: EpisodeResults) -> int:
+    """Index of the worst episode of a set: a formation's swarm failure before a success,
+    then the most contacts (follower-obstacle + inter-vehicle), then the largest slot error
+    at the end (a leader that did not arrive counts as infinitely far); alone, a leader
+    failure before a success, then the smallest obstacle clearance."""
+    if res.swarm_success is None:
+        return int(np.lexsort((res.min_clearance_m, res.outcome == SUCCESS))[0])
+    slot = np.where(np.isnan(res.slot_error_m), np.inf, res.slot_error_m)
+    contacts = res.follower_collisions + res.inter_vehicle_collisions
+    return int(np.lexsort((-slot, -contacts, res.swarm_success))[0])
+
+
 def run(args: argparse.Namespace) -> int:
     if args.batch <= 0:
         raise UserError("--batch must be > 0")
@@ -76,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         bar = tqdm(total=len(scenarios), desc=f"eval {name}", unit="ep", file=sys.stderr,
                    disable=args.no_progress or len(scenarios) < 4, leave=False)
-        summary = evaluate(scenarios, ctl, cfg, formation=args.formation, batch=args.batch, progress=bar.update)
+        results = evaluate_results(scenarios, ctl, cfg, formation=args.formation, batch=args.batch,
+                                   progress=bar.update)
+        summary = summarize(results)
         bar.close()
         summary["controller"] = name
         if args.formation:
@@ -100,9 +120,11 @@ def run(args: argparse.Namespace) -> int:
         print(line + f"  ({summary['wall_s']:.1f} s)", flush=True)
         if args.plot:
             ctl.reset(1)
-            res = run_episodes([scenarios[0]], A.make_controller(name, args.k_att, args.k_rep, args.policy, cfg), cfg, formation=args.formation, record=True)
+            pick = scenarios[worst_episode(results) if args.plot_episode == "worst" else 0]
+            res = run_episodes([pick], A.make_controller(name, args.k_att, args.k_rep, args.policy, cfg), cfg,
+                               formation=args.formation, record=True)
             out = args.plot if len(names) == 1 else args.plot.replace(".png", f"-{name}.png")
-            files = plot_flight(scenarios[0], res, cfg, out, title=f"{scenarios[0].name} — {name}")
+            files = plot_flight(pick, res, cfg, out, title=f"{pick.name} — {name}")
             print("wrote " + ", ".join(files))
     if args.json:
         print_json_line(summaries[names[0]] if len(names) == 1 else {"controllers": summaries})
