@@ -58,9 +58,6 @@ class SitlConfig:
     #: take step 0 -> 1 until each of their agents answered step 0 (0: a vehicle attaches
     #: with its first stamped setpoint, whenever it comes)
     lockstep_expect: int = 0
-    #: lockstep: longest wall-clock wait for the rest of the swarm to enter setpoint control
-    #: once the first vehicle did (the world does not step meanwhile)
-    lockstep_start_grace_s: float = 10.0
     home_lat_deg: float = DEFAULT_ORIGIN[0]  # the world's NED origin (PX4 SITL's default home, Zurich)
     home_lon_deg: float = DEFAULT_ORIGIN[1]
     home_alt_m: float = DEFAULT_ORIGIN[2]
@@ -91,8 +88,6 @@ class SitlConfig:
             raise ConfigError("lockstep_grace_s must be in (0, 600]")
         if not 0 <= self.lockstep_expect <= self.n_vehicles:
             raise ConfigError("lockstep_expect must be in 0..n_vehicles")
-        if not 0 <= self.lockstep_start_grace_s <= 600:
-            raise ConfigError("lockstep_start_grace_s must be in [0, 600]")
         try:
             self.ports
         except PortPlanError as exc:

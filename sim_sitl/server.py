@@ -52,9 +52,20 @@ attach/answer protocol, from power-on to disarm:
   at step K+N its telemetry goes out again and the world waits for its answer as before
   (its attachment is kept), so the outage, the flight stack's setpoint-loss failsafe it
   causes and the agent's re-engage are all on the vehicle clock: reproducible.
+* A hold on the vehicle clock (the ``--chaos`` drills that act on a process or a vehicle
+  at a step: kill, restart, reboot): :data:`MAV_CMD_LOCKSTEP` param1 3, param2 = step K (>
+  the current one, else FAILED) is answered COMMAND_ACK IN_PROGRESS (the MAVLink
+  long-running command protocol; a retransmission gets the same); when the world has
+  stepped to K, before step K's telemetry goes out, it holds and sends the final ACK
+  (ACCEPTED) to who asked: every agent has answered step K-1 and none has step K. What the
+  ground station does now (kill an agent and detach its vehicle, expect a new one, reboot a
+  vehicle) is at step K whatever the machine's load. param1 4, param2 K ends the hold at K
+  (or cancels it before it is reached). A hold reached while nobody is expected or attached
+  (the world runs free) does not hold (final ACK FAILED); the watchdog ends a hold too.
 * Liveness is this knowledge, not a grace: the only wall clock is a long watchdog
   (``lockstep_grace_s``, 30 s by default) after which the vehicles that did not answer are
-  reported (log error, ``stats()["lockstep_timeouts"]`` per stalled step and
+  reported (never one still ``expected`` that has not answered since: its agent is starting,
+  however long that takes; the ground station detaches it if its process exits) (log error, ``stats()["lockstep_timeouts"]`` per stalled step and
   ``["lockstep_stragglers"]`` per vehicle) and detached (``free``); their flight stack then
   runs its own setpoint-loss failsafe on the vehicle clock. While a step waits, its
   telemetry (and a HEARTBEAT) is re-sent every :data:`REEMIT_S` to the vehicles that have
@@ -63,9 +74,12 @@ attach/answer protocol, from power-on to disarm:
   world runs free at ``speed``.
 
 A legacy client that only answers under setpoint control (``lockstep_expect == 0``) keeps
-the swarm start: when the first vehicle comes under setpoint control no step is taken
-until every other armed, airborne vehicle is under setpoint control too (or
-``lockstep_start_grace_s``). HEARTBEAT comes from its own 1 Hz wall-clock timer in every
+the swarm start: once a vehicle is under setpoint control no step is taken until every
+other armed, airborne vehicle is under setpoint control too, checked right before the
+step (a vehicle that entered OFFBOARD while the step waited for answers flies nothing
+alone). A vehicle leaves that wait only by what is known of it (disarm, crash, landing,
+:data:`MAV_CMD_LOCKSTEP` param1 0 for it); the watchdog (``lockstep_grace_s``) reports and
+starts without the others. HEARTBEAT comes from its own 1 Hz wall-clock timer in every
 mode, plus one right after an arming or mode change, sent BEFORE that step's telemetry (so a
 client never reads a step's LOCAL_POSITION_NED with an older mode). In lockstep the movers
 start with the first step at which a vehicle flies a non-zero setpoint (velocity or yaw
@@ -145,10 +159,12 @@ MAX_MSG_ID = 0xFFFFFF
 MAX_INTERVAL_US = 1e10
 #: lockstep attachment command (COMMAND_LONG, any link): param1 0 = the vehicle's agent is
 #: gone (detach, blocked until armed again or expected), 1 = expect an agent (the world
-#: waits for its first answer), 2 = silence its API link for param3 steps from step param2
+#: waits for its first answer), 2 = silence its API link for param3 steps from step param2,
+#: 3 = hold the world at step param2 (IN_PROGRESS, then ACCEPTED once held), 4 = end the
+#: hold at step param2
 MAV_CMD_LOCKSTEP = mavlink2.MAV_CMD_USER_1
 LOCK_FREE, LOCK_EXPECTED, LOCK_ATTACHED, LOCK_BLOCKED = "free", "expected", "attached", "blocked"
-LOCK_GONE, LOCK_EXPECT, LOCK_SILENCE = 0, 1, 2  # MAV_CMD_LOCKSTEP param1
+LOCK_GONE, LOCK_EXPECT, LOCK_SILENCE, LOCK_HOLD, LOCK_RESUME = 0, 1, 2, 3, 4  # MAV_CMD_LOCKSTEP param1
 #: the longest scheduled API-link outage, steps
 MAX_SILENCE_STEPS = 10_000
 #: lockstep: a waiting step's telemetry is re-sent this often (wall s) to who has not answered
@@ -330,6 +346,10 @@ class SitlServer:
         self.silences: dict[int, tuple[int, int]] = {}
         self.silenced_tx = 0  # datagrams not sent on a silenced API link
         self.silenced_rx = 0  # datagrams dropped from a silenced API link
+        #: scheduled holds: step -> who asked (link, sysid, compid: the final COMMAND_ACK's target)
+        self.holds: dict[int, list[tuple[VehicleLink, int, int]]] = {}
+        self.held_at: int | None = None  # the step the world holds at now
+        self.lockstep_holds = 0  # holds carried out
         self.started_wall = time.monotonic()
         self._gcs_copies = Deduper()  # a broadcasting ground station's copies (sim_sitl.dedupe)
         self.on_step: Callable[[int], None] | None = None  # test/bench hook, called after each step
@@ -458,6 +478,7 @@ class SitlServer:
         out["lockstep_timeouts"] = self.lockstep_timeouts
         out["lockstep_stragglers"] = self.lockstep_stragglers
         out["lockstep_detaches"] = self.lockstep_detaches
+        out["lockstep_holds"] = self.lockstep_holds
         out["silenced_tx"] = self.silenced_tx
         out["silenced_rx"] = self.silenced_rx
         out["sim_time_s"] = round(self.now_s, 3)
@@ -534,9 +555,6 @@ class SitlServer:
         self._emit_step()
         next_wall = time.monotonic() + period
         while True:
-            if (cfg.clock == LOCKSTEP and cfg.lockstep_expect == 0 and not self._swarm_started
-                    and self._active()):
-                await self._swarm_barrier()
             if cfg.clock == LOCKSTEP and self.gated():
                 await self._wait_answers()
                 next_wall = time.monotonic() + period
@@ -547,8 +565,13 @@ class SitlServer:
                     delay = 0.0
                 await asyncio.sleep(max(0.0, delay))
                 next_wall += period
+            if (cfg.clock == LOCKSTEP and cfg.lockstep_expect == 0 and not self._swarm_started
+                    and self._active()):
+                await self._swarm_barrier()  # right before the step: nobody flies it alone
             self.step()
             self._update_attachment()
+            if self.step_index in self.holds:
+                await self._hold()
             self._emit_step()
             if self.on_step is not None:
                 self.on_step(self.step_index)
@@ -564,9 +587,13 @@ class SitlServer:
             if not missing:
                 return
             waited = time.monotonic() - t0
-            if waited >= self.cfg.lockstep_grace_s:
+            # an expected vehicle that never answered has an agent still starting (24
+            # processes importing on a loaded machine take long): its liveness is what the
+            # ground station says (param1 0 when the process is gone), not this watchdog
+            hung = [i for i in missing if not self._starting(i)]
+            if waited >= self.cfg.lockstep_grace_s and hung:
                 self.lockstep_timeouts += 1
-                for sysid in missing:
+                for sysid in hung:
                     self.lockstep_stragglers += 1
                     log.error("lockstep: vehicle %d did not answer step %d within %.0f s (watchdog): detached; its "
                               "setpoint-loss failsafe takes over", sysid, self.step_index, self.cfg.lockstep_grace_s)
@@ -575,32 +602,96 @@ class SitlServer:
                 return
             self._setpoint_event.clear()
             try:
-                async with asyncio.timeout(min(REEMIT_S, self.cfg.lockstep_grace_s - waited)):
+                left = self.cfg.lockstep_grace_s - waited
+                async with asyncio.timeout(min(REEMIT_S, left) if left > 0 else REEMIT_S):
                     await self._setpoint_event.wait()
             except TimeoutError:
                 self._emit_step(resend=set(missing))
 
+    async def _hold(self) -> None:
+        """Lockstep: the world holds at this step (before its telemetry) until the hold is
+        ended (MAV_CMD_LOCKSTEP param1 4) or the watchdog; the final COMMAND_ACK tells who
+        asked that the world is there."""
+        k = self.step_index
+        waiters = self.holds.pop(k)
+        holding = self.cfg.clock == LOCKSTEP and bool(self.gated())
+        for link, sysid, compid in waiters:
+            link.mav.command_ack_send(MAV_CMD_LOCKSTEP, ACCEPTED if holding else FAILED, 0, 0, sysid, compid)
+        if not holding:
+            log.warning("lockstep: hold at step %d not kept: nobody is expected or attached", k)
+            return
+        self.held_at = k
+        self.lockstep_holds += 1
+        log.info("lockstep: holding at step %d", k)
+        t0 = time.monotonic()
+        while self.held_at == k:
+            left = self.cfg.lockstep_grace_s - (time.monotonic() - t0)
+            if left <= 0:
+                log.error("lockstep: hold at step %d not ended within %.0f s (watchdog): going on", k,
+                          self.cfg.lockstep_grace_s)
+                break
+            self._setpoint_event.clear()
+            try:
+                async with asyncio.timeout(left):
+                    await self._setpoint_event.wait()
+            except TimeoutError:
+                pass
+        self.held_at = None
+
+    def _hold_command(self, link: VehicleLink, action: int, step: float | None, src: tuple[int, int]) -> int:
+        """MAV_CMD_LOCKSTEP param1 3 (hold at step ``step``) / 4 (end that hold)."""
+        k = P.integral(step, 0, 2**31 - 1)
+        if k is None:
+            return DENIED
+        if action == LOCK_RESUME:
+            self.holds.pop(k, None)
+            if self.held_at == k:
+                self.held_at = None
+                log.info("lockstep: hold at step %d ended", k)
+            return ACCEPTED
+        if self.cfg.clock != LOCKSTEP:
+            return DENIED
+        if self.held_at == k:
+            return ACCEPTED  # a retransmission: the world is there
+        if k <= self.step_index:
+            log.warning("lockstep: hold at step %d refused at step %d (too late)", k, self.step_index)
+            return FAILED
+        waiters = self.holds.setdefault(k, [])
+        if not any(w[0] is link and w[1:] == src for w in waiters):
+            waiters.append((link, *src))
+        return mavlink2.MAV_RESULT_IN_PROGRESS
+
+    def _starting(self, sysid: int) -> bool:
+        """Expected and no answer since (power-on, or MAV_CMD_LOCKSTEP param1 1): its agent
+        is starting."""
+        return self.attachment[sysid] == LOCK_EXPECTED and sysid not in self._answered
+
     def _hovering(self) -> list[Vehicle]:
-        """Armed, airborne vehicles not (yet) under setpoint control."""
+        """Armed, airborne vehicles not (yet) under setpoint control, whose client is not
+        known to be gone (MAV_CMD_LOCKSTEP param1 0: blocked)."""
         return [v for v in self.vehicles if v.armed and v.airborne and not v.crashed and v.mode != "land"
-                and not v.under_setpoint_control(self.now_s)]
+                and self.attachment[v.sysid] != LOCK_BLOCKED and not v.under_setpoint_control(self.now_s)]
 
     async def _swarm_barrier(self) -> None:
         """Lockstep without ``lockstep_expect`` (legacy clients that answer only under
-        setpoint control): when the first vehicle comes under setpoint control, the world
-        waits (no step) until every other armed, airborne vehicle is under setpoint control
-        too (or ``lockstep_start_grace_s``), so a swarm starts its controlled flight at one step."""
-        deadline = time.monotonic() + self.cfg.lockstep_start_grace_s
-        while self._hovering() and time.monotonic() < deadline:
+        setpoint control): once a vehicle is under setpoint control, the world waits (no
+        step) until every other armed, airborne vehicle is under setpoint control too or
+        known to be out (:meth:`_hovering`), so a swarm starts its controlled flight at one
+        step; the watchdog (``lockstep_grace_s``) is the only wall clock."""
+        t0 = time.monotonic()
+        while self._hovering():
+            left = self.cfg.lockstep_grace_s - (time.monotonic() - t0)
+            if left <= 0:
+                self.lockstep_timeouts += 1
+                log.error("lockstep: vehicle(s) %s not under setpoint control within %.0f s (watchdog); "
+                          "starting without them", [v.sysid for v in self._hovering()], self.cfg.lockstep_grace_s)
+                break
             self._setpoint_event.clear()
             try:
-                async with asyncio.timeout(max(0.0, deadline - time.monotonic())):
+                async with asyncio.timeout(left):
                     await self._setpoint_event.wait()
             except TimeoutError:
-                break
-        if self._hovering():
-            log.warning("lockstep: %d vehicle(s) not under setpoint control after %.1f s; starting without them",
-                        len(self._hovering()), self.cfg.lockstep_start_grace_s)
+                pass
         self._swarm_started = True
 
     # ------------------------------------------------------------------ world step
@@ -832,12 +923,13 @@ class SitlServer:
         elif t == "COMMAND_LONG":
             if m.target_system not in (0, v.sysid):
                 return
-            res = self._command(link, v, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7))
+            res = self._command(link, v, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7),
+                                (m.get_srcSystem(), m.get_srcComponent()))
             self._ack(link, m, res)
         elif t == "COMMAND_INT":
             if m.target_system not in (0, v.sysid):
                 return
-            res = self._command(link, v, m.command, command_int.params_of(m))
+            res = self._command(link, v, m.command, command_int.params_of(m), (m.get_srcSystem(), m.get_srcComponent()))
             self._ack(link, m, res)
         elif t == "SET_MODE":
             if m.target_system != v.sysid:
@@ -915,7 +1007,9 @@ class SitlServer:
     def _wake_lockstep(self) -> None:
         self._setpoint_event.set()
 
-    def _command(self, link: VehicleLink, v: Vehicle, cmd: int, p: tuple[float, ...]) -> int:
+    def _command(self, link: VehicleLink, v: Vehicle, cmd: int, p: tuple[float, ...],
+                 src: tuple[int, int] = (0, 0)) -> int:
+        """MAV_RESULT of command ``cmd`` with params ``p`` from ``src`` (sysid, compid) to ``v``."""
         v.counters["commands"] += 1
         now = self.now_s
         fin = [_f(x) for x in p]
@@ -959,9 +1053,11 @@ class SitlServer:
         if cmd == mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
             return self._reboot_command(v, fin)
         if cmd == MAV_CMD_LOCKSTEP:
-            action = P.integral(fin[0], 0, 2)
+            action = P.integral(fin[0], 0, 4)
             if action is None:
                 return DENIED
+            if action in (LOCK_HOLD, LOCK_RESUME):
+                return self._hold_command(link, action, fin[1], src)
             if action == LOCK_SILENCE:
                 first = P.integral(fin[1], 0, 2**31 - 1)
                 n = P.integral(fin[2], 1, MAX_SILENCE_STEPS)

@@ -135,14 +135,11 @@ async def _swarm_run(sitl_factory, steps: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.expensive
-@pytest.mark.xfail(strict=False, reason=(
-    "legacy lockstep clients (lockstep_expect 0, answering only under setpoint control) still "
-    "start through a wall-clock swarm barrier and flake in the suite (1 of 2 runs); fly uses the "
-    "power-on protocol, whose determinism e2e/test_fly_sitl.py::test_lockstep_flight_is_bit_identical_"
-    "under_cpu_load checks; open in issue 13"))
 async def test_lockstep_swarm_is_deterministic(sitl_factory):
-    """Three agents started one after the other still begin controlled flight at one step
-    (the swarm barrier), and two runs are identical to the bit."""
+    """Three legacy lockstep clients (lockstep_expect 0) entering OFFBOARD one after the
+    other still begin controlled flight at one step (the swarm barrier, checked right before
+    each step, waits on what is known of each vehicle, not on a wall-clock grace), and two
+    runs are identical to the bit."""
     a, sa = await _swarm_run(sitl_factory, 60)
     b, sb = await _swarm_run(sitl_factory, 60)
     assert np.array_equal(a, b), f"max diff {np.abs(a - b).max()}"

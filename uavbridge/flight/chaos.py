@@ -13,7 +13,7 @@ import logging
 import math
 import re
 from dataclasses import dataclass
-from typing import Awaitable, Callable
+from typing import AsyncContextManager, Awaitable, Callable
 
 from uavbridge.errors import UserError
 from uavbridge.runtime.wire import Flags
@@ -111,13 +111,22 @@ class ChaosDrill:
 
     ``ahead``: actions scheduled on the vehicle clock (lockstep: the deployment has the
     SITL carry them out at the event's step): they run as soon as the swarm clock has its
-    origin, long before their step, and ``at_step`` is the event's own step."""
+    origin, long before their step, and ``at_step`` is the event's own step.
+
+    ``hold`` (lockstep): ``hold(step, uav)`` is an async context that holds the world at
+    that step of the swarm clock (the SITL's hold, before the step's telemetry): the other
+    actions run inside it, one step's events after the other in their order, so each acts
+    at exactly its step whatever the machine's load (``at_step`` is the event's own step).
+    Without it they run when the swarm clock, as heard on the bus, reaches their step."""
 
     def __init__(self, events: list[ChaosEvent], clock: SwarmClock,
-                 actions: dict[str, Callable[[ChaosEvent], Awaitable[str]]], ahead: frozenset[str] = frozenset()):
+                 actions: dict[str, Callable[[ChaosEvent], Awaitable[str]]], ahead: frozenset[str] = frozenset(),
+                 hold: Callable[[int, int], AsyncContextManager[None]] | None = None):
         self.clock = clock
         self.actions = actions
         self.ahead = ahead
+        self.hold = hold
+        self._held_task: asyncio.Task | None = None
         self.pending = list(events)
         self.records = {e.spec: {"spec": e.spec, "at_step": None, "done": False, "detail": "not reached"}
                         for e in events}
@@ -128,15 +137,48 @@ class ChaosDrill:
         step = self.clock.on_sample(s, recv_ns)
         if step is None:
             return
+        ahead = []
         for e in [e for e in self.pending if e.action in self.ahead]:
             self.pending.remove(e)
             self.records[e.spec].update(at_step=e.step, detail="scheduled")
-            self.tasks.append(asyncio.ensure_future(self._run(e)))
+            ahead.append(asyncio.ensure_future(self._run(e)))
+        self.tasks += ahead
+        if self.hold is not None:
+            if self._held_task is None and self.pending:
+                self._held_task = asyncio.ensure_future(self._run_held(ahead))
+                self.tasks.append(self._held_task)
+            return
         while self.pending and self.pending[0].step <= step and self.pending[0].uav not in self._busy:
             e = self.pending.pop(0)
             self.records[e.spec].update(at_step=step, detail="running")
             self._busy.add(e.uav)
             self.tasks.append(asyncio.ensure_future(self._run(e)))
+
+    async def _run_held(self, ahead: list[asyncio.Future]) -> None:
+        """Lockstep: each step's events inside a hold of the world at that step, in step
+        order (after the ``ahead`` actions went out: they share the SITL's command)."""
+        assert self.hold is not None
+        if ahead:
+            await asyncio.wait(ahead)
+        while self.pending:
+            step = self.pending[0].step
+            group = [e for e in self.pending if e.step == step]
+            for e in group:
+                self.records[e.spec].update(at_step=step, detail="waiting for its step")
+            try:
+                async with self.hold(step, group[0].uav):
+                    for e in group:
+                        if e not in self.pending:
+                            continue  # the flight is being stopped
+                        self.pending.remove(e)
+                        self.records[e.spec]["detail"] = "running"
+                        await self._run(e)
+            except Exception as exc:  # the hold could not be had: these events are not carried out
+                for e in group:
+                    if e in self.pending:
+                        self.pending.remove(e)
+                        self.records[e.spec]["detail"] = f"failed: {type(exc).__name__}: {exc}"
+                        log.error("chaos %s: %s", e.spec, self.records[e.spec]["detail"])
 
     async def _run(self, e: ChaosEvent) -> None:
         rec = self.records[e.spec]

@@ -32,7 +32,9 @@ class GroundStation:
         self._mav = P.new_codec(self._write, GCS_SYSID, GCS_COMPID)
         if signing_key is not None:
             P.setup_signing(self._mav, signing_key, sign_outgoing=True, link_id=3)
-        self._acks: dict[tuple[int, int], asyncio.Future] = {}
+        #: (sysid, command) -> (final result, first answer: IN_PROGRESS or the final one)
+        self._acks: dict[tuple[int, int], tuple[asyncio.Future, asyncio.Future]] = {}
+        self._locks: dict[tuple[int, int], asyncio.Lock] = {}
         rec.on_message.append(self._on_message)
         # all this station reads (the recorder's HEARTBEAT bookkeeping, our COMMAND_ACKs)
         rec.decoded_ids = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_COMMAND_ACK})
@@ -44,9 +46,14 @@ class GroundStation:
     def _on_message(self, m, addr) -> None:
         if m.get_type() != "COMMAND_ACK":
             return
-        fut = self._acks.get((m.get_srcSystem(), m.command))
-        if fut is not None and not fut.done() and m.result != mavlink2.MAV_RESULT_IN_PROGRESS:
-            fut.set_result(int(m.result))
+        futs = self._acks.get((m.get_srcSystem(), m.command))
+        if futs is None:
+            return
+        final, first = futs
+        if not first.done():
+            first.set_result(None)  # answered: no more retransmissions (also after IN_PROGRESS)
+        if not final.done() and m.result != mavlink2.MAV_RESULT_IN_PROGRESS:
+            final.set_result(int(m.result))
 
     def address(self, sysid: int) -> tuple[str, int] | None:
         """The vehicle's GCS socket (from its heartbeats, else the SITL's ports file)."""
@@ -62,26 +69,43 @@ class GroundStation:
         return None
 
     async def command(self, sysid: int, command: int, params: tuple[float, ...] = (), timeout_s: float = 5.0,
-                      retry_s: float = 0.5) -> int:
-        """MAV_RESULT of ``command`` to vehicle ``sysid``; TimeoutError without an ACK."""
+                      retry_s: float = 0.5, final_timeout_s: float | None = None) -> int:
+        """MAV_RESULT of ``command`` to vehicle ``sysid``; TimeoutError without an ACK
+        within ``timeout_s``. A long-running command (COMMAND_ACK IN_PROGRESS first, as
+        MAVLink specifies) is no longer retransmitted then; its final ACK is awaited for
+        ``final_timeout_s`` more (None: as long as it takes; the caller may cancel)."""
         dest = self.address(sysid)
         if dest is None:
             raise TimeoutError(f"vehicle {sysid} was never heard on the GCS port")
         p = (list(params) + [0.0] * 7)[:7]
-        fut = asyncio.get_running_loop().create_future()
         key = (sysid, command)
-        self._acks[key] = fut
+        async with self._locks.setdefault(key, asyncio.Lock()):  # one at a time: the ACK names no request
+            return await self._command(dest, key, p, timeout_s, retry_s, final_timeout_s)
+
+    async def _command(self, dest: tuple[str, int], key: tuple[int, int], p: list[float], timeout_s: float,
+                       retry_s: float, final_timeout_s: float | None) -> int:
+        sysid, command = key
+        loop = asyncio.get_running_loop()
+        futs = (loop.create_future(), loop.create_future())
+        self._acks[key] = futs
 
         def send(confirmation: int) -> None:
             self._dest = dest
             self._mav.command_long_send(sysid, 1, command, confirmation, *p)
 
         try:
-            return await P.command_until_ack(
-                send, fut, timeout_s, retry_s,
+            await P.command_until_ack(
+                send, futs[1], timeout_s, retry_s,
                 lambda: TimeoutError(f"no COMMAND_ACK from vehicle {sysid} for command {command} in {timeout_s} s"))
+            async with asyncio.timeout(final_timeout_s):
+                return await futs[0]
+        except TimeoutError:
+            if futs[1].done() and not futs[0].done():
+                raise TimeoutError(f"no final COMMAND_ACK from vehicle {sysid} for command {command} "
+                                   f"in {final_timeout_s} s") from None
+            raise
         finally:
-            if self._acks.get(key) is fut:
+            if self._acks.get(key) is futs:
                 del self._acks[key]
 
     async def reboot(self, sysid: int) -> str:
@@ -108,6 +132,19 @@ class GroundStation:
         """Tell the SITL (lockstep) to silence vehicle ``sysid``'s API link for ``n_steps``
         steps from step ``first_step`` (param1 2): a link outage on the vehicle clock."""
         res = await self.command(sysid, MAV_CMD_LOCKSTEP, (2.0, float(first_step), float(n_steps)), timeout_s=2.0)
+        return _result_name(res)
+
+    async def lockstep_hold(self, sysid: int, step: int) -> str:
+        """Have the SITL (lockstep) hold the world at step ``step``, before that step's
+        telemetry goes out (param1 3); returns once it holds there (MAV_RESULT_ACCEPTED)
+        or will not (FAILED: too late, or the world runs free). Sent to vehicle ``sysid``'s
+        GCS port; the hold is the whole world's. End it with :meth:`lockstep_resume`."""
+        res = await self.command(sysid, MAV_CMD_LOCKSTEP, (3.0, float(step)), timeout_s=2.0)
+        return _result_name(res)
+
+    async def lockstep_resume(self, sysid: int, step: int, timeout_s: float = 2.0) -> str:
+        """End (or cancel) the SITL's hold at step ``step`` (param1 4)."""
+        res = await self.command(sysid, MAV_CMD_LOCKSTEP, (4.0, float(step)), timeout_s=timeout_s)
         return _result_name(res)
 
     async def land_armed(self, sysids: list[int], timeout_s: float = FINAL_LAND_TIMEOUT_S) -> dict[str, str]:

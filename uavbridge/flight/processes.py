@@ -89,6 +89,7 @@ class ProcessSwarm:
         self.argv: dict[int, list[str]] = {}
         self.exits: dict[int, list[int]] = {}  # every exit code of each agent process
         self.restarted: set[int] = set()
+        self._detached: set[int] = set()  # pids whose vehicle a kill already detached (lockstep)
         self._bg: list[asyncio.Future] = []
 
     def chaos_actions(self) -> dict:
@@ -98,8 +99,17 @@ class ProcessSwarm:
         p = self.procs.get(e.uav)
         if p is None or p.returncode is not None:
             raise RuntimeError(f"agent {e.uav} is not running")
+        gcs = self.flight.gcs
+        if not (self.flight.plan.lockstep and gcs is not None):
+            p.kill()
+            return f"SIGKILL agent {e.uav} (pid {p.pid})"
+        # lockstep: the world holds at the event's step (ChaosDrill hold): the agent goes
+        # and its vehicle is detached before that step's telemetry
+        self._detached.add(p.pid)
         p.kill()
-        return f"SIGKILL agent {e.uav} (pid {p.pid})"
+        await p.wait()
+        res = await gcs.lockstep_detach(e.uav)
+        return f"SIGKILL agent {e.uav} (pid {p.pid}); vehicle detached: {res}"
 
     async def _restart(self, e: ChaosEvent) -> str:
         old = self.procs.get(e.uav)
@@ -161,7 +171,13 @@ class ProcessSwarm:
                 if p.returncode is not None and seen_exit.get(i) != p.pid:
                     seen_exit[i] = p.pid
                     self.exits.setdefault(i, []).append(p.returncode)
-                    if flight.plan.lockstep and flight.gcs is not None:
+                    if flight.clock.k0_ms is None and not flight.stop.is_set():
+                        # the others wait (lockstep: without a wall-clock limit) for every
+                        # agent to start: one gone before the flight began ends the flight
+                        log.error("agent %d exited (code %s) before the flight started: stopping the swarm", i,
+                                  p.returncode)
+                        flight.stop.set()
+                    if flight.plan.lockstep and flight.gcs is not None and p.pid not in self._detached:
                         # the SITL stops waiting for a vehicle whose agent is gone
                         self._bg.append(asyncio.ensure_future(_quiet(flight.gcs.lockstep_detach(i))))
             running = [i for i, p in self.procs.items() if p.returncode is None]

@@ -247,6 +247,7 @@ class Agent:
     def on_presence(self, uav_id: int, present: bool) -> None:
         if present:
             self._left.discard(uav_id)
+            self._heard_event.set()  # a lockstep sync waiting for it as a starting agent: now a known one
         elif uav_id != self.ac.uav_id:
             self._left.add(uav_id)
         if not present and uav_id != self.ac.uav_id:
@@ -278,14 +279,23 @@ class Agent:
     async def _sync(self, stamp_ms: int) -> None:
         """Lockstep: wait until every present vehicle's sample for ``stamp_ms`` was heard;
         ``sync_timeout_s`` (wall) is only a watchdog for a hung agent (it is then a laggard,
-        not waited for until it is heard again)."""
-        deadline = time.monotonic() + self.ac.sync_timeout_s
+        not waited for until it is heard again). An expected agent never present yet is
+        starting (however long its process takes on a loaded machine): it is waited for
+        without a wall-clock limit, until it is present or the flight is stopped (``fly``
+        stops the swarm when an agent process exits before the flight started)."""
+        deadline: float | None = None  # from when a known (present or heard) agent is waited for
         while True:
             waiting = sorted(i for i in self._sync_ids(stamp_ms) if self.heard_stamp.get(i, -1) < stamp_ms)
             if not waiting:
                 return
-            left = deadline - time.monotonic()
+            hung = [i for i in waiting if i in self.heard_ever or i in self.bus.present]
+            if not hung and self.done.is_set():
+                return  # stopped while agents were still starting
+            if hung and deadline is None:
+                deadline = time.monotonic() + self.ac.sync_timeout_s
+            left = deadline - time.monotonic() if deadline is not None else self.ac.sync_timeout_s
             if left <= 0:
+                waiting = hung
                 self.sync_timeouts += 1
                 self.laggards.update(waiting)
                 log.log(logging.ERROR if self.ac.sync_timeout_s >= 1.0 else logging.DEBUG,
@@ -590,6 +600,7 @@ class Agent:
         """Ctrl-C / SIGTERM: end the flight now (the lifecycle then lands)."""
         if not self.done.is_set():
             self._finish(reason, self.steps, ok=False)
+        self._heard_event.set()  # a lockstep sync waiting for a starting agent ends
 
     # -- lifecycle ----------------------------------------------------------------------
     def _spawn(self, coro: Coroutine[Any, Any, None], what: str) -> asyncio.Task:
