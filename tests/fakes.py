@@ -87,6 +87,7 @@ class FakeLink:
         self.offboard_failures = 0  # start_offboard raises this many times first
         self.closed = False
         self.stream_enabled = True  # (a Link member; the fake has no streamer of its own)
+        self.last_rx_mono: float | None = None  # (a Link member: the wall-clock watchdog's)
         # -- the vehicle's frame and clock (Link members): none announced, so the agent
         # takes its local frame and clock as the mission's (set them to test the mapping)
         self.gps_origin = None

@@ -91,9 +91,9 @@ def test_bad_flags_are_one_line(tmp_path, flags, msg):
     assert len(lines) == 1 and msg in lines[0] and "Traceback" not in p.stderr
 
 
-def _fly_library(tmp_path: Path, name: str) -> tuple[dict, dict[int, list]]:
+def _fly_library(tmp_path: Path, name: str, **plan_kw) -> tuple[dict, dict[int, list]]:
     """`several` in lockstep through the library (uavbridge.flight): the summary and each
-    agent's logged positions."""
+    agent's logged positions (``plan_kw``: more of plan_flight's options)."""
     from uavbridge.cli import args as A
     from uavbridge.config import Config
     from uavbridge.flight import ControllerSpec, fly as fly_plan, plan_flight
@@ -105,7 +105,7 @@ def _fly_library(tmp_path: Path, name: str) -> tuple[dict, dict[int, list]]:
     ctl_name = A.default_controller()
     ctl = A.make_onboard_controller(ctl_name, None, None, None, cfg)
     plan = plan_flight(builtin("several"), ctl, ControllerSpec(ctl_name), cfg=cfg, log_dir=tmp_path / name,
-                       status=False, plot=False)
+                       status=False, plot=False, **plan_kw)
     s = fly_plan(plan)
     pos = {i: json.loads((tmp_path / name / f"agent_{i}.json").read_text())["log"]["pos_m"] for i in range(1, 7)}
     return s, pos
@@ -126,6 +126,34 @@ def test_lockstep_flight_is_bit_identical_under_cpu_load(tmp_path):
     assert quiet["outcome"] == loaded["outcome"] == "success"
     assert quiet["steps"] == loaded["steps"]
     assert quiet["final_rmse_m"] == loaded["final_rmse_m"] and quiet["max_rmse_m"] == loaded["max_rmse_m"]
+    for i in pos_quiet:
+        assert pos_quiet[i] == pos_loaded[i], f"vehicle {i} flew differently under load"
+    assert quiet["sync_timeouts"] == loaded["sync_timeouts"] == 0
+
+
+@pytest.mark.timeout(240)
+def test_signed_lockstep_flight_with_a_reboot_drill_is_bit_identical_under_cpu_load(tmp_path):
+    """A signed flight (every link and the ground station) with a chaos drill (vehicle 4
+    rebooted from the GCS port at controlled step 60: the SITL holds the world at that step
+    while the ground station acts) flies the same quiet and with a CPU-bound process beside
+    it: same steps, same outcome per vehicle, same logged positions to the bit."""
+    key = tmp_path / "key.txt"
+    key.write_text("determinism under load\n")
+    kw = {"signing_key_file": str(key), "chaos": "reboot:4@60"}
+    quiet, pos_quiet = _fly_library(tmp_path, "quiet", **kw)
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        loaded, pos_loaded = _fly_library(tmp_path, "loaded", **kw)
+    finally:
+        hog.kill()
+        hog.wait()
+    for s in (quiet, loaded):
+        assert s["signed"] and s["outcome"] == "success", s["outcome"]
+        assert [c["done"] for c in s["chaos"]] == [True], s["chaos"]
+        assert s["outcomes"]["4"] == "vehicle_rebooted"
+    assert quiet["outcomes"] == loaded["outcomes"]
+    assert quiet["steps"] == loaded["steps"]
+    assert quiet["chaos"][0]["at_step"] == loaded["chaos"][0]["at_step"] == 60
     for i in pos_quiet:
         assert pos_quiet[i] == pos_loaded[i], f"vehicle {i} flew differently under load"
     assert quiet["sync_timeouts"] == loaded["sync_timeouts"] == 0

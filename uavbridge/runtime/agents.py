@@ -528,10 +528,13 @@ class Agent:
         return ended
 
     async def _link_watchdog(self) -> None:
-        """Wall clock: report a silent link while flying (the gap is only seen when it ends)."""
+        """Wall clock: report a silent link while flying (the gap is only seen when it ends).
+        Lockstep: the world may wait long (a hold, an agent starting on a loaded machine)
+        while the vehicle's HEARTBEATs go on: only a link that brings nothing is silent."""
         while True:
             await asyncio.sleep(0.25)
-            self._apply(self.sup.on_wall_clock(time.monotonic(), self.active), self.steps)
+            alive = self.link.last_rx_mono if self.ac.lockstep else None
+            self._apply(self.sup.on_wall_clock(time.monotonic(), self.active, alive), self.steps)
 
     async def _fresh_mode(self) -> str:
         """The vehicle's mode now: ask for a HEARTBEAT (the one announcing a failsafe may

@@ -55,6 +55,8 @@ class Link(Protocol):
     gps_origin: object | None
     home: object | None
     system_time: tuple[int, int] | None
+    #: monotonic time of the last valid message from the vehicle (None: none yet)
+    last_rx_mono: float | None
 
     @property
     def stats(self) -> Mapping[str, int]: ...

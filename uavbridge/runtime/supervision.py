@@ -223,10 +223,14 @@ class Supervisor:
         out.append(Report("link_back", f"after {now_ms - (prev or 0)} ms"))
         return out + self._begin_recovery()
 
-    def on_wall_clock(self, wall_s: float, active: bool) -> list[Action]:
+    def on_wall_clock(self, wall_s: float, active: bool, alive_s: float | None = None) -> list[Action]:
         """The wall-clock watchdog: a link silent while flying is reported as it happens
-        (the vehicle-clock gap is only seen when it ends)."""
+        (the vehicle-clock gap is only seen when it ends). ``alive_s``: when anything last
+        came from the vehicle, if that counts too (lockstep: a waiting world still sends
+        HEARTBEATs)."""
         last = self.last_tel_wall_s
+        if last is not None and alive_s is not None:
+            last = max(last, alive_s)
         if (active and self.link is LinkState.UP and last is not None
                 and wall_s - last > self.cfg.link_silent_s):
             self.link = LinkState.SILENT
