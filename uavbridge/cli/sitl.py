@@ -25,6 +25,7 @@ from uavbridge.config import Config, ConfigError
 from uavbridge.errors import UserError
 from uavbridge.mavlink.endpoints import AUTO, PortPlanError
 from uavbridge.mavlink.protocol import ARDUPILOT, PX4, signing_key_from_flag
+from uavbridge.models.geodesy import DEFAULT_ORIGIN
 from uavbridge.scenario import ScenarioError, resolve_one
 
 log = logging.getLogger(__name__)
@@ -57,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep-expect", type=int, default=0, metavar="N",
                    help="lockstep: vehicles 1..N are attached from power-on (the world waits for their agents' "
                         "first answers before its first step; default 0: attach with the first stamped setpoint)")
-    p.add_argument("--home", default="47.397742,8.545594,488.0", metavar="LAT,LON,ALT",
+    p.add_argument("--home", default=",".join(str(x) for x in DEFAULT_ORIGIN), metavar="LAT,LON,ALT",
                    help="geodetic position of the world's NED origin (default PX4 SITL's Zurich home)")
     frames = p.add_mutually_exclusive_group()
     frames.add_argument("--separate-origins", dest="separate_origins", action="store_true", default=True,
