@@ -59,7 +59,7 @@ DEFINED_PREFIXES = ("left_offboard:", "failsafe:")
 #: first scenario in which the offline simulator (which predicts the flight) has the leader
 #: arrive and a follower hit an obstacle on the way (dynamic-0-0012 with the default
 #: formation law; with the leader pacing on, none of these: validation-0-0067 has one)
-COLLISION_SCENARIO = ("dynamic", 40, 0)
+COLLISION_SCENARIO = ("validation", 40, 0)
 
 
 @dataclass(frozen=True)
