@@ -625,20 +625,27 @@ class SitlServer:
         self.held_at = k
         self.lockstep_holds += 1
         log.info("lockstep: holding at step %d", k)
+        if not await self._wait_until(lambda: self.held_at != k):
+            log.error("lockstep: hold at step %d not ended within %.0f s (watchdog): going on", k,
+                      self.cfg.lockstep_grace_s)
+        self.held_at = None
+
+    async def _wait_until(self, done: Callable[[], bool]) -> bool:
+        """Wait until ``done()`` holds, checked whenever a datagram or command may have
+        changed it (``_setpoint_event``); False when the watchdog (``lockstep_grace_s``, the
+        only wall clock) ran out first."""
         t0 = time.monotonic()
-        while self.held_at == k:
+        while not done():
             left = self.cfg.lockstep_grace_s - (time.monotonic() - t0)
             if left <= 0:
-                log.error("lockstep: hold at step %d not ended within %.0f s (watchdog): going on", k,
-                          self.cfg.lockstep_grace_s)
-                break
+                return False
             self._setpoint_event.clear()
             try:
                 async with asyncio.timeout(left):
                     await self._setpoint_event.wait()
             except TimeoutError:
                 pass
-        self.held_at = None
+        return True
 
     def _hold_command(self, link: VehicleLink, action: int, step: float | None, src: tuple[int, int]) -> int:
         """MAV_CMD_LOCKSTEP param1 3 (hold at step ``step``) / 4 (end that hold)."""
@@ -680,20 +687,10 @@ class SitlServer:
         step) until every other armed, airborne vehicle is under setpoint control too or
         known to be out (:meth:`_hovering`), so a swarm starts its controlled flight at one
         step; the watchdog (``lockstep_grace_s``) is the only wall clock."""
-        t0 = time.monotonic()
-        while self._hovering():
-            left = self.cfg.lockstep_grace_s - (time.monotonic() - t0)
-            if left <= 0:
-                self.lockstep_timeouts += 1
-                log.error("lockstep: vehicle(s) %s not under setpoint control within %.0f s (watchdog); "
-                          "starting without them", [v.sysid for v in self._hovering()], self.cfg.lockstep_grace_s)
-                break
-            self._setpoint_event.clear()
-            try:
-                async with asyncio.timeout(left):
-                    await self._setpoint_event.wait()
-            except TimeoutError:
-                pass
+        if not await self._wait_until(lambda: not self._hovering()):
+            self.lockstep_timeouts += 1
+            log.error("lockstep: vehicle(s) %s not under setpoint control within %.0f s (watchdog); "
+                      "starting without them", [v.sysid for v in self._hovering()], self.cfg.lockstep_grace_s)
         self._swarm_started = True
 
     # ------------------------------------------------------------------ world step
