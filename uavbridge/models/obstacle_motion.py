@@ -55,6 +55,12 @@ class ObstacleMotion:
     def __init__(self) -> None:
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
+    def forget(self) -> None:
+        """Drop the last scan: the next one is compared with nothing (a vehicle that skipped
+        its law for a step or more, e.g. a follower holding, would otherwise compare scans
+        more than Δt apart as if they were one step apart)."""
+        self._prev = None
+
     def update(self, rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, dt_s: float, gate_m: float,
                cap_m_s: float, bearing_tol_rad: float = 0.0) -> np.ndarray:
         """This scan's closing speeds (zeros on the first scan, or when the shape changes),

@@ -470,8 +470,13 @@ class Agent:
         # a multicopter's setpoint is made from the telemetry's velocity and yaw (step.crossing)
         kw = ({"vel_ned": step.tel.vel_ned_m_s, "yaw_rad": step.tel.heading_rad}
               if self.cfg.kin.airframe == MULTICOPTER else {})
-        step.dec = (hold_decision(step.state, self.cfg) if step.holding
-                    else self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw))
+        if step.holding:
+            step.dec = hold_decision(step.state, self.cfg)
+            obstacles = getattr(self.core, "obstacles", None)  # a follower's scan memory
+            if obstacles is not None:
+                obstacles.forget()
+        else:
+            step.dec = self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw)
 
     async def _send(self, step: _Step) -> None:
         dec = step.dec

@@ -47,3 +47,15 @@ def test_mover_closing_in_is_measured(vehicle_vel):
 def test_mover_flying_away_is_not_closing():
     got = np.concatenate(_fly([0.0, 5.0], [0.0, 0.0])[1:])
     assert np.all(got == 0.0)
+
+
+def test_forget_starts_over():
+    mem = ObstacleMotion()
+    c, p = np.array([300.0, 330.0]), np.array([300.0, 280.0])
+    for k in range(3):
+        d = scan_m(p[None, None], _world(c + [0.0, -0.5 * k], [0.0, -5.0]), DEFAULT.sensor)
+        rel, mask = perceive(distances_to_cm(d), DEFAULT.sensor)
+        if k == 2:
+            mem.forget()
+        got = mem.update(rel, mask, p[None, None], DT, 3.0, 10.0)[mask]
+        assert (got > 4.0).all() if k == 1 else (got == 0.0).all()
