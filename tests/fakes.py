@@ -93,6 +93,7 @@ class FakeLink:
         self.gps_origin = None
         self.home = None
         self.system_time: tuple[int, int] | None = None
+        self.frame_pending = False  # (a Link member: nothing is asked, nothing awaited)
         self._queue: asyncio.Queue = asyncio.Queue()
         self._beside: set[asyncio.Task] = set()
 

@@ -11,19 +11,23 @@ import sys
 from pathlib import Path
 
 import pytest
-from logs_helpers import SHORT_SCENARIO
+from logs_helpers import SHORT_SCENARIO, mavlogdump
+from pymavlink.dialects.v20 import common as mavlink2
 
 from uavbridge.mavlink.ports import free_port_plan
+from uavbridge.mavlink.protocol import ARDUPILOT_MODES
 
 pytestmark = pytest.mark.timeout(240)
 
 
-def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str, scenario: str = "several"
+def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str, scenario: str = "several", autopilot: str = "px4"
                ) -> tuple[subprocess.Popen, dict, Path]:
     """The SITL (`python -m sim_sitl`, what `uavbridge sitl` runs) as its own process on free
-    ports, flying ``scenario``; returns (process, ports, its ports file) once it listens."""
-    plan = free_port_plan("px4", n)
-    proc, ports = sitl_process("-n", str(n), "--scenario", scenario, *plan.to_argv(), *flags, timeout_s=60)
+    ports (``autopilot``'s layout), flying ``scenario``; returns (process, ports, its ports
+    file) once it listens."""
+    plan = free_port_plan(autopilot, n)
+    proc, ports = sitl_process("-n", str(n), "--scenario", scenario, "--autopilot", autopilot, *plan.to_argv(), *flags,
+                               timeout_s=60)
     return proc, ports, tmp_path / "ports0.json"
 
 
@@ -54,6 +58,46 @@ def test_fly_connect_flies_a_sitl_it_did_not_start(sitl_process, tmp_path):
     assert len(summary["landed"]) == 6 and all(summary["landed"].values()), summary["landed"]
     assert set(summary["tlogs"]) == {str(i) for i in range(1, 7)}
     assert (out / "gcs.tlog").stat().st_size > 0  # the ground station heard the swarm's GCS stream
+
+
+def test_fly_connect_flies_an_ardupilot_swarm_over_tcp(sitl_process, tmp_path):
+    """ArduPilot SITL as a user points MAVProxy/MAVSDK at it: one `tcp:127.0.0.1:5760+10k`
+    per vehicle (here moved to free ports), each vehicle its own EKF origin and boot clock
+    (the SITL's defaults). That TCP port is ArduPilot's SERIAL0, which streams at its
+    ground-station rates and may send positions before its clock and origin: the agents
+    ask for one message per step and wait for the frame, so the short mission ends as
+    over UDP (success, ~134 steps at 10 Hz; with neither, 44 steps stamped on the
+    vehicles' own clocks and a 72 m final RMSE; with only the frame wait, 5 Hz telemetry).
+    The mode logic is ArduCopter's: GUIDED, arm, NAV_TAKEOFF, setpoints in GUIDED, BRAKE,
+    LAND; never PX4's OFFBOARD."""
+    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2", scenario=SHORT_SCENARIO,
+                                autopilot="ardupilot")
+    vehicles = sorted(ports["vehicles"], key=lambda v: v["sysid"])
+    urls = ",".join(f"tcp:127.0.0.1:{v['tcp_port']}" for v in vehicles)
+    p, summary, out = fly_connect(tmp_path, urls, "--gcs-port", str(ports["gcs_port"]), scenario=SHORT_SCENARIO)
+    assert proc.poll() is None, "fly must not stop a SITL it did not start"
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert summary["target"] == "connect" and summary["connect"] == urls.split(",")
+    assert summary["outcome"] == "success" and not summary["errors"], summary.get("errors")
+    # 10 Hz on the vehicle clock, one mission frame: a full flight in formation
+    assert summary["steps"] > 100 and summary["max_rmse_m"] < 30.0, (summary["steps"], summary["max_rmse_m"])
+    assert len(summary["landed"]) == 6 and all(summary["landed"].values()), summary["landed"]
+    for i in range(1, 7):
+        st = summary["link_stats"][str(i)]
+        assert st["rx_datagrams"] == 0 and st["rx_packets"] > 100, st  # a TCP stream, not UDP
+    cmds = [m["data"] for m in mavlogdump(out / "vehicle_1.tlog", "COMMAND_LONG")]
+    order = [c["command"] for c in cmds]
+    modes = {int(c["param2"]) for c in cmds if c["command"] == mavlink2.MAV_CMD_DO_SET_MODE}
+    guided, brake = ARDUPILOT_MODES["guided"], ARDUPILOT_MODES["brake"]
+    assert modes == {guided, brake}, modes
+    first_guided = next(i for i, c in enumerate(cmds) if c["command"] == mavlink2.MAV_CMD_DO_SET_MODE
+                        and int(c["param2"]) == guided)
+    assert first_guided < order.index(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM) < order.index(mavlink2.MAV_CMD_NAV_TAKEOFF)
+    intervals = {int(c["param1"]): c["param2"] for c in cmds if c["command"] == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert intervals.get(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED) == 100_000.0, intervals
+    beats = {m["data"]["custom_mode"] for m in mavlogdump(out / "vehicle_1.tlog", "HEARTBEAT")
+             if m["meta"]["srcSystem"] == 1}
+    assert guided in beats and beats <= set(ARDUPILOT_MODES.values()), beats
 
 
 @pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight

@@ -50,6 +50,9 @@ AMSL_OFFSET_RANGE_M = (-1000.0, 10000.0)
 #: OBSTACLE_DISTANCE frames a vehicle may report in (MAVLink common.xml)
 OBSTACLE_FRAMES = (mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD)
 STATUS_TEXTS_MAXLEN = 64
+#: wall seconds after the first HEARTBEAT the link waits for the vehicle's clock and EKF
+#: origin before its telemetry is used without them (:attr:`MavlinkLink.frame_pending`)
+FRAME_WAIT_S = 3.0
 
 
 class LinkError(RuntimeError):
@@ -205,6 +208,7 @@ class MavlinkLink:
         self._closed = False
         self._boot_mono = time.monotonic()
         self._frame_asked = False
+        self._frame_asked_mono: float | None = None
 
     @property
     def stream_enabled(self) -> bool:
@@ -488,6 +492,7 @@ class MavlinkLink:
         (MAV_CMD_REQUEST_MESSAGE, not awaited: the messages themselves are the answer), so a
         link opened mid-flight need not wait for their next periodic send."""
         self._frame_asked = True
+        self._frame_asked_mono = time.monotonic()
         for msg_id in (mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME):
             self._mav.command_long_send(self.target_system, self.target_component, mavlink2.MAV_CMD_REQUEST_MESSAGE,
                                         0, float(msg_id), 0, 0, 0, 0, 0, 0)
@@ -563,6 +568,19 @@ class MavlinkLink:
         self._sp = None
 
     # ------------------------------------------------------------------ commands
+    @property
+    def frame_pending(self) -> bool:
+        """The vehicle's clock (a SYSTEM_TIME with UTC) or EKF origin (GPS_GLOBAL_ORIGIN /
+        HOME_POSITION) is not known yet, and the first HEARTBEAT's request for them is less
+        than :data:`FRAME_WAIT_S` old (or not sent: no HEARTBEAT yet). A stream whose
+        first positions come before them (ArduPilot's TCP port, a link opened mid-stream)
+        would otherwise be used on the vehicle's own clock and frame; after the wait, the
+        frame module's fallbacks apply (a vehicle without GPS time or origin)."""
+        if self.system_time is not None and (self.gps_origin is not None or self.home is not None):
+            return False
+        asked = self._frame_asked_mono
+        return asked is None or time.monotonic() - asked < FRAME_WAIT_S
+
     async def wait_heartbeat(self, timeout_s: float = 10.0) -> int:
         try:
             async with asyncio.timeout(timeout_s):
@@ -623,6 +641,11 @@ class MavlinkLink:
         await self._wait_for(lambda: self.mode == name, timeout_s, f"mode {name}")
 
     async def arm(self, timeout_s: float = 5.0) -> None:
+        """Arm; ArduPilot: in GUIDED, switched to first (ArduCopter's own sequence for a
+        companion computer: mode GUIDED, arm, MAV_CMD_NAV_TAKEOFF; a copter armed in
+        STABILIZE with no pilot throttle idles toward its auto-disarm meanwhile)."""
+        if self.autopilot == P.ARDUPILOT and self.mode != "guided":
+            await self.set_mode("guided", timeout_s)
         await self._command_ok(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", timeout_s)
         await self._wait_for(lambda: self.armed, timeout_s, "armed")
 

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
 from uavbridge.config import MULTICOPTER
 from uavbridge.leader import LeaderController
@@ -84,6 +85,12 @@ _READY, _LEADER, _DONE = int(Flags.READY), int(Flags.LEADER), int(Flags.DONE)
 
 #: lockstep: the one wall-clock limit (a hung agent or link), everything else is in steps
 LOCKSTEP_WALL_WATCHDOG_S = 30.0
+#: the telemetry an agent steps on, asked for at one message per control step
+#: (MAV_CMD_SET_MESSAGE_INTERVAL) before it arms: a stack's link need not stream them that
+#: fast by itself (ArduPilot's SERIAL0 / TCP 5760 streams at its SRn_* rates, the bundled
+#: SITL's GCS link at 1-5 Hz); the bundled SITL's API link already does
+STEP_STREAMS = (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE,
+                mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
 #: real time: telemetry stamped this much before the previous one means the vehicle's
 #: clock restarted (less is a reordered datagram); lockstep: any step back does
 CLOCK_RESTART_JUMP_MS = 1000
@@ -669,6 +676,8 @@ class Agent:
                 # holds until the vehicle's next SYSTEM_TIME (no stale-forever step)
                 self._event("vehicle_clock_restarted", f"{last_ms} -> {stamp} ms")
             last_ms = stamp
+            if not self.ac.lockstep and self.link.frame_pending:
+                continue  # real time: not before the vehicle's clock and origin (bounded wait)
             self.boot_ms = stamp
             try:
                 await self._on_telemetry(tel)
@@ -791,6 +800,7 @@ class Agent:
         if self.done.is_set():
             return False
         rejoin = await self._airborne_already()
+        await self._request_streams()
         if not rejoin:
             await link.arm()
         try:
@@ -823,6 +833,8 @@ class Agent:
             rejoin = await self._airborne_already()
             if not rejoin:
                 await self._next_step()  # the first turn: step 0 for a swarm started together
+            await self._request_streams()
+            if not rejoin:
                 await link.arm()
             try:
                 if not rejoin:
@@ -859,6 +871,21 @@ class Agent:
         finally:
             self._lc_over = True
             self._lc_parked.set()
+
+    async def _request_streams(self) -> None:
+        """Ask for :data:`STEP_STREAMS` at one message per control step. A refusal or a
+        silent vehicle is logged, never fatal: the flight then steps at whatever rate the
+        link streams (the staleness checks judge what arrives)."""
+        interval_us = float(round(self.cfg.kin.dt_s * 1e6))
+        for msg_id in STEP_STREAMS:
+            try:
+                res = await self.link.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us),
+                                                   timeout_s=2.0)
+            except Exception as exc:  # noqa: BLE001 - a stack without the command still flies
+                log.info("uav %d: SET_MESSAGE_INTERVAL(%d): %s", self.ac.uav_id, msg_id, exc)
+                continue
+            if res != mavlink2.MAV_RESULT_ACCEPTED:
+                log.info("uav %d: SET_MESSAGE_INTERVAL(%d) refused (MAV_RESULT %d)", self.ac.uav_id, msg_id, res)
 
     async def _takeoff_steps(self) -> None:
         alt = self.mission.takeoff_alt_m

@@ -57,6 +57,9 @@ class Link(Protocol):
     system_time: tuple[int, int] | None
     #: monotonic time of the last valid message from the vehicle (None: none yet)
     last_rx_mono: float | None
+    #: real time: telemetry is not used while True (the vehicle's clock and EKF origin are
+    #: still being asked for, bounded; MavlinkLink.frame_pending)
+    frame_pending: bool
 
     @property
     def stats(self) -> Mapping[str, int]: ...

@@ -386,3 +386,35 @@ async def test_own_origin_and_clock_are_put_on_the_mission_frame_and_swarm_clock
     assert [s.stamp_ms for s in a.pub.sent[12:]] == [k * STEP_MS for k in range(12, 20)]
     assert a.clock.restarts == 1 and a.clock.relearned == 1
     assert min(x for x in a.log.leader_age_ms if x is not None) >= 0 and not any(a.log.holding)
+
+
+# ---------------------------------------------------------------------------- frame and streams
+async def test_real_time_agent_uses_no_telemetry_before_the_vehicle_frame_and_asks_for_step_rates():
+    """A stream that starts before the vehicle's clock and origin are known (ArduPilot's TCP
+    port): nothing is published or stamped from it while the link says frame_pending (a
+    stamp on the vehicle's own clock would lock the neighbours' sequence gates on a future
+    stamp); once known, the telemetry is used. Before arming, the agent asks for its step
+    streams at one message per step (100 ms)."""
+    cfg, m = mission()
+    link = FakeLink()
+    link.frame_pending = True
+    bus = FakeBus(set(range(1, 7)))
+    a = A.Agent(A.AgentConfig(1, m, cfg, start_barrier_s=0.0), link, bus)
+    task = asyncio.create_task(a.run())
+    while "arm" not in link.calls:
+        await asyncio.sleep(0.005)
+    intervals = [c for c in link.calls[:link.calls.index("arm")]
+                 if c == f"command_long:{A.mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL}"]
+    assert len(intervals) == len(A.STEP_STREAMS) == 4
+    for k in range(0, 300, STEP_MS):
+        link.feed(k)
+    await asyncio.sleep(0.05)
+    pub = bus.publishers[0]
+    assert pub.sent == [] and a.now_ms == 0  # nothing published, the clock not fed
+    link.frame_pending = False
+    link.feed(300)
+    while not pub.sent:
+        await asyncio.sleep(0.005)
+    assert [s.stamp_ms for s in pub.sent] == [300]
+    a.stop("test")
+    await asyncio.wait_for(task, 10)
