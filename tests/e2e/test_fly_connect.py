@@ -6,8 +6,10 @@ MAVLink URLs (or the SITL's ports file)."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -100,6 +102,70 @@ def test_fly_connect_flies_an_ardupilot_swarm_over_tcp(sitl_process, tmp_path):
     assert guided in beats and beats <= set(ARDUPILOT_MODES.values()), beats
 
 
+def upload_waypoints(url: str, sysid: int, points_ned: list[tuple[float, float]]) -> int:
+    """What a ground station does: upload NAV_WAYPOINTs (mission frame north/east about
+    the default origin, the SITL's --home) to vehicle ``sysid`` with pymavlink; returns the
+    MISSION_ACK result."""
+    from pymavlink import mavutil
+
+    from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint, to_e7, to_geodetic
+    master = mavutil.mavlink_connection(url, source_system=255, source_component=190)
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            hb = master.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            if hb is not None and hb.get_srcSystem() == sysid:
+                break
+            assert time.monotonic() < deadline, "no HEARTBEAT"
+        items = [to_e7(to_geodetic(n, e, 0.0, GeoPoint(*DEFAULT_ORIGIN))) for n, e in points_ned]
+        master.mav.mission_count_send(sysid, 1, len(items), mavlink2.MAV_MISSION_TYPE_MISSION)
+        while True:
+            m = master.recv_match(type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=5)
+            assert m is not None, "no MISSION_REQUEST_INT / MISSION_ACK"
+            if m.get_srcSystem() != sysid:
+                continue
+            if m.get_type() == "MISSION_ACK":
+                return m.type
+            lat, lon, _ = items[m.seq]
+            master.mav.mission_item_int_send(sysid, 1, m.seq, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                             mavlink2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, math.nan, lat, lon, 10.0,
+                                             mavlink2.MAV_MISSION_TYPE_MISSION)
+    finally:
+        master.close()
+
+
+def test_fly_connect_takes_its_goal_from_the_mission_uploaded_to_the_leader(sitl_process, tmp_path):
+    """A ground station uploads a mission to the leader's vehicle; `fly --connect ...
+    --goal-from-mission` downloads it and flies the swarm to its last NAV_WAYPOINT instead of
+    the scenario's goal. Before the upload, the same command is refused with one line."""
+    from uavbridge.config import Config
+    from uavbridge.scenario import resolve_one
+
+    sc = resolve_one(SHORT_SCENARIO, "test")
+    leader = sc.consensus(Config().consensus).leader_id
+    proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2", scenario=SHORT_SCENARIO)
+    vehicles = sorted(ports["vehicles"], key=lambda v: v["sysid"])
+    urls = ",".join(v["agent_url"] for v in vehicles)
+    p, _summary, _ = fly_connect(tmp_path, urls, "--goal-from-mission", scenario=SHORT_SCENARIO, timeout_s=60)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert p.stderr.strip().splitlines()[-1] == (f"uavbridge: error: --goal-from-mission: vehicle {leader} (the leader) "
+                                                 "has no mission: upload one with a NAV_WAYPOINT first "
+                                                 "(QGroundControl, MAVProxy `wp load`, MAVSDK mission upload)")
+    goal = (260.0, 200.0)  # the scenario's is (230, 250)
+    assert upload_waypoints(vehicles[leader - 1]["agent_url"], leader, [(150.0, 150.0), goal]) == \
+        mavlink2.MAV_MISSION_ACCEPTED
+    p, summary, out = fly_connect(tmp_path, urls, "--goal-from-mission", "--gcs-port", str(ports["gcs_port"]),
+                                  scenario=SHORT_SCENARIO)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "--goal-from-mission: goal 260.0, 200.0 m" in p.stderr
+    flown = json.loads((out / "scenario.json").read_text())
+    assert flown["goal"] == pytest.approx(list(goal), abs=0.02)
+    assert summary["outcome"] == "success" and summary["steps"] > 100
+    rows = [json.loads(ln) for ln in (out / f"agent_{leader}.jsonl").read_text().splitlines()]
+    last = [r for r in rows if r["type"] == "step"][-1]["pos_m"]
+    assert math.dist(last, goal) <= flown["goal_radius"] + 1.0, last
+
+
 @pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
 def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_process, tmp_path, several_flight):
     """Pointed at `uavbridge sitl --lockstep --lockstep-expect 6` through its ports file, the
@@ -124,6 +190,7 @@ def test_fly_connect_lockstep_from_a_ports_file_is_the_bundled_flight(sitl_proce
      "--chaos needs the bundled SITL"),
     (["--gcs-port", "14550"], "are for --connect only"),
     (["--connect", "{tmp}/missing-ports.json"], "missing-ports.json"),
+    (["--goal-from-mission"], "--goal-from-mission needs --connect"),
 ])
 def test_fly_connect_bad_flags_are_one_line(tmp_path, flags, needle):
     flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]

@@ -54,6 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                              "udpin:127.0.0.1:14540,udpin:127.0.0.1:14541 (PX4 API ports) or tcp:127.0.0.1:5760 "
                              "(ArduPilot), or the ports file of `uavbridge sitl --ports-file`; real time (--lockstep: the far end "
                              "runs `uavbridge sitl --lockstep --lockstep-expect N`); no SITL is started")
+    p.add_argument("--goal-from-mission", action="store_true",
+                   help="with --connect: the goal is the last NAV_WAYPOINT of the mission a ground station uploaded "
+                        "to the leader's vehicle (downloaded before the flight, latitude/longitude put into the "
+                        "mission frame about --origin); refused with one line when there is none")
     p.add_argument("--gcs-port", type=int, default=None, metavar="PORT",
                    help="with --connect: listen as the swarm's ground station on this UDP port (e.g. 14550) to land "
                         "any vehicle still armed at the end; default none")
@@ -107,6 +111,10 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
     """The flight of `uavbridge fly` ARGS, every flag checked (a bad one: UserError)."""
     cfg = A.config_with_airframe(Config(), args.airframe)
     sc = with_vehicles(A.load_one_scenario(args.scenario), args.vehicles)
+    urls = connect_urls(args.connect) if args.connect is not None else ()
+    origin = A.origin_from_args(args)
+    if args.goal_from_mission:
+        sc = goal_from_leader_mission(sc, cfg, urls, origin, args.signing_key)
     sc = free_starts_or_exit(sc, cfg)
     faults = A.fault_config(args)
     name = A.controller_name(args)
@@ -119,9 +127,26 @@ def plan_from_args(args: argparse.Namespace) -> FlightPlan:
                        status=not args.no_status, plot=False if args.no_plot else (args.plot or True),
                        signing_key_file=args.signing_key, chaos=args.chaos, bus_cfg=bus_cfg,
                        target="connect" if args.connect is not None else "sitl",
-                       connect=connect_urls(args.connect) if args.connect is not None else (),
-                       gcs_port=args.gcs_port, origin=A.origin_from_args(args),
+                       connect=urls, gcs_port=args.gcs_port, origin=origin,
                        realistic_frames=args.realistic_frames)
+
+
+def goal_from_leader_mission(sc, cfg: Config, urls: tuple[str, ...], origin, signing_key_file: str | None):
+    """``--goal-from-mission``: ``sc`` flying to the last NAV_WAYPOINT of the leader
+    vehicle's mission (:mod:`uavbridge.flight.mission_goal`)."""
+    from uavbridge.flight.mission_goal import goal_from_mission
+    from uavbridge.flight.plan import check_connect_urls
+    from uavbridge.mavlink.protocol import signing_key_from_flag
+    if not urls:
+        raise UserError("--goal-from-mission needs --connect: a SITL this command starts has no mission yet (start "
+                        "`uavbridge sitl`, upload the mission to the leader's vehicle, then fly --connect)")
+    leader = sc.consensus(cfg.consensus).leader_id
+    urls = check_connect_urls(urls, sc.consensus(cfg.consensus).n_uav)
+    key = signing_key_from_flag(signing_key_file, "--signing-key") if signing_key_file else None
+    new = goal_from_mission(sc, urls[leader - 1], leader, origin, key)
+    print(f"--goal-from-mission: goal {new.goal_m[0]:.1f}, {new.goal_m[1]:.1f} m (vehicle {leader}'s last "
+          f"NAV_WAYPOINT)", file=sys.stderr)
+    return new
 
 
 def connect_urls(spec: str) -> tuple[str, ...]:
