@@ -27,6 +27,17 @@ protocol leaves a choice):
   clearing or uploading an empty list is ACCEPTED, uploading items is
   MAV_MISSION_UNSUPPORTED. Any other mission_type: MAV_MISSION_UNSUPPORTED.
 
+Execution (AUTO: PX4 AUTO.MISSION, ArduPilot AUTO; :meth:`MissionProtocol.start`,
+:meth:`MissionProtocol.target`, :meth:`MissionProtocol.reached`): the vehicle flies from
+the current item on. NAV_WAYPOINT, NAV_LOITER_* and NAV_LAND are flown to their position
+(a position target the vehicle's ordinary position controller follows, so the physics is
+the shared pipeline's); every other item (DO_*, CONDITION_*, NAV_TAKEOFF in the air,
+NAV_DELAY, NAV_RETURN_TO_LAUNCH) is passed over. An item is reached within its acceptance
+radius (NAV_WAYPOINT's param2 when > 0, else :data:`ACCEPT_RADIUS_M`, PX4's NAV_ACC_RAD /
+ArduCopter's WPNAV_RADIUS), horizontally: MISSION_ITEM_REACHED, then MISSION_CURRENT of
+the next flown item. After the last one the vehicle holds there (mission_state COMPLETE);
+a NAV_LAND lands there; a NAV_LOITER_UNLIM holds there for good.
+
 Outputs are :class:`Out` (message name + the fields of pymavlink's ``<name>_send``).
 """
 
@@ -62,6 +73,14 @@ COMMANDS = NAV_COMMANDS + DO_COMMANDS
 MISSION, FENCE, RALLY, ALL = (M.MAV_MISSION_TYPE_MISSION, M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY,
                               M.MAV_MISSION_TYPE_ALL)
 IDLE, UPLOAD, DOWNLOAD = "idle", "upload", "download"
+#: NAV commands AUTO flies to (their x/y/z a position); the others are passed over
+FLOWN = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_LOITER_TURNS, M.MAV_CMD_NAV_LOITER_TIME,
+         M.MAV_CMD_NAV_LOITER_TO_ALT, M.MAV_CMD_NAV_LAND)
+#: horizontal acceptance radius of a flown item without its own, m (PX4 NAV_ACC_RAD for a
+#: multicopter, ArduCopter WPNAV_RADIUS 200 cm)
+ACCEPT_RADIUS_M = 2.0
+#: what the vehicle does once an item is reached (MissionProtocol.reached)
+NEXT, HOLD, LAND = "next", "hold", "land"
 
 
 @dataclass(frozen=True)
@@ -146,11 +165,13 @@ class MissionProtocol:
         self._last_rx = 0.0
         self._last_tx = 0.0
         self._acked_last: tuple[tuple[int, int], int] | None = None  # (partner, seq) of the last ACCEPTED
-        self.counters = {"mission_uploads": 0, "mission_downloads": 0, "mission_errors": 0, "mission_timeouts": 0}
+        self.run_state = M.MISSION_STATE_NOT_STARTED  # ACTIVE in AUTO, COMPLETE after the last item
+        self.counters = {"mission_uploads": 0, "mission_downloads": 0, "mission_errors": 0, "mission_timeouts": 0,
+                         "mission_items_reached": 0}
 
     def _state(self) -> tuple:
         return (self.sysid, self.capacity, self.items, self.current, self.state, self.partner, self._count,
-                self._buffer, self._acked_last)
+                self._buffer, self._acked_last, self.run_state)
 
     def __eq__(self, other: object) -> bool:
         """Same stored mission and transfer (counters and wall-clock stamps aside)."""
@@ -182,8 +203,66 @@ class MissionProtocol:
         """The MISSION_CURRENT a vehicle streams."""
         n = len(self.items)
         return Out("MISSION_CURRENT", dict(seq=self.current if n else 0, total=n if n else 0xFFFF,
-                                           mission_state=M.MISSION_STATE_NOT_STARTED if n else M.MISSION_STATE_NO_MISSION,
-                                           mission_mode=0))
+                                           mission_state=self.run_state if n else M.MISSION_STATE_NO_MISSION,
+                                           mission_mode=int(self.run_state == M.MISSION_STATE_ACTIVE)))
+
+    # ------------------------------------------------------------------ execution
+    def _flown_from(self, seq: int) -> int | None:
+        for k in range(max(seq, 0), len(self.items)):
+            it = self.items[k]
+            if it.command in FLOWN and it.frame in GLOBAL_FRAMES:
+                return k
+        return None
+
+    def start(self) -> bool:
+        """Entering AUTO: fly from the current item on (from the start again after a
+        completed run); False when no item from there on is flown (nothing to do)."""
+        seq = 0 if self.run_state == M.MISSION_STATE_COMPLETE else self.current
+        k = self._flown_from(seq)
+        if k is None:
+            return False
+        self.current = k
+        self.run_state = M.MISSION_STATE_ACTIVE
+        return True
+
+    def pause(self) -> None:
+        """Left AUTO (another mode, landed, rebooted): the current item is kept for a resume."""
+        if self.run_state == M.MISSION_STATE_ACTIVE:
+            self.run_state = M.MISSION_STATE_PAUSED
+
+    def target(self) -> Item | None:
+        """The item flown now (ACTIVE, or the last one held after COMPLETE), or None."""
+        if self.run_state not in (M.MISSION_STATE_ACTIVE, M.MISSION_STATE_COMPLETE) or not self.items:
+            return None
+        it = self.items[min(self.current, len(self.items) - 1)]
+        return it if it.command in FLOWN and it.frame in GLOBAL_FRAMES else None
+
+    def accept_radius_m(self, it: Item) -> float:
+        return it.param2 if it.command == M.MAV_CMD_NAV_WAYPOINT and _finite(it.param2) and it.param2 > 0 \
+            else ACCEPT_RADIUS_M
+
+    def reached(self) -> tuple[str, list[Out]]:
+        """The current (ACTIVE) item is reached: (what the vehicle does now, the messages:
+        MISSION_ITEM_REACHED, then MISSION_CURRENT of the next flown item)."""
+        if self.run_state != M.MISSION_STATE_ACTIVE:
+            return HOLD, []
+        seq = self.current
+        it = self.items[seq]
+        self.counters["mission_items_reached"] += 1
+        out = [Out("MISSION_ITEM_REACHED", dict(seq=seq))]
+        if it.command == M.MAV_CMD_NAV_LOITER_UNLIM:
+            action = HOLD
+        elif it.command == M.MAV_CMD_NAV_LAND:
+            action = LAND
+        else:
+            action = NEXT
+        k = self._flown_from(seq + 1) if action == NEXT else None
+        if k is None:
+            self.run_state = M.MISSION_STATE_COMPLETE
+            action = LAND if action == LAND else HOLD
+        else:
+            self.current = k
+        return action, out + [self.current_message()]
 
     def item_message(self, seq: int, to: tuple[int, int], as_int: bool = True) -> Out:
         it = self.items[seq]
@@ -240,6 +319,7 @@ class MissionProtocol:
                 self._idle()
                 self.items = []
                 self.current = 0
+                self.run_state = M.MISSION_STATE_NOT_STARTED
                 return [self._ack(src, M.MAV_MISSION_ACCEPTED, mtype), self.current_message()]
             if mtype in (FENCE, RALLY):
                 return [self._ack(src, M.MAV_MISSION_ACCEPTED, mtype)]
@@ -294,6 +374,7 @@ class MissionProtocol:
         if count == 0:
             self.items = []
             self.current = 0
+            self.run_state = M.MISSION_STATE_NOT_STARTED
             self.counters["mission_uploads"] += 1
             return [self._ack(src, M.MAV_MISSION_ACCEPTED), self.current_message()]
         self.state = UPLOAD
@@ -330,6 +411,7 @@ class MissionProtocol:
             return [self._request(len(self._buffer))]
         self.items = self._buffer
         self.current = 0
+        self.run_state = M.MISSION_STATE_NOT_STARTED
         self.counters["mission_uploads"] += 1
         self._idle()
         self._acked_last = (src, seq)

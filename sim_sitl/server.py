@@ -108,7 +108,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_sitl import command_int, ftp, geodesy
+from sim_sitl import auto, command_int, ftp, geodesy
 from sim_sitl.config import LOCKSTEP, SitlConfig
 from sim_sitl.dedupe import Deduper
 from sim_sitl.fence import in_breach
@@ -710,6 +710,11 @@ class SitlServer:
         flying = np.zeros(n, bool)
         vz: list[float | None] = [None] * n
         for i, v in enumerate(self.vehicles):
+            outs = auto.mission_step(v, self._pose(i), self._to_local(i), self.cfg.home_alt_m)
+            for link in self.links[i] if outs and i < len(self.links) else ():
+                if link is not None:
+                    self._send_out(link, outs)
+        for i, v in enumerate(self.vehicles):
             vv, wr, vz[i] = v.flown(self._pose(i))
             vel[i] = vv
             if wr is not None:
@@ -723,6 +728,12 @@ class SitlServer:
         self.steps_done += 1
         self._collisions()
         self._fence_check()
+
+    def _to_local(self, i: int):
+        """(lat, lon) degrees -> (north, east) in vehicle row i's own local frame."""
+        cfg = self.cfg
+        return lambda lat, lon: self.frames.local_xy(i, *geodesy.geo_to_ned(lat, lon, cfg.home_lat_deg,
+                                                                            cfg.home_lon_deg))
 
     def _pose(self, i: int) -> Pose:
         """What vehicle row i's flight stack knows of itself now (true state: no estimator)."""
@@ -928,7 +939,8 @@ class SitlServer:
         elif t == "COMMAND_INT":
             if m.target_system not in (0, v.sysid):
                 return
-            res = self._command(link, v, m.command, command_int.params_of(m), (m.get_srcSystem(), m.get_srcComponent()))
+            res = self._command(link, v, m.command, command_int.params_of(m), (m.get_srcSystem(), m.get_srcComponent()),
+                                frame=int(m.frame))
             self._ack(link, m, res)
         elif t == "SET_MODE":
             if m.target_system != v.sysid:
@@ -1007,8 +1019,9 @@ class SitlServer:
         self._setpoint_event.set()
 
     def _command(self, link: VehicleLink, v: Vehicle, cmd: int, p: tuple[float, ...],
-                 src: tuple[int, int] = (0, 0)) -> int:
-        """MAV_RESULT of command ``cmd`` with params ``p`` from ``src`` (sysid, compid) to ``v``."""
+                 src: tuple[int, int] = (0, 0), frame: int | None = None) -> int:
+        """MAV_RESULT of command ``cmd`` with params ``p`` from ``src`` (sysid, compid) to
+        ``v``; ``frame``: a COMMAND_INT's (None: COMMAND_LONG)."""
         v.counters["commands"] += 1
         now = self.now_s
         fin = [_f(x) for x in p]
@@ -1082,6 +1095,9 @@ class SitlServer:
                 return DENIED  # -1 (keep the current item) is accepted as is
             self._send_out(link, [v.mission.current_message()])
             return ACCEPTED
+        if cmd in auto.COMMANDS:
+            i = v.sysid - 1
+            return auto.command(v, cmd, fin, frame, self._pose(i), self._to_local(i), self.cfg.home_alt_m, now)
         if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request_message(link, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         v.counters["commands_unsupported"] += 1
@@ -1156,9 +1172,7 @@ class SitlServer:
             return
         cfg = self.cfg
         if global_int:
-            sp = decode_global(m, lambda lat, lon: self.frames.local_xy(
-                v.sysid - 1, *geodesy.geo_to_ned(lat, lon, cfg.home_lat_deg, cfg.home_lon_deg)),
-                               cfg.home_alt_m)
+            sp = decode_global(m, self._to_local(v.sysid - 1), cfg.home_alt_m)
         else:
             sp = decode_local(m, self._pose(v.sysid - 1))
         if sp is None:

@@ -85,6 +85,13 @@ MIN_AGL_M = 0.5
 _LOSS_PARAM = {P.PX4: "COM_OF_LOSS_T", P.ARDUPILOT: "GUID_TIMEOUT"}
 _DISARM_PARAM = {P.PX4: "COM_DISARM_PRFLT", P.ARDUPILOT: "DISARM_DELAY"}
 _INITIAL_MODE = {P.PX4: "hold", P.ARDUPILOT: "stabilize"}
+#: the mode that flies the stored mission (PX4 AUTO.MISSION, ArduCopter AUTO)
+AUTO_MODE = {P.PX4: "mission", P.ARDUPILOT: "auto"}
+
+
+def position_only(sp: Setpoint) -> bool:
+    """A setpoint that is a position (and maybe a heading) and no velocity."""
+    return sp.pos_ned_m is not None and tuple(sp.vel_m_s) == (0.0, 0.0) and not sp.vz_m_s and sp.yaw_rate_rad_s is None
 
 
 def _finite(*v: float) -> bool:
@@ -158,6 +165,7 @@ class Vehicle:
         """Restart the flight stack: disarmed, on the ground, default mode, setpoint,
         failsafe and crash cleared, MAV_STATE_BOOT for :data:`BOOT_S`. Parameters are
         kept (they live in flash); the server puts the body on the ground."""
+        self.mission.pause()
         self._power_on(now_s)
         self.booting_until_s = now_s + BOOT_S
         self.counters["reboots"] += 1
@@ -174,6 +182,9 @@ class Vehicle:
         self.takeoff_alt_m = 0.0
         self.crashed = False
         self.setpoint = None
+        #: a target the stack set itself: the mission item flown in AUTO (the server keeps it
+        #: current), PX4's MAV_CMD_DO_REPOSITION in Hold; None: Hold stops where it is
+        self.auto_target: Setpoint | None = None
         self.last_setpoint_s = -math.inf
         self.last_setpoint_wall = -math.inf
         self.failsafe = False  # setpoint loss latched until a fresh setpoint
@@ -201,6 +212,20 @@ class Vehicle:
             if self.setpoint is None or not alive:
                 self.text(mavlink2.MAV_SEVERITY_WARNING, "Offboard refused: no setpoint stream")
                 return TEMP_REJECTED
+        if name == AUTO_MODE[self.personality]:
+            if not self.airborne:
+                self.text(mavlink2.MAV_SEVERITY_WARNING, "Mission: take off first")
+                return TEMP_REJECTED
+            if not self.mission.start():
+                self.text(mavlink2.MAV_SEVERITY_WARNING, "Mission: no waypoint to fly")
+                return DENIED if self.personality == P.PX4 else FAILED
+            self.mode = name
+            self.failsafe = False
+            self.auto_target = None  # the server sets the item's target before the next step
+            return ACCEPTED
+        if self.mode == AUTO_MODE[self.personality]:
+            self.mission.pause()
+        self.auto_target = None
         if name == "land":
             return self.land()
         if name == "takeoff":
@@ -313,6 +338,8 @@ class Vehicle:
             return
         if self.setpoint is None:
             return
+        if self.personality == P.ARDUPILOT and position_only(self.setpoint):
+            return  # ArduCopter's GUID_TIMEOUT is for velocity/acceleration targets: a position is held
         timeout = self.params[_LOSS_PARAM[self.personality]]
         if now_s - self.last_setpoint_s > timeout:
             self.failsafe = True
@@ -342,11 +369,35 @@ class Vehicle:
         """(NED velocity setpoint (2,), yaw rate or None, vertical speed (positive down) or
         None = hold altitude) this step (:func:`sim_sitl.setpoints.resolve`); zero velocity
         and zero yaw rate when not under setpoint control (Hold, Brake, failsafe, collision)."""
-        sp = self.setpoint
-        if (sp is None or self.failsafe or self.crashed or self.phase != AIR
-                or self.mode != self.offboard_mode):
+        if self.failsafe or self.crashed or self.phase != AIR:
+            return np.zeros(2), 0.0, None
+        sp = self.setpoint if self.mode == self.offboard_mode else None
+        if sp is None and self.mode in (AUTO_MODE[self.personality], "hold"):
+            sp = self.auto_target
+        if sp is None:
             return np.zeros(2), 0.0, None
         return resolve(sp, pose, self.limits())
+
+    def reposition(self, target: Setpoint, now_s: float) -> int:
+        """MAV_CMD_DO_REPOSITION (the target already in the local frame): PX4 flies there in
+        Hold (AUTO.LOITER) and holds; ArduPilot in GUIDED, as a position target (asked to
+        change mode by param2's MAV_DO_REPOSITION_FLAGS_CHANGE_MODE when not in GUIDED:
+        the server checks)."""
+        if self.phase != AIR or self.crashed:
+            return TEMP_REJECTED
+        if self.personality == P.PX4:
+            if self.mode == AUTO_MODE[P.PX4]:
+                self.mission.pause()
+            self.mode = "hold"
+            self.failsafe = False
+            self.auto_target = target
+            return ACCEPTED
+        if self.mode != "guided":
+            res = self.set_mode_by_name("guided", now_s)
+            if res != ACCEPTED:
+                return res
+        self.on_setpoint(target, now_s, None)
+        return ACCEPTED
 
     def flown_velocity(self, heading_rad: float, x_m: float = 0.0, y_m: float = 0.0) -> tuple[np.ndarray, float | None]:
         """:meth:`flown` without the vertical part (the position is needed only by

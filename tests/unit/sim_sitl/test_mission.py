@@ -189,3 +189,51 @@ def test_equality_is_the_stored_mission_and_transfer():
     assert a == b and a.counters != b.counters
     _upload(a, 1)
     assert a != b
+
+
+# ---------------------------------------------------------------------------- execution (AUTO)
+def _stored(cmds):
+    mp = MS.MissionProtocol(1)
+    mp.on_message(_count(len(cmds)), 0.0)
+    for seq, cmd in enumerate(cmds):
+        frame = M.MAV_FRAME_MISSION if cmd not in MS.FLOWN else M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        mp.on_message(_item(seq, cmd=cmd, frame=frame), 0.0)
+    assert len(mp.items) == len(cmds)
+    return mp
+
+
+def test_auto_flies_nav_items_and_passes_over_the_others():
+    mp = _stored([M.MAV_CMD_DO_CHANGE_SPEED, M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_CONDITION_YAW, M.MAV_CMD_NAV_WAYPOINT])
+    assert mp.target() is None and mp.current_message().fields["mission_state"] == M.MISSION_STATE_NOT_STARTED
+    assert mp.start() and mp.current == 1 and mp.target() is mp.items[1]
+    assert mp.current_message().fields["mission_state"] == M.MISSION_STATE_ACTIVE
+    action, outs = mp.reached()
+    assert action == MS.NEXT and _names(outs) == ["MISSION_ITEM_REACHED", "MISSION_CURRENT"]
+    assert outs[0].fields["seq"] == 1 and outs[1].fields["seq"] == 3 and mp.current == 3
+    action, outs = mp.reached()
+    assert action == MS.HOLD and outs[0].fields["seq"] == 3
+    assert mp.current_message().fields["mission_state"] == M.MISSION_STATE_COMPLETE
+    assert mp.target() is mp.items[3]  # held at the last waypoint
+    assert mp.reached() == (MS.HOLD, [])  # nothing more to reach
+    assert mp.start() and mp.current == 1  # AUTO again after COMPLETE: from the start
+
+
+def test_auto_land_loiter_pause_and_nothing_to_fly():
+    mp = _stored([M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND])
+    assert mp.start()
+    mp.reached()
+    assert mp.reached()[0] == MS.LAND
+    mp = _stored([M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_WAYPOINT])
+    assert mp.start() and mp.reached()[0] == MS.HOLD and mp.current == 0  # loiters there for good
+    mp = _stored([M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_WAYPOINT])
+    assert mp.start()
+    mp.reached()
+    mp.pause()
+    assert mp.target() is None and mp.current == 1
+    assert mp.start() and mp.current == 1  # resumed where it was
+    assert not _stored([M.MAV_CMD_DO_CHANGE_SPEED]).start()
+    assert not MS.MissionProtocol(1).start()
+    wp = MS.Item(M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, 1, 0.0, 5.0, 0.0, 0.0, 0, 0, 10.0)
+    assert mp.accept_radius_m(wp) == 5.0
+    assert mp.accept_radius_m(MS.Item(M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, 1, 0.0, 0.0, 0.0, 0.0, 0, 0,
+                                      10.0)) == MS.ACCEPT_RADIUS_M
