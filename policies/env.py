@@ -185,7 +185,8 @@ class VecLeaderEnv:
         action = np.clip(np.asarray(action, dtype=float).reshape(self.n, 4), -1.0, 1.0)
         ctx = self._context()
         cmd, _fo = S.leader_command(_GivenGains(self.leader, gains_from_action(action, cfg)), ctx, cfg)
-        sp_vel, sp_rate = S.crossing(ctx.state, cmd, cfg.kin)
+        # as sim.py: a multicopter's setpoint also reads its telemetry velocity and yaw
+        sp_vel, sp_rate = S.crossing(ctx.state, cmd, cfg.kin, True, *S.crossing_telemetry(self.state, cfg.kin))
         d_prev = np.linalg.norm(self.goal - self.state[:, :2], axis=-1)
         st, w = S.advance(self.state[:, None], S.inner_loop(self.state, sp_vel, sp_rate, cfg.kin)[:, None],
                           self.world(), cfg.kin)

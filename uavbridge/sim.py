@@ -216,13 +216,7 @@ def run_episodes(
             # the setpoint crosses MAVLink; the vehicle's inner loop (the SITL's) turns it
             # into its airframe's command against its true state (the unicycle's [a_c, ω_c]:
             # without float32 that round trip is exact, control.command_to_setpoint)
-            tvel = tyaw = None
-            if not unicycle:  # the telemetry's velocity (LOCAL_POSITION_NED vx, vy) and yaw (ATTITUDE)
-                tvel = airframe_of(kin).velocity_ned(state)
-                tyaw = state[..., 2]
-                if mavlink_float32:
-                    tvel = tvel.astype(np.float32).astype(float)
-                    tyaw = np.mod(kin_mod.wrap_pi(tyaw).astype(np.float32).astype(float), 2.0 * np.pi)
+            tvel, tyaw = S.crossing_telemetry(state, kin, mavlink_float32)  # a multicopter's velocity and yaw
             cmd = S.inner_loop(state, *S.crossing(view, cmd, kin, mavlink_float32, tvel, tyaw), kin)
         state, world = S.advance(state, cmd, world, kin, active, follower_dead if formation else None)
         t += 1

@@ -46,6 +46,7 @@ from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models.airframe import Unicycle, airframe_of
 from uavbridge.models.control import force_to_velocity, mavlink_setpoint
+from uavbridge.models.kinematics import wrap_pi
 from uavbridge.models.obstacle_motion import ObstacleMotion
 from uavbridge.models.safety import fence_points, safety_filter
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
@@ -171,6 +172,23 @@ def crossing(view: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
     return mavlink_setpoint(vel, rate) if float32 else (vel, rate)
 
 
+def crossing_telemetry(state: np.ndarray, kin: KinematicsConfig, float32: bool = True
+                       ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """What :func:`crossing` reads besides the view, from the vehicle's true ``state``: a
+    multicopter's telemetry velocity (LOCAL_POSITION_NED vx, vy) and yaw (ATTITUDE), as
+    float32 carries them with ``float32``; (None, None) for the unicycle (its setpoint
+    needs only the view)."""
+    frame = airframe_of(kin)
+    if frame is Unicycle:
+        return None, None
+    tvel = frame.velocity_ned(state)
+    tyaw = np.asarray(state, dtype=float)[..., 2]
+    if float32:
+        tvel = tvel.astype(np.float32).astype(float)
+        tyaw = np.mod(wrap_pi(tyaw).astype(np.float32).astype(float), 2.0 * np.pi)
+    return tvel, tyaw
+
+
 # ---------------------------------------------------------------------------- vehicle side
 def inner_loop(state: np.ndarray, vel_ned_m_s: np.ndarray, yaw_rate_rad_s: np.ndarray | None,
                kin: KinematicsConfig, has_rate: np.ndarray | None = None) -> np.ndarray:
@@ -262,5 +280,6 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
 
 
 __all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "obstacle_motion", "hold_command", "crossing",
+           "crossing_telemetry",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

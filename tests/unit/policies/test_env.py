@@ -69,3 +69,27 @@ def test_single_env_reset_is_seeded(few_scenarios):
     assert i1 == i2 and np.array_equal(o1, o2)
     o3, info = env.reset(options={"scenario": few_scenarios[-1]})
     assert info["scenario"] == "symmetric-trap"
+
+
+def test_multicopter_env_yaws_onto_its_course(few_scenarios, cfg):
+    """A multicopter's setpoint carries the yaw rate that turns its ATTITUDE yaw onto the
+    course (step.crossing with the telemetry velocity and yaw, as sim.py flies it): where
+    the path bends, the yaw follows it instead of keeping the start heading."""
+    from uavbridge.cli.airframe_flag import config_with_airframe
+    from uavbridge.models.kinematics import wrap_pi
+
+    cfg = config_with_airframe(cfg, "multicopter")
+    b = len(few_scenarios)
+    env = VecLeaderEnv(list_sampler(few_scenarios), b, cfg, "ext/1", max_obstacles=40)
+    env.reset(scenarios=few_scenarios)
+    yaw0 = env.state[:, 2].copy()
+    errs, turned = [], np.zeros(b)
+    for _ in range(120):
+        env.step(np.zeros((b, 4), np.float32))
+        vel = env.state[:, 4:6]
+        moving = np.linalg.norm(vel, axis=-1) > 1.0
+        course = np.arctan2(vel[:, 1], vel[:, 0])
+        errs.extend(np.abs(wrap_pi(env.state[moving, 2] - course[moving])).tolist())
+        turned = np.maximum(turned, np.abs(wrap_pi(env.state[:, 2] - yaw0)))
+    assert turned.max() > 0.3, turned  # some path bent: the yaw turned with it
+    assert np.percentile(errs, 90) < 0.2, np.percentile(errs, 90)
