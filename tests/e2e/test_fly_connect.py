@@ -68,8 +68,8 @@ def test_fly_connect_flies_an_ardupilot_swarm_over_tcp(sitl_process, tmp_path):
     (the SITL's defaults). That TCP port is ArduPilot's SERIAL0, which streams at its
     ground-station rates and may send positions before its clock and origin: the agents
     ask for one message per step and wait for the frame, so the short mission ends as
-    over UDP (success, ~134 steps at 10 Hz; with neither, 44 steps stamped on the
-    vehicles' own clocks and a 72 m final RMSE; with only the frame wait, 5 Hz telemetry).
+    over UDP (success, ~134 steps at 10 Hz; with neither, measured at a443c44: 49 steps
+    stamped on the vehicles' own clocks and an 84 m final RMSE, or 5 Hz telemetry).
     The mode logic is ArduCopter's: GUIDED, arm, NAV_TAKEOFF, setpoints in GUIDED, BRAKE,
     LAND; never PX4's OFFBOARD."""
     proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2", scenario=SHORT_SCENARIO,
