@@ -223,20 +223,24 @@ class Vehicle:
             self.failsafe = False
             self.auto_target = None  # the server sets the item's target before the next step
             return ACCEPTED
-        if self.mode == AUTO_MODE[self.personality]:
-            self.mission.pause()
-        self.auto_target = None
+        before = self.mode
         if name == "land":
-            return self.land()
-        if name == "takeoff":
-            return self.takeoff(math.nan, now_s)
-        if name in ("hold", "brake", "loiter", "offboard", "guided", "posctl", "stabilize", "althold", "poshold"):
+            res = self.land()
+        elif name == "takeoff":
+            res = self.takeoff(math.nan, now_s)
+        elif name in ("hold", "brake", "loiter", "offboard", "guided", "posctl", "stabilize", "althold", "poshold"):
             self.mode = name
             self.failsafe = False
             if name == self.offboard_mode and self.personality == P.ARDUPILOT:
                 self.setpoint = None  # ArduPilot: GUIDED starts with a hold until setpoints arrive
-            return ACCEPTED
-        return DENIED  # modes this SITL does not fly (mission, rtl, acro, ...)
+            res = ACCEPTED
+        else:
+            return DENIED  # modes this SITL does not fly (rtl, acro, ...)
+        if res == ACCEPTED and self.mode != before:
+            if before == AUTO_MODE[self.personality]:
+                self.mission.pause()  # left AUTO: the current item is kept for a resume
+            self.auto_target = None  # a new mode: no reposition / mission target
+        return res
 
     def set_mode_custom(self, base_mode: float, custom_main: float, custom_sub: float, now_s: float) -> int:
         """MAV_CMD_DO_SET_MODE / SET_MODE: PX4 main+sub, ArduPilot mode number in main."""
@@ -305,6 +309,8 @@ class Vehicle:
     def land(self) -> int:
         if not self.armed:
             return ACCEPTED if self.phase == GROUND else DENIED
+        if self.mode == AUTO_MODE[self.personality]:
+            self.mission.pause()
         self.mode = "land"
         self.setpoint = None
         if self.phase == GROUND:

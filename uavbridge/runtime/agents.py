@@ -875,7 +875,8 @@ class Agent:
     async def _request_streams(self) -> None:
         """Ask for :data:`STEP_STREAMS` at one message per control step. A refusal or a
         silent vehicle is logged, never fatal: the flight then steps at whatever rate the
-        link streams (the staleness checks judge what arrives)."""
+        link streams (the staleness checks judge what arrives); a vehicle that does not
+        answer the first request is not asked the others."""
         interval_us = float(round(self.cfg.kin.dt_s * 1e6))
         for msg_id in STEP_STREAMS:
             try:
@@ -883,7 +884,7 @@ class Agent:
                                                    timeout_s=2.0)
             except Exception as exc:  # noqa: BLE001 - a stack without the command still flies
                 log.info("uav %d: SET_MESSAGE_INTERVAL(%d): %s", self.ac.uav_id, msg_id, exc)
-                continue
+                return
             if res != mavlink2.MAV_RESULT_ACCEPTED:
                 log.info("uav %d: SET_MESSAGE_INTERVAL(%d) refused (MAV_RESULT %d)", self.ac.uav_id, msg_id, res)
 

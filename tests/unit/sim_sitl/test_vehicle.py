@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 
 from sim_sitl.setpoints import Pose, Setpoint
-from sim_sitl.vehicle import AIR, FIXED_PARAMS, MIN_AGL_M, Vehicle
+from sim_sitl.vehicle import ACCEPTED, AIR, DENIED, FIXED_PARAMS, MIN_AGL_M, Vehicle
 from uavbridge.mavlink import protocol as P
+
 
 
 def _flying(personality: str = P.PX4) -> Vehicle:
@@ -50,3 +51,24 @@ def test_fence_parameters_are_read_only():
                 assert v.set_param(name, old)
     v = Vehicle(1, P.PX4, (0.0, 0.0))
     assert v.set_param("MPC_XY_P", 0.5) and v.limits().kp_xy == 0.5
+
+
+def test_reposition_target_survives_a_refused_mode_change_and_guided_holds_a_position():
+    """PX4: DO_REPOSITION's target is flown in Hold and kept by a refused mode request (RTL
+    is not flown here); an accepted mode change drops it. ArduPilot: a position-only GUIDED
+    target outlives GUID_TIMEOUT; a velocity target does not."""
+    v = _flying()
+    v.mode = "hold"
+    target = Setpoint((0.0, 0.0), False, None, None, 0, pos_ned_m=(50.0, 0.0), down_m=-10.0)
+    assert v.reposition(target, 0.0) == ACCEPTED
+    assert v.flown(Pose(0.0, 0.0, -10.0, 0.0))[0][0] > 0.0
+    assert v.set_mode_by_name("rtl", 0.0) == DENIED
+    assert v.auto_target is target and v.flown(Pose(0.0, 0.0, -10.0, 0.0))[0][0] > 0.0
+    assert v.set_mode_by_name("posctl", 0.0) == ACCEPTED and v.auto_target is None
+    a = _flying(P.ARDUPILOT)
+    a.on_setpoint(target, 0.0, None)
+    a.check_failsafe(10.0)
+    assert not a.failsafe and a.flown(Pose(0.0, 0.0, -10.0, 0.0))[0][0] > 0.0
+    a.on_setpoint(Setpoint((3.0, 0.0), False, None, None, 0), 10.0, None)
+    a.check_failsafe(20.0)
+    assert a.failsafe
