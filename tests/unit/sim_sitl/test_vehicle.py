@@ -9,7 +9,6 @@ from sim_sitl.vehicle import ACCEPTED, AIR, DENIED, FIXED_PARAMS, MIN_AGL_M, Veh
 from uavbridge.mavlink import protocol as P
 
 
-
 def _flying(personality: str = P.PX4) -> Vehicle:
     v = Vehicle(1, personality, (0.0, 0.0))
     v.armed, v.phase, v.down_m, v.mode = True, AIR, -10.0, P.OFFBOARD_MODE[personality]
