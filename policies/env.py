@@ -21,7 +21,8 @@ import torch
 
 from uavbridge import step as S
 from uavbridge.config import DEFAULT, Config
-from uavbridge.leader import LeaderContext, StagnationDetector
+from uavbridge.leader import LeaderContext
+from uavbridge.models.stagnation import StagnationDetector
 from uavbridge.models.airframe import airframe_of
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import nearest_obstacle, scan_cm

@@ -228,6 +228,16 @@ class ConsensusConfig:
     #: CHOICE: the follower's avoidance is turned by this angle (rad) toward the side its
     #: formation pull leans to, so a follower never stalls head-on behind an obstacle.
     avoid_deflection_rad: float = 0.6
+    #: CHOICE (not in the paper; consensus.FollowerEscape): a follower stuck in front of an
+    #: obstacle (moved < min_progress over the window while its pull is >= escape_pull and
+    #: an obstacle repels it) adds a tangential vortex (|F_avd| + floor) on a latched side
+    #: for hold steps: the leader's apf-escape, on every follower.
+    escape: bool = False
+    escape_window_steps: int = 30
+    escape_min_progress_m: float = 6.0
+    escape_pull_m_s2: float = 4.0
+    escape_hold_steps: int = 40
+    escape_floor_m_s2: float = 4.0
     #: CHOICE (not in the paper): the leader paces itself on its formation: its field's
     #: velocity is scaled by clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1), e = the largest
     #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off,
@@ -242,6 +252,10 @@ class ConsensusConfig:
     #: look-ahead (s) on a mover's own closing speed: a vehicle must be out of its way, not
     #: only stopped, before it arrives
     obstacle_lookahead_s: float = 1.5
+    #: CHOICE: pacing only while the leader perceives no obstacle nearer than this (m):
+    #: slowing must never cost the leader its own safety (near obstacles its policy flies
+    #: at its own pace).
+    pace_clear_m: float = 40.0
     pace_error_lo_m: float = 5.0
     pace_error_hi_m: float = 80.0
     pace_min: float = 1.0

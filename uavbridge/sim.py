@@ -160,6 +160,7 @@ def run_episodes(
         fmask = np.ones(v, bool)
         fmask[lead] = False
         obstacle_memory = S.ObstacleMotion()  # every follower's last scan (obstacle closing speeds)
+        escape = cons.FollowerEscape(cc)  # every follower's way out of a local minimum
 
     outcome = np.full(b, RUNNING)
     steps = np.zeros(b, int)
@@ -209,7 +210,7 @@ def run_episodes(
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
-                omask, cc, kin, cfg.safety, S.obstacle_motion(obstacle_memory, view, rel, mask, cfg))
+                omask, cc, kin, cfg.safety, S.obstacle_motion(obstacle_memory, view, rel, mask, cfg), escape)
             cmd[:, followers] = cmd_f[:, followers]
         onboard_cmd = cmd
         if mavlink_float32 or not unicycle:

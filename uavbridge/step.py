@@ -114,7 +114,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     v_des = force_to_velocity(force, cfg.apf, cfg.apf.v_cruise_m_s)
     if followers is not None and cc.pace_min < 1.0:
         p_f, off_f, f_mask = followers
-        v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc)[..., None]
+        near = np.min(np.where(ctx.mask, np.linalg.norm(ctx.rel_m, axis=-1), np.inf), axis=-1, initial=np.inf)
+        v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc, near)[..., None]
     cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
     sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)
     if sf.enabled and (others is not None or sees):
@@ -128,14 +129,16 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
 def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off_nbr: np.ndarray, w_nbr: np.ndarray,
                      off_self: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, p_o: np.ndarray, v_o: np.ndarray,
                      o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
-                     safety: SafetyConfig | None = None, obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
+                     safety: SafetyConfig | None = None, obs_closing_m_s: np.ndarray | None = None,
+                     escape: cons.FollowerEscape | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
     the default :class:`SafetyConfig`). ``obs_closing_m_s`` (..., K): the obstacle points'
-    closing speeds of :func:`obstacle_motion` (None: taken as static)."""
+    closing speeds of :func:`obstacle_motion` (None: taken as static); ``escape`` the followers'
+    :class:`uavbridge.models.consensus.FollowerEscape` memory (one per batch, called every step)."""
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
-                                   cc, kin, obs_closing_m_s)
+                                   cc, kin, obs_closing_m_s, escape)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     return safety_filter(view, cmd, kin, safety or SafetyConfig(), rel_m, mask, p_o, v_o, o_mask)
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavbridge.config import ConsensusConfig, KinematicsConfig
-from uavbridge.models.apf import clip_norm, repulsive_magnitude, rotate, tangent_side
+from uavbridge.models.apf import clip_norm, repulsive_magnitude, rotate, tangent_side, tangential
+from uavbridge.models.stagnation import StagnationDetector
 from uavbridge.models.kinematics import clip_command
 
 
@@ -167,6 +168,52 @@ def accel_to_command(state: np.ndarray, u: np.ndarray, kin: KinematicsConfig, v_
     return clip_command(cmd, kin)
 
 
+class FollowerEscape:
+    """A follower's way out of an APF local minimum (its slot straight behind an obstacle,
+    a pocket between two): the leader's apf-escape vortex, on board every follower.
+
+    Stuck = it moved less than ``cc.escape_min_progress_m`` over the last
+    ``cc.escape_window_steps`` (the shared :class:`StagnationDetector`) while its formation
+    pull is at least ``cc.escape_pull_m_s2`` and an obstacle repels it. Then, for
+    ``cc.escape_hold_steps``, a tangential acceleration (|F_avd| + ``cc.escape_floor_m_s2``)
+    along the obstacle, on a side latched when it fires (the side the pull leans to; the
+    other side when the last escape ended less than a window ago: that way did not lead
+    out), so it cannot dither."""
+
+    def __init__(self, cc: ConsensusConfig) -> None:
+        self.cc = cc
+        self.detector = StagnationDetector(cc.escape_window_steps, cc.escape_min_progress_m)
+        self.hold = np.zeros(0, int)
+        self.since = np.zeros(0, int)
+        self.side = np.ones(0)
+
+    def forget(self) -> None:
+        """Start afresh (a follower that skipped its law)."""
+        self.hold = np.zeros(0, int)
+
+    def vortex(self, pos_m: np.ndarray, u_avd: np.ndarray, u_form: np.ndarray) -> np.ndarray:
+        """The tangential acceleration (..., 2) to add this step (0 while not escaping)."""
+        cc = self.cc
+        shape = pos_m.shape[:-1]
+        if self.hold.shape != shape:
+            self.detector.reset(int(np.prod(shape)))
+            self.hold = np.zeros(shape, int)
+            self.since = np.full(shape, 1 << 30)
+            self.side = np.ones(shape)
+        stuck = self.detector.update(pos_m.reshape(-1, 2)).reshape(shape)
+        repelled = np.linalg.norm(u_avd, axis=-1) > 0.0
+        fire = stuck & repelled & (self.hold == 0) & (np.linalg.norm(u_form, axis=-1) >= cc.escape_pull_m_s2)
+        lean = tangent_side(u_avd, u_form)
+        again = self.since < cc.escape_window_steps
+        self.side = np.where(fire, np.where(again, -self.side, lean), self.side)
+        ending = self.hold == 1
+        self.hold = np.where(fire, cc.escape_hold_steps, np.maximum(self.hold - 1, 0))
+        self.since = np.where(fire, 1 << 30, np.where(ending, 0, self.since + 1))
+        active = (self.hold > 0) & repelled
+        mag = np.linalg.norm(u_avd, axis=-1) + cc.escape_floor_m_s2
+        return np.where(active[..., None], tangential(u_avd, self.side) * mag[..., None], 0.0)
+
+
 def follower_control(
     state_i: np.ndarray,
     p_j: np.ndarray, v_j: np.ndarray, off_j: np.ndarray, w_ij: np.ndarray, off_i: np.ndarray,
@@ -174,13 +221,15 @@ def follower_control(
     p_o: np.ndarray, v_o: np.ndarray, o_mask: np.ndarray,
     cc: ConsensusConfig, kin: KinematicsConfig,
     obs_closing_m_s: np.ndarray | None = None,
+    escape: FollowerEscape | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A follower's whole control law: returns (u (..., 2) m/s^2, cmd (..., 2) [a_c, ω_c]).
 
     state_i (..., 4) own state; p_j/v_j/off_j (..., J, 2) + w_ij (..., J) its topology
     neighbours (leader: w = d_i, offset 0) and off_i (..., 2) its δ_i0; rel_m/mask (..., K)
     its perceived obstacle points and obs_closing_m_s (..., K) their own closing speeds
-    (None: static); p_o/v_o (..., L, 2) + o_mask every other vehicle heard.
+    (None: static); p_o/v_o (..., L, 2) + o_mask every other vehicle heard; ``escape`` the
+    followers' :class:`FollowerEscape` memory (None, or ``cc.escape`` off: no escape).
 
     u = clip(clip(eq 21, u_form_max) + F_avd + damping + separation + damping, u_max)
     """
@@ -188,7 +237,10 @@ def follower_control(
     v_i = np.stack([state_i[..., 3] * np.cos(state_i[..., 2]), state_i[..., 3] * np.sin(state_i[..., 2])], axis=-1)
     u_form = clip_norm(consensus_accel(p_i, v_i, off_i, p_j, v_j, off_j, w_ij, cc.k_p, cc.k_v), cc.u_form_max_m_s2)
     u_avd = obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s)
+    vortex = escape.vortex(p_i, u_avd, u_form) if escape is not None and cc.escape else None
     u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
+    if vortex is not None:
+        u_avd = u_avd + vortex
     rel_v = np.broadcast_to(v_i[..., None, :], rel_m.shape)
     if obs_closing_m_s is not None:  # a mover closing in adds its speed along the line of sight
         rho = np.linalg.norm(rel_m, axis=-1, keepdims=True)
@@ -215,13 +267,17 @@ def leader_separation_force(state_l: np.ndarray, p_o: np.ndarray, v_o: np.ndarra
 
 
 def formation_pace(p_l: np.ndarray, p_f: np.ndarray, off_rel: np.ndarray, mask: np.ndarray,
-                   cc: ConsensusConfig) -> np.ndarray:
+                   cc: ConsensusConfig, obstacle_m: np.ndarray | None = None) -> np.ndarray:
     """The leader's speed factor (...,) from its followers: p_l (..., 2) the leader, p_f
     (..., L, 2) the followers heard with their slots off_rel (..., L, 2) relative to the
     leader and mask (..., L): clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1) on the largest
-    slot error e (1 with no follower heard)."""
+    slot error e (1 with no follower heard, and wherever the leader's nearest perceived
+    obstacle ``obstacle_m`` (...,) is nearer than ``cc.pace_clear_m``: a leader is never
+    slowed near an obstacle, where its policy flies at its own pace)."""
     err = np.linalg.norm(p_f - (p_l[..., None, :] + off_rel), axis=-1)
     e = np.max(np.where(mask, err, 0.0), axis=-1, initial=0.0)
     span = max(cc.pace_error_hi_m - cc.pace_error_lo_m, 1e-9)
-    return np.clip(1.0 - (e - cc.pace_error_lo_m) / span, cc.pace_min, 1.0)
-
+    pace = np.clip(1.0 - (e - cc.pace_error_lo_m) / span, cc.pace_min, 1.0)
+    if obstacle_m is not None:
+        pace = np.where(np.asarray(obstacle_m) < cc.pace_clear_m, 1.0, pace)
+    return pace

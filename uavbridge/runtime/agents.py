@@ -479,9 +479,9 @@ class Agent:
               if self.cfg.kin.airframe == MULTICOPTER else {})
         if step.holding:
             step.dec = hold_decision(step.state, self.cfg)
-            obstacles = getattr(self.core, "obstacles", None)  # a follower's scan memory
-            if obstacles is not None:
-                obstacles.forget()
+            forget = getattr(self.core, "forget", None)  # a follower's law memories
+            if forget is not None:
+                forget()
         else:
             step.dec = self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw)
 

@@ -185,6 +185,13 @@ class FollowerCore:
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
         self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds
+        self.escape = cons.FollowerEscape(self.cc)  # its way out of a local minimum
+
+    def forget(self) -> None:
+        """Drop the law's memories (a step flown as a hold skipped the law: the next scan
+        must not be compared with one several steps old, nor progress judged across it)."""
+        self.obstacles.forget()
+        self.escape.forget()
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
                vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
@@ -206,7 +213,8 @@ class FollowerCore:
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing)
+                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing,
+                                 self.escape)
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from uavbridge.evaluation import evaluate, evaluate_results
-from uavbridge.leader import ApfController, EscapeController, LeaderContext, StagnationDetector
+from uavbridge.leader import ApfController, EscapeController, LeaderContext
+from uavbridge.models.stagnation import StagnationDetector
 from uavbridge.models.control import force_to_velocity, setpoint_to_command
 from uavbridge.models.kinematics import step
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
