@@ -43,12 +43,8 @@ class Trace:
         return {k: np.asarray(getattr(self, k)) for k in ("pos", "cmd", "speed", "rmse", "gains", "obstacles")}
 
 
-#: a follower is in its slot within this distance (m) of leader position + δ_i0 (swarm success)
-SLOT_TOLERANCE_M = 5.0
-#: steps an episode goes on after the leader arrives, at most, for the formation to settle
-SETTLE_STEPS = 100
-#: settled: every follower in its slot and no faster than this (m/s)
-SETTLED_SPEED_M_S = 1.0
+# the swarm's verdict after the leader arrives: the pipeline's (uavbridge.step)
+SLOT_TOLERANCE_M, SETTLE_STEPS, SETTLED_SPEED_M_S = S.SLOT_TOLERANCE_M, S.SETTLE_STEPS, S.SETTLED_SPEED_M_S
 
 
 @dataclass
@@ -245,12 +241,11 @@ def run_episodes(
             touch_prev = now_touch
             gap = S.min_gap(pos, kin)
             min_gap = np.where(active, np.minimum(min_gap, gap), min_gap)
-            err = S.slot_errors(pos, off, lead)[:, fmask].max(axis=-1, initial=0.0)
             arrived_now = flying & (new == SUCCESS)
             rmse_arrival = np.where(arrived_now, rm, rmse_arrival)
             settled_n = np.where(settling, settled_n + 1, settled_n)
             # settled: every follower in its slot and at rest (the leader holds at the goal)
-            calm = (err <= SLOT_TOLERANCE_M) & (state[:, fmask, 3].max(axis=-1, initial=0.0) <= SETTLED_SPEED_M_S)
+            err, calm = S.formation_settled(pos, state[..., 3], off, lead, fmask)
             ends = settling & (calm | (settled_n >= settle_steps))
             slot_err = np.where(ends | (arrived_now & (calm | (settle_steps <= 0))), err, slot_err)
             settling = (settling & ~ends) | (arrived_now & ~calm & (settle_steps > 0))

@@ -267,6 +267,26 @@ def slot_errors(pos_m: np.ndarray, offsets_m: np.ndarray, leader: int) -> np.nda
     return np.linalg.norm(pos_m - slot, axis=-1)
 
 
+#: a follower is in its slot within this distance (m) of leader position + δ_i0 (swarm success)
+SLOT_TOLERANCE_M = 5.0
+#: steps a flight goes on after the leader arrives, at most, for the formation to settle
+SETTLE_STEPS = 100
+#: settled: every follower in its slot and no faster than this (m/s)
+SETTLED_SPEED_M_S = 1.0
+
+
+def formation_settled(pos_m: np.ndarray, speed_m_s: np.ndarray, offsets_m: np.ndarray, leader: int,
+                      followers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The swarm's state after the leader arrived, for B rows of V vehicles (pos (B, V, 2),
+    speed (B, V), offsets δ_i0 (B, V, 2)): (the largest slot error (B,) of the ``followers``
+    (V,) bool, settled (B,) bool: every one of them within :data:`SLOT_TOLERANCE_M` of its
+    slot and no faster than :data:`SETTLED_SPEED_M_S`). The settling of a flight ends when
+    settled, or after :data:`SETTLE_STEPS` steps (the offline simulator and the leader agent)."""
+    err = slot_errors(pos_m, offsets_m, leader)[:, followers].max(axis=-1, initial=0.0)
+    calm = (err <= SLOT_TOLERANCE_M) & (speed_m_s[:, followers].max(axis=-1, initial=0.0) <= SETTLED_SPEED_M_S)
+    return err, calm
+
+
 def outcome(steps: np.ndarray, max_steps: np.ndarray, out_of_bounds: np.ndarray, arrived: np.ndarray,
             collided: np.ndarray) -> np.ndarray:
     """The leader's verdict after a step, in the one priority: collision > success >
@@ -282,7 +302,7 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
     return np.linalg.norm(np.asarray(pos_m) - np.asarray(goal_m), axis=-1) <= np.asarray(goal_radius_m)
 
 
-__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "obstacle_motion", "hold_command", "crossing",
+__all__ = ["formation_settled", "SLOT_TOLERANCE_M", "SETTLE_STEPS", "SETTLED_SPEED_M_S", "spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "obstacle_motion", "hold_command", "crossing",
            "crossing_telemetry",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

@@ -2,7 +2,9 @@
 the offline simulator (`uavbridge eval --formation`, i.e. ``run_episodes(..., formation=True)``)
 on the 50 generated validation scenarios: same outcome on >= 95 %, mean leader-trajectory
 deviation < 2 m, no inter-vehicle collision, no follower obstacle collision where the
-leader succeeds (beyond the offline simulator's own). One set of flights (module fixture),
+leader succeeds (beyond the offline simulator's own), the same swarm verdict on >= 96 % and
+the settled formation RMSE within 0.5 m (the leader holds at the goal while its formation
+settles, in both). One set of flights (module fixture),
 one test per claim so each failure says which claim broke.
 
 The suite flies the first :data:`SUITE_COUNT` (in shared frames the flight is bit-exact with
@@ -70,7 +72,9 @@ def parity(tmp_path_factory):
         rows.append({"name": sc.name, "outcome": summary["outcome"], "offline": OUTCOME_NAMES[int(off.outcome[0])],
                      "dev_m": float(np.mean(np.linalg.norm(lp[:k] - op[:k], axis=1))),
                      "iv": summary["inter_vehicle_collisions"], "fhits": summary["follower_obstacle_collisions"],
-                     "fhits_offline": int(off.follower_collisions[0])})
+                     "fhits_offline": int(off.follower_collisions[0]),
+                     "swarm": bool(summary["swarm_success"]), "swarm_offline": bool(off.swarm_success[0]),
+                     "rmse_settled": summary["rmse_settled_m"], "rmse_settled_offline": float(off.rmse_settled_m[0])})
     (tmp_path / "parity.json").write_text(json.dumps(rows, indent=1))
     devs = np.array([r["dev_m"] for r in rows])
     print(f"\nparity ({name}): {sum(r['outcome'] == r['offline'] for r in rows)}/{len(rows)} same outcome "
@@ -78,8 +82,29 @@ def parity(tmp_path_factory):
           f"mean {devs.mean():.2f} m, median {np.median(devs):.2f} m, < 2 m in {int(np.sum(devs < 2))}/{len(rows)}; "
           f"inter-vehicle collisions {sum(r['iv'] for r in rows)}; follower obstacle collisions (leader succeeded) "
           f"{[(r['name'], r['fhits'], r['fhits_offline']) for r in rows if r['outcome'] == 'success' and r['fhits']]}"
+          f"; swarm outcome the same in {sum(r['swarm'] == r['swarm_offline'] for r in rows)}/{len(rows)} "
+          f"{[(r['name'], r['swarm'], r['swarm_offline']) for r in rows if r['swarm'] != r['swarm_offline']]}, "
+          f"settled RMSE |full stack - offline| max {max(_settled_gaps(rows), default=0.0):.3f} m"
           f"; log {tmp_path}", file=sys.stderr)
     return rows
+
+
+def _settled_gaps(rows):
+    """|settled RMSE full stack − offline| where both flights settled a formation."""
+    return [abs(r["rmse_settled"] - r["rmse_settled_offline"]) for r in rows
+            if r["rmse_settled"] is not None and np.isfinite(r["rmse_settled_offline"])]
+
+
+def test_same_swarm_outcome_as_offline(parity):
+    """Issue 12: the swarm's verdict (leader arrived, every follower in its slot after the
+    settling, no contact) of the full stack is the offline simulator's on >= 48/50."""
+    same = sum(r["swarm"] == r["swarm_offline"] for r in parity)
+    assert same >= 0.96 * len(parity)
+
+
+def test_settled_rmse_as_offline(parity):
+    gaps = _settled_gaps(parity)
+    assert gaps and max(gaps) <= 0.5
 
 
 def test_same_outcome_as_offline(parity):

@@ -55,6 +55,13 @@ async def test_fake_flight_reproduces_offline(fake_sitl, bus_config, name):
     # followers: same formation error as offline (KF on exact samples, lockstep sync)
     assert summ["max_rmse_m"] == pytest.approx(float(off.max_rmse_m[0]), rel=0.05, abs=0.5)
     assert summ["inter_vehicle_collisions"] == 0
+    # after the arrival the leader holds while the formation settles, as offline: the same
+    # settling steps, the same swarm verdict, the same slot error and settled RMSE
+    assert summ["settle_steps"] == int(off.settle_steps[0])
+    assert summ["swarm_success"] == bool(off.swarm_success[0])
+    assert summ["slot_error_m"] == pytest.approx(float(off.slot_error_m[0]), abs=0.05)
+    assert summ["rmse_settled_m"] == pytest.approx(float(off.rmse_settled_m[0]), abs=0.05)
+    assert summ["rmse_arrival_m"] == pytest.approx(float(off.rmse_arrival_m[0]), abs=0.05)
     assert all(r.landed for r in res.results.values())
     assert all(sitl.landed)
 

@@ -14,6 +14,7 @@ from uavbridge.models.metrics import OUTCOME_NAMES, formation_rmse
 from uavbridge.runtime.agents import AgentResult
 from uavbridge.runtime.cores import LEADER, Mission
 from uavbridge.sim import EpisodeResults, Trace
+from uavbridge.step import SLOT_TOLERANCE_M
 
 
 def aligned_positions(results: dict[int, AgentResult], mission: Mission) -> tuple[np.ndarray, list[int]]:
@@ -77,26 +78,27 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
             grounded[:, i - 1] = st > max(r.log.stamp_ms)
     iv = 0
     touching = np.zeros((cc.n_uav, cc.n_uav), bool)
-    for t in range(t_n):
-        d = np.linalg.norm(pos[t, :, None] - pos[t, None, :], axis=-1)
-        d[grounded[t], :] = np.inf
-        d[:, grounded[t]] = np.inf
-        np.fill_diagonal(d, np.inf)
-        now = d <= 2 * cfg.kin.vehicle_radius_m
+    for d in _pair_gaps(pos, grounded, cfg):
+        now = d <= 0.0
         iv += int(np.sum(np.triu(now & ~touching, 1)))
         touching = now
     follower_hits = sum(1 for i, r in results.items() if r.role != LEADER
                         and any(c < 0 for c in r.log.clearance_m))
+    gaps = [np.min(d) for d in _pair_gaps(pos, grounded, cfg)]
     clear = [c for c in lead.log.clearance_m[1:]] if lead.log.clearance_m else []
+    # the leader's flight up to its arrival (max and final RMSE); the settling after it is
+    # the swarm's (_swarm)
+    fl = rmse[:max(1, lead.steps)] if lead.settle else rmse
     summary = {
         "outcome": lead.outcome,
         "steps": lead.steps,
         "sim_time_s": lead.steps * cfg.kin.dt_s,
         "min_clearance_m": (min(clear) if clear else None),
-        "max_rmse_m": float(np.max(rmse[50:])) if t_n > 50 else (float(np.max(rmse)) if t_n else None),
-        "final_rmse_m": float(rmse[-1]) if t_n else None,
+        "max_rmse_m": float(np.max(fl[50:])) if fl.size > 50 else (float(np.max(fl)) if fl.size else None),
+        "final_rmse_m": float(fl[-1]) if fl.size else None,
         "inter_vehicle_collisions": iv,
         "follower_obstacle_collisions": follower_hits,
+        "min_inter_vehicle_gap_m": (float(min(gaps)) if gaps and math.isfinite(min(gaps)) else None),
         "landed": {str(i): r.landed for i, r in sorted(results.items())},
         "outcomes": {str(i): r.outcome for i, r in sorted(results.items())},
         "errors": {str(i): r.error for i, r in sorted(results.items()) if r.error},
@@ -110,6 +112,7 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
                                    "max": float(ticks.max()), "n": int(ticks.size)} if ticks.size else None)
     summary["bus_latency_us"] = ({"p50": float(np.percentile(bus_lat, 50)), "p99": float(np.percentile(bus_lat, 99)),
                                   "n": int(bus_lat.size)} if bus_lat.size else None)
+    summary.update(_swarm(summary, lead.settle))
     summary["fly_wall_s"] = lead.fly_wall_s
     summary["steps_per_s"] = (lead.steps / lead.fly_wall_s) if lead.fly_wall_s > 0 else None
     if summary["min_clearance_m"] is not None and math.isinf(summary["min_clearance_m"]):
@@ -136,6 +139,30 @@ def flight_summary(results: dict[int, AgentResult], mission: Mission, cfg: Confi
                          np.array([summary["min_clearance_m"] or np.inf]), trace=tr,
                          leader_path=pos[:, cc.leader_id - 1][:, None] if t_n else None)
     return summary, res
+
+
+def _pair_gaps(pos: np.ndarray, grounded: np.ndarray, cfg: Config):
+    """Per logged step, the (V, V) disc-to-disc gaps of the vehicles up there (inf on the
+    diagonal and for a vehicle on the ground)."""
+    for t in range(pos.shape[0]):
+        d = np.linalg.norm(pos[t, :, None] - pos[t, None, :], axis=-1) - 2 * cfg.kin.vehicle_radius_m
+        d[grounded[t], :] = np.inf
+        d[:, grounded[t]] = np.inf
+        np.fill_diagonal(d, np.inf)
+        yield np.nan_to_num(d, nan=np.inf)
+
+
+def _swarm(summary: dict, settle: dict | None) -> dict:
+    """The swarm's verdict (as `eval --formation` gives it): the leader arrived, every
+    follower it heard in its slot at the end of the settling, no contact of any kind. The
+    settling as the leader heard it (None fields: the leader did not arrive, or flew alone)."""
+    s = settle or {}
+    err = s.get("slot_error_m")
+    ok = (summary["outcome"] == "success" and err is not None and err <= SLOT_TOLERANCE_M
+          and summary["inter_vehicle_collisions"] == 0 and summary["follower_obstacle_collisions"] == 0)
+    return {"swarm_success": bool(ok), "slot_error_m": err, "settle_steps": s.get("steps"),
+            "settled": s.get("settled"), "rmse_arrival_m": s.get("rmse_arrival_m"),
+            "rmse_settled_m": s.get("rmse_settled_m")}
 
 
 def mission_name(mission: Mission) -> str:

@@ -99,7 +99,11 @@ def print_summary(s: dict, f: TextIO) -> None:
             f"  min clearance {num(s['min_clearance_m'])}, max RMSE {num(s['max_rmse_m'])}, "
             f"final RMSE {num(s['final_rmse_m'])}, inter-vehicle collisions {s['inter_vehicle_collisions']}, "
             f"follower obstacle collisions {s['follower_obstacle_collisions']}\n"
-            f"  landed {sum(s['landed'].values())}/{len(s['landed'])}; logs in {s['log_dir']}\n")
+            + (f"  swarm {'success' if s['swarm_success'] else 'FAILED'}: after {s['settle_steps']} settling steps "
+               f"the farthest follower {num(s['slot_error_m'])} from its slot, RMSE at arrival "
+               f"{num(s.get('rmse_arrival_m'))} / settled {num(s.get('rmse_settled_m'))}, min inter-vehicle gap "
+               f"{num(s.get('min_inter_vehicle_gap_m'))}\n" if s.get("settle_steps") is not None else "")
+            + f"  landed {sum(s['landed'].values())}/{len(s['landed'])}; logs in {s['log_dir']}\n")
     for c in s.get("chaos", []):
         f.write(f"  chaos {c['spec']} at step {c['at_step']}: {c['detail']}\n")
     for i, st in (s.get("gcs_landing") or {}).items():

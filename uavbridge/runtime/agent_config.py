@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from uavbridge.config import Config
 from uavbridge.errors import UserError
 from uavbridge.runtime.cores import Mission
+from uavbridge.step import SETTLE_STEPS
 from uavbridge.runtime.estimator import KfConfig
 from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint
 from uavbridge.runtime.faults import FaultConfig
@@ -64,6 +65,9 @@ class AgentConfig:
     origin: GeoPoint = GeoPoint(*DEFAULT_ORIGIN)
     #: the swarm clock's epoch, UTC ms (every agent the same): swarm time = UTC - epoch
     epoch_unix_ms: int = DEFAULT_EPOCH_UNIX_MS
+    #: after its arrival the leader holds at the goal until its formation has settled, or
+    #: this many steps (0: the flight ends at the arrival), as `eval --formation` flies it
+    settle_steps: int = SETTLE_STEPS
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str, value) -> AgentConfigError:
@@ -94,6 +98,8 @@ class AgentConfig:
                 raise bad(name, "must be > 0 s", v)
         if not _is_real(self.start_barrier_s) or self.start_barrier_s < 0:
             raise bad("start_barrier_s", "must be >= 0 s", self.start_barrier_s)
+        if not _is_int(self.settle_steps) or self.settle_steps < 0:
+            raise bad("settle_steps", "must be an integer >= 0", self.settle_steps)
         if not _is_int(self.failsafe_retries) or self.failsafe_retries < 0:
             raise bad("failsafe_retries", "must be an integer >= 0", self.failsafe_retries)
         if not isinstance(self.origin, GeoPoint):

@@ -157,6 +157,12 @@ class Agent:
         self.done = asyncio.Event()  # the flight is over (for this agent)
         self.outcome = "running"
         self.steps = 0
+        #: the leader, once arrived: the step of its arrival, the settling steps flown since
+        #: (it holds at the goal while its followers settle, as the offline simulator flies
+        #: it) and, at the end, the swarm's verdict as it heard it (AgentResult.settle)
+        self.arrival_steps: int | None = None
+        self.settle_n = 0
+        self.settle: dict | None = None
         self.k0_ms: int | None = None
         #: swarm time of the current step (ms since the mission epoch, the clock every agent
         #: shares: wire stamps, ages, sync) and the vehicle's own time_boot_ms (the answers)
@@ -365,6 +371,8 @@ class Agent:
             self._accept(s)
         if not self._estimates(step):
             return
+        if self.arrival_steps is not None and self._settled(step):
+            return
         self._decide(step)
         await self._send(step)
         self._log_step(step)
@@ -418,9 +426,12 @@ class Agent:
         """The outcome checks before a decision: the leader's own verdict (goal, collision,
         geofence), the vehicle lost, out of offboard, a follower's leader done or timeout."""
         steps = step.steps
-        if self.role == LEADER and steps > 0:
+        if self.role == LEADER and steps > 0 and self.arrival_steps is None:
             out = onboard_outcome(step.state, step.dist_cm, steps, self.mission, self.cfg)
-            if out != RUNNING:
+            if out == SUCCESS and self.mission.consensus.n_uav > 1 and self.ac.settle_steps > 0:
+                self.arrival_steps = steps  # its verdict; the formation settles (_settled)
+                self._event("arrived", f"after {steps} steps; the formation settles")
+            elif out != RUNNING:
                 self._finish(OUTCOME_NAMES[out], steps, ok=out == SUCCESS)
                 return True
         if self._vehicle_lost(step.tel, steps):
@@ -436,7 +447,7 @@ class Agent:
                 ok = not (self.leader_done.flags & Flags.FAILED)
                 self._finish("leader_done" if ok else "leader_failed", steps, ok=ok)
                 return True
-            if steps >= self.mission.max_steps + 50:
+            if steps >= self.mission.max_steps + self.ac.settle_steps + 50:
                 self._finish("timeout", steps, ok=False)
                 return True
         return False
@@ -473,11 +484,28 @@ class Agent:
                 step.others[i] = est.predict_to(t_s)
         return True
 
+    def _settled(self, step: _Step) -> bool:
+        """The arrived leader, each step: the formation settled (every follower heard in its
+        slot and at rest, :func:`uavbridge.step.formation_settled`) or the settling's steps
+        are over: the flight ends with the leader's success and the swarm's verdict; else one
+        more step holding at the goal."""
+        err, calm, rmse = self.core.settling(step.state, step.heard)
+        if self.settle_n == 0:
+            self.settle = {"rmse_arrival_m": rmse}
+        if calm or self.settle_n >= self.ac.settle_steps:
+            self.settle.update({"steps": self.settle_n, "slot_error_m": err, "settled": calm, "rmse_settled_m": rmse})
+            self._finish("success", self.arrival_steps, ok=True)
+            return True
+        self.settle_n += 1
+        return False
+
     def _decide(self, step: _Step) -> None:
         # a multicopter's setpoint is made from the telemetry's velocity and yaw (step.crossing)
         kw = ({"vel_ned": step.tel.vel_ned_m_s, "yaw_rad": step.tel.heading_rad}
               if self.cfg.kin.airframe == MULTICOPTER else {})
-        if step.holding:
+        if self.arrival_steps is not None:  # the arrived leader holds at the goal
+            step.dec = self.core.hold(step.state, **kw)
+        elif step.holding:
             step.dec = hold_decision(step.state, self.cfg)
             forget = getattr(self.core, "forget", None)  # a follower's law memories
             if forget is not None:
@@ -787,7 +815,7 @@ class Agent:
         return AgentResult(self.ac.uav_id, self.role, self.outcome, self.steps, self.log, dict(self.drops),
                            dict(self.link.stats), self.tick_latency_us,
                            self.sync_timeouts, landed, self.error, fly_wall, self.bus_latency_us[-2000:],
-                           list(self.events), dict(self.faults.counts))
+                           list(self.events), dict(self.faults.counts), self.settle)
 
     async def _lifecycle(self) -> bool:
         """heartbeat -> arm -> takeoff -> (all ready) -> offboard -> fly -> hold -> land.

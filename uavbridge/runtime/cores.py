@@ -20,6 +20,7 @@ from uavbridge.config import MULTICOPTER, Config, ConsensusConfig, KinematicsCon
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models.airframe import course_heading
+from uavbridge.models.metrics import formation_rmse
 from uavbridge.models.world import empty_world, out_of_bounds
 from uavbridge.scenario import Scenario
 
@@ -161,6 +162,35 @@ class LeaderCore:
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
                         (float(cmd[0, 0]), float(cmd[0, 1])), g)
 
+
+    def hold(self, state: np.ndarray, vel_ned: tuple[float, float] | None = None,
+             yaw_rad: float | None = None) -> Decision:
+        """An arrived leader holding at the goal while its formation settles: the pipeline's
+        hold (:func:`uavbridge.step.hold_command`) through the same crossing as a decision,
+        as the offline simulator flies it."""
+        st = state[None, :]
+        cmd = S.hold_command(st, self.cfg.kin)
+        vel, yaw_rate = S.crossing(st, cmd, self.cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
+                                   yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
+        return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]), (float(cmd[0, 0]), float(cmd[0, 1])))
+
+    def settling(self, state: np.ndarray, heard: Heard) -> tuple[float, bool, float | None]:
+        """The formation as the leader hears it after its arrival: (the largest slot error of
+        the followers heard, settled (:func:`uavbridge.step.formation_settled`), the formation
+        RMSE (eq 32) when every vehicle is heard, else None)."""
+        n, lead = self.cc.n_uav, self.uav_id - 1
+        pos = np.full((1, n, 2), np.nan)
+        speed = np.zeros((1, n))
+        pos[0, lead] = state[:2]
+        seen = np.zeros(n, bool)
+        for k, (p, v) in heard.items():
+            if k != self.uav_id and 1 <= k <= n:
+                pos[0, k - 1], speed[0, k - 1], seen[k - 1] = p, float(np.hypot(*v)), True
+        err, calm = S.formation_settled(np.nan_to_num(pos), speed, self.offsets[None], lead, seen)
+        rmse = None
+        if seen.sum() == n - 1:
+            rmse = float(formation_rmse(pos, self.offsets, cons.Topology.from_config(self.cc).edges)[0])
+        return float(err[0]), bool(calm[0]) and bool(seen.any()), rmse
 
     def _followers(self, heard: Heard | None):
         """(p_f, slot offsets from the leader, mask) (1, F, 2) of the followers heard fresh."""

@@ -64,17 +64,21 @@ class AgentResult:
     #: [[stamp_ms (vehicle clock), event, detail], ...] as emitted through Agent._event
     events: list[list] = field(default_factory=list)
     faults: dict[str, int] = field(default_factory=dict)  # FaultInjector.counts (offered, lost, jittered, ...)
+    #: the leader, after its arrival: the settling as it heard its formation (steps,
+    #: slot_error_m, settled, rmse_arrival_m, rmse_settled_m); None otherwise
+    settle: dict | None = None
 
     def to_json(self) -> dict:
         return {"uav_id": self.uav_id, "role": self.role, "outcome": self.outcome, "steps": self.steps,
                 "drops": self.drops, "link_stats": self.link_stats, "sync_timeouts": self.sync_timeouts,
                 "landed": self.landed, "error": self.error, "log": self.log.to_json(),
                 "tick_latency_us": self.tick_latency_us, "fly_wall_s": self.fly_wall_s,
-                "bus_latency_us": self.bus_latency_us, "events": self.events, "faults": self.faults}
+                "bus_latency_us": self.bus_latency_us, "events": self.events, "faults": self.faults,
+                "settle": self.settle}
 
     @classmethod
     def from_json(cls, d: dict) -> "AgentResult":
         return cls(d["uav_id"], d["role"], d["outcome"], d["steps"], FlightLog.from_json(d["log"]),
                    d["drops"], d["link_stats"], d.get("tick_latency_us", []), d["sync_timeouts"],
                    d["landed"], d.get("error"), d.get("fly_wall_s", 0.0), d.get("bus_latency_us", []),
-                   [list(e) for e in d.get("events", [])], dict(d.get("faults", {})))
+                   [list(e) for e in d.get("events", [])], dict(d.get("faults", {})), d.get("settle"))

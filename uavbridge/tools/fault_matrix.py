@@ -114,6 +114,10 @@ class RowResult:
     wall_s: float = 0.0
     log_dir: str = ""
     events: dict[str, list] = field(default_factory=dict)
+    #: the swarm's verdict (issue 12: the leader arrived, every follower it heard in its slot
+    #: after the settling, no contact) and the settled RMSE; None: the leader did not arrive
+    swarm_success: bool | None = None
+    rmse_settled_m: float | None = None
 
     @property
     def passed(self) -> bool:
@@ -124,7 +128,8 @@ class RowResult:
                 "max_rmse_m": self.max_rmse_m, "min_clearance_m": self.min_clearance_m,
                 "inter_vehicle_collisions": self.collisions, "stale_steps": self.stale_steps, "holds": self.holds,
                 "checks": [{"check": c, "ok": ok, "detail": d} for c, ok, d in self.checks],
-                "passed": self.passed, "wall_s": self.wall_s, "log_dir": self.log_dir, "events": self.events}
+                "passed": self.passed, "wall_s": self.wall_s, "log_dir": self.log_dir, "events": self.events,
+                "swarm_success": self.swarm_success, "rmse_settled_m": self.rmse_settled_m}
 
 
 # ---------------------------------------------------------------------------- flying a row
@@ -252,6 +257,8 @@ def judge(row: Row, summary: dict, agents: dict[int, dict], leader_id: int, n: i
         outcome = lead
     res = RowResult(row, outcome, end, summary.get("max_rmse_m"), summary.get("min_clearance_m"), collisions,
                     stale, holds, events=events, log_dir=str(summary.get("log_dir", "")))
+    if summary.get("settle_steps") is not None:
+        res.swarm_success, res.rmse_settled_m = bool(summary.get("swarm_success")), summary.get("rmse_settled_m")
     res.checks = _checks(row, summary, outcomes, landed, events, res, leader_id)
     return res
 
@@ -333,14 +340,20 @@ def _ends(res: RowResult) -> str:
     return "; ".join(f"{','.join(ids)}: {s}" for s, ids in by.items())
 
 
+def _swarm(r: RowResult) -> str:
+    if r.swarm_success is None:
+        return "-"
+    return f"{'success' if r.swarm_success else 'failed'} ({_num(r.rmse_settled_m)})"
+
+
 def table(results: list[RowResult], markdown: bool = True) -> str:
     head = ["row", "fault", "outcome", "end states (uav: outcome, where)", "max RMSE m", "min clearance m",
-            "inter-vehicle collisions", "stale steps flown (held)", "verdict"]
+            "inter-vehicle collisions", "swarm (settled RMSE m)", "stale steps flown (held)", "verdict"]
     rows = []
     for r in results:
         failed = [c for c, ok, d in r.checks if not ok]
         rows.append([r.row.name, r.row.fault, r.outcome, _ends(r), _num(r.max_rmse_m), _num(r.min_clearance_m),
-                     str(r.collisions), f"{r.stale_steps} ({r.holds})",
+                     str(r.collisions), _swarm(r), f"{r.stale_steps} ({r.holds})",
                      "pass" if r.passed else "FAIL: " + "; ".join(failed)])
     if markdown:
         lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
