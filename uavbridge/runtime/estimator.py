@@ -18,6 +18,7 @@ sim time in lockstep).
 from __future__ import annotations
 
 import itertools
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,54 +109,115 @@ def _next_cov(prev: _Cov, dt: float, cfg: KfConfig, R: np.ndarray) -> _Cov:
     return c
 
 
+class _Post:
+    """One posterior of a neighbour filter: what :meth:`NeighbourEstimator.update` leaves
+    (x, the covariance node, the sample's time and the sample as received). Immutable once
+    made; ``after`` remembers the latest update made from it, ``(sample, weak reference to
+    the next _Post)``: every agent of a process hears the same sample object (the bus
+    decodes a sample once and hands it to every listener) and, in a flight without faults,
+    had the same posterior before it (every filter of a configuration starts from one
+    initial posterior), so the first agent's update is the others' result too (the same
+    inputs, the same arithmetic: bit for bit) and the N·(N-1) filter updates of a step
+    cost N. The reference is weak: a posterior no estimator holds any more is freed."""
+
+    __slots__ = ("x", "cov", "t_s", "z", "after", "__weakref__")
+
+    def __init__(self, x: np.ndarray, cov: _Cov, t_s: float | None, z: np.ndarray):
+        self.x, self.cov, self.t_s, self.z = x, cov, t_s, z
+        self.after: tuple[StateSample, weakref.ref] | None = None
+
+
+#: the posterior every filter of a configuration starts from (before its first sample)
+_INITIAL: dict[KfConfig, _Post] = {}
+
+
+def _initial(cfg: KfConfig) -> _Post:
+    p = _INITIAL.get(cfg)
+    if p is None:
+        p = _INITIAL[cfg] = _Post(np.zeros(4), _root(cfg), None, np.zeros(4))
+    return p
+
+
+#: the transition matrix per dt (the few sample intervals a flight has), never written to
+_F: dict[float, np.ndarray] = {}
+
+
+def _transition_of(dt: float) -> np.ndarray:
+    f = _F.get(dt)
+    if f is None:
+        if len(_F) >= _CHAIN_MAX:
+            _F.clear()
+        f = _F[dt] = _transition(dt)
+    return f
+
+
 class NeighbourEstimator:
     """Constant-velocity KF of one neighbour, fed with timestamped samples.
 
     The filter is filterpy's ``KalmanFilter(dim_x=4, dim_z=4)`` with H = I (the
     arithmetic, operation for operation, is in :func:`_next_cov` and :meth:`update`;
     tests/unit/uavbridge/runtime/test_estimator.py checks the states bit for bit against
-    filterpy), with the covariance chain shared (see :class:`_Cov`)."""
+    filterpy), with the covariance chain shared (see :class:`_Cov`) and an update made
+    from the same posterior with the same sample object shared (see :class:`_Post`)."""
 
     def __init__(self, cfg: KfConfig = KfConfig()):
         self.cfg = cfg
-        self._cov = _root(cfg)
-        self._R = self._cov.P
-        self.x = np.zeros(4)  # the posterior state
-        self.t_s: float | None = None
-        self.z = np.zeros(4)  # the last sample, as received
+        self._R = _root(cfg).P
+        self._post = _initial(cfg)
         self.updates = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        """The posterior state."""
+        return self._post.x
+
+    @property
+    def t_s(self) -> float | None:
+        return self._post.t_s
+
+    @property
+    def z(self) -> np.ndarray:
+        """The last sample, as received."""
+        return self._post.z
 
     @property
     def P(self) -> np.ndarray:
         """The posterior covariance."""
-        return self._cov.P
+        return self._post.cov.P
 
     def update(self, sample: StateSample) -> None:
+        post = self._post
+        after = post.after
+        self.updates += 1
+        if after is not None and after[0] is sample:
+            nxt = after[1]()
+            if nxt is not None:
+                self._post = nxt
+                return
         z = np.array([*sample.pos_ned_m, *sample.vel_ned_m_s], float)
         t = sample.stamp_s
-        self.z = z
-        if self.t_s is None:
-            self.x = z.copy()
-            self._cov = _root(self.cfg)
+        if post.t_s is None:
+            nxt = _Post(z.copy(), _root(self.cfg), t, z)
         else:
-            dt = max(0.0, t - self.t_s)
-            x = self.x
+            dt = max(0.0, t - post.t_s)
+            x = post.x
             if dt > 0:
-                x = np.dot(_transition(dt), x)
-            self._cov = c = _next_cov(self._cov, dt, self.cfg, self._R)
+                x = np.dot(_transition_of(dt), x)
+            c = _next_cov(post.cov, dt, self.cfg, self._R)
             y = z - np.dot(_EYE, x)
-            self.x = x + np.dot(c.K, y)
-        self.t_s = t
-        self.updates += 1
+            nxt = _Post(x + np.dot(c.K, y), c, t, z)
+        post.after = (sample, weakref.ref(nxt))
+        self._post = nxt
 
     def predict_to(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(pos (2,), vel (2,)) extrapolated to ``t_s`` (never backwards, at most max_horizon);
         at age 0 the last sample itself (bit-exact, see the module docstring)."""
-        assert self.t_s is not None, "no sample yet"
-        dt = min(max(0.0, t_s - self.t_s), self.cfg.max_horizon_s)
+        post = self._post
+        assert post.t_s is not None, "no sample yet"
+        dt = min(max(0.0, t_s - post.t_s), self.cfg.max_horizon_s)
         if dt <= 0.0:
-            return self.z[:2].copy(), self.z[2:].copy()
-        x = _transition(dt) @ self.x
+            return post.z[:2].copy(), post.z[2:].copy()
+        x = _transition_of(dt) @ post.x
         return x[:2].copy(), x[2:].copy()
 
 

@@ -107,3 +107,41 @@ def test_kf_states_are_filterpys_bit_for_bit():
         p, v = ests[0].predict_to(t + 0.25)
         x = _transition((t + 0.25) - t) @ ref.x
         assert p.tobytes() == x[:2].tobytes() and v.tobytes() == x[2:].tobytes()
+
+
+def test_filters_fed_the_same_sample_objects_share_each_update_bit_for_bit():
+    """Every agent of a process hears the same sample object: the filters of one
+    neighbour share the update (one posterior object) and it is the one a filter fed
+    copies of the samples computes alone; a filter that missed a sample goes its own way
+    (its state is a lone filter's of the samples it heard), and so does one fed copies."""
+    import dataclasses
+
+    rng = np.random.default_rng(5)
+    samples = []
+    t_ms = 0
+    for k in range(60):
+        t_ms += int(rng.choice([0, 100, 100, 300]))
+        z = rng.uniform(-100, 100, 4)
+        samples.append(StateSample(3, k + 1, t_ms, 0, (float(z[0]), float(z[1])), (float(z[2]), float(z[3])),
+                                   0.0, 0.0))
+    a, b, alone, gappy, gappy_alone = (NeighbourEstimator() for _ in range(5))
+    for k, smp in enumerate(samples):
+        a.update(smp)
+        b.update(smp)
+        alone.update(dataclasses.replace(smp))  # an equal sample, not the same object: computed anew
+        if k != 20:
+            gappy.update(smp)
+            gappy_alone.update(dataclasses.replace(smp))
+        assert a._post is b._post  # the update was made once
+        assert a._post is not alone._post
+        for e in (b, alone):
+            assert e.x.tobytes() == a.x.tobytes() and e.P.tobytes() == a.P.tobytes()
+        assert gappy.x.tobytes() == gappy_alone.x.tobytes() and gappy.P.tobytes() == gappy_alone.P.tobytes()
+        if k >= 20:
+            assert gappy._post is not a._post
+        if k == 21:  # the missed sample shows (a longer interval): it did not borrow a's posterior
+            assert gappy.P.tobytes() != a.P.tobytes()
+        t = smp.stamp_s + 0.3
+        for e in (b, alone):
+            assert all(p.tobytes() == q.tobytes() for p, q in zip(e.predict_to(t), a.predict_to(t)))
+    assert a.updates == b.updates == 60 and gappy.updates == 59
