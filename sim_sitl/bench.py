@@ -120,6 +120,8 @@ async def _realtime(n: int, seconds: float, sp_hz: float, bar: tqdm) -> dict:
         # echoes a tag answers that setpoint and every earlier one it superseded
         pending: list[list[tuple[int, float]]] = [[] for _ in links]
         lat: list[float] = []
+        for link in links:
+            link.decoded_ids = None  # the hooks below read POSITION_TARGET_LOCAL_NED and PING
         orig = [link._handle for link in links]
 
         def hook(i: int):

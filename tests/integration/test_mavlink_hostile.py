@@ -18,7 +18,7 @@ from mav_helpers import (HOSTILE_FLOATS, REFUSALS, assert_same, assert_sane, fra
 from pymavlink.dialects.v20 import common as M
 
 from uavbridge.mavlink import protocol as P
-from uavbridge.mavlink.link import LinkError, MavlinkLink
+from uavbridge.mavlink.link import HANDLED_IDS, LinkError, MavlinkLink
 
 SP_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")
 
@@ -464,3 +464,39 @@ def test_link_statustext_binary_garbage(raw, severity):
             await lk.close()
 
     asyncio.run(go())
+
+
+def test_link_decodes_only_the_frames_it_reads():
+    """A datagram of clean frames: the target's frames of the messages the link reads are
+    decoded, the others (another system's, POSITION_TARGET_LOCAL_NED, SYS_STATUS) only
+    counted; the state and every counter are those of decoding everything
+    (``decoded_ids`` None), and a frame that is not read still shows the link alive."""
+    frames = [frame(_lpn(x=12.0), 1, 1),
+              frame(M.MAVLink_position_target_local_ned_message(200, 1, 0x5C7, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0), 1, 1),
+              frame(M.MAVLink_sys_status_message(0, 0, 0, 100, 16200, 500, 90, 0, 0, 0, 0, 0, 0), 1, 1),
+              frame(_lpn(x=99.0), 2, 1)]
+
+    async def feed(ids, datagrams):
+        lk = await MavlinkLink.open("udpout:127.0.0.1:9", target_system=1)
+        lk.decoded_ids = ids
+        decoded = []
+        dec = lk._mav.decode
+        lk._mav.decode = lambda buf: decoded.append(P.frame_msgid(bytes(buf))) or dec(buf)
+        try:
+            for d in datagrams:
+                lk._on_datagram(d, ("127.0.0.1", 9))
+            snap = link_snapshot(lk)
+            snap.pop("last_rx_mono")
+            return snap, lk.stats, decoded, lk.last_rx_mono
+        finally:
+            await lk.close()
+
+    some, some_stats, some_decoded, _ = asyncio.run(feed(HANDLED_IDS, [b"".join(frames)]))
+    every, every_stats, every_decoded, _ = asyncio.run(feed(None, [b"".join(frames)]))
+    assert some_decoded == [M.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+    assert len(every_decoded) == 4
+    assert some == every and some_stats == every_stats
+    assert some["latest"].pos_ned_m == (12.0, 21.0) and some_stats["rx_other_system"] == 1
+    assert some_stats["rx_packets"] == 4
+    _, _, decoded, alive = asyncio.run(feed(frozenset({M.MAVLINK_MSG_ID_LOCAL_POSITION_NED}), frames[1:3]))
+    assert decoded == [] and alive is not None  # nothing read, but the target's link is alive

@@ -52,6 +52,12 @@ OBSTACLE_FRAMES = (mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_LOCAL_NED, mavl
 STATUS_TEXTS_MAXLEN = 64
 
 
+#: the messages :meth:`MavlinkLink._handle` reads (every other one it ignores)
+HANDLED_IDS = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{n}") for n in (
+    "HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "OBSTACLE_DISTANCE", "COMMAND_ACK", "GLOBAL_POSITION_INT",
+    "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "SYSTEM_TIME", "EXTENDED_SYS_STATE", "STATUSTEXT"))
+
+
 class LinkError(RuntimeError):
     """A command was refused or timed out; the message says which and why."""
 
@@ -205,6 +211,9 @@ class MavlinkLink:
         self._closed = False
         self._boot_mono = time.monotonic()
         self._frame_asked = False
+        #: the message ids decoded once the target is known (what _handle reads); None:
+        #: every message (a caller that taps _handle for others, e.g. sim_sitl.bench)
+        self.decoded_ids: frozenset[int] | None = HANDLED_IDS
 
     @property
     def stream_enabled(self) -> bool:
@@ -339,14 +348,23 @@ class MavlinkLink:
             return
         self._tap(data, False)
         before = self._rx.rx_packets
-        msgs = (P.parse_stream if self._stream else P.parse_datagram)(self._mav, data, self._rx)
-        if not msgs:
-            return
         tgt = self.target_system
+        ids = self.decoded_ids
+        pairs = None
+        if not self._stream and tgt is not None and ids is not None:
+            # only what _handle reads is decoded: the target's frames of the ids it uses
+            # (PX4 instances >= 10 share an API port: the others' streams arrive here too)
+            pairs = P.parse_datagram_selected(self._mav, data, self._rx,
+                                              lambda f: f[5] == tgt and P.frame_msgid(f) in ids)
+        if pairs is None:
+            msgs = (P.parse_stream if self._stream else P.parse_datagram)(self._mav, data, self._rx)
+            pairs = [(m.get_srcSystem(), m) for m in msgs]
+        if not pairs:
+            return
         if tgt is not None:
-            other = sum(1 for m in msgs if m.get_srcSystem() != tgt)
+            other = sum(1 for src, _m in pairs if src != tgt)
             self._stats["rx_other_system"] += other
-            ours = other < len(msgs)
+            ours = other < len(pairs)
         else:
             ours = True  # the first HEARTBEAT picks the system
         if self._mode_dir == "in" and self._rx.rx_packets > before and ours:
@@ -354,14 +372,18 @@ class MavlinkLink:
                 if self._remote is not None:
                     self._stats["reconnects"] += 1
                 self._remote = tuple(addr[:2])  # type: ignore[assignment]
-        for m in msgs:
+        for src, m in pairs:
+            if m is None:  # not decoded: from another system, or a message _handle ignores
+                if src == tgt:
+                    self.last_rx_mono = time.monotonic()
+                continue
             try:
                 ok = self._handle(m)
             except Exception:  # a hostile value must never kill the receive path
                 self._rx.rx_bad_values += 1
                 log.debug("dropped %s", m.get_type(), exc_info=True)
                 continue
-            if ok and self.target_system is not None and m.get_srcSystem() == self.target_system:
+            if ok and self.target_system is not None and src == self.target_system:
                 self.last_rx_mono = time.monotonic()
 
     def _stream_lost(self) -> None:

@@ -355,6 +355,35 @@ def _decode_clean(mav: mavlink2.MAVLink, data: bytes) -> list | None:
     return out
 
 
+def frame_msgid(frame: bytes) -> int:
+    """The message id of a MAVLink 2 frame (header bytes 7-9, little-endian)."""
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def parse_datagram_selected(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters,
+                            wanted: Callable[[bytes], bool]) -> list[tuple[int, object]] | None:
+    """:func:`parse_datagram` for a reader that uses only some of the frames: per frame of
+    a clean datagram (:func:`split_clean_frames`, no signing), ``(source system, message)``
+    with the message decoded only where ``wanted(frame)`` (None where it is not: a frame
+    nobody reads is not decoded). The counters count every frame, as
+    :func:`parse_datagram` does. None: not a clean datagram, or a wanted frame the codec
+    refuses (nothing counted: the caller's :func:`parse_datagram` then says why)."""
+    if mav.signing.secret_key is not None:
+        return None
+    frames = split_clean_frames(data)
+    if frames is None:
+        return None
+    try:
+        out = [(f[5], mav.decode(bytearray(f)) if wanted(f) else None) for f in frames]
+    except Exception:  # noqa: BLE001 - the full parse says what it was
+        return None
+    mav.total_bytes_received += len(data)
+    mav.total_packets_received += len(out)
+    counters.rx_datagrams += 1
+    counters.rx_packets += len(out)
+    return out
+
+
 def parse_datagram(mav: mavlink2.MAVLink, data: bytes, counters: RxCounters) -> list:
     """Decode every complete frame in one UDP payload; count and drop the rest.
 
@@ -429,4 +458,4 @@ def finite(*values: float) -> bool:
 
 __all__ = [n for n in dir() if n.isupper() or n in (
     "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "Codec", "new_codec", "setup_signing",
-    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "parse_stream", "finite", "integral")]
+    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "parse_datagram_selected", "frame_msgid", "parse_stream", "finite", "integral")]
