@@ -141,7 +141,11 @@ class JsonlWriter(_AppendFile):
     """One JSON object per line (``write(obj)``), each line one ``os.write``."""
 
     def write(self, obj: dict) -> None:
-        self._write((json.dumps(_clean(obj), default=_json_default, separators=(",", ":")) + "\n").encode())
+        try:  # a row without NaN/inf (nearly every one) is written as it is: _clean would not change it
+            line = json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False)
+        except ValueError:
+            line = json.dumps(_clean(obj), default=_json_default, separators=(",", ":"))
+        self._write((line + "\n").encode())
 
 
 def attach_agent_log(agent, writer: JsonlWriter) -> None:
@@ -254,7 +258,7 @@ class TlogRecorder:
             self.writer.write_frames(frames)
             self.messages += len(frames)
             want = self.decoded_ids
-            msgs = [self._mav.decode(bytearray(f)) for f in frames if f[7] | (f[8] << 8) | (f[9] << 16) in want]
+            msgs = [self._mav.decode(bytearray(f)) for f in frames if P.frame_msgid(f) in want]
         for m in msgs:
             sysid = m.get_srcSystem()
             if m.get_type() == "HEARTBEAT" and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID:

@@ -63,6 +63,26 @@ def test_jsonl_is_strict_json_and_a_torn_line_is_skipped(tmp_path):
     assert read_jsonl(tmp_path / "missing.jsonl") == ([], 0)
 
 
+def test_jsonl_rows_with_and_without_nan_are_the_lines_of_the_cleaned_row(tmp_path):
+    """A row with no NaN/inf is written as it is, one with them through the NaN -> null
+    cleaning: both are exactly the line the cleaned row gives (numpy scalars and arrays,
+    tuples, nested dicts)."""
+    import numpy as np
+
+    from uavbridge.runtime.tlog import _clean, _json_default
+
+    rows = [{"type": "step", "pos_m": (1.5, np.float64(2.25)), "cmd": [np.float32(0.1), 3], "n": np.int64(7),
+             "heard": {"2": (0.1, -0.0)}, "a": np.arange(3.0), "s": "x"},
+            {"gains": [math.nan, 1.0], "deep": {"x": [(math.inf,)]}, "f": np.float64(-math.inf)},
+            {"arr_nan": np.array([math.nan, 1.0]), "ok": 1.0}]
+    j = tmp_path / "rows.jsonl"
+    with JsonlWriter(j) as w:
+        for r in rows:
+            w.write(r)
+    want = [json.dumps(_clean(r), default=_json_default, separators=(",", ":")) for r in rows]
+    assert j.read_text().splitlines() == want
+
+
 def test_a_write_error_is_counted_not_raised(tmp_path):
     w = JsonlWriter(tmp_path / "a.jsonl")
     os.close(w._fd)  # the descriptor goes bad under the writer (a yanked disk)
