@@ -70,8 +70,9 @@ attach/answer protocol, from power-on to disarm:
   however long that takes; the ground station detaches it if its process exits) (log error, ``stats()["lockstep_timeouts"]`` per stalled step and
   ``["lockstep_stragglers"]`` per vehicle) and detached (``free``); their flight stack then
   runs its own setpoint-loss failsafe on the vehicle clock. While a step waits, its
-  telemetry (and a HEARTBEAT) is re-sent every :data:`REEMIT_S` to the vehicles that have
-  not answered (an agent that started after the step was sent, a lost datagram).
+  telemetry (and a HEARTBEAT) is re-sent to the vehicles that have not answered (an agent
+  that started after the step was sent, a lost datagram), backing off from :data:`REEMIT_S`
+  (``stats()["lockstep_resends"]``).
 * With nobody expected or attached (before the first agent, after the last landing) the
   world runs free at ``speed``.
 
@@ -169,8 +170,12 @@ LOCK_FREE, LOCK_EXPECTED, LOCK_ATTACHED, LOCK_BLOCKED = "free", "expected", "att
 LOCK_GONE, LOCK_EXPECT, LOCK_SILENCE, LOCK_HOLD, LOCK_RESUME = 0, 1, 2, 3, 4  # MAV_CMD_LOCKSTEP param1
 #: the longest scheduled API-link outage, steps
 MAX_SILENCE_STEPS = 10_000
-#: lockstep: a waiting step's telemetry is re-sent this often (wall s) to who has not answered
+#: lockstep: a waiting step's telemetry is first re-sent after this long (wall s) to who has
+#: not answered, or after twice what the last step waited for its answers if that is longer
+#: (a swarm slower than 1/REEMIT_S steps a second is not re-sent every step); each further
+#: re-send of that step waits twice as long as the one before, up to REEMIT_MAX_S
 REEMIT_S = 0.25
+REEMIT_MAX_S = 2.0
 
 
 def _f(x: float) -> float | None:
@@ -323,6 +328,7 @@ class SitlServer:
         self.step_index = 0
         self._stop = asyncio.Event()
         self._setpoint_event = asyncio.Event()
+        self._last_wait_s = 0.0  # how long the last lockstep step waited for its answers (wall)
         self._tasks: list[asyncio.Task] = []
         self._hb_state: dict[int, tuple] = {}
         #: lockstep attachment per sysid (see the module docstring)
@@ -342,6 +348,7 @@ class SitlServer:
         self.steps_done = 0
         self.heartbeats_sent = 0  # by the 1 Hz timer
         self.lockstep_timeouts = 0  # steps that waited a whole watchdog period
+        self.lockstep_resends = 0  # re-sends of a waiting step's telemetry (REEMIT_S)
         self.lockstep_stragglers = 0  # vehicles detached by the watchdog
         self.lockstep_detaches = 0  # vehicles detached by disarm / crash / reboot / command
         #: scheduled API-link outages: sysid -> (first step, first step after)
@@ -481,6 +488,7 @@ class SitlServer:
         out["lockstep_stragglers"] = self.lockstep_stragglers
         out["lockstep_detaches"] = self.lockstep_detaches
         out["lockstep_holds"] = self.lockstep_holds
+        out["lockstep_resends"] = self.lockstep_resends
         out["silenced_tx"] = self.silenced_tx
         out["silenced_rx"] = self.silenced_rx
         out["sim_time_s"] = round(self.now_s, 3)
@@ -584,9 +592,11 @@ class SitlServer:
         (``lockstep_grace_s``) the silent ones are reported and detached."""
         t0 = time.monotonic()
         await asyncio.sleep(0)
+        every = min(REEMIT_MAX_S, max(REEMIT_S, 2.0 * self._last_wait_s))
         while True:
             missing = self._missing()
             if not missing:
+                self._last_wait_s = time.monotonic() - t0
                 return
             waited = time.monotonic() - t0
             # an expected vehicle that never answered has an agent still starting (24
@@ -605,10 +615,12 @@ class SitlServer:
             self._setpoint_event.clear()
             try:
                 left = self.cfg.lockstep_grace_s - waited
-                async with asyncio.timeout(min(REEMIT_S, left) if left > 0 else REEMIT_S):
+                async with asyncio.timeout(min(every, left) if left > 0 else every):
                     await self._setpoint_event.wait()
             except TimeoutError:
                 self._emit_step(resend=set(missing))
+                self.lockstep_resends += 1
+                every = min(REEMIT_MAX_S, 2.0 * every)
 
     async def _hold(self) -> None:
         """Lockstep: the world holds at this step (before its telemetry) until the hold is

@@ -178,3 +178,40 @@ def test_scheduled_silence_is_on_the_vehicle_clock():
     assert seen == [(6, False, [1, 2]), (7, True, [1]), (8, True, [1]), (9, True, [1]), (10, False, [1, 2]),
                     (11, False, [1, 2])]
     assert srv.attachment[2] == "expected"  # kept: waited for again from step 10
+
+
+async def test_a_waiting_step_is_re_sent_backing_off(sitl_factory):
+    """A lockstep step nobody answers (an expected agent that has not started) is re-sent
+    to its vehicle after REEMIT_S, then each re-send waits twice as long as the one before
+    (up to REEMIT_MAX_S), so a slow swarm is not re-sent its every step; after a step that
+    waited W for its answers the first re-send of the next waits at least 2 W. Gaps are
+    checked from below only (a loaded machine makes them longer, never shorter)."""
+    import time
+
+    from sim_sitl import server as S
+
+    assert (S.REEMIT_S, S.REEMIT_MAX_S) == (0.25, 2.0)
+    srv = await sitl_factory(1, clock="lockstep", speed=10.0, lockstep_expect=1)
+    srv._last_wait_s = 0.2  # the last step waited 0.2 s: the first re-send after >= 0.4 s
+    sent: list[float] = []
+    started: list[float] = []
+    enough = asyncio.Event()
+    emit, wait = srv._emit_step, srv._wait_answers
+
+    def emit_step(resend=None):
+        if resend is not None:
+            sent.append(time.monotonic())
+            if len(sent) >= 4:
+                enough.set()
+        emit(resend)
+
+    async def wait_answers():
+        started.append(time.monotonic())
+        await wait()
+
+    srv._emit_step, srv._wait_answers = emit_step, wait_answers
+    await asyncio.wait_for(enough.wait(), 60)
+    assert srv.step_index == 0 and len(started) == 1  # nobody answered: still step 0
+    gaps = [b - a for a, b in zip([started[0], *sent], sent)]
+    assert all(g >= want * 0.98 for g, want in zip(gaps, (0.4, 0.8, 1.6, 2.0))), gaps
+    assert srv.stats()["lockstep_resends"] >= 4
