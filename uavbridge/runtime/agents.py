@@ -499,7 +499,7 @@ class Agent:
         lg.cmd.append(dec.cmd)
         lg.gains.append(dec.gains)
         lg.clearance_m.append(step.clearance_m)
-        lg.heard.append({i: (float(p[0]), float(p[1])) for i, (p, _v) in step.heard.items()})
+        lg.heard.append({i: tuple(p.tolist()) for i, (p, _v) in step.heard.items()})
         lg.leader_age_ms.append(step.leader_age_ms)
         lg.holding.append(step.holding)
         if self.step_listeners:

@@ -120,11 +120,22 @@ class _Post:
     inputs, the same arithmetic: bit for bit) and the N·(N-1) filter updates of a step
     cost N. The reference is weak: a posterior no estimator holds any more is freed."""
 
-    __slots__ = ("x", "cov", "t_s", "z", "after", "__weakref__")
+    __slots__ = ("x", "cov", "t_s", "z", "after", "_sample", "__weakref__")
 
     def __init__(self, x: np.ndarray, cov: _Cov, t_s: float | None, z: np.ndarray):
         self.x, self.cov, self.t_s, self.z = x, cov, t_s, z
         self.after: tuple[StateSample, weakref.ref] | None = None
+        self._sample: tuple[np.ndarray, np.ndarray] | None = None
+
+    def sample(self) -> tuple[np.ndarray, np.ndarray]:
+        """(pos (2,), vel (2,)) of the sample as received, read-only (made once, shared by
+        every estimator at this posterior)."""
+        pv = self._sample
+        if pv is None:
+            pos, vel = self.z[:2].copy(), self.z[2:].copy()
+            pos.flags.writeable = vel.flags.writeable = False
+            pv = self._sample = (pos, vel)
+        return pv
 
 
 #: the posterior every filter of a configuration starts from (before its first sample)
@@ -211,12 +222,13 @@ class NeighbourEstimator:
 
     def predict_to(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(pos (2,), vel (2,)) extrapolated to ``t_s`` (never backwards, at most max_horizon);
-        at age 0 the last sample itself (bit-exact, see the module docstring)."""
+        at age 0 the last sample itself (bit-exact, see the module docstring; read-only
+        arrays, shared by the estimators at that posterior)."""
         post = self._post
         assert post.t_s is not None, "no sample yet"
         dt = min(max(0.0, t_s - post.t_s), self.cfg.max_horizon_s)
         if dt <= 0.0:
-            return post.z[:2].copy(), post.z[2:].copy()
+            return post.sample()
         x = _transition_of(dt) @ post.x
         return x[:2].copy(), x[2:].copy()
 

@@ -145,3 +145,5 @@ def test_filters_fed_the_same_sample_objects_share_each_update_bit_for_bit():
         for e in (b, alone):
             assert all(p.tobytes() == q.tobytes() for p, q in zip(e.predict_to(t), a.predict_to(t)))
     assert a.updates == b.updates == 60 and gappy.updates == 59
+    pos, vel = a.predict_to(samples[-1].stamp_s)  # age 0: the sample, shared, so read-only
+    assert pos is b.predict_to(samples[-1].stamp_s)[0] and not pos.flags.writeable and not vel.flags.writeable
