@@ -53,7 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=8.0, help="scaling table: measurement window per flight, s "
                    "(default 8)")
     p.add_argument("--baseline-rev", default=BASELINE_REV, help="scaling table: the git revision measured as the "
-                   f"baseline in the same run (default {BASELINE_REV}, the code before issue 13's performance work)")
+                   f"baseline in the same run (default {BASELINE_REV}, the code before issue 13's performance work); "
+                   "several, comma-separated (e.g. 5e26b5d,a443c44), are each measured")
     p.add_argument("--no-baseline", action="store_true", help="scaling table: measure this tree only")
     p.add_argument("--quick", action="store_true", help="skip the x1 real-time flight")
     p.add_argument("--controller", default=BENCH_CONTROLLER, choices=A.CONTROLLERS,

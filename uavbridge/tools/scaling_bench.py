@@ -11,7 +11,7 @@ each measured over one ``--seconds`` window by :mod:`uavbridge.tools.swarm_probe
   out) p50 / p99;
 
 once for this tree and once for the baseline (``--baseline-rev``, default the commit the
-performance work started from), checked out in a temporary ``git worktree`` and run with
+performance work started from; several revisions, comma-separated, are each measured), checked out in a temporary ``git worktree`` and run with
 the same interpreter and the same probe (copied out of this tree, so the baseline needs
 nothing new), the two interleaved size by size in the same run. The windows open at the
 first controlled step (or after a bounded warm-up) and the flights are cut off after
@@ -63,12 +63,21 @@ def _git(*args: str) -> str:
     return p.stdout.strip()
 
 
-def baseline_tree(rev: str, parent: Path) -> tuple[Path, str]:
+def baseline_tree(rev: str, parent: Path, name: str = "baseline") -> tuple[Path, str]:
     """A detached worktree of ``rev`` under ``parent``; (its path, the full commit)."""
     commit = _git("rev-parse", "--verify", f"{rev}^{{commit}}")
-    path = parent / "baseline"
+    path = parent / name
     _git("worktree", "add", "--detach", str(path), commit)
     return path, commit
+
+
+def baseline_names(revs: str) -> list[tuple[str, str]]:
+    """``--baseline-rev`` -> [(tree name in the table, revision)]: one revision is
+    "baseline", several (comma-separated) are named by the revision as written."""
+    out = [r.strip() for r in revs.split(",") if r.strip()]
+    if not out or len(set(out)) != len(out):
+        raise UserError(f"--baseline-rev {revs!r}: one revision, or several different ones separated by commas")
+    return [("baseline", out[0])] if len(out) == 1 else [(r, r) for r in out]
 
 
 def probe(tree: Path, probe_file: Path, n: int, mode: str, seconds: float) -> dict:
@@ -117,17 +126,20 @@ def run_scaling(args: argparse.Namespace) -> int:
         raise UserError("the CPU figures need /proc (Linux)")
     # SIGTERM (a `timeout`, a CI limit) unwinds like Ctrl-C: the baseline worktree is removed
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    bases = [] if args.no_baseline else baseline_names(args.baseline_rev)
     work = Path(tempfile.mkdtemp(prefix="uavbridge-scaling-"))
     probe_file = work / "swarm_probe.py"
     shutil.copyfile(PROBE, probe_file)  # the baseline tree has no probe of its own
     trees = {"this": ROOT}
-    commit = None
+    commits: dict[str, str] = {}
     try:
-        if not args.no_baseline:
-            trees["baseline"], commit = baseline_tree(args.baseline_rev, work)
-        order = ["baseline", "this"] if "baseline" in trees else ["this"]
+        for i, (name, rev) in enumerate(bases):
+            trees[name], commits[name] = baseline_tree(rev, work, f"baseline{i}")
+        order = [name for name, _rev in bases] + ["this"]
+        said = ", ".join(f"{n} = {c}" for n, c in commits.items()) if len(commits) > 1 else \
+            f"baseline = {commits.get('baseline', 'none')}"
         print(f"uavbridge bench runtime --vehicles {args.vehicles} --seconds {args.seconds:g}: `several`, wedge of "
-              f"N, apf-escape; baseline = {commit or 'none'}")
+              f"N, apf-escape; {said}")
         print("lockstep: world steps/s and CPU (SITL + agents) per world step; real time (--speed 1, RT): steps/s "
               "(10 = real time kept), CPU per step, CPU of SITL + agents (% of one core), the agents' tick latency")
         print(table([], order)[0], flush=True)
@@ -147,10 +159,11 @@ def run_scaling(args: argparse.Namespace) -> int:
             print("\n".join(table([row], order)[1:]), flush=True)  # each size as soon as it is measured
         bar.close()
     finally:
-        if "baseline" in trees:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees["baseline"])],
+        for name in commits:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[name])],
                            capture_output=True, timeout=120)
         shutil.rmtree(work, ignore_errors=True)
     if args.json:
-        print(json.dumps({"baseline_commit": commit, "seconds": args.seconds, "rows": rows}, sort_keys=True))
+        print(json.dumps({"baseline_commit": commits.get("baseline", next(iter(commits.values()), None)),
+                          "baseline_commits": commits, "seconds": args.seconds, "rows": rows}, sort_keys=True))
     return 0

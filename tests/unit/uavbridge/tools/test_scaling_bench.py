@@ -28,6 +28,19 @@ def test_an_unknown_baseline_revision_is_one_line_and_no_traceback():
     assert len(err) == 1 and "no-such-rev-0000" in err[0], p.stderr
 
 
+def test_several_baselines_are_named_by_their_revisions():
+    assert SB.baseline_names("5e26b5d") == [("baseline", "5e26b5d")]
+    assert SB.baseline_names("5e26b5d, a443c44") == [("5e26b5d", "5e26b5d"), ("a443c44", "a443c44")]
+    for bad in ("", ",", "a443c44,a443c44"):
+        with pytest.raises(UserError) as e:
+            SB.baseline_names(bad)
+        assert "\n" not in str(e.value) and "--baseline-rev" in str(e.value)
+    lines = SB.table([{"vehicles": 6, "5e26b5d": {"lockstep": {}, "realtime": {}},
+                       "a443c44": {"lockstep": {}, "realtime": {}}, "this": {"lockstep": {}, "realtime": {}}}],
+                     ["5e26b5d", "a443c44", "this"])
+    assert [ln.split()[1] for ln in lines[1:]] == ["5e26b5d", "a443c44", "this"]
+
+
 def test_table_has_a_row_per_size_and_tree_and_shows_errors():
     ok = {"lockstep": {"steps_per_s": 412.0, "cpu_ms_per_step": 2.4},
           "realtime": {"cpu_pct_one_core": 21.5, "tick_p50_ms": 0.8, "tick_p99_ms": 3.9}}
