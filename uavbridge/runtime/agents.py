@@ -128,6 +128,7 @@ class Agent:
             self.core = FollowerCore(ac.cfg, ac.mission, ac.uav_id)
         self.gate = SequenceGate(ac.stale_ms)
         self.faults = FaultInjector(ac.faults, salt=ac.uav_id, step_ms=int(round(ac.cfg.kin.dt_s * 1000)))
+        self._faults_active = self.faults.cfg.active  # a frozen FaultConfig's
         self.sup = Supervisor(SupervisorConfig(
             ac.uav_id, ac.mission.consensus.leader_id, self.role == LEADER, ac.stale_ms,
             int(round(ac.leader_lost_s * 1000)), ac.link_gap_ms,
@@ -196,25 +197,29 @@ class Agent:
 
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
-        if s.sender_id == self.ac.uav_id:
+        # N·(N-1) calls a step in one process: plain locals and ints, no property on the way
+        sid, stamp = s.sender_id, s.stamp_ms
+        if sid == self.ac.uav_id:
             return
-        if self.now_ms and s.stamp_ms - self.now_ms > MAX_FUTURE_MS:
+        if self.now_ms and stamp - self.now_ms > MAX_FUTURE_MS:
             # a forged far-future stamp must not move the lockstep sync, the start barrier
             # or the leader's DONE before the sequence gate refuses it
             self.drops["implausible"] += 1
             return
-        self.heard_ever.add(s.sender_id)
-        self.heard_flags[s.sender_id] = (s.stamp_ms, s.flags)
-        self.heard_stamp[s.sender_id] = max(self.heard_stamp.get(s.sender_id, -1), s.stamp_ms)
-        self.laggards.discard(s.sender_id)
+        self.heard_ever.add(sid)
+        self.heard_flags[sid] = (stamp, s.flags)
+        heard = self.heard_stamp
+        if stamp > heard.get(sid, -1):
+            heard[sid] = stamp
+        self.laggards.discard(sid)
         fv = int(s.flags)  # int arithmetic: IntFlag's operators cost microseconds, N^2 times a step
         if fv & _READY:
-            self.ready_ids.add(s.sender_id)
+            self.ready_ids.add(sid)
         if fv & _LEADER and fv & _DONE:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
         self._heard_event.set()
-        if not self.faults.cfg.active:
+        if not self._faults_active:
             self._accept(s)
             return
         if self.k0_ms is None:
