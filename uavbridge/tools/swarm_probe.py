@@ -17,6 +17,12 @@ that its profile is written): the landing is not part of a measurement.
 
 ``--profile DIR``: cProfile of this process over the window (agents.prof) and of the
 SITL over its whole run (sitl.prof).
+
+``--breakdown``: the CPU time (``time.process_time``) of the agents' parts over the window,
+per call and per world step (``"breakdown"`` in the JSON): the decision and its stages, the
+MAVLink receive and send paths, the Zenoh sample handler, the publication, the estimates,
+the step log. A part the tree does not have is left out. The parts nest (a decision
+contains its stages), so they do not add up.
 """
 
 from __future__ import annotations
@@ -51,6 +57,60 @@ def _children() -> list[int]:
             if ppid == me:
                 out.append(int(d))
     return out
+
+
+#: (module, attribute path) of the parts ``--breakdown`` times, outermost first
+BREAKDOWN = (("uavbridge.runtime.cores", "FollowerCore.decide"), ("uavbridge.runtime.cores", "LeaderCore.decide"),
+             ("uavbridge.step", "perception"), ("uavbridge.step", "obstacle_motion"),
+             ("uavbridge.step", "follower_command"), ("uavbridge.step", "leader_command"),
+             ("uavbridge.models.consensus", "follower_control"), ("uavbridge.step", "safety_filter"),
+             ("uavbridge.step", "crossing"),
+             ("uavbridge.mavlink.link", "MavlinkLink._on_datagram"), ("uavbridge.mavlink.link", "MavlinkLink._send_setpoint"),
+             ("uavbridge.runtime.agents", "Agent.on_sample"), ("uavbridge.runtime.agents", "Agent._publish"),
+             ("uavbridge.runtime.agents", "Agent._estimates"), ("uavbridge.runtime.agents", "Agent._log_step"))
+
+
+class _Breakdown:
+    """process_time accumulators wrapped around :data:`BREAKDOWN`, counting while ``on``."""
+
+    def __init__(self) -> None:
+        import importlib
+
+        self.on = False
+        self.calls: dict[str, int] = {}
+        self.cpu_s: dict[str, float] = {}
+        for mod_name, path in BREAKDOWN:
+            try:
+                mod = importlib.import_module(mod_name)
+            except ImportError:
+                continue
+            owner, _, attr = path.rpartition(".")
+            holder = getattr(mod, owner, None) if owner else mod
+            fn = getattr(holder, attr, None) if holder is not None else None
+            if fn is None:
+                continue
+            name = f"{mod_name.rsplit('.', 1)[-1]}.{path}"
+            self.calls[name], self.cpu_s[name] = 0, 0.0
+            setattr(holder, attr, self._wrap(fn, name))
+
+    def _wrap(self, fn, name: str):
+        clock = time.process_time
+
+        def timed(*a, **kw):
+            if not self.on:
+                return fn(*a, **kw)
+            t = clock()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.cpu_s[name] += clock() - t
+                self.calls[name] += 1
+        return timed
+
+    def figures(self, steps: int) -> dict:
+        return {k: {"calls": n, "us_per_call": 1e6 * self.cpu_s[k] / n if n else None,
+                    "ms_per_step": 1e3 * self.cpu_s[k] / steps if steps else None}
+                for k, n in self.calls.items()}
 
 
 def _pct(xs: list[float], q: float) -> float | None:
@@ -110,12 +170,16 @@ async def _main(a: argparse.Namespace) -> dict:
     ms0 = link.latest.time_boot_ms
     if a.prof is not None:
         a.prof.enable()
+    if a.breakdown is not None:
+        a.breakdown.on = True
     n0 = {i: len(ag.tick_latency_us) for i, ag in sw.agents.items()}
     while time.monotonic() - t0 < a.seconds and not leader.done.is_set() and not flight.done():
         await asyncio.sleep(0.01)
     t1, a1, s1 = time.monotonic(), _cpu_s("self"), sum(_cpu_s(p) for p in sitl)
     if a.prof is not None:
         a.prof.disable()
+    if a.breakdown is not None:
+        a.breakdown.on = False
     ms1 = link.latest.time_boot_ms
     ticks = [x for i, ag in sw.agents.items() for x in ag.tick_latency_us[n0.get(i, 0):]]
     wall = t1 - t0
@@ -127,7 +191,8 @@ async def _main(a: argparse.Namespace) -> dict:
             "cpu_ms_per_step": 1000.0 * cpu / steps if steps else None,
             "tick_p50_ms": None if not ticks else _pct(ticks, 50) / 1000.0,
             "tick_p99_ms": None if not ticks else _pct(ticks, 99) / 1000.0, "ticks": len(ticks),
-            "warmup_s": t0 - t_start, "sitl_pids": sitl}
+            "warmup_s": t0 - t_start, "sitl_pids": sitl,
+            **({"breakdown": a.breakdown.figures(steps)} if a.breakdown is not None else {})}
 
 
 def main() -> None:
@@ -140,6 +205,7 @@ def main() -> None:
     p.add_argument("--scenario", default="several")
     p.add_argument("--log", default=None)
     p.add_argument("--profile", default=None)
+    p.add_argument("--breakdown", action="store_true")
     a = p.parse_args()
     a.log = a.log or tempfile.mkdtemp(prefix="uavbridge-probe-")
     import logging
@@ -158,6 +224,7 @@ async def _entry(a: argparse.Namespace) -> None:
         Path(a.profile).mkdir(parents=True, exist_ok=True)
         prof = cProfile.Profile(time.process_time)  # CPU time: the machine may be busy
     a.prof = prof
+    a.breakdown = _Breakdown() if a.breakdown else None
     try:
         out = await _main(a)
     except Exception as exc:  # one line for the bench, never a traceback
