@@ -139,6 +139,8 @@ def run_episodes(
     kin = cfg.kin
     unicycle = airframe_of(kin) is Unicycle
     controller.reset(b)
+    accel_memory = S.AccelEstimate()  # every vehicle's last telemetry velocity (a multicopter's filter)
+    obstacle_memory = S.ObstacleMotion()  # every vehicle's last scan (obstacle closing speeds)
 
     if formation:
         cc = ccs[0]
@@ -159,7 +161,6 @@ def run_episodes(
         slot_err = np.full(b, np.nan)
         fmask = np.ones(v, bool)
         fmask[lead] = False
-        obstacle_memory = S.ObstacleMotion()  # every follower's last scan (obstacle closing speeds)
 
     outcome = np.full(b, RUNNING)
     steps = np.zeros(b, int)
@@ -201,7 +202,12 @@ def run_episodes(
             others = (hpos, hvel, omask[:, lead])
             followers_heard = (hpos[:, followers], off[:, followers] - off[:, lead:lead + 1], ~follower_dead[:, followers])
         cmd = np.zeros((b, v, 2))
-        cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard)
+        closing = S.obstacle_motion(obstacle_memory, view, rel, mask, cfg)
+        hz = None if unicycle else S.filter_hazards(scan, rel, mask, cfg, closing)  # the filter's obstacle points
+        acc = S.own_acceleration(accel_memory, view, cfg)
+        cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard,
+                                            None if hz is None else tuple(None if h is None else h[:, lead] for h in hz),
+                                            None if acc is None else acc[:, lead])
         if formation and settling.any():  # an arrived leader holds at the goal
             hold = S.hold_command(view[:, lead], kin)
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])
@@ -209,7 +215,7 @@ def run_episodes(
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
-                omask, cc, kin, cfg.safety, S.obstacle_motion(obstacle_memory, view, rel, mask, cfg))
+                omask, cc, kin, cfg.safety, closing, hz, acc)
             cmd[:, followers] = cmd_f[:, followers]
         onboard_cmd = cmd
         if mavlink_float32 or not unicycle:

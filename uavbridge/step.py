@@ -44,12 +44,13 @@ import numpy as np
 from uavbridge.config import MULTICOPTER, Config, ConsensusConfig, KinematicsConfig, SafetyConfig, SensorConfig
 from uavbridge.leader import FieldOutput, LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
-from uavbridge.models.airframe import Unicycle, airframe_of
+from uavbridge.models.airframe import AccelEstimate, Unicycle, airframe_of
 from uavbridge.models.control import force_to_velocity, mavlink_setpoint
+from uavbridge.models.kinematics import velocity_ned
 from uavbridge.models.obstacle_motion import ObstacleMotion
 from uavbridge.models.safety import fence_points, safety_filter
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
-from uavbridge.models.sensor import perceive
+from uavbridge.models.sensor import perceive, sector_points, sector_runs
 from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
 from uavbridge.scenario import Scenario
 
@@ -92,17 +93,37 @@ def perception(scan_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, n
     return perceive(scan_cm, sensor)
 
 
+def filter_hazards(scan_cm: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, cfg: Config,
+                   closing_m_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The obstacle points (..., K, 2), mask and closing speeds (..., K) (None: static) the
+    safety filter keeps clear of, from the scan (..., 72) cm, its :func:`perception` and the
+    runs' closing speeds of :func:`obstacle_motion`: a multicopter's filter every sector's
+    return, each with its run's closing speed (CHOICE, docs/models.md "Safety filter": a
+    run's nearest point hides an obstacle ahead that is one run with a wall beside the
+    vehicle); the unicycle's the runs' points, static."""
+    if cfg.kin.airframe != MULTICOPTER:
+        return rel_m, mask, None
+    pts, valid = sector_points(scan_cm, cfg.sensor)
+    if closing_m_s is None:
+        return pts, valid, None
+    return pts, valid, np.take_along_axis(closing_m_s, sector_runs(scan_cm, cfg.sensor), axis=-1)
+
+
 def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config,
                    others: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                    cc: ConsensusConfig | None = None,
-                   followers: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, FieldOutput]:
+                   followers: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                   hazards: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
+                   accel: np.ndarray | None = None) -> tuple[np.ndarray, FieldOutput]:
     """[a_c, ω_c] (B, 2) of B leaders and the field that produced it.
 
     ``others`` = (p_o (B, L, 2), v_o (B, L, 2), mask (B, L)): the vehicles the leader
     hears and keeps clear of (the safety filter; the field's separation term, ``cc``'s
     gains, only with the filter off or ``SafetyConfig.leader_separation``); None: alone.
     ``followers`` = (p_f (B, F, 2), slot offsets from the leader (B, F, 2), mask (B, F)):
-    the leader paces itself on their slot errors (:func:`consensus.formation_pace`)."""
+    the leader paces itself on their slot errors (:func:`consensus.formation_pace`).
+    ``hazards``: the obstacle points of its filter (:func:`filter_hazards`; None: the
+    context's perceived points); ``accel``: its own acceleration (:func:`own_acceleration`)."""
     cc = cc or cfg.consensus
     sf = cfg.safety
     fo = controller.act(ctx)
@@ -117,26 +138,36 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
     sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)
     if sf.enabled and (others is not None or sees):
-        obs = fence_points(ctx.pos_m, ctx.rel_m, ctx.mask, ctx.arena_min_m, ctx.arena_max_m, cfg.sensor) \
+        h_rel, h_mask, h_closing = (ctx.rel_m, ctx.mask, None) if hazards is None else hazards
+        obs = fence_points(ctx.pos_m, h_rel, h_mask, ctx.arena_min_m, ctx.arena_max_m, cfg.sensor) \
             if sees else (None, None)
+        if sees and h_closing is not None:  # the fence's walls do not move
+            h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
         cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3),
-                            turns=sees)  # blind to obstacles here: brake, never steer
+                            turns=sees, accel_m_s2=accel,
+                            obs_closing_m_s=h_closing if sees else None)  # blind to obstacles here: brake, never steer
     return cmd, fo
 
 
 def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off_nbr: np.ndarray, w_nbr: np.ndarray,
                      off_self: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, p_o: np.ndarray, v_o: np.ndarray,
                      o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
-                     safety: SafetyConfig | None = None, obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
+                     safety: SafetyConfig | None = None, obs_closing_m_s: np.ndarray | None = None,
+                     hazards: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
+                     accel: np.ndarray | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
     the default :class:`SafetyConfig`). ``obs_closing_m_s`` (..., K): the obstacle points'
-    closing speeds of :func:`obstacle_motion` (None: taken as static)."""
+    closing speeds of :func:`obstacle_motion` (None: taken as static); ``hazards``: the
+    obstacle points of the filter (:func:`filter_hazards`; None: ``rel_m``, ``mask``);
+    ``accel``: the followers' own accelerations (:func:`own_acceleration`)."""
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
                                    cc, kin, obs_closing_m_s)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
-    return safety_filter(view, cmd, kin, safety or SafetyConfig(), rel_m, mask, p_o, v_o, o_mask)
+    h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards
+    return safety_filter(view, cmd, kin, safety or SafetyConfig(), h_rel, h_mask, p_o, v_o, o_mask,
+                         accel_m_s2=accel, obs_closing_m_s=h_closing)
 
 
 def obstacle_motion(memory: ObstacleMotion, view: np.ndarray, rel_m: np.ndarray, mask: np.ndarray,
@@ -150,6 +181,15 @@ def obstacle_motion(memory: ObstacleMotion, view: np.ndarray, rel_m: np.ndarray,
         return None
     return memory.update(rel_m, mask, view[..., :2], cfg.kin.dt_s, cc.obstacle_gate_m, cc.obstacle_closing_cap_m_s,
                          math.radians(cfg.sensor.increment_deg) / 2)
+
+
+def own_acceleration(memory: AccelEstimate, view: np.ndarray, cfg: Config) -> np.ndarray | None:
+    """The vehicles' own accelerations (..., 2) from their telemetry ``view`` (..., 4) and
+    the last one ``memory`` holds, for a multicopter's safety filter; None for the unicycle
+    (its filter needs none) and on the first step. Call it once per step, every step."""
+    if cfg.kin.airframe != MULTICOPTER:
+        return None
+    return memory.update(velocity_ned(view), cfg.kin.dt_s)
 
 
 def hold_command(view: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
@@ -261,6 +301,6 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
     return np.linalg.norm(np.asarray(pos_m) - np.asarray(goal_m), axis=-1) <= np.asarray(goal_radius_m)
 
 
-__all__ = ["spawn_states", "telemetry_view", "perception", "leader_command", "follower_command", "obstacle_motion", "hold_command", "crossing",
+__all__ = ["spawn_states", "telemetry_view", "perception", "filter_hazards", "leader_command", "follower_command", "obstacle_motion", "own_acceleration", "hold_command", "crossing",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

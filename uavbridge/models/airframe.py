@@ -295,6 +295,29 @@ def course_heading(yaw_rad: np.ndarray, vel_ned_m_s: np.ndarray) -> np.ndarray:
     return np.where(moving, np.mod(np.arctan2(vel[..., 1], vel[..., 0]), TWO_PI), np.asarray(yaw_rad, dtype=float))
 
 
+class AccelEstimate:
+    """A vehicle's own acceleration (..., 2) from successive telemetry velocities one control
+    step apart (LOCAL_POSITION_NED vx, vy): (v_k − v_{k−1})/Δt. What a multicopter's safety
+    filter knows of its jerk ramp (:func:`uavbridge.models.safety.safety_filter`)."""
+
+    def __init__(self) -> None:
+        self._prev: np.ndarray | None = None
+
+    def forget(self) -> None:
+        """Drop the last velocity (a step skipped, e.g. flown as a hold: the next one is
+        not one step after it)."""
+        self._prev = None
+
+    def update(self, vel_ned_m_s: np.ndarray, dt_s: float) -> np.ndarray | None:
+        """This step's estimate (None on the first velocity, or when the shape changes),
+        then remember the velocity."""
+        vel = np.array(vel_ned_m_s, dtype=float)
+        prev, self._prev = self._prev, vel
+        if prev is None or prev.shape != vel.shape:
+            return None
+        return (vel - prev) / dt_s
+
+
 _MODELS = {UNICYCLE: Unicycle, MULTICOPTER: Multicopter}
 
 
@@ -303,4 +326,4 @@ def airframe_of(kin: KinematicsConfig) -> type[Unicycle] | type[Multicopter]:
     return _MODELS[kin.airframe]
 
 
-__all__ = ["Unicycle", "Multicopter", "airframe_of", "clip_norm", "course_heading", "VN", "VE", "AN", "AE"]
+__all__ = ["Unicycle", "Multicopter", "AccelEstimate", "airframe_of", "clip_norm", "course_heading", "VN", "VE", "AN", "AE"]

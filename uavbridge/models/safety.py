@@ -71,6 +71,26 @@ def stopping_distance(v_m_s: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     return v * t + v * v / (2.0 * a) + np.where(v > 0.0, s0, 0.0)
 
 
+def stopping_distance_known(v_m_s: np.ndarray, a_along_m_s2: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """s(v, a) of a multicopter that knows its acceleration a along its velocity (its own
+    telemetry's estimate, :class:`uavbridge.models.airframe.AccelEstimate`): it flies v this
+    step, then brakes along its velocity from the next step on, its acceleration ramping at
+    j from a to −a_max (t₁ = (a + a_max)/j) and held there until rest:
+    s = vΔt + v t₁ + a t₁²/2 − j t₁³/6 + v₁²/(2 a_max), v₁ = v + a t₁ − j t₁²/2, or, when the
+    speed runs out inside the ramp (v₁ < 0), the ramp's distance up to its root. a = a_max
+    gives :func:`stopping_distance`'s worst case."""
+    mc = kin.multicopter
+    a_m, j = mc.acc_max_m_s2, mc.jerk_max_m_s3
+    v = np.maximum(np.asarray(v_m_s, float), 0.0)
+    a = np.maximum(np.asarray(a_along_m_s2, float), -a_m)
+    t1 = (a + a_m) / j
+    v1 = v + a * t1 - 0.5 * j * t1 * t1
+    full = v * t1 + 0.5 * a * t1 * t1 - j * t1 ** 3 / 6.0 + np.maximum(v1, 0.0) ** 2 / (2.0 * a_m)
+    ts = (a + np.sqrt(a * a + 2.0 * j * v)) / j
+    inside = v * ts + 0.5 * a * ts * ts - j * ts ** 3 / 6.0
+    return v * kin.dt_s + np.where(v1 >= 0.0, full, inside)
+
+
 def speed_for_distance(s_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     """The largest v with s(v) ≤ s_m (0 for s_m ≤ s0): inverse of :func:`stopping_distance`."""
     t, a, s0 = _braking(kin)
@@ -111,16 +131,23 @@ def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray
             np.concatenate(masks, axis=-1))
 
 
-def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, widen: np.ndarray,
-                mask: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
-    """v_safe (..., C) for candidate headings psi_next (..., C): the largest speed whose
-    stopping path keeps every barrier h ≥ 0 (inf when nothing is ahead)."""
+def _path_share(psi_next: np.ndarray, dirs: np.ndarray, widen: np.ndarray,
+                mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(c, ahead) (..., C, H): the share c of a straight stopping path along each candidate
+    heading psi_next (..., C) that goes toward each hazard (widened), and where c > 0."""
     t = np.stack([np.cos(psi_next), np.sin(psi_next)], axis=-1)  # (..., C, 2)
     cos_a = np.clip(np.einsum("...cx,...hx->...ch", t, dirs), -1.0, 1.0)  # (..., C, H)
     # cos(max(angle − widen, 0)): 1 inside the widening, else the cosine of the difference
     cw, sw = np.cos(widen)[..., None, :], np.sin(widen)[..., None, :]
     c = np.where(cos_a >= cw, 1.0, cos_a * cw + np.sqrt(1.0 - cos_a * cos_a) * sw)
-    ahead = mask[..., None, :] & (c > 1e-9)
+    return c, mask[..., None, :] & (c > 1e-9)
+
+
+def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, widen: np.ndarray,
+                mask: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
+    """v_safe (..., C) for candidate headings psi_next (..., C): the largest speed whose
+    stopping path keeps every barrier h ≥ 0 (inf when nothing is ahead)."""
+    c, ahead = _path_share(psi_next, dirs, widen, mask)
     limit = np.where(ahead, budgets[..., None, :] / np.where(ahead, c, 1.0), np.inf)
     s_max = np.min(limit, axis=-1, initial=np.inf)
     return np.where(np.isfinite(s_max), speed_for_distance(np.where(np.isfinite(s_max), s_max, 0.0), kin), np.inf)
@@ -129,14 +156,19 @@ def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, wid
 def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
                   obs_rel: np.ndarray | None = None, obs_mask: np.ndarray | None = None,
                   p_o: np.ndarray | None = None, v_o: np.ndarray | None = None,
-                  o_mask: np.ndarray | None = None, turns: bool = True) -> np.ndarray:
+                  o_mask: np.ndarray | None = None, turns: bool = True,
+                  accel_m_s2: np.ndarray | None = None, obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
     """The safe [a_c, ω_c] (..., 2) nearest ``cmd`` for vehicles in (onboard) ``state`` (..., 4).
 
     ``obs_rel``/``obs_mask`` (..., K, 2)/(..., K): perceived obstacle points (None: ignore
     obstacles); ``p_o``/``v_o``/``o_mask`` (..., L, 2)/(..., L): the other vehicles heard
     (None: ignore vehicles). ``turns`` False: the nominal turn rate is always kept and the
     filter only brakes (a vehicle that ignores obstacles here must not be steered into
-    one). See the module docstring for the barrier."""
+    one). ``accel_m_s2`` (..., 2): a multicopter's own acceleration as its telemetry gives
+    it (None: unknown, the worst case is assumed; the unicycle ignores it);
+    ``obs_closing_m_s`` (..., K): the obstacle points' closing speeds (None: static; used
+    with ``accel_m_s2`` only, :func:`_jerk_filter`). See the module
+    docstring for the barrier."""
     state = np.asarray(state, float)
     cmd = np.asarray(cmd, float)
     if not sf.enabled:
@@ -144,6 +176,12 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, p_o, v_o, o_mask, sf, kin)
     if mask.shape[-1] == 0 or not mask.any():
         return cmd
+    if kin.airframe == MULTICOPTER and accel_m_s2 is not None:
+        closing = np.zeros(mask.shape)
+        if obs_closing_m_s is not None and obs_rel is not None:
+            closing[..., :obs_rel.shape[-2]] = obs_closing_m_s
+        return _jerk_filter(state, cmd, np.asarray(accel_m_s2, float), kin, sf, dirs, budgets, widen, mask, turns,
+                            closing)
     if kin.airframe == MULTICOPTER:
         return _holonomic_filter(state, cmd, kin, sf, dirs, budgets, widen, mask, turns)
     nominal = clip_command(cmd, kin)
@@ -249,4 +287,76 @@ def _holonomic_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
     return out
 
 
-__all__ = ["stopping_distance", "speed_for_distance", "safety_filter", "fence_points"]
+def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
+                 dirs: np.ndarray, budgets: np.ndarray, widen: np.ndarray, mask: np.ndarray,
+                 turns: bool, closing: np.ndarray) -> np.ndarray:
+    """The barrier of a multicopter that knows its acceleration a₀ (CHOICE, docs/models.md
+    "Safety filter"). Its velocity loop moves the acceleration by at most jΔt a step, so this
+    step it flies a₁ = clip(a₀ + clip(a − a₀, jΔt), a_max) whatever it commands, and
+    v' = v + a₁Δt must keep h = b − s(|v'|, a_e)·c(v̂') ≥ 0 (:func:`stopping_distance_known`)
+    with a_e = |a₁ + a_max v̂'| − a_max, the distance in acceleration from a₁ to full braking
+    less a_max (≥ a₁'s share along v̂': a ramp at j that reaches full braking no sooner).
+    Kept bit for bit when the nominal's a₁ does; otherwise the feasible a₁ nearest the
+    nominal's among: the largest step from the ramp toward full braking (the brake) toward
+    the nominal's a₁, the brake, and (with ``turns``) ``2 × turn_candidates`` changes at jΔt
+    and jΔt/2 around a₀; none feasible: the one with the most slack. The command sent is the
+    chosen a₁ itself (within jΔt of a₀: the loop flies it)."""
+    mc = kin.multicopter
+    dt = kin.dt_s
+    a_m = mc.acc_max_m_s2
+    dj = mc.jerk_max_m_s3 * dt
+    v = velocity_ned(state)
+    a0 = clip_norm(np.broadcast_to(accel, v.shape), a_m)
+
+    def realised(a_cmd: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+        return clip_norm(a_prev + clip_norm(a_cmd - a_prev, dj), a_m)
+
+    def slack(a1: np.ndarray, rows) -> np.ndarray:
+        """(n, C) min over hazards of h for the accelerations a1 (n, C, 2) of the rows."""
+        vn = clip_norm(v[rows][..., None, :] + a1 * dt, mc.v_max_m_s)
+        sp = np.linalg.norm(vn, axis=-1)
+        v_hat = vn / np.where(sp > 1e-9, sp, 1.0)[..., None]
+        a_e = np.where(sp > 1e-9, np.linalg.norm(a1 + a_m * v_hat, axis=-1) - a_m, np.linalg.norm(a1, axis=-1))
+        stop = stopping_distance_known(sp, a_e, kin)
+        c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs[rows], widen[rows], mask[rows])
+        h = np.where(ahead & (sp[..., None] > 0.0), budgets[rows][..., None, :] - stop[..., None] * c, np.inf)
+        w = closing[rows][..., None, :]  # a mover: away at its closing speed within the horizon
+        if np.any(w > 0.0):
+            away = -np.einsum("...cx,...hx->...ch", vn, dirs[rows])
+            flee = budgets[rows][..., None, :] - stop[..., None] * np.maximum(c, 0.0) \
+                - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
+            h = np.where(mask[rows][..., None, :] & (w > 0.0), np.minimum(h, flee), h)
+        return np.min(h, axis=-1, initial=np.inf)
+
+    every = (slice(None),) * (v.ndim - 1)
+    a_nom = realised(clip_norm(cmd, a_m), a0)
+    bad = slack(a_nom[..., None, :], every)[..., 0] < 0.0
+    if not bad.any():
+        return cmd
+    vb, ab, nb = v[bad], a0[bad], a_nom[bad]  # (n, 2)
+    n = vb.shape[0]
+    sp = np.linalg.norm(vb, axis=-1, keepdims=True)
+    brake = realised(np.where(sp > 1e-9, -a_m * vb / np.maximum(sp, 1e-12), 0.0), ab)
+    ok_b = slack(brake[:, None], bad)[:, 0] >= 0.0
+    lo, hi = np.zeros(n), np.ones(n)  # the largest feasible step from the brake toward the nominal
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        fine = slack((brake + mid[:, None] * (nb - brake))[:, None], bad)[:, 0] >= 0.0
+        lo, hi = np.where(fine, mid, lo), np.where(fine, hi, mid)
+    cands = [(brake + lo[:, None] * (nb - brake))[:, None], brake[:, None]]
+    if turns:
+        phi = np.linspace(0.0, 2.0 * np.pi, 2 * sf.turn_candidates, endpoint=False)
+        ring = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+        cands += [clip_norm(ab[:, None] + ring[None] * r, a_m) for r in (dj, 0.5 * dj)]
+    cand = np.concatenate(cands, axis=1)  # (n, C, 2)
+    h = slack(cand, bad)
+    ok = h >= 0.0
+    ok[:, 0] &= ok_b
+    near = np.where(ok, np.linalg.norm(cand - nb[:, None], axis=-1), np.inf)
+    pick = np.where(ok.any(axis=-1), np.argmin(near, axis=-1), np.argmax(h, axis=-1))
+    out = np.array(cmd, dtype=float, copy=True)
+    out[bad] = cand[np.arange(n), pick]
+    return out
+
+
+__all__ = ["stopping_distance", "stopping_distance_known", "speed_for_distance", "safety_filter", "fence_points"]

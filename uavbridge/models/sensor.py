@@ -121,6 +121,23 @@ def max_runs(sensor: SensorConfig) -> int:
     return sensor.sectors // 2
 
 
+def _run_labels(valid: np.ndarray) -> np.ndarray:
+    """(..., 72) the run (0-based, in bearing order of its first sector) each sector with a
+    return belongs to; runs wrap around north (other sectors: meaningless)."""
+    start = valid & ~np.roll(valid, 1, axis=-1)
+    label = np.cumsum(start, axis=-1) - 1
+    last = label[..., -1:]
+    label = np.where(label < 0, last, label)  # sectors before the first start: wrapped run
+    return np.where(np.all(valid, axis=-1, keepdims=True), 0, label)
+
+
+def sector_runs(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> np.ndarray:
+    """(..., 72) the index of each sector's run among :func:`perceive`'s points (0 where the
+    sector has no return)."""
+    valid = np.asarray(scan_distances_cm).astype(np.int64) <= sensor.max_distance_cm
+    return np.where(valid, _run_labels(valid), 0)
+
+
 def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
     """Scan -> obstacle points: for each contiguous run of returns, its nearest point.
 
@@ -135,11 +152,7 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
         raise ValueError(f"scan has {cm.shape[-1]} sectors, expected {ns}")
     k = max_runs(sensor)
     valid = cm <= sensor.max_distance_cm
-    start = valid & ~np.roll(valid, 1, axis=-1)
-    label = np.cumsum(start, axis=-1) - 1
-    last = label[..., -1:]
-    label = np.where(label < 0, last, label)  # sectors before the first start: wrapped run
-    label = np.where(np.all(valid, axis=-1, keepdims=True), 0, label)
+    label = _run_labels(valid)
     big = np.iinfo(np.int64).max
     key = cm * 128 + np.arange(ns)  # nearest first, then lowest sector
     lead = cm.shape[:-1]
@@ -154,6 +167,18 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     ang = sec * np.deg2rad(sensor.increment_deg)
     rel = np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1)
     return rel, mask
+
+
+def sector_points(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Scan -> one point per sector with a return (no merging into runs): rel_m (..., 72, 2),
+    the NED offset of each sector's return along its bearing, and mask (..., 72) bool."""
+    cm = np.asarray(scan_distances_cm).astype(np.int64)
+    if cm.shape[-1] != sensor.sectors:
+        raise ValueError(f"scan has {cm.shape[-1]} sectors, expected {sensor.sectors}")
+    mask = cm <= sensor.max_distance_cm
+    d_m = np.where(mask, cm / 100.0, 0.0)
+    ang = sector_bearings_rad(sensor)
+    return np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1), mask
 
 
 def nearest_obstacle(rel_m: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

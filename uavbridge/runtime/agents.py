@@ -472,9 +472,7 @@ class Agent:
               if self.cfg.kin.airframe == MULTICOPTER else {})
         if step.holding:
             step.dec = hold_decision(step.state, self.cfg)
-            obstacles = getattr(self.core, "obstacles", None)  # a follower's scan memory
-            if obstacles is not None:
-                obstacles.forget()
+            self.core.forget()  # its scan and velocity memories: the next step is not one after them
         else:
             step.dec = self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw)
 

@@ -137,6 +137,13 @@ class LeaderCore:
         self.controller = controller
         self.offsets = np.asarray(self.cc.offsets_ned_m, float)
         controller.reset(1)
+        self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds (a multicopter's filter)
+        self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
+
+    def forget(self) -> None:
+        """Drop the per-step memories (a step flown as a hold skipped them)."""
+        self.obstacles.forget()
+        self.accel.forget()
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
                others: Heard | None = None, vel_ned: tuple[float, float] | None = None,
@@ -153,8 +160,10 @@ class LeaderCore:
         if others:
             p_o, v_o, o_mask = _others(others, self.uav_id)
             o = (p_o[None], v_o[None], o_mask[None])
+        closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc,
-                                   self._followers(heard))
+                                   self._followers(heard), S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
+                                   S.own_acceleration(self.accel, st, cfg))
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
@@ -185,6 +194,12 @@ class FollowerCore:
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
         self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds
+        self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
+
+    def forget(self) -> None:
+        """Drop the per-step memories (a step flown as a hold skipped them)."""
+        self.obstacles.forget()
+        self.accel.forget()
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
                vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
@@ -206,7 +221,9 @@ class FollowerCore:
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing)
+                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing,
+                                 S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
+                                 S.own_acceleration(self.accel, st, cfg))
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),

@@ -13,11 +13,12 @@ from hypothesis import strategies as st
 
 from unit_worlds import PROPERTY, make_world
 from uavbridge import step as S
-from uavbridge.config import MULTICOPTER, KinematicsConfig, SafetyConfig, SensorConfig
+from uavbridge.config import MULTICOPTER, Config, KinematicsConfig, SafetyConfig, SensorConfig
 from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.airframe import AE, AN, VE, VN, Multicopter
-from uavbridge.models.safety import fence_points, safety_filter, speed_for_distance, stopping_distance
-from uavbridge.models.sensor import perceive, scan_cm
+from uavbridge.models.airframe import AE, AN, VE, VN, AccelEstimate, Multicopter
+from uavbridge.models.safety import (fence_points, safety_filter, speed_for_distance, stopping_distance,
+                                     stopping_distance_known)
+from uavbridge.models.sensor import perceive, scan_cm, sector_points
 
 MC = replace(KinematicsConfig(), airframe=MULTICOPTER)
 A_MAX = MC.multicopter.acc_max_m_s2
@@ -147,3 +148,112 @@ def test_the_fence_is_a_hazard_of_the_leaders_filter():
         r, m = fence_points(view[:, :2], np.zeros((1, 0, 2)), np.zeros((1, 0), bool), lo, hi, SENSOR)
         state = _step(state, safety_filter(view, np.array([[A_MAX, 0.0]]), MC, SF, r, m))
     assert state[0, 3] < 1e-3 and 600.0 - state[0, 0] >= MC.vehicle_radius_m + SF.margin_obstacle_m - 1e-6
+
+
+# -- the filter of a multicopter that knows its acceleration (AccelEstimate, _jerk_filter) --
+def _fly_known(state, push, world, steps, cmd_of=None):
+    """Fly (1, 8) under the filter with its telemetry's acceleration estimate and every
+    sector's return (step.filter_hazards); returns the states flown."""
+    cfg_mc = Config(kin=MC)
+    mem = AccelEstimate()
+    mem.update(Multicopter.velocity_ned(state) - state[:, AN:AE + 1] * MC.dt_s, MC.dt_s)  # as if flown before
+    out = []
+    for _ in range(steps):
+        scan = scan_cm(state[:, None, :2], world, SENSOR)[:, 0]
+        rel, mask = perceive(scan, SENSOR)
+        view = S.telemetry_view(state, False, MC)
+        pts, valid, _ = S.filter_hazards(scan, rel, mask, cfg_mc)
+        acc = S.own_acceleration(mem, view, cfg_mc)
+        cmd = safety_filter(view, push if cmd_of is None else cmd_of(view), MC, SF, pts, valid, accel_m_s2=acc)
+        assert np.linalg.norm(cmd) <= A_MAX + 1e-9
+        state = _step(state, cmd)
+        out.append(state[0].copy())
+    return np.array(out)
+
+
+def test_the_acceleration_estimate_is_the_flown_one():
+    """From successive telemetry velocities: the acceleration the vehicle flew (its state's
+    AN/AE), None on the first velocity and after forget."""
+    cfg_mc = Config(kin=MC)
+    state = _vehicle((0.0, 0.0), (3.0, -1.0))[None]
+    mem = AccelEstimate()
+    assert S.own_acceleration(mem, S.telemetry_view(state, False, MC), cfg_mc) is None
+    for k in range(15):
+        state = _step(state, np.array([[A_MAX * np.cos(k), A_MAX * np.sin(k)]]))
+        est = S.own_acceleration(mem, S.telemetry_view(state, False, MC), cfg_mc)
+        assert np.allclose(est, state[:, AN:AE + 1], atol=1e-9)
+    mem.forget()
+    assert S.own_acceleration(mem, S.telemetry_view(state, False, MC), cfg_mc) is None
+    assert S.own_acceleration(AccelEstimate(), S.telemetry_view(state, False, MC), Config()) is None  # the unicycle
+
+
+@pytest.mark.parametrize("a0", [(A_MAX, 0.0), (0.0, 0.0), (-A_MAX, 0.0), (5.0, 8.0), (-3.0, -9.0)])
+def test_the_known_stopping_distance_bounds_the_flown_stop(a0):
+    """From any speed and a known acceleration (lateral parts included), braking along the
+    velocity gets no farther along it than s(v, a_e), a_e = |a + a_max v̂| − a_max; with a = a_max along the
+    velocity it is the worst case of stopping_distance."""
+    v = np.linspace(0.5, MC.multicopter.v_max_m_s, 30)
+    a0 = np.asarray(a0, float)
+    a_e = np.linalg.norm(a0 + np.array([A_MAX, 0.0])) - A_MAX
+    if np.array_equal(a0, [A_MAX, 0.0]):
+        assert np.allclose(stopping_distance_known(v, a_e, MC), stopping_distance(v, MC))
+    state = np.array([_vehicle((0.0, 0.0), (v0, 0.0), a0) for v0 in v])
+    path = [state[:, :2]]
+    for _ in range(300):
+        vel = Multicopter.velocity_ned(state)
+        state = _step(state, -vel / np.maximum(np.linalg.norm(vel, axis=-1, keepdims=True), 1e-12)
+                      * np.minimum(A_MAX, np.linalg.norm(vel, axis=-1, keepdims=True) / MC.dt_s))
+        path.append(state[:, :2])
+    assert np.all(state[:, 3] < 1e-2)
+    reach = np.array(path)[..., 0].max(axis=0)  # the farthest it got along its velocity
+    assert np.all(reach <= stopping_distance_known(v, a_e, MC) + 1e-9)
+    # and it is not the worst case (the test can tell them apart)
+    if a_e < 0.0:
+        assert np.all(stopping_distance_known(v, a_e, MC) < stopping_distance(v, MC) - 1.0)
+
+
+@pytest.mark.parametrize("v0,a0", [(25.0, A_MAX), (25.0, 0.0), (30.0, A_MAX), (8.0, A_MAX), (15.0, -A_MAX)])
+def test_knowing_its_acceleration_it_stops_at_the_margin(v0, a0):
+    """Pushed into a wall: it stops outside the margin, and closer to it than the worst
+    case allows (no s0 of the ramp: within 0.3 m of the margin)."""
+    world = make_world([("square", (115.0, y), 15.0) for y in range(-60, 61, 30)])
+    path = _fly_known(_vehicle((0.0, 0.0), (v0, 0.0), (a0, 0.0))[None], np.array([[A_MAX, 0.0]]), world, 300)
+    gap = 100.0 - path[:, 0] - MC.vehicle_radius_m
+    assert path[-1, 3] < 0.5  # it holds there (pushed on, it dithers at the margin)
+    assert gap.min() >= SF.margin_obstacle_m - 0.05  # cm flooring of OBSTACLE_DISTANCE
+    assert gap[-1] <= SF.margin_obstacle_m + 0.3
+
+
+def test_every_sector_is_a_hazard_of_the_multicopters_filter():
+    """Flying east along a wall 8 m to its north toward a block ahead that is one run of
+    returns with the wall: the run's nearest point is the wall's, so a filter on the runs
+    does not see the block; on every sector it stops short of it."""
+    wall = [("square", (-20.0, x), 11.0) for x in range(-40, 100, 20)]
+    world = make_world(wall + [("square", (0.0, 60.0), 10.0)])
+    rel, mask = perceive(scan_cm(np.zeros((1, 1, 2)), world, SENSOR), SENSOR)
+    pts, valid = sector_points(scan_cm(np.zeros((1, 1, 2)), world, SENSOR), SENSOR)
+    assert mask.sum() < valid.sum()
+    assert not np.any(mask[0, 0] & (np.abs(rel[0, 0, :, 0]) < 5.0) & (rel[0, 0, :, 1] > 40.0))  # the block hidden
+    assert np.any(valid[0, 0] & (np.abs(pts[0, 0, :, 0]) < 5.0) & (pts[0, 0, :, 1] > 40.0))
+    path = _fly_known(_vehicle((0.0, 0.0), (0.0, 20.0))[None], np.array([[0.0, A_MAX]]), world, 150)
+    assert path[-1, 3] < 0.5  # it holds there (pushed on, it dithers at the margin)
+    assert 50.0 - path[:, 1].max() - MC.vehicle_radius_m >= SF.margin_obstacle_m - 0.05
+
+
+def test_a_multicopter_at_rest_gets_out_of_a_movers_way():
+    """A block closing in at 5 m/s (its closing speed from the scan, obstacle_motion):
+    a hovering multicopter is not safe where it is; the filter moves it away."""
+    cfg_mc = Config(kin=MC)
+    state = _vehicle((0.0, 0.0), (0.0, 0.0))[None]
+    world = make_world([("square", (12.0, 0.0), 5.0)], velocities=[(-5.0, 0.0)])
+    scan = scan_cm(state[:, None, :2], world, SENSOR)[:, 0]
+    rel, mask = perceive(scan, SENSOR)
+    closing = np.where(mask, 5.0, 0.0)
+    pts, valid, w = S.filter_hazards(scan, rel, mask, cfg_mc, closing)
+    assert w[valid].min() == 5.0
+    view = S.telemetry_view(state, False, MC)
+    out = safety_filter(view, np.zeros((1, 2)), MC, SF, pts, valid, accel_m_s2=np.zeros((1, 2)), obs_closing_m_s=w)
+    assert out[0, 0] < -1.0  # away from it (south)
+    # static, the same block leaves it alone
+    assert np.array_equal(safety_filter(view, np.zeros((1, 2)), MC, SF, pts, valid, accel_m_s2=np.zeros((1, 2)),
+                                        obs_closing_m_s=np.zeros_like(w)), np.zeros((1, 2)))
