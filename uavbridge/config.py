@@ -293,7 +293,7 @@ class SafetyConfig:
     #: CHOICE (a multicopter that knows its acceleration only, docs/models.md "Safety
     #: filter"): a perceived point closing in at w must find the vehicle flying away from it
     #: at w, or the shortfall times this horizon (s) comes off its budget.
-    mover_horizon_s: float = 1.5
+    mover_horizon_s: float = 3.0
     #: CHOICE: clearance kept to a perceived obstacle point beyond the vehicle radius, m
     #: (covers the cm flooring of OBSTACLE_DISTANCE and a 5 m/s mover for 0.1 s).
     margin_obstacle_m: float = 1.5
