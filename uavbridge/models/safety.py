@@ -299,8 +299,10 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
     Kept bit for bit when the nominal's a₁ does; otherwise the feasible a₁ nearest the
     nominal's among: the largest step from the ramp toward full braking (the brake) toward
     the nominal's a₁, the brake, and (with ``turns``) ``2 × turn_candidates`` changes at jΔt
-    and jΔt/2 around a₀; none feasible: the one with the most slack. The command sent is the
-    chosen a₁ itself (within jΔt of a₀: the loop flies it)."""
+    and jΔt/2 around a₀; none feasible: among those that keep the stopping barriers the one
+    that flees the movers best (a mover's barrier is a horizon, an obstacle's is physical),
+    else the most slack of the stopping barriers. The command sent is the chosen a₁ itself
+    (within jΔt of a₀: the loop flies it)."""
     mc = kin.multicopter
     dt = kin.dt_s
     a_m = mc.acc_max_m_s2
@@ -313,6 +315,10 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
 
     def slack(a1: np.ndarray, rows) -> np.ndarray:
         """(n, C) min over hazards of h for the accelerations a1 (n, C, 2) of the rows."""
+        return np.minimum(*slacks(a1, rows))
+
+    def slacks(a1: np.ndarray, rows) -> tuple[np.ndarray, np.ndarray]:
+        """(n, C) each: the stopping barriers' min h and the movers' (inf where none)."""
         vn = clip_norm(v[rows][..., None, :] + a1 * dt, mc.v_max_m_s)
         sp = np.linalg.norm(vn, axis=-1)
         v_hat = vn / np.where(sp > 1e-9, sp, 1.0)[..., None]
@@ -320,13 +326,14 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         stop = stopping_distance_known(sp, a_e, kin)
         c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs[rows], widen[rows], mask[rows])
         h = np.where(ahead & (sp[..., None] > 0.0), budgets[rows][..., None, :] - stop[..., None] * c, np.inf)
+        hard = np.min(h, axis=-1, initial=np.inf)
         w = closing[rows][..., None, :]  # a mover: away at its closing speed within the horizon
-        if np.any(w > 0.0):
-            away = -np.einsum("...cx,...hx->...ch", vn, dirs[rows])
-            flee = budgets[rows][..., None, :] - stop[..., None] * np.maximum(c, 0.0) \
-                - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
-            h = np.where(mask[rows][..., None, :] & (w > 0.0), np.minimum(h, flee), h)
-        return np.min(h, axis=-1, initial=np.inf)
+        if not np.any(w > 0.0):
+            return hard, np.full(hard.shape, np.inf)
+        away = -np.einsum("...cx,...hx->...ch", vn, dirs[rows])
+        flee = budgets[rows][..., None, :] - stop[..., None] * np.maximum(c, 0.0) \
+            - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
+        return hard, np.min(np.where(mask[rows][..., None, :] & (w > 0.0), flee, np.inf), axis=-1, initial=np.inf)
 
     every = (slice(None),) * (v.ndim - 1)
     a_nom = realised(clip_norm(cmd, a_m), a0)
@@ -349,11 +356,16 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         ring = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
         cands += [clip_norm(ab[:, None] + ring[None] * r, a_m) for r in (dj, 0.5 * dj)]
     cand = np.concatenate(cands, axis=1)  # (n, C, 2)
-    h = slack(cand, bad)
-    ok = h >= 0.0
+    hard, soft = slacks(cand, bad)
+    ok = (hard >= 0.0) & (soft >= 0.0)
     ok[:, 0] &= ok_b
     near = np.where(ok, np.linalg.norm(cand - nb[:, None], axis=-1), np.inf)
-    pick = np.where(ok.any(axis=-1), np.argmin(near, axis=-1), np.argmax(h, axis=-1))
+    # none feasible: among those that keep the stopping barriers, the one that flees the
+    # movers best; none of those either: the most slack of the stopping barriers
+    stops = hard >= 0.0
+    fallback = np.where(stops.any(axis=-1), np.argmax(np.where(stops, soft, -np.inf), axis=-1),
+                        np.argmax(hard, axis=-1))
+    pick = np.where(ok.any(axis=-1), np.argmin(near, axis=-1), fallback)
     out = np.array(cmd, dtype=float, copy=True)
     out[bad] = cand[np.arange(n), pick]
     return out
