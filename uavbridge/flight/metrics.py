@@ -154,13 +154,15 @@ def _pair_gaps(pos: np.ndarray, grounded: np.ndarray, cfg: Config):
 
 def _swarm(summary: dict, settle: dict | None) -> dict:
     """The swarm's verdict (as `eval --formation` gives it): the leader arrived, every
-    follower it heard in its slot at the end of the settling, no contact of any kind. The
+    follower heard and in its slot at the end of the settling, no contact of any kind. The
     settling as the leader heard it (None fields: the leader did not arrive, or flew alone)."""
     s = settle or {}
     err = s.get("slot_error_m")
     ok = (summary["outcome"] == "success" and err is not None and err <= SLOT_TOLERANCE_M
-          and summary["inter_vehicle_collisions"] == 0 and summary["follower_obstacle_collisions"] == 0)
+          and not s.get("followers_not_heard") and summary["inter_vehicle_collisions"] == 0
+          and summary["follower_obstacle_collisions"] == 0)
     return {"swarm_success": bool(ok), "slot_error_m": err, "settle_steps": s.get("steps"),
+            "followers_not_heard": s.get("followers_not_heard"),
             "settled": s.get("settled"), "rmse_arrival_m": s.get("rmse_arrival_m"),
             "rmse_settled_m": s.get("rmse_settled_m")}
 

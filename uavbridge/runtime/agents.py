@@ -494,11 +494,12 @@ class Agent:
         slot and at rest, :func:`uavbridge.step.formation_settled`) or the settling's steps
         are over: the flight ends with the leader's success and the swarm's verdict; else one
         more step holding at the goal."""
-        err, calm, rmse = self.core.settling(step.state, step.heard)
+        err, calm, rmse, missing = self.core.settling(step.state, step.heard)
         if self.settle_n == 0:
             self.settle = {"rmse_arrival_m": rmse}
         if calm or self.settle_n >= self.ac.settle_steps:
-            self.settle.update({"steps": self.settle_n, "slot_error_m": err, "settled": calm, "rmse_settled_m": rmse})
+            self.settle.update({"steps": self.settle_n, "slot_error_m": err, "settled": calm, "rmse_settled_m": rmse,
+                                "followers_not_heard": missing})
             self._finish("success", self.arrival_steps, ok=True)
             return True
         self.settle_n += 1
@@ -512,9 +513,7 @@ class Agent:
             step.dec = self.core.hold(step.state, **kw)
         elif step.holding:
             step.dec = hold_decision(step.state, self.cfg)
-            forget = getattr(self.core, "forget", None)  # a follower's law memories
-            if forget is not None:
-                forget()
+            self.core.forget()  # its per-step memories: the next step is not one after them
         else:
             step.dec = self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw)
 

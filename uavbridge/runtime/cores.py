@@ -138,6 +138,13 @@ class LeaderCore:
         self.controller = controller
         self.offsets = np.asarray(self.cc.offsets_ned_m, float)
         controller.reset(1)
+        self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds (a multicopter's filter)
+        self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
+
+    def forget(self) -> None:
+        """Drop the per-step memories (a step flown as a hold skipped them)."""
+        self.obstacles.forget()
+        self.accel.forget()
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard | None = None,
                others: Heard | None = None, vel_ned: tuple[float, float] | None = None,
@@ -154,8 +161,10 @@ class LeaderCore:
         if others:
             p_o, v_o, o_mask = _others(others, self.uav_id)
             o = (p_o[None], v_o[None], o_mask[None])
+        closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc,
-                                   self._followers(heard))
+                                   self._followers(heard), S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
+                                   S.own_acceleration(self.accel, st, cfg))
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
@@ -174,10 +183,11 @@ class LeaderCore:
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]), (float(cmd[0, 0]), float(cmd[0, 1])))
 
-    def settling(self, state: np.ndarray, heard: Heard) -> tuple[float, bool, float | None]:
+    def settling(self, state: np.ndarray, heard: Heard) -> tuple[float, bool, float | None, int]:
         """The formation as the leader hears it after its arrival: (the largest slot error of
-        the followers heard, settled (:func:`uavbridge.step.formation_settled`), the formation
-        RMSE (eq 32) when every vehicle is heard, else None)."""
+        the followers heard, settled (:func:`uavbridge.step.formation_settled`; never while a
+        follower is not heard: it is not known to be in its slot), the formation RMSE (eq 32)
+        when every vehicle is heard, else None, the number of followers not heard)."""
         n, lead = self.cc.n_uav, self.uav_id - 1
         pos = np.full((1, n, 2), np.nan)
         speed = np.zeros((1, n))
@@ -190,7 +200,8 @@ class LeaderCore:
         rmse = None
         if seen.sum() == n - 1:
             rmse = float(formation_rmse(pos, self.offsets, cons.Topology.from_config(self.cc).edges)[0])
-        return float(err[0]), bool(calm[0]) and bool(seen.any()), rmse
+        missing = n - 1 - int(seen.sum())
+        return float(err[0]), bool(calm[0]) and missing == 0, rmse, missing
 
     def _followers(self, heard: Heard | None):
         """(p_f, slot offsets from the leader, mask) (1, F, 2) of the followers heard fresh."""
@@ -215,12 +226,14 @@ class FollowerCore:
         self.row = uav_id - 1
         self.neighbours = self.topo.neighbours_of(self.row)  # [(row, weight)]
         self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds
+        self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
         self.escape = cons.FollowerEscape(self.cc)  # its way out of a local minimum
 
     def forget(self) -> None:
-        """Drop the law's memories (a step flown as a hold skipped the law: the next scan
+        """Drop the per-step memories (a step flown as a hold skipped them: the next scan
         must not be compared with one several steps old, nor progress judged across it)."""
         self.obstacles.forget()
+        self.accel.forget()
         self.escape.forget()
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
@@ -244,7 +257,8 @@ class FollowerCore:
         closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
                                  rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing,
-                                 self.escape)
+                                 S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
+                                 S.own_acceleration(self.accel, st, cfg), self.escape)
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),

@@ -41,7 +41,7 @@ def _fly(escape: bool, lateral_m: float, kind: int, steps: int = 600):
         view = S.telemetry_view(st)
         closing = S.obstacle_motion(mem, view, rel, mask, cfg)
         cmd = S.follower_command(view, lead[None, None, None], z, z, np.ones((1, 1, 1)), off_i, rel, mask, z, z,
-                                 np.zeros((1, 1, 1), bool), cc, cfg.kin, cfg.safety, closing, esc)
+                                 np.zeros((1, 1, 1), bool), cc, cfg.kin, cfg.safety, closing, escape=esc)
         st, _ = S.advance(st, cmd, w, cfg.kin)
         err = float(np.linalg.norm(st[0, 0, :2] - SLOT))
         if err < 5.0:
