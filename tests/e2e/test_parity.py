@@ -10,7 +10,8 @@ one test per claim so each failure says which claim broke.
 The suite flies the first :data:`SUITE_COUNT` (in shared frames the flight is bit-exact with
 the offline simulator, so a step-order or protocol regression shows in every scenario, and
 the whole set costs ~10 minutes of flights); the measurement over the set is
-``PARITY_START`` / ``PARITY_COUNT`` (e.g. 0 / 50, what docs/faults.md quotes).
+``PARITY_START`` / ``PARITY_COUNT`` (e.g. 0 / 50, what docs/faults.md quotes), and
+``PARITY_AIRFRAME=multicopter`` flies them on the multicopter airframe.
 
 The reference set is exactly what `uavbridge eval --formation --generate validation` flies:
 ``generate("validation", 50, 0, formation=True)`` (its keep-outs protect the formation's start
@@ -46,7 +47,8 @@ pytestmark = [pytest.mark.expensive, pytest.mark.timeout(900), pytest.mark.xdist
 @pytest.fixture(scope="module")
 def parity(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("parity")
-    cfg = Config()
+    # PARITY_AIRFRAME=multicopter: the same claims on the holonomic airframe (issue 14)
+    cfg = A.config_with_airframe(Config(), os.environ.get("PARITY_AIRFRAME", "unicycle"))
     start = int(os.environ.get("PARITY_START", "0"))
     count = int(os.environ.get("PARITY_COUNT", str(SUITE_COUNT)))
     scs = generate("validation", N_SCENARIOS, 0, formation=True)[start:start + count]
