@@ -241,8 +241,9 @@ class ConsensusConfig:
     #: CHOICE (not in the paper): the leader paces itself on its formation: its field's
     #: velocity is scaled by clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1), e = the largest
     #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off,
-    #: the default for now: with pacing on (0.5 measured best offline) the fake-SITL flight
-    #: of `several` drifts 27 steps from the offline one (529 vs 556), not yet explained.
+    #: the default: 0.3 (with pace_clear_m below) gave 85.0 % swarm success on validation
+    #: 200 seed 0 against 83.0 % off, within that set's noise (docs/models.md "Formation
+    #: figures"); the agents fly a paced flight as offline (test_fake_flight_reproduces_offline).
     #: CHOICE (eq 10 allows obstacle velocities; models/obstacle_motion.py): followers
     #: estimate each perceived point's closing speed from successive scans and add it to
     #: their look-ahead and damping. Match gate (m) and cap (m/s) of the estimate.
