@@ -137,6 +137,7 @@ class LeaderCore:
         self.uav_id = uav_id or self.cc.leader_id
         self.controller = controller
         self.offsets = np.asarray(self.cc.offsets_ned_m, float)
+        self.edges = cons.Topology.from_config(self.cc).edges  # eq 32's, for the settling
         controller.reset(1)
         self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds (a multicopter's filter)
         self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
@@ -199,7 +200,7 @@ class LeaderCore:
         err, calm = S.formation_settled(np.nan_to_num(pos), speed, self.offsets[None], lead, seen)
         rmse = None
         if seen.sum() == n - 1:
-            rmse = float(formation_rmse(pos, self.offsets, cons.Topology.from_config(self.cc).edges)[0])
+            rmse = float(formation_rmse(pos, self.offsets, self.edges)[0])
         missing = n - 1 - int(seen.sum())
         return float(err[0]), bool(calm[0]) and missing == 0, rmse, missing
 
