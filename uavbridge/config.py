@@ -238,6 +238,7 @@ class ConsensusConfig:
     escape_pull_m_s2: float = 4.0
     escape_hold_steps: int = 40
     escape_floor_m_s2: float = 4.0
+    escape_gain: float = 1.0  # the vortex is escape_gain·|F_avd| + escape_floor_m_s2
     #: CHOICE (not in the paper): the leader paces itself on its formation: its field's
     #: velocity is scaled by clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1), e = the largest
     #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off,

@@ -175,7 +175,8 @@ class FollowerEscape:
     Stuck = it moved less than ``cc.escape_min_progress_m`` over the last
     ``cc.escape_window_steps`` (the shared :class:`StagnationDetector`) while its formation
     pull is at least ``cc.escape_pull_m_s2`` and an obstacle repels it. Then, for
-    ``cc.escape_hold_steps``, a tangential acceleration (|F_avd| + ``cc.escape_floor_m_s2``)
+    ``cc.escape_hold_steps``, a tangential acceleration (``cc.escape_gain``·|F_avd| +
+    ``cc.escape_floor_m_s2``)
     along the obstacle, on a side latched when it fires (the side the pull leans to; the
     other side when the last escape ended less than a window ago: that way did not lead
     out), so it cannot dither."""
@@ -210,7 +211,7 @@ class FollowerEscape:
         self.hold = np.where(fire, cc.escape_hold_steps, np.maximum(self.hold - 1, 0))
         self.since = np.where(fire, 1 << 30, np.where(ending, 0, self.since + 1))
         active = (self.hold > 0) & repelled
-        mag = np.linalg.norm(u_avd, axis=-1) + cc.escape_floor_m_s2
+        mag = cc.escape_gain * np.linalg.norm(u_avd, axis=-1) + cc.escape_floor_m_s2
         return np.where(active[..., None], tangential(u_avd, self.side) * mag[..., None], 0.0)
 
 
