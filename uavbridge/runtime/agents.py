@@ -647,7 +647,11 @@ class Agent:
     def stop(self, reason: str = "stopped") -> None:
         """Ctrl-C / SIGTERM: end the flight now (the lifecycle then lands)."""
         if not self.done.is_set():
-            self._finish(reason, self.steps, ok=False)
+            if self.arrival_steps is not None:  # arrived: its verdict stands, the settling was cut short
+                self.settle = {**(self.settle or {}), "steps": self.settle_n, "interrupted": reason}
+                self._finish("success", self.arrival_steps, ok=True)
+            else:
+                self._finish(reason, self.steps, ok=False)
         self._heard_event.set()  # a lockstep sync waiting for a starting agent ends
 
     # -- lifecycle ----------------------------------------------------------------------
