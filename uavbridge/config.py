@@ -261,6 +261,23 @@ class ConsensusConfig:
     pace_error_lo_m: float = 5.0
     pace_error_hi_m: float = 80.0
     pace_min: float = 1.0
+    #: CHOICE (not in the paper; models/trail.py): a follower whose slot is farther than
+    #: trail_engage_m behind an obstacle of its own scan (the line to the slot blocked
+    #: within trail_corridor_m beyond its radius) flies the leader's trail (one point every
+    #: trail_spacing_m, from the leader's samples it hears) at v_follower_max: toward the
+    #: farthest point of the next trail_window it sees a free corridor to. It leaves it when
+    #: the line to its slot has been free trail_release_steps in a row, or within
+    #: trail_release_m of the slot.
+    trail: bool = True
+    trail_spacing_m: float = 2.0
+    trail_engage_m: float = 15.0
+    trail_release_m: float = 8.0
+    trail_corridor_m: float = 2.0
+    trail_window: int = 30
+    trail_release_steps: int = 10
+    trail_closing_steps: int = 20
+    trail_min_closing_m: float = 5.0
+    trail_static_m_s: float = 0.5
 
     def __post_init__(self) -> None:
         _require(self.n_uav >= 1, "n_uav must be >= 1")

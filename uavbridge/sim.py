@@ -158,6 +158,7 @@ def run_episodes(
         fmask = np.ones(v, bool)
         fmask[lead] = False
         escape = cons.FollowerEscape(cc)  # every follower's way out of a local minimum
+        trail = S.LeaderTrail(cc)  # every follower's memory of the leader's path
 
     outcome = np.full(b, RUNNING)
     steps = np.zeros(b, int)
@@ -199,7 +200,9 @@ def run_episodes(
             others = (hpos, hvel, omask[:, lead])
             followers_heard = (hpos[:, followers], off[:, followers] - off[:, lead:lead + 1], ~follower_dead[:, followers])
         cmd = np.zeros((b, v, 2))
-        closing = S.obstacle_motion(obstacle_memory, view, rel, mask, cfg)
+        # the closing speeds feed the followers' law and a multicopter's filter: a lone
+        # unicycle leader reads none of them
+        closing = S.obstacle_motion(obstacle_memory, view, rel, mask, cfg) if formation or not unicycle else None
         hz = None if unicycle else S.filter_hazards(scan, rel, mask, cfg, closing)  # the filter's obstacle points
         acc = S.own_acceleration(accel_memory, view, cfg)
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard,
@@ -209,10 +212,13 @@ def run_episodes(
             hold = S.hold_command(view[:, lead], kin)
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])
         if formation:
+            lp_heard = hpos[:, lead:lead + 1]
+            lead_in = S.trail_view(scan, np.broadcast_to(lp_heard, hpos.shape), lp_heard + off - off[:, lead:lead + 1],
+                                   np.broadcast_to(fmask, (b, v)), cfg.sensor) if cc.trail else None
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
-                omask, cc, kin, cfg.safety, closing, hz, acc, escape)
+                omask, cc, kin, cfg.safety, closing, hz, acc, escape, trail, lead_in)
             cmd[:, followers] = cmd_f[:, followers]
         onboard_cmd = cmd
         if mavlink_float32 or not unicycle:

@@ -49,6 +49,7 @@ from uavbridge.models.control import force_to_velocity, mavlink_setpoint
 from uavbridge.models.kinematics import velocity_ned, wrap_pi
 from uavbridge.models.obstacle_motion import ObstacleMotion
 from uavbridge.models.safety import fence_points, safety_filter
+from uavbridge.models.trail import LeaderTrail  # noqa: F401 (S.LeaderTrail for the callers)
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
 from uavbridge.models.sensor import perceive, sector_points, sector_runs
 from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
@@ -155,7 +156,9 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
                      o_mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
                      safety: SafetyConfig | None = None, obs_closing_m_s: np.ndarray | None = None,
                      hazards: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
-                     accel: np.ndarray | None = None, escape: cons.FollowerEscape | None = None) -> np.ndarray:
+                     accel: np.ndarray | None = None, escape: cons.FollowerEscape | None = None,
+                     trail: LeaderTrail | None = None,
+                     lead: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
@@ -164,13 +167,33 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     obstacle points of the filter (:func:`filter_hazards`; None: ``rel_m``, ``mask``);
     ``accel``: the followers' own accelerations (:func:`own_acceleration`); ``escape`` the
     followers' :class:`uavbridge.models.consensus.FollowerEscape` memory (one per batch,
-    called every step)."""
+    called every step); ``trail`` their :class:`uavbridge.models.trail.LeaderTrail` memory
+    and ``lead`` what it needs (:func:`trail_view`: where each hears the leader, its slot
+    then, heard, its scan's sector points and mask); None (or ``cc.trail`` off): no trail."""
+    guide = None
+    if trail is not None and lead is not None and cc.trail:
+        leader_m, slot_m, seen, pts, pts_mask = lead
+        guide = trail.update(view[..., :2], velocity_ned(view), leader_m, slot_m, seen, pts, pts_mask,
+                             kin.vehicle_radius_m, cc.v_follower_max_m_s)
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
-                                   cc, kin, obs_closing_m_s, escape)
+                                   cc, kin, obs_closing_m_s, escape, guide)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards
     return safety_filter(view, cmd, kin, safety or SafetyConfig(), h_rel, h_mask, p_o, v_o, o_mask,
                          accel_m_s2=accel, obs_closing_m_s=h_closing)
+
+
+def trail_view(scan_cm: np.ndarray, leader_m: np.ndarray, slot_m: np.ndarray, seen: np.ndarray,
+               sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What a follower's :class:`uavbridge.models.trail.LeaderTrail` reads (``lead`` of
+    :func:`follower_command`): where it hears the leader and where its slot is then
+    (..., 2; NaN rows where ``seen`` (...,) is False are zeroed), heard, and its scan
+    (..., 72) cm as one point per sector (:func:`uavbridge.models.sensor.sector_points`)."""
+    seen = np.asarray(seen, bool)
+    leader_m = np.where(seen[..., None], leader_m, 0.0)
+    slot_m = np.where(seen[..., None], slot_m, 0.0)
+    pts, pts_mask = sector_points(scan_cm, sensor)
+    return leader_m, slot_m, seen, pts, pts_mask
 
 
 def obstacle_motion(memory: ObstacleMotion, view: np.ndarray, rel_m: np.ndarray, mask: np.ndarray,
@@ -342,7 +365,7 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
 
 
 __all__ = ["formation_settled", "SLOT_TOLERANCE_M", "SETTLE_STEPS", "SETTLED_SPEED_M_S", "spawn_states", "telemetry_view",
-           "perception", "filter_hazards", "leader_command", "follower_command", "obstacle_motion", "own_acceleration",
+           "perception", "filter_hazards", "leader_command", "follower_command", "trail_view", "obstacle_motion", "own_acceleration",
            "hold_command", "crossing", "crossing_telemetry",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

@@ -223,6 +223,7 @@ def follower_control(
     cc: ConsensusConfig, kin: KinematicsConfig,
     obs_closing_m_s: np.ndarray | None = None,
     escape: FollowerEscape | None = None,
+    guide: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A follower's whole control law: returns (u (..., 2) m/s^2, cmd (..., 2) [a_c, ω_c]).
 
@@ -230,18 +231,32 @@ def follower_control(
     neighbours (leader: w = d_i, offset 0) and off_i (..., 2) its δ_i0; rel_m/mask (..., K)
     its perceived obstacle points and obs_closing_m_s (..., K) their own closing speeds
     (None: static); p_o/v_o (..., L, 2) + o_mask every other vehicle heard; ``escape`` the
-    followers' :class:`FollowerEscape` memory (None, or ``cc.escape`` off: no escape).
+    followers' :class:`FollowerEscape` memory (None, or ``cc.escape`` off: no escape);
+    ``guide`` = (u (..., 2), on (...,)): a guidance acceleration that replaces the formation
+    pull where on (the leader's trail, :class:`uavbridge.models.trail.LeaderTrail`).
 
     u = clip(clip(eq 21, u_form_max) + F_avd + damping + separation + damping, u_max)
     """
     p_i = state_i[..., :2]
     v_i = np.stack([state_i[..., 3] * np.cos(state_i[..., 2]), state_i[..., 3] * np.sin(state_i[..., 2])], axis=-1)
     u_form = clip_norm(consensus_accel(p_i, v_i, off_i, p_j, v_j, off_j, w_ij, cc.k_p, cc.k_v), cc.u_form_max_m_s2)
+    if guide is not None:
+        u_form = np.where(guide[1][..., None], guide[0], u_form)
     u_avd = obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s)
     vortex = escape.vortex(p_i, u_avd, u_form) if escape is not None and cc.escape else None
     u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
     if vortex is not None:
         u_avd = u_avd + vortex
+    if guide is not None and np.any(guide[1]):
+        # on the trail (known free where the leader flew): static obstacles steer it, never
+        # stop it: their repulsion's component against the trail's direction is dropped; a
+        # mover's (closing faster than trail_static_m_s) is kept whole
+        static = mask if obs_closing_m_s is None else mask & (obs_closing_m_s <= cc.trail_static_m_s)
+        g_n = np.linalg.norm(guide[0], axis=-1, keepdims=True)
+        g_hat = guide[0] / np.where(g_n > 1e-9, g_n, 1.0)
+        u_static = obstacle_accel(rel_m, static, cc, v_i, obs_closing_m_s)
+        back = np.minimum(np.sum(u_static * g_hat, axis=-1, keepdims=True), 0.0)
+        u_avd = np.where(guide[1][..., None], u_avd - back * g_hat, u_avd)
     rel_v = np.broadcast_to(v_i[..., None, :], rel_m.shape)
     if obs_closing_m_s is not None:  # a mover closing in adds its speed along the line of sight
         rho = np.linalg.norm(rel_m, axis=-1, keepdims=True)

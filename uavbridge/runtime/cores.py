@@ -229,6 +229,8 @@ class FollowerCore:
         self.obstacles = S.ObstacleMotion()  # the last scan: obstacle closing speeds
         self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
         self.escape = cons.FollowerEscape(self.cc)  # its way out of a local minimum
+        self.trail = S.LeaderTrail(self.cc)  # the leader's path as it heard it
+        self.lead_row = self.cc.leader_id - 1
 
     def forget(self) -> None:
         """Drop the per-step memories (a step flown as a hold skipped them: the next scan
@@ -236,6 +238,7 @@ class FollowerCore:
         self.obstacles.forget()
         self.accel.forget()
         self.escape.forget()
+        self.trail.forget()
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
                vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
@@ -256,10 +259,16 @@ class FollowerCore:
         rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
         p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
         closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
+        lead = None
+        if cc.trail:  # where it hears the leader, and its slot then
+            seen = cc.leader_id in heard
+            p_l = np.asarray(heard[cc.leader_id][0], float) if seen else np.zeros(2)
+            slot = p_l + topo.offsets_m[self.row] - topo.offsets_m[self.lead_row]
+            lead = S.trail_view(dist_cm[None, :], p_l[None], slot[None], np.array([seen]), cfg.sensor)
         cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
                                  rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing,
                                  S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
-                                 S.own_acceleration(self.accel, st, cfg), self.escape)
+                                 S.own_acceleration(self.accel, st, cfg), self.escape, self.trail, lead)
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
