@@ -19,6 +19,7 @@ from uavbridge import step as S
 from uavbridge.config import MULTICOPTER, Config, ConsensusConfig, KinematicsConfig
 from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
+from uavbridge.models import memory_rows as rows
 from uavbridge.models.airframe import course_heading
 from uavbridge.models.metrics import formation_rmse
 from uavbridge.models.world import empty_world, out_of_bounds
@@ -237,33 +238,100 @@ class FollowerCore:
         self.accel.forget()
         self.escape.forget()
 
+    def memories(self) -> tuple:
+        """Its per-step memories, in the order :func:`decide_followers` passes them to the
+        pipeline (each with a row protocol, :mod:`uavbridge.models.memory_rows`)."""
+        return self.obstacles, self.accel, self.escape
+
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
                vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
         """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
         ``heard``): every vehicle to keep clear of (separation only); ``vel_ned``: as the
-        leader's."""
-        cfg, cc, topo = self.cfg, self.cc, self.topo
-        st = state[None, :]
-        nb = [(j, w) for j, w in self.neighbours if (j + 1) in heard]
+        leader's. :func:`decide_followers` of this one follower."""
+        return decide_followers([self], [FollowerInput(state, dist_cm, heard, others, vel_ned, yaw_rad)])[0]
+
+
+@dataclass(frozen=True)
+class FollowerInput:
+    """What one follower decides on (the arguments of :meth:`FollowerCore.decide`)."""
+
+    state: np.ndarray
+    dist_cm: np.ndarray
+    heard: Heard
+    others: Heard | None = None
+    vel_ned: tuple[float, float] | None = None
+    yaw_rad: float | None = None
+
+
+#: a padded neighbour (eq 21) of a row with fewer neighbours than its batch: weight -0.0 on
+#: an error that is positive (p_i - PAD > 0, v_i - PAD > 0 for any flyable state; k_p, k_v > 0
+#: are validated), so its term is exactly -0.0 and adding it changes no sum by a bit
+#: (x + -0.0 == x, also for x = -0.0; a zero-weight self-edge's +0.0 would turn -0.0 into 0.0)
+_PAD_NBR_M = -1.0e12
+
+
+def decide_followers(cores: list[FollowerCore], inputs: list[FollowerInput]) -> list[Decision]:
+    """The decisions of several followers (of one flight) through ONE call of the shared
+    pipeline on (n, ...) arrays, each equal bit for bit to that follower's decision alone.
+
+    Rows that cannot share arrays exactly are decided in separate calls: a different number
+    of vehicles heard (L), a memory in another state (:func:`uavbridge.models.memory_rows.key`:
+    e.g. one forgotten after a hold), another configuration. Neighbour lists of different
+    lengths are padded with exact no-op terms (:data:`_PAD_NBR_M`)."""
+    groups: dict[tuple, list[int]] = {}
+    others = []
+    for i, (core, x) in enumerate(zip(cores, inputs)):
+        o = _others(x.heard if x.others is None else x.others, core.uav_id)
+        others.append(o)
+        k = (id(core.cfg), id(core.cc), len(o[2]), x.vel_ned is None, x.yaw_rad is None,
+             tuple(rows.key(m) for m in core.memories()))
+        groups.setdefault(k, []).append(i)
+    out: list[Decision | None] = [None] * len(cores)
+    for idx in groups.values():
+        for i, dec in zip(idx, _decide_group([cores[i] for i in idx], [inputs[i] for i in idx],
+                                             [others[i] for i in idx])):
+            out[i] = dec
+    return out  # type: ignore[return-value]
+
+
+def _decide_group(cores: list[FollowerCore], inputs: list[FollowerInput], others: list) -> list[Decision]:
+    c0 = cores[0]
+    cfg, cc, topo = c0.cfg, c0.cc, c0.topo
+    n = len(cores)
+    st = np.array([x.state for x in inputs], float)
+    nbs = [[(j, w) for j, w in core.neighbours if (j + 1) in x.heard] for core, x in zip(cores, inputs)]
+    width = max(max(len(nb) for nb in nbs), 1)
+    p_j = np.full((n, width, 2), _PAD_NBR_M)
+    v_j = np.full((n, width, 2), _PAD_NBR_M)
+    off_j = np.zeros((n, width, 2))
+    w = np.full((n, width), -0.0)
+    for i, (core, x, nb) in enumerate(zip(cores, inputs, nbs)):
         if nb:
-            p_j = np.array([heard[j + 1][0] for j, _ in nb], float)
-            v_j = np.array([heard[j + 1][1] for j, _ in nb], float)
-            off_j = topo.offsets_m[[j for j, _ in nb]]
-            w = np.array([w for _, w in nb], float)
+            for k, (j, wj) in enumerate(nb):
+                p_j[i, k], v_j[i, k] = x.heard[j + 1][0], x.heard[j + 1][1]
+                off_j[i, k], w[i, k] = topo.offsets_m[j], wj
         else:  # nobody heard: formation term zero (a self-edge of weight 0)
-            p_j, v_j = state[None, :2].astype(float), np.zeros((1, 2))
-            off_j, w = topo.offsets_m[[self.row]], np.zeros(1)
-        rel, mask = S.perception(dist_cm[None, :], cfg.sensor)
-        p_o, v_o, o_mask = _others(heard if others is None else others, self.uav_id)
-        closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
-        cmd = S.follower_command(st, p_j[None], v_j[None], off_j[None], w[None], topo.offsets_m[self.row][None],
-                                 rel, mask, p_o[None], v_o[None], o_mask[None], cc, cfg.kin, cfg.safety, closing,
-                                 S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
-                                 S.own_acceleration(self.accel, st, cfg), self.escape)
-        vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
-                                   yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
-        return Decision((float(vel[0, 0]), float(vel[0, 1])), float(yaw_rate[0]),
-                        (float(cmd[0, 0]), float(cmd[0, 1])))
+            p_j[i, 0], v_j[i, 0], off_j[i, 0], w[i, 0] = x.state[:2], 0.0, topo.offsets_m[core.row], 0.0
+    off_self = topo.offsets_m[[core.row for core in cores]]
+    dist = np.array([x.dist_cm for x in inputs]) if n > 1 else inputs[0].dist_cm[None, :]
+    p_o, v_o, o_mask = (np.stack([o[k] for o in others]) if n > 1 else others[0][k][None] for k in range(3))
+    mems = [core.memories() for core in cores]
+    batch = mems[0] if n == 1 else [rows.stack([m[k] for m in mems]) for k in range(len(mems[0]))]
+    obstacles, accel, escape = batch
+    rel, mask = S.perception(dist, cfg.sensor)
+    closing = S.obstacle_motion(obstacles, st, rel, mask, cfg)
+    cmd = S.follower_command(st, p_j, v_j, off_j, w, off_self, rel, mask, p_o, v_o, o_mask, cc, cfg.kin, cfg.safety,
+                             closing, S.filter_hazards(dist, rel, mask, cfg, closing),
+                             S.own_acceleration(accel, st, cfg), escape)
+    x0 = inputs[0]
+    vel, yaw_rate = S.crossing(st, cmd, cfg.kin,
+                               vel_ned_m_s=None if x0.vel_ned is None else np.array([x.vel_ned for x in inputs], float),
+                               yaw_rad=None if x0.yaw_rad is None else np.array([x.yaw_rad for x in inputs], float))
+    if n > 1:
+        for k, b in enumerate(batch):
+            rows.unstack(b, [m[k] for m in mems])
+    return [Decision((float(vel[i, 0]), float(vel[i, 1])), float(yaw_rate[i]), (float(cmd[i, 0]), float(cmd[i, 1])))
+            for i in range(n)]
 
 
 def hold_decision(state: np.ndarray, cfg: Config) -> Decision:

@@ -1,0 +1,129 @@
+"""Row protocol of the per-vehicle step memories, for deciding several vehicles in one call.
+
+A memory of the pipeline (:class:`~uavbridge.models.obstacle_motion.ObstacleMotion`,
+:class:`~uavbridge.models.airframe.AccelEstimate`,
+:class:`~uavbridge.models.consensus.FollowerEscape`) holds the state of a batch of
+vehicles, one row each. An onboard agent owns a memory of one row; a process deciding n
+agents in one batched call (:func:`uavbridge.runtime.cores.decide_followers`) stacks their
+memories into one memory of n rows, runs the shared pipeline once, and splits the rows
+back. The memories' maths are not touched: a stacked memory holds exactly the rows the
+agents' memories held (a forgotten one as the memory itself would start afresh), so each
+row evolves as it would alone.
+
+Per type: ``key(memory)`` - rows whose keys differ cannot share a batch (a memory that
+answers "nothing yet" (None, zeros) for a forgotten row gives that answer for the whole
+batch); ``stack(memories)`` -> the batch memory; ``unstack(batch, memories)`` writes row i
+back into memories[i]. A new memory type registers its three with :func:`register`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Hashable, Sequence
+
+import numpy as np
+
+from uavbridge.models.airframe import AccelEstimate
+from uavbridge.models.consensus import FollowerEscape
+from uavbridge.models.obstacle_motion import ObstacleMotion
+
+_PROTOCOL: dict[type, tuple[Callable[[Any], Hashable], Callable[[Sequence[Any]], Any],
+                            Callable[[Any, Sequence[Any]], None]]] = {}
+
+
+def register(cls: type, key: Callable[[Any], Hashable], stack: Callable[[Sequence[Any]], Any],
+             unstack: Callable[[Any, Sequence[Any]], None]) -> None:
+    """Make memories of ``cls`` batchable."""
+    _PROTOCOL[cls] = (key, stack, unstack)
+
+
+def _of(memory: Any):
+    try:
+        return _PROTOCOL[type(memory)]
+    except KeyError:
+        raise TypeError(f"{type(memory).__name__} has no row protocol (memory_rows.register)") from None
+
+
+def key(memory: Any) -> Hashable:
+    """Rows with different keys are decided in different batches."""
+    return _of(memory)[0](memory)
+
+
+def stack(memories: Sequence[Any]) -> Any:
+    """One memory whose row i is memories[i]'s (one row each; same key)."""
+    return _of(memories[0])[1](memories)
+
+
+def unstack(batch: Any, memories: Sequence[Any]) -> None:
+    """Row i of ``batch`` back into memories[i]."""
+    _of(batch)[2](batch, memories)
+
+
+def _rows(a: np.ndarray, i: int) -> np.ndarray:
+    return a[i:i + 1].copy()
+
+
+# -- ObstacleMotion: the last scan (points, mask, position), or None (forgotten / never)
+def _om_stack(mems: Sequence[ObstacleMotion]) -> ObstacleMotion:
+    out = ObstacleMotion()
+    if mems[0]._prev is not None:
+        out._prev = tuple(np.concatenate([m._prev[k] for m in mems]) for k in range(3))  # type: ignore[index]
+    return out
+
+
+def _om_unstack(batch: ObstacleMotion, mems: Sequence[ObstacleMotion]) -> None:
+    prev = batch._prev
+    for i, m in enumerate(mems):
+        m._prev = None if prev is None else tuple(_rows(a, i) for a in prev)  # type: ignore[assignment]
+
+
+register(ObstacleMotion, lambda m: (m._prev is None, None if m._prev is None else m._prev[0].shape[1:]),
+         _om_stack, _om_unstack)
+
+
+# -- AccelEstimate: the last velocity, or None
+def _acc_stack(mems: Sequence[AccelEstimate]) -> AccelEstimate:
+    out = AccelEstimate()
+    if mems[0]._prev is not None:
+        out._prev = np.concatenate([m._prev for m in mems])  # type: ignore[misc]
+    return out
+
+
+def _acc_unstack(batch: AccelEstimate, mems: Sequence[AccelEstimate]) -> None:
+    for i, m in enumerate(mems):
+        m._prev = None if batch._prev is None else _rows(batch._prev, i)
+
+
+register(AccelEstimate, lambda m: (m._prev is None, None if m._prev is None else m._prev.shape[1:]),
+         _acc_stack, _acc_unstack)
+
+
+# -- FollowerEscape: the stagnation window and the escape's hold / since / side; a row that
+# never ran (or was forgotten) is stacked as FollowerEscape.vortex starts one afresh
+def _esc_row(m: FollowerEscape) -> tuple[np.ndarray, ...]:
+    d = m.detector
+    if m.hold.shape == (1,) and d.hist.shape[0] == 1:
+        return d.hist, d.count, m.hold, m.since, m.side
+    return (np.zeros((1, d.window, 2)), np.zeros(1, dtype=int), np.zeros(1, int), np.full(1, 1 << 30),
+            np.ones(1))
+
+
+def _esc_stack(mems: Sequence[FollowerEscape]) -> FollowerEscape:
+    out = FollowerEscape(mems[0].cc)
+    rows = [_esc_row(m) for m in mems]
+    hist, count, hold, since, side = (np.concatenate([r[k] for r in rows]) for k in range(5))
+    out.detector.hist, out.detector.count = hist, count
+    out.hold, out.since, out.side = hold, since, side
+    return out
+
+
+def _esc_unstack(batch: FollowerEscape, mems: Sequence[FollowerEscape]) -> None:
+    d = batch.detector
+    for i, m in enumerate(mems):
+        m.detector.hist, m.detector.count = _rows(d.hist, i), _rows(d.count, i)
+        m.hold, m.since, m.side = _rows(batch.hold, i), _rows(batch.since, i), _rows(batch.side, i)
+
+
+register(FollowerEscape, lambda m: None, _esc_stack, _esc_unstack)  # the cores of one batch share cc
+
+
+__all__ = ["register", "key", "stack", "unstack"]
