@@ -68,6 +68,10 @@ class AgentConfig:
     #: after its arrival the leader holds at the goal until its formation has settled, or
     #: this many steps (0: the flight ends at the arrival), as `eval --formation` flies it
     settle_steps: int = SETTLE_STEPS
+    #: a follower's decision is made with those of the process's other followers deciding
+    #: in the same event-loop turns, in one call (:mod:`uavbridge.runtime.batching`; the
+    #: same decision bit for bit, less CPU); False: each alone
+    batch_decisions: bool = True
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str, value) -> AgentConfigError:
@@ -85,7 +89,7 @@ class AgentConfig:
             raise bad("mission.takeoff_alt_m", "must be > 0 m", self.mission.takeoff_alt_m)
         if not _is_int(self.mission.max_steps) or self.mission.max_steps < 1:
             raise bad("mission.max_steps", "must be an integer >= 1", self.mission.max_steps)
-        for name in ("use_kf", "lockstep"):
+        for name in ("use_kf", "lockstep", "batch_decisions"):
             if not isinstance(getattr(self, name), bool):
                 raise bad(name, "must be True or False", getattr(self, name))
         for name in ("stale_ms", "link_gap_ms"):

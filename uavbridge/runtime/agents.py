@@ -62,9 +62,10 @@ from uavbridge.leader import LeaderController
 from uavbridge.models.kinematics import velocity_ned
 from uavbridge.models.metrics import OUTCOME_NAMES, RUNNING, SUCCESS
 from uavbridge.runtime.agent_config import AgentConfig, AgentConfigError
+from uavbridge.runtime.batching import DecisionBatcher
 from uavbridge.runtime.bus import Bus, VehiclePublisher
-from uavbridge.runtime.cores import (LEADER, Decision, FollowerCore, LeaderCore, Mission, ScanLayoutError,
-                                     hold_decision, onboard_outcome, scan_clearance_m, scan_distances_cm,
+from uavbridge.runtime.cores import (LEADER, Decision, FollowerCore, FollowerInput, LeaderCore, Mission,
+                                     ScanLayoutError, hold_decision, onboard_outcome, scan_clearance_m, scan_distances_cm,
                                      state_from_telemetry)
 from uavbridge.runtime.estimator import make_estimator
 from uavbridge.runtime.faults import FaultInjector
@@ -378,7 +379,7 @@ class Agent:
             return
         if self.arrival_steps is not None and self._settled(step):
             return
-        self._decide(step)
+        await self._decide(step)
         await self._send(step)
         self._log_step(step)
 
@@ -505,7 +506,7 @@ class Agent:
         self.settle_n += 1
         return False
 
-    def _decide(self, step: _Step) -> None:
+    async def _decide(self, step: _Step) -> None:
         # a multicopter's setpoint is made from the telemetry's velocity and yaw (step.crossing)
         kw = ({"vel_ned": step.tel.vel_ned_m_s, "yaw_rad": step.tel.heading_rad}
               if self.cfg.kin.airframe == MULTICOPTER else {})
@@ -514,6 +515,10 @@ class Agent:
         elif step.holding:
             step.dec = hold_decision(step.state, self.cfg)
             self.core.forget()  # its per-step memories: the next step is not one after them
+        elif self.ac.batch_decisions and isinstance(self.core, FollowerCore):
+            # with the process's other followers deciding this turn, in one call (the same decision)
+            step.dec = await DecisionBatcher.of_running_loop().decide(
+                self.core, FollowerInput(step.state, step.dist_cm, step.heard, step.others, **kw))
         else:
             step.dec = self.core.decide(step.state, step.dist_cm, step.heard, step.others, **kw)
 

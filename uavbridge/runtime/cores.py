@@ -248,7 +248,7 @@ class FollowerCore:
         """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
         ``heard``): every vehicle to keep clear of (separation only); ``vel_ned``: as the
         leader's. :func:`decide_followers` of this one follower."""
-        return decide_followers([self], [FollowerInput(state, dist_cm, heard, others, vel_ned, yaw_rad)])[0]
+        return decide_followers([self], [FollowerInput(state, dist_cm, heard, others, vel_ned, yaw_rad)])[0]  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -266,18 +266,21 @@ class FollowerInput:
 #: a padded neighbour (eq 21) of a row with fewer neighbours than its batch: weight -0.0 on
 #: an error that is positive (p_i - PAD > 0, v_i - PAD > 0 for any flyable state; k_p, k_v > 0
 #: are validated), so its term is exactly -0.0 and adding it changes no sum by a bit
-#: (x + -0.0 == x, also for x = -0.0; a zero-weight self-edge's +0.0 would turn -0.0 into 0.0)
+#: (x + -0.0 == x for every x; numpy's sums start at +0.0, so a +0.0 pad would do as well)
 _PAD_NBR_M = -1.0e12
 
 
-def decide_followers(cores: list[FollowerCore], inputs: list[FollowerInput]) -> list[Decision]:
+def decide_followers(cores: list[FollowerCore], inputs: list[FollowerInput],
+                     errors: bool = False) -> list[Decision | Exception]:
     """The decisions of several followers (of one flight) through ONE call of the shared
     pipeline on (n, ...) arrays, each equal bit for bit to that follower's decision alone.
 
     Rows that cannot share arrays exactly are decided in separate calls: a different number
     of vehicles heard (L), a memory in another state (:func:`uavbridge.models.memory_rows.key`:
     e.g. one forgotten after a hold), another configuration. Neighbour lists of different
-    lengths are padded with exact no-op terms (:data:`_PAD_NBR_M`)."""
+    lengths are padded with exact no-op terms (:data:`_PAD_NBR_M`). ``errors``: a call that
+    raises is redone row by row (its memories were not touched) and a row that raises gets
+    its exception in its place, the others their decisions (as if each had decided alone)."""
     groups: dict[tuple, list[int]] = {}
     others = []
     for i, (core, x) in enumerate(zip(cores, inputs)):
@@ -286,10 +289,19 @@ def decide_followers(cores: list[FollowerCore], inputs: list[FollowerInput]) -> 
         k = (id(core.cfg), id(core.cc), len(o[2]), x.vel_ned is None, x.yaw_rad is None,
              tuple(rows.key(m) for m in core.memories()))
         groups.setdefault(k, []).append(i)
-    out: list[Decision | None] = [None] * len(cores)
+    out: list[Decision | Exception | None] = [None] * len(cores)
     for idx in groups.values():
-        for i, dec in zip(idx, _decide_group([cores[i] for i in idx], [inputs[i] for i in idx],
-                                             [others[i] for i in idx])):
+        try:
+            decs: list = _decide_group([cores[i] for i in idx], [inputs[i] for i in idx], [others[i] for i in idx])
+        except Exception as exc:
+            if not errors:
+                raise
+            if len(idx) == 1:
+                decs = [exc]
+            else:
+                decs = decide_followers([cores[i] for i in idx[:1]], [inputs[i] for i in idx[:1]], True) + \
+                    decide_followers([cores[i] for i in idx[1:]], [inputs[i] for i in idx[1:]], True)
+        for i, dec in zip(idx, decs):
             out[i] = dec
     return out  # type: ignore[return-value]
 
