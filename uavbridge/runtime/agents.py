@@ -10,6 +10,8 @@ The pieces, one module each:
 * :mod:`~uavbridge.runtime.cores` - the pure decisions (:class:`LeaderCore`,
   :class:`FollowerCore`, ``hold_decision``, ``onboard_outcome``), in the offline
   simulator's order;
+* :mod:`~uavbridge.runtime.batching` - the followers of one process that decide in the
+  same event-loop turns are decided in one call of the pipeline (the same decisions);
 * :mod:`~uavbridge.runtime.supervision` - the fault state machine (stale leader and
   neighbours, crash / reboot, link silence, failsafe re-engage): fed observations, it
   returns actions (report, hold, end the flight, re-engage offboard);

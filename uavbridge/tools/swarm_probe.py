@@ -60,7 +60,8 @@ def _children() -> list[int]:
 
 
 #: (module, attribute path) of the parts ``--breakdown`` times, outermost first
-BREAKDOWN = (("uavbridge.runtime.cores", "FollowerCore.decide"), ("uavbridge.runtime.cores", "LeaderCore.decide"),
+BREAKDOWN = (("uavbridge.runtime.batching", "DecisionBatcher._run"), ("uavbridge.runtime.cores", "_decide_group"),
+             ("uavbridge.runtime.cores", "FollowerCore.decide"), ("uavbridge.runtime.cores", "LeaderCore.decide"),
              ("uavbridge.step", "perception"), ("uavbridge.step", "obstacle_motion"),
              ("uavbridge.step", "follower_command"), ("uavbridge.step", "leader_command"),
              ("uavbridge.models.consensus", "follower_control"), ("uavbridge.step", "safety_filter"),
