@@ -59,7 +59,9 @@ def unstack(batch: Any, memories: Sequence[Any]) -> None:
 
 
 def _rows(a: np.ndarray, i: int) -> np.ndarray:
-    return a[i:i + 1].copy()
+    """Row i as a (1, ...) view of the batch's array: rows are disjoint, so a memory that
+    updates its row in place (StagnationDetector) touches no other memory's."""
+    return a[i:i + 1]
 
 
 # -- ObstacleMotion: the last scan (points, mask, position), or None (forgotten / never)
@@ -109,6 +111,8 @@ def _esc_row(m: FollowerEscape) -> tuple[np.ndarray, ...]:
 
 def _esc_stack(mems: Sequence[FollowerEscape]) -> FollowerEscape:
     out = FollowerEscape(mems[0].cc)
+    if not out.cc.escape:  # never called (consensus.follower_control): nothing to carry
+        return out
     rows = [_esc_row(m) for m in mems]
     hist, count, hold, since, side = (np.concatenate([r[k] for r in rows]) for k in range(5))
     out.detector.hist, out.detector.count = hist, count
@@ -117,6 +121,8 @@ def _esc_stack(mems: Sequence[FollowerEscape]) -> FollowerEscape:
 
 
 def _esc_unstack(batch: FollowerEscape, mems: Sequence[FollowerEscape]) -> None:
+    if not batch.cc.escape:
+        return
     d = batch.detector
     for i, m in enumerate(mems):
         m.detector.hist, m.detector.count = _rows(d.hist, i), _rows(d.count, i)
