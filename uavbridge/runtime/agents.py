@@ -67,8 +67,8 @@ from uavbridge.runtime.agent_config import AgentConfig, AgentConfigError
 from uavbridge.runtime.batching import DecisionBatcher
 from uavbridge.runtime.bus import Bus, VehiclePublisher
 from uavbridge.runtime.cores import (LEADER, Decision, FollowerCore, FollowerInput, LeaderCore, Mission,
-                                     ScanLayoutError, hold_decision, onboard_outcome, scan_clearance_m, scan_distances_cm,
-                                     state_from_telemetry)
+                                     ScanLayoutError, hold_decision, onboard_outcome, scan_clearance_m,
+                                     scan_distances_cm, state_from_telemetry)
 from uavbridge.runtime.estimator import make_estimator
 from uavbridge.runtime.faults import FaultInjector
 from uavbridge.runtime.frames import MissionFrame, VehicleClock

@@ -248,7 +248,8 @@ class FollowerCore:
         """``heard``: fresh neighbour estimates (eq 21 and separation); ``others`` (default
         ``heard``): every vehicle to keep clear of (separation only); ``vel_ned``: as the
         leader's. :func:`decide_followers` of this one follower."""
-        return decide_followers([self], [FollowerInput(state, dist_cm, heard, others, vel_ned, yaw_rad)])[0]  # type: ignore[return-value]
+        dec = decide_followers([self], [FollowerInput(state, dist_cm, heard, others, vel_ned, yaw_rad)])[0]
+        return dec  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
