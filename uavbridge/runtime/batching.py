@@ -82,7 +82,13 @@ class DecisionBatcher:
             core, x, fut = live[0]
             self._answer(fut, lambda: _alone(core, x))
             return
-        for (_core, _x, fut), dec in zip(live, decide_followers([b[0] for b in live], [b[1] for b in live], True)):
+        try:
+            decs = decide_followers([b[0] for b in live], [b[1] for b in live], True)
+        except Exception:  # raised before any memory was touched (reading the inputs): each alone
+            for core, x, fut in live:
+                self._answer(fut, lambda core=core, x=x: _alone(core, x))
+            return
+        for (_core, _x, fut), dec in zip(live, decs):
             if isinstance(dec, Exception):  # that follower's own failure (the others decided)
                 fut.set_exception(dec)
             else:

@@ -164,3 +164,11 @@ async def test_one_batch_per_turn_and_each_its_own_error():
                                *(batcher.decide(cores[i], step[i]) for i in ids[1:]), return_exceptions=True)
     assert isinstance(res[0], ValueError) and batcher.calls == 2
     assert all(not isinstance(r, Exception) for r in res[1:])
+    # one whose neighbours cannot even be read (before the batch's arrays are made): the same
+    odd = replace(step[ids[1]], others={1: (np.zeros(3), np.zeros(2)), 4: (np.zeros(2), np.zeros(2))})
+    async with asyncio.timeout(60):  # a batch that never answers fails here, not by hanging
+        res = await asyncio.gather(batcher.decide(cores[ids[1]], odd),
+                                   *(batcher.decide(cores[i], step[i]) for i in ids if i != ids[1]),
+                                   return_exceptions=True)
+    assert isinstance(res[0], ValueError) and batcher.calls == 3
+    assert all(not isinstance(r, Exception) for r in res[1:])
