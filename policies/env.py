@@ -13,6 +13,7 @@ action→gains map is policies.networks.action_to_gains (the one that travels wi
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Callable
 
 import gymnasium as gym
@@ -153,9 +154,11 @@ class VecLeaderEnv:
         return self.leader.memory
 
     def _sense(self) -> None:
-        """scan → perceive for every row (the pipeline's first two operations)."""
+        """scan → perceive for every row (the pipeline's first two operations): the runs'
+        nearest points, what the policy reads (the environment keeps no obstacle-motion
+        memory, so a multicopter's local minima, SensorConfig.motion_points, serve nothing)."""
         scan = scan_cm(self.state[:, None, :2], self.world(), self.cfg.sensor)
-        rel, mask = S.perception(scan, self.cfg.sensor)
+        rel, mask = S.perception(scan, replace(self.cfg.sensor, motion_points="runs"))
         self.rel, self.mask = rel[:, 0], mask[:, 0]
 
     def _context(self) -> LeaderContext:

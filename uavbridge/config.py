@@ -108,8 +108,17 @@ class SensorConfig:
     min_distance_cm: int = 1  # OBSTACLE_DISTANCE.min_distance
     #: OBSTACLE_DISTANCE.max_distance; the sensor's range in cm.
     max_distance_cm: int = 6000
+    #: CHOICE (docs/models.md "Safety filter"): the points :func:`uavbridge.step.perception`
+    #: hands on, "runs" (each contiguous run's nearest return, what every controller reads) or
+    #: "local_minima" (every local minimum of the range profile, so a mover that is one run
+    #: with a wall is a point of its own and the obstacle-motion estimate tracks it; a
+    #: multicopter's, set by ``--airframe multicopter``): with these, the controllers (the
+    #: policy, the follower law) still read the runs' nearest points, rebuilt from the scan
+    #: by :func:`uavbridge.step.filter_hazards`.
+    motion_points: str = "runs"
 
     def __post_init__(self) -> None:
+        _require(self.motion_points in ("runs", "local_minima"), "motion_points must be 'runs' or 'local_minima'")
         _require(self.range_m > 0, "range_m must be > 0")
         _require(self.sectors * self.increment_deg == 360.0, "sectors x increment must cover 360°")
         _require(round(self.range_m * 100) == self.max_distance_cm, "max_distance_cm must equal range")

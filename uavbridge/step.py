@@ -50,7 +50,8 @@ from uavbridge.models.kinematics import velocity_ned, wrap_pi
 from uavbridge.models.obstacle_motion import ObstacleMotion
 from uavbridge.models.safety import fence_points, safety_filter
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
-from uavbridge.models.sensor import perceive, sector_points, sector_runs
+from uavbridge.models.sensor import (local_minima, nearest_minimum, perceive, point_sectors, sector_points,
+                                     sector_runs)
 from uavbridge.models.world import World, step_obstacles, surface_distance, vehicle_pair_distance
 from uavbridge.scenario import Scenario
 
@@ -89,7 +90,12 @@ def telemetry_view(state: np.ndarray, float32: bool = True, kin: KinematicsConfi
 
 
 def perception(scan_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
-    """OBSTACLE_DISTANCE distances (..., 72) cm -> perceived points (..., K, 2) and mask."""
+    """OBSTACLE_DISTANCE distances (..., 72) cm -> perceived points (..., K, 2) and mask: the
+    runs' nearest points, or with ``sensor.motion_points`` "local_minima" (a multicopter's)
+    the range profile's local minima (:func:`filter_hazards` rebuilds the runs' for the
+    controllers)."""
+    if sensor.motion_points == "local_minima":
+        return local_minima(scan_cm, sensor)
     return perceive(scan_cm, sensor)
 
 
@@ -100,13 +106,26 @@ def filter_hazards(scan_cm: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, cfg
     runs' closing speeds of :func:`obstacle_motion`: a multicopter's filter every sector's
     return, each with its run's closing speed (CHOICE, docs/models.md "Safety filter": a
     run's nearest point hides an obstacle ahead that is one run with a wall beside the
-    vehicle); the unicycle's the runs' points, static."""
+    vehicle); the unicycle's the runs' points, static. With ``cfg.sensor.motion_points``
+    "local_minima" (the points and closing speeds given are the range profile's local
+    minima) each sector gets the closing speed of the minimum nearest it in its run, and
+    three more entries follow: the runs' nearest points, mask and closing speeds, which
+    :func:`leader_command` and :func:`follower_command` hand their controllers instead."""
     if cfg.kin.airframe != MULTICOPTER:
         return rel_m, mask, None
     pts, valid = sector_points(scan_cm, cfg.sensor)
+    if cfg.sensor.motion_points != "local_minima":
+        if closing_m_s is None:
+            return pts, valid, None
+        return pts, valid, np.take_along_axis(closing_m_s, sector_runs(scan_cm, cfg.sensor), axis=-1)
+    # the points were the local minima: each sector moves as the one nearest it in its run,
+    # and the controllers get the runs' nearest points, each with its own minimum's speed
+    runs, runs_mask = perceive(scan_cm, cfg.sensor)
     if closing_m_s is None:
-        return pts, valid, None
-    return pts, valid, np.take_along_axis(closing_m_s, sector_runs(scan_cm, cfg.sensor), axis=-1)
+        return pts, valid, None, runs, runs_mask, None
+    sector_closing = np.take_along_axis(closing_m_s, nearest_minimum(scan_cm, rel_m, mask, cfg.sensor), axis=-1)
+    runs_closing = np.take_along_axis(sector_closing, point_sectors(runs, cfg.sensor), axis=-1)
+    return pts, valid, sector_closing, runs, runs_mask, np.where(runs_mask, runs_closing, 0.0)
 
 
 def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config,
@@ -126,6 +145,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     context's perceived points); ``accel``: its own acceleration (:func:`own_acceleration`)."""
     cc = cc or cfg.consensus
     sf = cfg.safety
+    if hazards is not None and len(hazards) > 3:  # the policy reads the runs' nearest points
+        ctx = replace(ctx, rel_m=hazards[3], mask=hazards[4])
     fo = controller.act(ctx)
     force = fo.force
     if others is not None and (sf.leader_separation or not sf.enabled):
@@ -139,7 +160,7 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
     sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)
     if sf.enabled and (others is not None or sees):
-        h_rel, h_mask, h_closing = (ctx.rel_m, ctx.mask, None) if hazards is None else hazards
+        h_rel, h_mask, h_closing = (ctx.rel_m, ctx.mask, None) if hazards is None else hazards[:3]
         obs = fence_points(ctx.pos_m, h_rel, h_mask, ctx.arena_min_m, ctx.arena_max_m, cfg.sensor) \
             if sees else (None, None)
         if sees and h_closing is not None:  # the fence's walls do not move
@@ -165,10 +186,12 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     ``accel``: the followers' own accelerations (:func:`own_acceleration`); ``escape`` the
     followers' :class:`uavbridge.models.consensus.FollowerEscape` memory (one per batch,
     called every step)."""
+    if hazards is not None and len(hazards) > 3:  # the law reads the runs' nearest points
+        rel_m, mask, obs_closing_m_s = hazards[3:6]
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
                                    cc, kin, obs_closing_m_s, escape)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
-    h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards
+    h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards[:3]
     return safety_filter(view, cmd, kin, safety or SafetyConfig(), h_rel, h_mask, p_o, v_o, o_mask,
                          accel_m_s2=accel, obs_closing_m_s=h_closing)
 

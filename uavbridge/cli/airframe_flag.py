@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from uavbridge.config import AIRFRAMES, UNICYCLE, Config
+from uavbridge.config import AIRFRAMES, MULTICOPTER, UNICYCLE, Config
 
 
 def add_airframe_argument(p: argparse.ArgumentParser) -> None:
@@ -18,5 +18,10 @@ def add_airframe_argument(p: argparse.ArgumentParser) -> None:
 
 
 def config_with_airframe(cfg: Config, airframe: str) -> Config:
-    """``cfg`` whose vehicle side flies ``airframe``."""
-    return cfg if cfg.kin.airframe == airframe else replace(cfg, kin=replace(cfg.kin, airframe=airframe))
+    """``cfg`` whose vehicle side flies ``airframe``; a multicopter's perception also hands its
+    obstacle-motion estimate and filter the range profile's local minima
+    (``SensorConfig.motion_points``), the unicycle's the runs' nearest points."""
+    if cfg.kin.airframe == airframe:
+        return cfg
+    points = "local_minima" if airframe == MULTICOPTER else "runs"
+    return replace(cfg, kin=replace(cfg.kin, airframe=airframe), sensor=replace(cfg.sensor, motion_points=points))

@@ -169,6 +169,53 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     return rel, mask
 
 
+def local_minima(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Scan -> one point per local minimum of the range profile: every sector with a return
+    nearer than the sector before it and no farther than the one after it (a sector without
+    a return is infinitely far; bearings wrap around north; a ring of returns at one
+    distance has sector 0). rel_m (..., K, 2), mask (..., K),
+    K = :func:`max_runs` (two adjacent sectors are never both minima), nearest first. Each
+    run's nearest point is one of them; so is the nearest point of every convex obstacle in
+    front of another (a mover passing a wall), which :func:`perceive` merges into one run."""
+    cm = np.asarray(scan_distances_cm).astype(np.int64)
+    if cm.shape[-1] != sensor.sectors:
+        raise ValueError(f"scan has {cm.shape[-1]} sectors, expected {sensor.sectors}")
+    valid = cm <= sensor.max_distance_cm
+    far = np.iinfo(np.int64).max // 4
+    d = np.where(valid, cm, far)
+    lm = valid & (d < np.roll(d, 1, axis=-1)) & (d <= np.roll(d, -1, axis=-1))
+    flat = valid.any(axis=-1) & ~lm.any(axis=-1)  # a ring at one distance: its first sector
+    lm[..., 0] |= flat
+    order = np.argsort(np.where(lm, d, far), axis=-1, kind="stable")[..., :max_runs(sensor)]
+    mask = np.take_along_axis(lm, order, axis=-1)
+    d_m = np.where(mask, np.take_along_axis(d, order, axis=-1) / 100.0, 0.0)
+    ang = sector_bearings_rad(sensor)[order]
+    return np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1), mask
+
+
+def point_sectors(rel_m: np.ndarray, sensor: SensorConfig) -> np.ndarray:
+    """(..., K) the sector index of each point (..., K, 2) along its bearing."""
+    inc = np.deg2rad(sensor.increment_deg)
+    first = sector_bearings_rad(sensor)[0]
+    return np.round(np.mod(np.arctan2(rel_m[..., 1], rel_m[..., 0]) - first, 2 * np.pi) / inc).astype(np.int64) \
+        % sensor.sectors
+
+
+def nearest_minimum(scan_distances_cm: np.ndarray, rel_m: np.ndarray, mask: np.ndarray,
+                    sensor: SensorConfig) -> np.ndarray:
+    """(..., 72) for each sector, the index among the :func:`local_minima` points rel_m /
+    mask (..., K) of the one nearest in bearing within the sector's run (0 where the sector
+    has no return or its run none)."""
+    runs = sector_runs(scan_distances_cm, sensor)
+    at = point_sectors(rel_m, sensor)  # (..., K)
+    run_of = np.take_along_axis(runs, at, axis=-1)
+    ns = sensor.sectors
+    gap = np.abs(np.arange(ns)[:, None] - at[..., None, :])
+    gap = np.minimum(gap, ns - gap)  # (..., 72, K)
+    same = (runs[..., :, None] == run_of[..., None, :]) & np.asarray(mask, bool)[..., None, :]
+    return np.argmin(np.where(same, gap, ns + 1), axis=-1)
+
+
 def sector_points(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
     """Scan -> one point per sector with a return (no merging into runs): rel_m (..., 72, 2),
     the NED offset of each sector's return along its bearing, and mask (..., 72) bool."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from uavbridge.cli import main
@@ -24,10 +25,12 @@ def test_eval_flies_the_airframe_it_is_given(capsys):
     assert _steps(capsys, "--airframe", "multicopter") != uni
 
 
-def test_default_config_is_kept_and_the_other_airframe_replaces_only_kin():
+def test_default_config_is_kept_and_the_other_airframe_replaces_only_kin_and_the_motion_points():
     assert config_with_airframe(DEFAULT, "unicycle") is DEFAULT
     mc = config_with_airframe(DEFAULT, "multicopter")
-    assert mc.kin.airframe == "multicopter" and mc.sensor == DEFAULT.sensor and mc.apf == DEFAULT.apf
+    assert mc.kin.airframe == "multicopter" and mc.apf == DEFAULT.apf
+    assert mc.sensor == replace(DEFAULT.sensor, motion_points="local_minima")
+    assert config_with_airframe(mc, "unicycle") == DEFAULT
 
 
 def test_a_bad_airframe_is_one_line(capsys):
