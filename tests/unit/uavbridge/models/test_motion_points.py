@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from unit_worlds import make_world
 from uavbridge import step as S
@@ -131,6 +132,5 @@ def test_the_unicycle_keeps_the_runs():
 
 
 def test_a_bad_motion_points_is_refused():
-    import pytest
     with pytest.raises(ValueError, match="motion_points"):
         SensorConfig(motion_points="sectors")
