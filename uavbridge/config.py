@@ -270,6 +270,9 @@ class ConsensusConfig:
     pace_error_lo_m: float = 5.0
     pace_error_hi_m: float = 80.0
     pace_min: float = 1.0
+    #: CHOICE: nor while a perceived point closes in faster than this (m/s, obstacle motion):
+    #: a slowed leader is what movers ran into
+    pace_mover_m_s: float = 0.5
     #: CHOICE (not in the paper; models/trail.py): a follower whose slot is farther than
     #: trail_engage_m behind an obstacle of its own scan (the line to the slot blocked
     #: within trail_corridor_m beyond its radius) flies the leader's trail (one point every

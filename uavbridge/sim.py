@@ -207,7 +207,8 @@ def run_episodes(
         acc = S.own_acceleration(accel_memory, view, cfg)
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard,
                                             None if hz is None else tuple(None if h is None else h[:, lead] for h in hz),
-                                            None if acc is None else acc[:, lead])
+                                            None if acc is None else acc[:, lead],
+                                            None if closing is None else closing[:, lead])
         if formation and settling.any():  # an arrived leader holds at the goal
             hold = S.hold_command(view[:, lead], kin)
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])

@@ -134,7 +134,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
                    cc: ConsensusConfig | None = None,
                    followers: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                    hazards: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
-                   accel: np.ndarray | None = None) -> tuple[np.ndarray, FieldOutput]:
+                   accel: np.ndarray | None = None,
+                   closing: np.ndarray | None = None) -> tuple[np.ndarray, FieldOutput]:
     """[a_c, ω_c] (B, 2) of B leaders and the field that produced it.
 
     ``others`` = (p_o (B, L, 2), v_o (B, L, 2), mask (B, L)): the vehicles the leader
@@ -143,7 +144,9 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     ``followers`` = (p_f (B, F, 2), slot offsets from the leader (B, F, 2), mask (B, F)):
     the leader paces itself on their slot errors (:func:`consensus.formation_pace`).
     ``hazards``: the obstacle points of its filter (:func:`filter_hazards`; None: the
-    context's perceived points); ``accel``: its own acceleration (:func:`own_acceleration`)."""
+    context's perceived points); ``accel``: its own acceleration (:func:`own_acceleration`);
+    ``closing`` (B, K): the closing speeds of the context's points (:func:`obstacle_motion`):
+    a leader never paces itself while a mover closes in on it (None: not known)."""
     cc = cc or cfg.consensus
     sf = cfg.safety
     if hazards is not None and len(hazards) > 3:  # the policy reads the runs' nearest points
@@ -157,6 +160,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
     if followers is not None and cc.pace_min < 1.0:
         p_f, off_f, f_mask = followers
         near = np.min(np.where(ctx.mask, np.linalg.norm(ctx.rel_m, axis=-1), np.inf), axis=-1, initial=np.inf)
+        if closing is not None:  # a mover in range: as if an obstacle were near
+            near = np.where(np.any(closing > cc.pace_mover_m_s, axis=-1), 0.0, near)  # 0 where unmatched
         v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc, near)[..., None]
     cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
     sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)

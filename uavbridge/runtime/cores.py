@@ -166,7 +166,7 @@ class LeaderCore:
         closing = S.obstacle_motion(self.obstacles, st, rel, mask, cfg)
         cmd, fo = S.leader_command(self.controller, self.mission.context(st, rel, mask), cfg, o, self.cc,
                                    self._followers(heard), S.filter_hazards(dist_cm[None, :], rel, mask, cfg, closing),
-                                   S.own_acceleration(self.accel, st, cfg))
+                                   S.own_acceleration(self.accel, st, cfg), closing)
         vel, yaw_rate = S.crossing(st, cmd, cfg.kin, vel_ned_m_s=None if vel_ned is None else np.asarray([vel_ned], float),
                                    yaw_rad=None if yaw_rad is None else np.asarray([yaw_rad], float))
         g = tuple(float(np.ravel(x)[0]) for x in (fo.k_att, fo.k_rep, fo.theta))
