@@ -330,6 +330,12 @@ class SafetyConfig:
     #: the shipped policy flew it into obstacles and out of bounds (validation 200 alone: 87.0 %
     #: -> 95.0 %; docs/models.md "Airframes", "Safety filter").
     leader_obstacles_multicopter: bool = True
+    #: CHOICE: a follower's filter keeps clear of its geofence's walls too (the arena's bounds
+    #: are in its mission, as the leader's; eq 9's clip otherwise pins it on a wall, where a
+    #: queue of followers on the leader's trail touched once, validation-0-0093). Off: on
+    #: validation 200 seed 0 / seed 1 it gave 84.5 / 87.0 % swarm success and 5 / 6
+    #: follower-obstacle episodes against 85.0 / 88.0 % and 3 / 4 (the contact is gone)
+    follower_fence: bool = False
     #: CHOICE: with the filter on, the leader's field drops its separation term
     #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it
     #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of

@@ -219,7 +219,8 @@ def run_episodes(
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
-                omask, cc, kin, cfg.safety, closing, hz, acc, escape, trail, lead_in)
+                omask, cc, kin, cfg.safety, closing, hz, acc, escape, trail, lead_in,
+                (world.arena_min_m[:, None, :], world.arena_max_m[:, None, :], cfg.sensor))
             cmd[:, followers] = cmd_f[:, followers]
         onboard_cmd = cmd
         if mavlink_float32 or not unicycle:

@@ -184,7 +184,8 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
                      hazards: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None,
                      accel: np.ndarray | None = None, escape: cons.FollowerEscape | None = None,
                      trail: LeaderTrail | None = None,
-                     lead: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                     lead: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+                     fence: tuple[np.ndarray, np.ndarray, SensorConfig] | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
@@ -195,7 +196,9 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     followers' :class:`uavbridge.models.consensus.FollowerEscape` memory (one per batch,
     called every step); ``trail`` their :class:`uavbridge.models.trail.LeaderTrail` memory
     and ``lead`` what it needs (:func:`trail_view`: where each hears the leader, its slot
-    then, heard, its scan's sector points and mask); None (or ``cc.trail`` off): no trail."""
+    then, heard, its scan's sector points and mask); None (or ``cc.trail`` off): no trail;
+    ``fence`` = (arena_min, arena_max (..., 2), sensor): the geofence's walls join the
+    filter's hazards (``safety.follower_fence``; None: not known)."""
     if hazards is not None and len(hazards) > 3:  # the law reads the runs' nearest points
         rel_m, mask, obs_closing_m_s = hazards[3:6]
     guide = None
@@ -207,7 +210,12 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
                                    cc, kin, obs_closing_m_s, escape, guide)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards[:3]
-    return safety_filter(view, cmd, kin, safety or SafetyConfig(), h_rel, h_mask, p_o, v_o, o_mask,
+    safety = safety or SafetyConfig()
+    if fence is not None and safety.follower_fence:
+        h_rel, h_mask = fence_points(view[..., :2], h_rel, h_mask, fence[0], fence[1], fence[2])
+        if h_closing is not None:  # the fence's walls do not move
+            h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
+    return safety_filter(view, cmd, kin, safety, h_rel, h_mask, p_o, v_o, o_mask,
                          accel_m_s2=accel, obs_closing_m_s=h_closing)
 
 

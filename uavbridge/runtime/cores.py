@@ -231,6 +231,7 @@ class FollowerCore:
         self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
         self.escape = cons.FollowerEscape(self.cc)  # its way out of a local minimum
         self.trail = S.LeaderTrail(self.cc)  # the leader's path as it heard it
+        self.arena_min_m, self.arena_max_m = mission.arena_min_m, mission.arena_max_m  # its geofence
 
     def forget(self) -> None:
         """Drop the per-step memories (a step flown as a hold skipped them: the next scan
@@ -344,7 +345,8 @@ def _decide_group(cores: list[FollowerCore], inputs: list[FollowerInput], others
         lead = S.trail_view(dist, p_l, slot, seen, cfg.sensor)
     cmd = S.follower_command(st, p_j, v_j, off_j, w, off_self, rel, mask, p_o, v_o, o_mask, cc, cfg.kin, cfg.safety,
                              closing, S.filter_hazards(dist, rel, mask, cfg, closing),
-                             S.own_acceleration(accel, st, cfg), escape, trail, lead)
+                             S.own_acceleration(accel, st, cfg), escape, trail, lead,
+                             (np.array([c0.arena_min_m]), np.array([c0.arena_max_m]), cfg.sensor))
     x0 = inputs[0]
     vel, yaw_rate = S.crossing(st, cmd, cfg.kin,
                                vel_ned_m_s=None if x0.vel_ned is None else np.array([x.vel_ned for x in inputs], float),
