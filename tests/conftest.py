@@ -131,19 +131,23 @@ def sitl_process(tmp_path):
     point in a subprocess; terminated (then killed) at teardown."""
     procs: list[subprocess.Popen] = []
 
-    def start(*args: str, timeout_s: float = 20.0):
+    def start(*args: str, timeout_s: float = 300.0):
         ports_file = tmp_path / f"ports{len(procs)}.json"
         with open(tmp_path / f"sitl{len(procs)}.log", "wb") as log:
             p = subprocess.Popen([sys.executable, "-m", "sim_sitl", "--ports-file", str(ports_file), *args],
                                  stdout=log, stderr=subprocess.STDOUT)
         procs.append(p)
+        # the SITL writes the file (not atomically) once it listens: wait until it parses
+        # (``timeout_s`` only bounds a hang; an exited SITL fails at once)
         deadline = time.monotonic() + timeout_s
-        while not ports_file.exists():
+        while True:
+            try:
+                return p, json.loads(ports_file.read_text())
+            except (OSError, ValueError):
+                pass
             if p.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"SITL did not start: {(tmp_path / f'sitl{len(procs) - 1}.log').read_text()}")
             time.sleep(0.05)
-        time.sleep(0.05)
-        return p, json.loads(ports_file.read_text())
 
     yield start
     for p in procs:

@@ -27,7 +27,7 @@ def fly_cmd(out: Path, *flags: str) -> list[str]:
     return [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status", "--no-plot", *flags]
 
 
-def run_fly(out: Path, *flags: str, timeout_s: float = 180.0) -> tuple[subprocess.CompletedProcess, dict]:
+def run_fly(out: Path, *flags: str, timeout_s: float = 600.0) -> tuple[subprocess.CompletedProcess, dict]:
     p = subprocess.run(fly_cmd(out, *flags), capture_output=True, text=True, timeout=timeout_s)
     f = out / "summary.json"
     return p, (json.loads(f.read_text()) if f.exists() else {})
@@ -56,7 +56,7 @@ def step_rows(path: Path) -> int:
         return 0
 
 
-def wait_for_steps(p: subprocess.Popen, jsonl: Path, steps: int, timeout_s: float = 90.0) -> None:
+def wait_for_steps(p: subprocess.Popen, jsonl: Path, steps: int, timeout_s: float = 600.0) -> None:
     """Until agent log ``jsonl`` holds ``steps`` controlled steps (the swarm is flying)."""
     deadline = time.monotonic() + timeout_s
     while step_rows(jsonl) < steps:

@@ -61,6 +61,7 @@ def fly_variants(fns: list, layout_version: str, scenarios) -> np.ndarray:
 
 
 @pytest.mark.expensive
+@pytest.mark.timeout(1800)  # ~50 s quiet; it took 295 s of a loaded CI run at 04c0a4a
 def test_validation_outcomes_agree_for_every_artefact(exported, shipped_exported):
     art = shipped_exported or exported
     scenarios = generate("validation", 200, seed=0)

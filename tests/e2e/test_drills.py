@@ -14,7 +14,7 @@ LOCKSTEP = ["--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--locks
 
 def test_bad_chaos_flag_exits_2_with_one_line(tmp_path):
     # apf-escape: the flag is checked after the controller is built, and td3-apf's policy costs a torch import
-    p, _ = run_fly(tmp_path / "log", "--chaos", "kill:3@10", "-c", "apf-escape", timeout_s=60)
+    p, _ = run_fly(tmp_path / "log", "--chaos", "kill:3@10", "-c", "apf-escape", timeout_s=600)
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
     assert len(lines) == 1 and "--processes" in lines[0] and "Traceback" not in p.stderr
@@ -27,7 +27,7 @@ def test_killed_agent_process_is_reported_its_logs_complete_and_its_vehicle_land
     out = tmp_path / "log"
     key = tmp_path / "swarm.key"
     key.write_text("correct horse battery staple")  # a passphrase key file
-    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40", "--signing-key", str(key), timeout_s=240)
+    p, s = run_fly(out, *LOCKSTEP, "--processes", "--chaos", "kill:3@40", "--signing-key", str(key), timeout_s=600)
     assert s, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     assert p.returncode == 1  # an agent crashed: not a clean flight
@@ -50,7 +50,7 @@ def test_killed_agent_process_is_reported_its_logs_complete_and_its_vehicle_land
 def test_silenced_link_recovers(tmp_path):
     out = tmp_path / "log"
     p, s = run_fly(out, "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--speed", "4",
-                   "--chaos", "silence:2@60:2.0", timeout_s=240)
+                   "--chaos", "silence:2@60:2.0", timeout_s=600)
     assert s, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     (c,) = s["chaos"]

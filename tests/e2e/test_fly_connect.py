@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.mavlink.protocol import ARDUPILOT_MODES
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(900)
 
 
 def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str, scenario: str = "several", autopilot: str = "px4"
@@ -29,11 +29,11 @@ def start_sitl(sitl_process, tmp_path: Path, n: int, *flags: str, scenario: str 
     file) once it listens."""
     plan = free_port_plan(autopilot, n)
     proc, ports = sitl_process("-n", str(n), "--scenario", scenario, "--autopilot", autopilot, *plan.to_argv(), *flags,
-                               timeout_s=60)
+                               timeout_s=600)
     return proc, ports, tmp_path / "ports0.json"
 
 
-def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 180.0, scenario: str = "several"):
+def fly_connect(tmp_path: Path, connect: str, *flags: str, timeout_s: float = 600.0, scenario: str = "several"):
     out = tmp_path / "log"
     p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--connect", connect, "-s", scenario,
                         "--log", str(out), "--no-status", "--no-plot", *flags],
@@ -146,7 +146,7 @@ def test_fly_connect_takes_its_goal_from_the_mission_uploaded_to_the_leader(sitl
     proc, ports, _ = start_sitl(sitl_process, tmp_path, 6, "--speed", "2", scenario=SHORT_SCENARIO)
     vehicles = sorted(ports["vehicles"], key=lambda v: v["sysid"])
     urls = ",".join(v["agent_url"] for v in vehicles)
-    p, _summary, _ = fly_connect(tmp_path, urls, "--goal-from-mission", scenario=SHORT_SCENARIO, timeout_s=60)
+    p, _summary, _ = fly_connect(tmp_path, urls, "--goal-from-mission", scenario=SHORT_SCENARIO, timeout_s=600)
     assert p.returncode == 2, p.stderr[-2000:]
     assert p.stderr.strip().splitlines()[-1] == (f"uavbridge: error: --goal-from-mission: vehicle {leader} (the leader) "
                                                  "has no mission: upload one with a NAV_WAYPOINT first "
@@ -196,7 +196,7 @@ def test_fly_connect_bad_flags_are_one_line(tmp_path, flags, needle):
     flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
     # apf-escape: the flag is checked after the controller is built, and td3-apf's policy costs a torch import
     p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "-s", "several", "-c", "apf-escape",
-                        "--log", str(tmp_path / "l"), *flags], capture_output=True, text=True, timeout=60)
+                        "--log", str(tmp_path / "l"), *flags], capture_output=True, text=True, timeout=600)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("uavbridge: error:") and needle in lines[0], p.stderr

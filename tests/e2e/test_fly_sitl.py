@@ -12,7 +12,7 @@ from logs_helpers import SHORT_SCENARIO
 from pymavlink import mavutil
 
 
-def fly(tmp_path: Path, *flags: str, timeout_s: float = 120.0) -> tuple[subprocess.CompletedProcess, dict]:
+def fly(tmp_path: Path, *flags: str, timeout_s: float = 600.0) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path / "log"
     cmd = [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status", *flags]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
@@ -86,7 +86,7 @@ def test_one_process_per_agent_flies(tmp_path):
     (["--controller", "td3-apf", "--policy", "missing.onnx"], "missing.onnx"),
 ])
 def test_bad_flags_are_one_line(tmp_path, flags, msg):
-    p, _ = fly(tmp_path, *flags, timeout_s=60)
+    p, _ = fly(tmp_path, *flags)
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
     assert len(lines) == 1 and msg in lines[0] and "Traceback" not in p.stderr
@@ -112,7 +112,7 @@ def _fly_library(tmp_path: Path, name: str, **plan_kw) -> tuple[dict, dict[int, 
     return s, pos
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(1200)
 @pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
 def test_lockstep_flight_is_bit_identical_under_cpu_load(tmp_path, several_flight):
     """The same lockstep flight, quiet (the session's reference flight of `several`) and
@@ -135,7 +135,7 @@ def test_lockstep_flight_is_bit_identical_under_cpu_load(tmp_path, several_fligh
     assert quiet["sync_timeouts"] == loaded["sync_timeouts"] == 0
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(1200)
 def test_signed_lockstep_flight_with_a_reboot_drill_is_bit_identical_under_cpu_load(tmp_path):
     """A signed flight (every link and the ground station) with a chaos drill (vehicle 4
     rebooted from the GCS port at controlled step 60: the SITL holds the world at that step

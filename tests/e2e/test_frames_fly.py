@@ -31,7 +31,7 @@ def _rows(path: str) -> dict[int, dict]:
 @pytest.mark.xdist_group("several-flight")  # with xdist: one worker flies the shared reference flight
 def test_realistic_frames_fly_the_shared_flight(tmp_path, several_flight):
     _res, shared, _agents = several_flight  # `fly --sitl -s several --lockstep`, flown once per session
-    p2, real = run_fly(tmp_path / "real", *FLIGHT, "--realistic-frames", timeout_s=300)
+    p2, real = run_fly(tmp_path / "real", *FLIGHT, "--realistic-frames", timeout_s=600)
     assert real, p2.stderr[-2000:]
     assert "Traceback" not in p2.stderr
     assert real["outcome"] == shared["outcome"] == "success" and real["outcomes"] == shared["outcomes"]
@@ -58,7 +58,7 @@ def test_realistic_frames_fly_the_shared_flight(tmp_path, several_flight):
 def test_a_reboot_restarting_its_clock_is_handled(tmp_path):
     out = tmp_path / "log"
     p, s = run_fly(out, "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--lockstep", "--realistic-frames",
-                   "--chaos", "reboot:4@60", timeout_s=240)
+                   "--chaos", "reboot:4@60", timeout_s=600)
     assert s, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     (c,) = s["chaos"]

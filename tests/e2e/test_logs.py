@@ -41,7 +41,7 @@ def test_sigterm_mid_flight_lands_and_loses_nothing(tmp_path):
     with fly_process(out, *REALTIME) as p:
         wait_for_steps(p, out / "agent_1.jsonl", 20)
         p.send_signal(signal.SIGTERM)
-        _o, err = p.communicate(timeout=90)
+        _o, err = p.communicate(timeout=600)
     assert p.returncode == 1, err[-2000:]  # stopped: not a success
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
@@ -98,7 +98,7 @@ def test_interrupted_agent_processes_lose_nothing(tmp_path, signals, code):
         for _ in range(signals):
             p.send_signal(signal.SIGTERM)
             time.sleep(0.3)
-        _o, err = p.communicate(timeout=120)
+        _o, err = p.communicate(timeout=600)
     assert p.returncode == code, err[-2000:]
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())

@@ -41,7 +41,7 @@ from uavbridge.sim import run_episodes
 N_SCENARIOS = 50
 SUITE_COUNT = 10
 # xdist_group: one worker flies the module's flights (a module fixture is per worker)
-pytestmark = [pytest.mark.expensive, pytest.mark.timeout(900), pytest.mark.xdist_group("parity")]
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(1800), pytest.mark.xdist_group("parity")]
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ def test_fly_processes_through_an_mtls_acl_router(tmp_path):
         p = subprocess.run([sys.executable, "-m", "uavbridge", "fly", "--sitl", "--processes", "--lockstep",
                             "--scenario", SHORT_SCENARIO, "--controller", "apf-escape", "--no-status", "--no-plot",
                             "--log", str(out), "--zenoh-config", str(dep["agent_conf"])],
-                           capture_output=True, text=True, timeout=240)
+                           capture_output=True, text=True, timeout=600)
     s = json.loads((out / "summary.json").read_text())
     assert p.returncode == 0, (p.stderr[-3000:], s.get("errors"))
     assert s["outcome"] == "success" and all(s["landed"].values()) and not s["errors"]

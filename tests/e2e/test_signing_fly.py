@@ -59,7 +59,7 @@ def test_signed_flight_rejects_unsigned_and_replayed_setpoints(tmp_path):
                 s.sendto(_forged_setpoint(1, 100 * k), ("127.0.0.1", api_port))
                 s.sendto(replay, ("127.0.0.1", api_port))
                 time.sleep(0.05)
-        _o, err = p.communicate(timeout=150)
+        _o, err = p.communicate(timeout=600)
     summary = json.loads((out / "summary.json").read_text())
     assert p.returncode == 0, (summary["outcome"], summary["errors"], summary["events"], err[-3000:])
     assert summary["signed"] and summary["outcome"] == "success" and all(summary["landed"].values())
@@ -79,7 +79,7 @@ def test_bad_signing_key_file_is_one_line(tmp_path, content):
     if content is not None:
         f.write_bytes(content)
     # apf-escape: the flag is checked after the controller is built, and td3-apf's policy costs a torch import
-    p, _ = run_fly(tmp_path / "log", "--signing-key", str(f), "-c", "apf-escape", timeout_s=60)
+    p, _ = run_fly(tmp_path / "log", "--signing-key", str(f), "-c", "apf-escape", timeout_s=600)
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("uavbridge: error:")]
     assert len(lines) == 1 and "--signing-key" in lines[0] and "Traceback" not in p.stderr

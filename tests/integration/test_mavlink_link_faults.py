@@ -15,6 +15,7 @@ from uavbridge.mavlink.ports import free_udp_port
 
 from uavbridge.mavlink import protocol as P
 from uavbridge.mavlink.link import MavlinkLink
+from zenoh_helpers import until
 
 
 def _decode(chunks: list[bytes]) -> list[str]:
@@ -44,7 +45,7 @@ async def test_tap_sees_both_directions_and_never_breaks_the_link(sitl_factory):
         assert sum(1 for _, out in seen if out) == link.stats["tx_packets"]
         # a tap that raises is counted; the link keeps working
         link.tap = lambda raw, out: 1 / 0
-        await link.next_telemetry(timeout_s=2.0)
+        await link.next_telemetry(timeout_s=30.0)
         assert link.stats["tap_errors"] > 0
         await link.disarm()
     finally:
@@ -64,25 +65,30 @@ async def test_silence_drops_both_directions_then_the_link_resumes(sitl_factory)
         with pytest.raises(ValueError):
             link.silence(-1.0)
         commands_before = srv.vehicles[0].counters["commands"]
-        link.silence(2.0)
+        # an outage far longer than the test waits in it (a loaded machine may stall the loop
+        # for seconds: the checks below must still run inside the outage); it ends on its
+        # own clock below, by a later call that replaces its end time
+        link.silence(600.0)
         assert link.silenced
         n_tap = len(tapped)
         seq = link._tel_seq
         rx_mono = link.last_rx_mono
         link.set_velocity_setpoint((0.0, 0.0), 0.0)  # the streamer tries to send meanwhile
-        await asyncio.sleep(1.8)
+        # the outage is long enough to be noticed (link_timeout_s without a datagram)
+        await until(lambda: link.stats["link_lost"] >= 1, timeout_s=60.0, what="link_lost")
         assert link.silenced
         assert link._tel_seq == seq and link.last_rx_mono == rx_mono  # nothing got in
         assert len(tapped) == n_tap  # a silenced datagram never crossed: not tapped
         assert srv.vehicles[0].counters["commands"] == commands_before
         s = link.stats
         assert s["silenced_rx"] > 0 and s["silenced_tx"] > 0
-        assert s["link_lost"] == 1  # the outage is long enough to be noticed
-        await asyncio.sleep(0.25)
-        assert not link.silenced
-        tel = await link.next_telemetry(timeout_s=2.0)
+        assert s["link_lost"] == 1
+        link.silence(0.25)  # the outage now ends on its own, 0.25 s from here
+        assert link.silenced
+        await until(lambda: not link.silenced, timeout_s=60.0, what="the end of the outage")
+        tel = await link.next_telemetry(timeout_s=30.0)
         assert tel.armed and link.last_rx_mono > rx_mono
-        await link.wait_heartbeat(2.0)
+        await link.wait_heartbeat(30.0)
         assert link.stats["reconnects"] >= 1
         await link.disarm()  # commands flow again
         # silence(0) lifts an outage at once
@@ -99,7 +105,7 @@ async def test_status_texts_from_the_target_are_kept_clean_and_bounded(sitl_fact
     try:
         await link.wait_heartbeat(5)
         await link.arm()
-        await link._wait_for(lambda: any(t == "Armed" for _, _, t in link.status_texts), 2.0, "Armed text")
+        await link._wait_for(lambda: any(t == "Armed" for _, _, t in link.status_texts), 30.0, "Armed text")
         mono, sev, text = next(x for x in link.status_texts if x[2] == "Armed")
         assert sev == M.MAV_SEVERITY_INFO and mono <= time.monotonic()
         # binary garbage or a bad severity from the target is a counted drop

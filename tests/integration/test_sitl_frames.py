@@ -18,7 +18,7 @@ from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint, from_e7, reframe, to_geodetic, to_ned
 from uavbridge.runtime.frames import VehicleClock
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)
 HOME = GeoPoint(*DEFAULT_ORIGIN)
 M = mavutil.mavlink
 WANT = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "SYSTEM_TIME")
