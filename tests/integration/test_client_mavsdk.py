@@ -70,11 +70,14 @@ async def test_mavsdk_flies_both_personalities(sitl_process, autopilot):
 
         # body leg: 4 m/s forward while yawing at 30 deg/s -> heading sweeps to the east
         h0 = (await tel.heading()).heading_deg
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
         await off.set_velocity_body(VelocityBodyYawspeed(4.0, 0.0, 0.0, 30.0))
         await asyncio.sleep(3.0)
         h1 = (await tel.heading()).heading_deg
+        span = loop.time() - t0  # ~3 s; more where a loaded machine oversleeps (a real-time SITL)
         turned = (h1 - h0) % 360.0
-        assert 60.0 < turned < 120.0, f"heading {h0} -> {h1}"
+        assert 20.0 * span < turned < 40.0 * span, f"heading {h0} -> {h1} in {span:.1f} s"
         vel = await tel.velocity_ned()
         assert math.hypot(vel.north_m_s, vel.east_m_s) == pytest.approx(4.0, abs=0.3)
         await off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))

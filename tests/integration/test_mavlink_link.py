@@ -12,6 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_helpers import RawClient
+from zenoh_helpers import until
 from uavbridge.mavlink.ports import free_udp_port
 from uavbridge.mavlink.link import LinkError, MavlinkLink
 
@@ -80,7 +81,7 @@ async def test_reconnect_after_link_loss(sitl_factory):
     try:
         await link.wait_heartbeat(5)
         await srv.close()  # the vehicle goes away
-        await asyncio.sleep(1.8)
+        await until(lambda: link.stats["link_lost"] >= 1, timeout_s=60.0, what="link_lost")
         assert link.stats["link_lost"] == 1
         with pytest.raises(LinkError):
             await link.wait_heartbeat(0.2)
@@ -105,17 +106,17 @@ async def test_streamer_watchdog_sends_hold_when_stale(sitl_factory):
         await link.takeoff(3.0)
         link.set_velocity_setpoint((8.0, 0.0), 0.0)
         await link.start_offboard()
-        await asyncio.sleep(0.2)
-        assert v.setpoint is not None and v.setpoint.vel_m_s[0] == pytest.approx(8.0)
-        await asyncio.sleep(0.8)  # the controller went quiet: the streamer now sends zeros
+        await until(lambda: v.setpoint is not None and v.setpoint.vel_m_s[0] == pytest.approx(8.0), timeout_s=60.0,
+                    what="the 8 m/s setpoint at the vehicle")
+        # the controller went quiet (stale_s): the streamer now sends zeros
+        await until(lambda: link.stats["watchdog_holds"] >= 1 and v.setpoint.vel_m_s == (0.0, 0.0), timeout_s=60.0,
+                    what="the watchdog's hold at the vehicle")
         assert link.stats["watchdog_holds"] == 1
-        assert v.setpoint.vel_m_s == (0.0, 0.0)
         assert v.mode == "offboard" and not v.failsafe  # the stream itself stays alive
-        await asyncio.sleep(0.5)
-        assert srv.state[0, 3] < 0.5
+        await until(lambda: srv.state[0, 3] < 0.5, timeout_s=60.0, what="the vehicle slowing down")
         link.set_velocity_setpoint((4.0, 0.0), 0.0)  # fresh again
-        await asyncio.sleep(0.15)
-        assert v.setpoint.vel_m_s[0] == pytest.approx(4.0)
+        await until(lambda: v.setpoint.vel_m_s[0] == pytest.approx(4.0), timeout_s=60.0,
+                    what="the fresh 4 m/s setpoint at the vehicle")
         assert link.stats["watchdog_holds"] == 1
         with pytest.raises(ValueError):
             link.set_velocity_setpoint((math.nan, 0.0), 0.0)

@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_sitl.config import DEFAULT_RATES_HZ
 from sitl_helpers import RawClient, open_scenario, wall_scenario
+from zenoh_helpers import until
 from uavbridge.config import DEFAULT, UINT16_MAX
 from uavbridge.mavlink import protocol as P
 from uavbridge.models.sensor import scan_cm
@@ -70,9 +71,11 @@ async def test_heartbeat_keeps_1hz_while_lockstep_physics_stalls(sitl_factory):
         step0 = srv.step_index
         t0 = asyncio.get_running_loop().time()
         await asyncio.sleep(3.5)  # no stamped setpoint comes: the world must not step
+        # the span actually waited (a loaded machine oversleeps): the rule of the rates below
+        span = asyncio.get_running_loop().time() - t0
         assert srv.step_index == step0, "lockstep advanced without the active vehicle's setpoint"
         hbs = cl.of_type("HEARTBEAT", since=t0)
-        assert 3 <= len(hbs) <= 5, f"{len(hbs)} heartbeats in 3.5 s"
+        assert span * 0.6 <= len(hbs) <= span * 1.3 + 1, f"{len(hbs)} heartbeats in {span:.1f} s"
         assert hbs[-1].custom_mode == P.PX4_MODES["offboard"]
         assert hbs[-1].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hbs[-1].base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         assert hbs[-1].system_status == M.MAV_STATE_ACTIVE and hbs[-1].type == M.MAV_TYPE_QUADROTOR
@@ -100,7 +103,7 @@ async def test_default_stream_rates(sitl_factory):
             else:
                 assert n >= 1, name
         hb = len(cl.of_type("HEARTBEAT", since=t0))
-        assert 3 <= hb <= 5
+        assert span * 0.6 <= hb <= span * 1.3 + 1, f"{hb} heartbeats in {span:.1f} s"
     finally:
         cl.close()
 
@@ -359,13 +362,14 @@ async def test_setpoint_loss_failsafe(sitl_factory, autopilot, timeout_s, mode_a
         await _stream(cl, 1.0, 8.0, 0.0)
         last_sp = v.last_setpoint_s
         assert srv.state[0, 3] > 5.0
-        await asyncio.sleep(timeout_s / 4.0 + 1.5)
-        assert change, "no failsafe"
+        # the failsafe is timed on the vehicle clock: wait for it (and for the stop), whatever
+        # the wall time a loaded machine needs
+        await until(lambda: bool(change), timeout_s=120.0, what="the failsafe")
         assert change[0] - last_sp == pytest.approx(timeout_s + 0.1, abs=0.15)
         assert v.mode == mode_after
-        txt = await cl.wait("STATUSTEXT", lambda m: "Failsafe" in m.text, 2, since=0)
+        txt = await cl.wait("STATUSTEXT", lambda m: "Failsafe" in m.text, 30, since=0)
         assert txt.severity == M.MAV_SEVERITY_WARNING
-        assert srv.state[0, 3] < 0.5  # it stopped
+        await until(lambda: srv.state[0, 3] < 0.5, timeout_s=120.0, what="the vehicle stopping")  # it stopped
     finally:
         cl.close()
 
@@ -437,8 +441,8 @@ async def test_swarm_ports_and_gcs_link(sitl_factory):
     try:
         for i, cl in enumerate(clients, start=1):
             assert {m.get_srcSystem() for m in cl.of_type("HEARTBEAT")} == {i}
-        await asyncio.sleep(1.2)
-        assert {m.get_srcSystem() for m in gcs.of_type("HEARTBEAT")} == set(range(1, n + 1))
+        await until(lambda: {m.get_srcSystem() for m in gcs.of_type("HEARTBEAT")} == set(range(1, n + 1)),
+                    timeout_s=60.0, what="every vehicle's HEARTBEAT on the GCS link")
         # the GCS can command a vehicle through its GCS link
         gcs.peer = ("127.0.0.1", srv.links[1][1].local_port)
         assert await gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=2) == M.MAV_RESULT_ACCEPTED
