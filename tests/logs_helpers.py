@@ -49,6 +49,22 @@ def fly_process(out: Path, *flags: str):
             os.killpg(p.pid, signal.SIGKILL)  # the SITL / agents of a killed fly process
 
 
+def interrupt(p: subprocess.Popen, times: int) -> str:
+    """SIGTERM a `fly_process` ``times`` times, each after the one before was handled (its
+    warning is on stderr: two signals sent at once may reach the handler as one); returns
+    the stderr read meanwhile (prepend it to what ``communicate`` reads after)."""
+    seen: list[str] = []
+    for k in range(times):
+        p.send_signal(signal.SIGTERM)
+        if k == times - 1:
+            break
+        while "interrupted: landing the swarm" not in (line := p.stderr.readline()):
+            assert line, f"fly exited before it handled the SIGTERM: {''.join(seen)[-2000:]}"
+            seen.append(line)
+        seen.append(line)
+    return "".join(seen)
+
+
 def step_rows(path: Path) -> int:
     try:
         return sum(1 for ln in path.read_bytes().splitlines() if b'"type":"step"' in ln)

@@ -8,7 +8,7 @@ import signal
 import time
 
 import pytest
-from logs_helpers import fly_process, jsonl_complete, mavlogdump, tlog_records, vehicle_messages, wait_for_steps
+from logs_helpers import fly_process, interrupt, jsonl_complete, mavlogdump, tlog_records, vehicle_messages, wait_for_steps
 
 N = 6
 REALTIME = ["--scenario", "open", "--controller", "apf-escape", "--speed", "8"]
@@ -59,11 +59,9 @@ def test_second_sigterm_aborts_and_still_writes_the_summary(tmp_path):
     out = tmp_path / "log"
     with fly_process(out, *REALTIME) as p:
         wait_for_steps(p, out / "agent_1.jsonl", 20)
-        p.send_signal(signal.SIGTERM)
-        time.sleep(0.3)
-        p.send_signal(signal.SIGTERM)
+        err = interrupt(p, 2)
         t0 = time.monotonic()
-        _o, err = p.communicate(timeout=60)
+        err += p.communicate(timeout=60)[1]
         quit_s = time.monotonic() - t0
     assert p.returncode == 130, err[-2000:]
     assert "Traceback" not in err
@@ -95,10 +93,8 @@ def test_interrupted_agent_processes_lose_nothing(tmp_path, signals, code):
     out = tmp_path / "log"
     with fly_process(out, *REALTIME, "--processes") as p:
         wait_for_steps(p, out / "agent_1.jsonl", 20)
-        for _ in range(signals):
-            p.send_signal(signal.SIGTERM)
-            time.sleep(0.3)
-        _o, err = p.communicate(timeout=600)
+        err = interrupt(p, signals)
+        err += p.communicate(timeout=600)[1]
     assert p.returncode == code, err[-2000:]
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
