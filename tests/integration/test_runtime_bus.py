@@ -125,7 +125,17 @@ async def test_keep_latest_per_key(bus):
             for uid, pub in pubs.items():
                 pub.put(sample(uid, k))
         assert all_in.wait(10.0), last_seen  # blocks the loop on purpose
-        time.sleep(0.2)  # the bus's own callback runs after ours for the last sample
+        # the bus's own callback may run after ours for the last sample: wait (the loop still
+        # blocked) until the bus holds the newest sample of each key
+        def bus_holds_the_newest() -> bool:
+            with bus._lock:
+                held = [decode(raw) for raw, _t in bus._pending.values()]
+            return all(any(h.sender_id == uid and h.seq == 200 for h in held) for uid in got)
+
+        deadline = time.monotonic() + 30.0
+        while not bus_holds_the_newest():
+            assert time.monotonic() < deadline, "the bus never held the burst's last samples"
+            time.sleep(0.01)
         await until(lambda: all(got[uid] for uid in got))
         await asyncio.sleep(0.3)  # anything more would be a queued backlog arriving
     finally:

@@ -164,7 +164,8 @@ async def test_restarted_agent_rejoins_an_airborne_vehicle():
         link.feed(k)
         await asyncio.sleep(0.01)  # (its clock first: samples from its future are implausible)
         hear_all(a, k)
-    await asyncio.sleep(0.1)
+    while len(a.log.stamp_ms) < 4:  # the steps fed are flown (however slow the machine)
+        await asyncio.sleep(0.005)
     assert "arm" not in link.calls and "takeoff" not in link.calls
     assert ["rejoined", ""] in [e[1:] for e in a.events]
     # joins at once (no wait for a common first step: the others fly already)
@@ -226,7 +227,9 @@ async def test_silent_link_is_reported_on_the_wall_clock():
     a, link, bus = follower(1, link_silent_s=0.1)
     await fly_steps(a, link, [0, 100])
     watchdog = asyncio.create_task(a._link_watchdog())
-    await asyncio.sleep(0.6)
+    while "link_silent" not in [e[1] for e in a.events]:  # reported (however slow the machine) ...
+        await asyncio.sleep(0.005)
+    await asyncio.sleep(0.5)  # ... and not again over five more periods of silence
     watchdog.cancel()
     assert [e[1] for e in a.events].count("link_silent") == 1
     await fly_steps(a, link, [200])  # telemetry again, no vehicle-clock gap: still "back"
