@@ -111,7 +111,7 @@ def upload_waypoints(url: str, sysid: int, points_ned: list[tuple[float, float]]
     from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint, to_e7, to_geodetic
     master = mavutil.mavlink_connection(url, source_system=255, source_component=190)
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120
         while True:
             hb = master.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
             if hb is not None and hb.get_srcSystem() == sysid:

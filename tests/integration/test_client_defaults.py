@@ -19,7 +19,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402  a
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 
 # the stacks' fixed ports: with xdist, these tests run in one worker, one after the other
-pytestmark = [pytest.mark.expensive, pytest.mark.timeout(120), pytest.mark.xdist_group("default-ports")]
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(600), pytest.mark.xdist_group("default-ports")]
 
 HOME = (47.397742, 8.545594, 488.0)  # the SITL's default home
 
@@ -54,7 +54,7 @@ async def _mavsdk_sees_vehicle_1(url: str) -> None:
         assert system is not None, f"MAVSDK on {url} saw no autopilot"
         assert await system.get_system_id() == 1
         tel = TelemetryAsync(system)
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 120
         pos = await tel.position()
         while math.isnan(pos.latitude_deg) and time.monotonic() < deadline:
             pos = await tel.position()

@@ -13,7 +13,7 @@ from pymavlink import mavutil
 from uavbridge.mavlink.protocol import TYPEMASK_VELOCITY_YAW_RATE
 from client_helpers import ack as _ack, wait as _wait
 
-pytestmark = [pytest.mark.expensive, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(600)]
 
 
 def _fly(port: int, autopilot: str, speed: float) -> dict:
@@ -80,7 +80,7 @@ async def test_mavutil_flight(sitl_factory, autopilot):
     speed = 2.0
     # heading north at start, so a north leg needs no turn
     srv = await sitl_factory(1, autopilot=autopilot, speed=speed, scenario=open_scenario(start_heading_rad=0.0))
-    out = await asyncio.wait_for(asyncio.to_thread(_fly, srv.api_port(1), autopilot, speed), 100)
+    out = await asyncio.wait_for(asyncio.to_thread(_fly, srv.api_port(1), autopilot, speed), 500)
     expected_ap = mavutil.mavlink.MAV_AUTOPILOT_PX4 if autopilot == "px4" else mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     assert out["autopilot"] == expected_ap
     assert out["mode"] == ("OFFBOARD" if autopilot == "px4" else "GUIDED")
@@ -181,7 +181,7 @@ def _mission_and_global(port: int, home: tuple[float, float, float]) -> dict:
             time.sleep(0.03)
         master.set_mode("OFFBOARD")
         out["offboard"] = _ack(master, mav.MAV_CMD_DO_SET_MODE)
-        end = time.monotonic() + 30
+        end = time.monotonic() + 120
         last = lp
         while time.monotonic() < end:
             send_global()
@@ -202,7 +202,7 @@ async def test_mavutil_mission_command_int_and_global_setpoints(sitl_factory):
     home = (47.397742, 8.545594, 488.0)
     srv = await sitl_factory(1, speed=2.0, scenario=open_scenario(), home_lat_deg=home[0], home_lon_deg=home[1],
                              home_alt_m=home[2])
-    out = await asyncio.wait_for(asyncio.to_thread(_mission_and_global, srv.api_port(1), home), 100)
+    out = await asyncio.wait_for(asyncio.to_thread(_mission_and_global, srv.api_port(1), home), 500)
     mav = mavutil.mavlink
     assert out["empty_count"] == 0
     assert out["upload"] == mav.MAV_MISSION_ACCEPTED

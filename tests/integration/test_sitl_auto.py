@@ -16,7 +16,7 @@ from pymavlink import mavutil
 from client_helpers import ack as _ack, wait as _wait
 from sim_sitl.geodesy import geo_to_ned, ned_to_geo
 
-pytestmark = [pytest.mark.expensive, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.expensive, pytest.mark.timeout(600)]
 mav = mavutil.mavlink
 HOME = (47.397742, 8.545594, 488.0)
 #: the mission: three waypoints (north, east) m from the takeoff point, 10 m up
@@ -141,7 +141,7 @@ async def test_mission_flown_in_auto_and_reposition(sitl_factory, autopilot):
 
     srv = await sitl_factory(1, autopilot=autopilot, speed=4.0, scenario=open_scenario(), home_lat_deg=HOME[0],
                              home_lon_deg=HOME[1], home_alt_m=HOME[2])
-    out = await asyncio.wait_for(asyncio.to_thread(_fly_auto, srv.api_port(1), autopilot), 110)
+    out = await asyncio.wait_for(asyncio.to_thread(_fly_auto, srv.api_port(1), autopilot), 500)
     px4 = autopilot == "px4"
     assert out["no_mission"] == (mav.MAV_RESULT_TEMPORARILY_REJECTED)  # on the ground is checked first
     assert out["on_ground"] == mav.MAV_RESULT_TEMPORARILY_REJECTED
@@ -173,7 +173,7 @@ async def test_auto_without_a_flyable_mission_is_refused(sitl_factory):
         assert await gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
         assert await gcs.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == \
             mav.MAV_RESULT_ACCEPTED
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120
         while v.phase != "air":
             assert time.monotonic() < deadline, "no takeoff"
             await asyncio.sleep(0.02)

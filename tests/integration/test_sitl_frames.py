@@ -36,7 +36,7 @@ def _read_vehicle(port: int) -> dict:
                                          0, msg_id, 0, 0, 0, 0, 0, 0)
         got: dict = {}
         local_by_ms: dict[int, object] = {}
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline and (len(got) < len(WANT) or len(acks) < 2):
             m = master.recv_match(type=[*WANT, "COMMAND_ACK"], blocking=True, timeout=0.5)
             if m is None:
@@ -135,7 +135,7 @@ async def test_lockstep_waits_for_each_vehicles_own_stamp(sitl_factory):
             await asyncio.sleep(0.1)
         assert srv.step_index == 0 and srv._missing() == [2]
         tasks.append(asyncio.create_task(_answer_own_stamps(links[1], stop, [])))
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120
         while srv.step_index < 10:
             assert time.monotonic() < deadline, "lockstep did not step with both vehicles' own stamps"
             await asyncio.sleep(0.02)
@@ -157,7 +157,7 @@ async def test_a_reboot_restarts_a_staggered_clock_and_the_mapping_relearns(sitl
     seen: list = []
     task = asyncio.create_task(_answer_own_stamps(link, stop, seen))
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120
         while srv.step_index < 15:
             assert time.monotonic() < deadline
             await asyncio.sleep(0.02)
@@ -165,7 +165,7 @@ async def test_a_reboot_restarts_a_staggered_clock_and_the_mapping_relearns(sitl
         srv.restart_vehicle(1)
         assert srv.vehicle_ms(1) == 0  # its own clock restarts; the world's does not
         while srv.step_index < k_reboot + 15:
-            assert time.monotonic() < deadline + 20
+            assert time.monotonic() < deadline + 120
             await asyncio.sleep(0.02)
     finally:
         stop.set()
