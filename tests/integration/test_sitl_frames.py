@@ -30,20 +30,23 @@ def _read_vehicle(port: int) -> dict:
     master = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
     try:
         assert master.wait_heartbeat(timeout=10) is not None
-        acks = {}
+        acks, n_acks = {}, 0
         for msg_id in (M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, M.MAVLINK_MSG_ID_HOME_POSITION):
             master.mav.command_long_send(master.target_system, master.target_component, M.MAV_CMD_REQUEST_MESSAGE,
                                          0, msg_id, 0, 0, 0, 0, 0, 0)
         got: dict = {}
         local_by_ms: dict[int, object] = {}
+        # until every WANT message and both requests' acks came (``acks`` is keyed by the
+        # command: both acks are of MAV_CMD_REQUEST_MESSAGE, so count them); a hang bound
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (len(got) < len(WANT) or len(acks) < 2):
+        while time.monotonic() < deadline and (len(got) < len(WANT) or n_acks < 2):
             m = master.recv_match(type=[*WANT, "COMMAND_ACK"], blocking=True, timeout=0.5)
             if m is None:
                 continue
             t = m.get_type()
             if t == "COMMAND_ACK":
                 acks[m.command] = m.result
+                n_acks += 1
             elif t == "LOCAL_POSITION_NED":
                 local_by_ms[m.time_boot_ms] = m
             elif t == "GLOBAL_POSITION_INT":
