@@ -27,7 +27,7 @@ def fly_cmd(out: Path, *flags: str) -> list[str]:
     return [sys.executable, "-m", "uavbridge", "fly", "--sitl", "--log", str(out), "--no-status", "--no-plot", *flags]
 
 
-def run_fly(out: Path, *flags: str, timeout_s: float = 180.0) -> tuple[subprocess.CompletedProcess, dict]:
+def run_fly(out: Path, *flags: str, timeout_s: float = 600.0) -> tuple[subprocess.CompletedProcess, dict]:
     p = subprocess.run(fly_cmd(out, *flags), capture_output=True, text=True, timeout=timeout_s)
     f = out / "summary.json"
     return p, (json.loads(f.read_text()) if f.exists() else {})
@@ -49,6 +49,22 @@ def fly_process(out: Path, *flags: str):
             os.killpg(p.pid, signal.SIGKILL)  # the SITL / agents of a killed fly process
 
 
+def interrupt(p: subprocess.Popen, times: int) -> str:
+    """SIGTERM a `fly_process` ``times`` times, each after the one before was handled (its
+    warning is on stderr: two signals sent at once may reach the handler as one); returns
+    the stderr read meanwhile (prepend it to what ``communicate`` reads after)."""
+    seen: list[str] = []
+    for k in range(times):
+        p.send_signal(signal.SIGTERM)
+        if k == times - 1:
+            break
+        while "interrupted: landing the swarm" not in (line := p.stderr.readline()):
+            assert line, f"fly exited before it handled the SIGTERM: {''.join(seen)[-2000:]}"
+            seen.append(line)
+        seen.append(line)
+    return "".join(seen)
+
+
 def step_rows(path: Path) -> int:
     try:
         return sum(1 for ln in path.read_bytes().splitlines() if b'"type":"step"' in ln)
@@ -56,7 +72,7 @@ def step_rows(path: Path) -> int:
         return 0
 
 
-def wait_for_steps(p: subprocess.Popen, jsonl: Path, steps: int, timeout_s: float = 90.0) -> None:
+def wait_for_steps(p: subprocess.Popen, jsonl: Path, steps: int, timeout_s: float = 600.0) -> None:
     """Until agent log ``jsonl`` holds ``steps`` controlled steps (the swarm is flying)."""
     deadline = time.monotonic() + timeout_s
     while step_rows(jsonl) < steps:

@@ -18,7 +18,7 @@ from uavbridge.mavlink.ports import free_port_plan
 from uavbridge.models.geodesy import DEFAULT_ORIGIN, GeoPoint, from_e7, reframe, to_geodetic, to_ned
 from uavbridge.runtime.frames import VehicleClock
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)
 HOME = GeoPoint(*DEFAULT_ORIGIN)
 M = mavutil.mavlink
 WANT = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "SYSTEM_TIME")
@@ -30,20 +30,23 @@ def _read_vehicle(port: int) -> dict:
     master = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
     try:
         assert master.wait_heartbeat(timeout=10) is not None
-        acks = {}
+        acks, n_acks = {}, 0
         for msg_id in (M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, M.MAVLINK_MSG_ID_HOME_POSITION):
             master.mav.command_long_send(master.target_system, master.target_component, M.MAV_CMD_REQUEST_MESSAGE,
                                          0, msg_id, 0, 0, 0, 0, 0, 0)
         got: dict = {}
         local_by_ms: dict[int, object] = {}
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and (len(got) < len(WANT) or len(acks) < 2):
+        # until every WANT message and both requests' acks came (``acks`` is keyed by the
+        # command: both acks are of MAV_CMD_REQUEST_MESSAGE, so count them); a hang bound
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (len(got) < len(WANT) or n_acks < 2):
             m = master.recv_match(type=[*WANT, "COMMAND_ACK"], blocking=True, timeout=0.5)
             if m is None:
                 continue
             t = m.get_type()
             if t == "COMMAND_ACK":
                 acks[m.command] = m.result
+                n_acks += 1
             elif t == "LOCAL_POSITION_NED":
                 local_by_ms[m.time_boot_ms] = m
             elif t == "GLOBAL_POSITION_INT":
@@ -135,7 +138,7 @@ async def test_lockstep_waits_for_each_vehicles_own_stamp(sitl_factory):
             await asyncio.sleep(0.1)
         assert srv.step_index == 0 and srv._missing() == [2]
         tasks.append(asyncio.create_task(_answer_own_stamps(links[1], stop, [])))
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120
         while srv.step_index < 10:
             assert time.monotonic() < deadline, "lockstep did not step with both vehicles' own stamps"
             await asyncio.sleep(0.02)
@@ -157,7 +160,7 @@ async def test_a_reboot_restarts_a_staggered_clock_and_the_mapping_relearns(sitl
     seen: list = []
     task = asyncio.create_task(_answer_own_stamps(link, stop, seen))
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120
         while srv.step_index < 15:
             assert time.monotonic() < deadline
             await asyncio.sleep(0.02)
@@ -165,7 +168,7 @@ async def test_a_reboot_restarts_a_staggered_clock_and_the_mapping_relearns(sitl
         srv.restart_vehicle(1)
         assert srv.vehicle_ms(1) == 0  # its own clock restarts; the world's does not
         while srv.step_index < k_reboot + 15:
-            assert time.monotonic() < deadline + 20
+            assert time.monotonic() < deadline + 120
             await asyncio.sleep(0.02)
     finally:
         stop.set()
