@@ -214,7 +214,7 @@ def run_episodes(
             cmd[:, lead] = np.where(settling[:, None], hold, cmd[:, lead])
         if formation:
             lp_heard = hpos[:, lead:lead + 1]
-            lead_in = S.trail_view(scan, np.broadcast_to(lp_heard, hpos.shape), lp_heard + off - off[:, lead:lead + 1],
+            lead_in = S.trail_view(scan, np.broadcast_to(lp_heard, hpos.shape), off, off[:, lead:lead + 1],
                                    np.broadcast_to(fmask, (b, v)), cfg.sensor) if cc.trail else None
             cmd_f = S.follower_command(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,

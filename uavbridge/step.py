@@ -219,15 +219,16 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
                          accel_m_s2=accel, obs_closing_m_s=h_closing)
 
 
-def trail_view(scan_cm: np.ndarray, leader_m: np.ndarray, slot_m: np.ndarray, seen: np.ndarray,
-               sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def trail_view(scan_cm: np.ndarray, leader_m: np.ndarray, off_self_m: np.ndarray, off_leader_m: np.ndarray,
+               seen: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What a follower's :class:`uavbridge.models.trail.LeaderTrail` reads (``lead`` of
-    :func:`follower_command`): where it hears the leader and where its slot is then
-    (..., 2; NaN rows where ``seen`` (...,) is False are zeroed), heard, and its scan
-    (..., 72) cm as one point per sector (:func:`uavbridge.models.sensor.sector_points`)."""
+    :func:`follower_command`): where it hears the leader (..., 2) and its slot then, the
+    leader's position + δ_i0 − δ_leader (offsets (..., 2); rows where ``seen`` (...,) is
+    False are zeroed), heard, and its scan (..., 72) cm as one point per sector
+    (:func:`uavbridge.models.sensor.sector_points`)."""
     seen = np.asarray(seen, bool)
+    slot_m = np.where(seen[..., None], leader_m + off_self_m - off_leader_m, 0.0)
     leader_m = np.where(seen[..., None], leader_m, 0.0)
-    slot_m = np.where(seen[..., None], slot_m, 0.0)
     pts, pts_mask = sector_points(scan_cm, sensor)
     return leader_m, slot_m, seen, pts, pts_mask
 

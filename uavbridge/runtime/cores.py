@@ -341,8 +341,8 @@ def _decide_group(cores: list[FollowerCore], inputs: list[FollowerInput], others
         lid = cc.leader_id
         seen = np.array([lid in x.heard for x in inputs])
         p_l = np.array([x.heard[lid][0] if lid in x.heard else (0.0, 0.0) for x in inputs], float)
-        slot = p_l + topo.offsets_m[[core.row for core in cores]] - topo.offsets_m[lid - 1]
-        lead = S.trail_view(dist, p_l, slot, seen, cfg.sensor)
+        lead = S.trail_view(dist, p_l, topo.offsets_m[[core.row for core in cores]], topo.offsets_m[lid - 1], seen,
+                            cfg.sensor)
     cmd = S.follower_command(st, p_j, v_j, off_j, w, off_self, rel, mask, p_o, v_o, o_mask, cc, cfg.kin, cfg.safety,
                              closing, S.filter_hazards(dist, rel, mask, cfg, closing),
                              S.own_acceleration(accel, st, cfg), escape, trail, lead,
