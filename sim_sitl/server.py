@@ -859,32 +859,32 @@ class SitlServer:
     def _send_stream(self, link: VehicleLink, i: int, name: str) -> None:
         v = self.vehicles[i]
         mav = link.mav
+        send, M = P.send_frame, mavlink2  # the step's streams: pymavlink's frames, without its message objects
         x, y, hdg, vn, ve, yaw, rate = self._step_values()[i]
         ms = self.vehicle_ms(v.sysid) & 0xFFFFFFFF
         if name == "SYSTEM_TIME":
-            mav.system_time_send(self.frames.unix_us(self.time_boot_ms), ms)
+            send(mav, M.MAVLink_system_time_message, self.frames.unix_us(self.time_boot_ms), ms)
         elif name == "GPS_GLOBAL_ORIGIN":
             lat, lon, alt = self.frames.origin_int(i)
-            mav.gps_global_origin_send(lat, lon, alt, (ms * 1000) & 0xFFFFFFFFFFFFFFFF)
+            send(mav, M.MAVLink_gps_global_origin_message, lat, lon, alt, (ms * 1000) & 0xFFFFFFFFFFFFFFFF)
         elif name == "OBSTACLE_DISTANCE":
             sensor = self.cfg.model.sensor
-            mav.obstacle_distance_send(ms * 1000, mavlink2.MAV_DISTANCE_SENSOR_LASER, self._scan_lists[i], 0,
-                                       sensor.min_distance_cm, sensor.max_distance_cm, float(sensor.increment_deg),
-                                       0.0, mavlink2.MAV_FRAME_LOCAL_NED)
+            send(mav, M.MAVLink_obstacle_distance_message, ms * 1000, mavlink2.MAV_DISTANCE_SENSOR_LASER,
+                 self._scan_lists[i], 0, sensor.min_distance_cm, sensor.max_distance_cm, float(sensor.increment_deg),
+                 0.0, mavlink2.MAV_FRAME_LOCAL_NED)
         elif name == "ATTITUDE":
-            mav.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, rate)
+            send(mav, M.MAVLink_attitude_message, ms, 0.0, 0.0, yaw, 0.0, 0.0, rate)
         elif name == "LOCAL_POSITION_NED":
-            mav.local_position_ned_send(ms, x, y, v.down_m, vn, ve, v.vz_flown_m_s)
+            send(mav, M.MAVLink_local_position_ned_message, ms, x, y, v.down_m, vn, ve, v.vz_flown_m_s)
         elif name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo(i)
-            mav.global_position_int_send(ms, lat, lon, alt, rel, int(round(vn * 100)), int(round(ve * 100)),
-                                         int(round(v.vz_flown_m_s * 100)),
-                                         int(round(math.degrees(hdg) * 100)) % 36000)
+            send(mav, M.MAVLink_global_position_int_message, ms, lat, lon, alt, rel, int(round(vn * 100)),
+                 int(round(ve * 100)), int(round(v.vz_flown_m_s * 100)), int(round(math.degrees(hdg) * 100)) % 36000)
         elif name == "POSITION_TARGET_LOCAL_NED":
             vv, wr, vz = v.flown(self._pose(i))
             mask = P.TYPEMASK_VELOCITY_YAW_RATE if wr is not None else P.TYPEMASK_VELOCITY
-            mav.position_target_local_ned_send(ms, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0, 0.0, float(vv[0]),
-                                               float(vv[1]), float(vz or 0.0), 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))
+            send(mav, M.MAVLink_position_target_local_ned_message, ms, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0,
+                 0.0, float(vv[0]), float(vv[1]), float(vz or 0.0), 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))
         elif name == "SYS_STATUS":
             health = SENSORS | (PREARM if v.prearm_ok() or v.armed else 0) | (0 if v.fence.breached else GEOFENCE)
             mav.sys_status_send(SENSORS | PREARM | GEOFENCE, SENSORS | PREARM | GEOFENCE, health, 100, 16200, 500, 90,

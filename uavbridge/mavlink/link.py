@@ -560,9 +560,10 @@ class MavlinkLink:
     def _send_setpoint(self, vn: float, ve: float, yaw_rate: float, stamp_ms: int) -> None:
         if self.target_system is None:
             return
-        self._mav.set_position_target_local_ned_send(
-            stamp_ms & 0xFFFFFFFF, self.target_system, self.target_component, mavlink2.MAV_FRAME_LOCAL_NED,
-            P.TYPEMASK_VELOCITY_YAW_RATE, 0.0, 0.0, 0.0, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate)
+        P.send_frame(  # = set_position_target_local_ned_send, without its message object
+            self._mav, mavlink2.MAVLink_set_position_target_local_ned_message, stamp_ms & 0xFFFFFFFF,
+            self.target_system, self.target_component, mavlink2.MAV_FRAME_LOCAL_NED, P.TYPEMASK_VELOCITY_YAW_RATE,
+            0.0, 0.0, 0.0, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate)
         self._stats["setpoints_sent"] += 1
 
     def set_velocity_setpoint(self, vel_ned_m_s: tuple[float, float], yaw_rate_rad_s: float,

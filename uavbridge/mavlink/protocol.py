@@ -338,6 +338,107 @@ def split_clean_frames(data: bytes) -> list[bytes] | None:
     return out
 
 
+class _FramePlan:
+    """What :func:`send_frame` and :func:`decode_frame` need of one message class, computed
+    once from the class pymavlink generated (its wire order, array lengths, CRC extra)."""
+
+    __slots__ = ("cls", "msgid", "unpacker", "csize", "extra", "wire", "arrays", "fields", "plain")
+
+    def __init__(self, cls) -> None:
+        self.cls = cls
+        self.msgid = cls.id
+        self.unpacker = cls.unpacker
+        self.csize = cls.unpacker.size
+        self.extra = bytes((cls.crc_extra,))
+        orders, lengths = cls.orders, cls.lengths
+        xml_of_wire = sorted(range(len(orders)), key=lambda i: orders[i])  # wire slot -> argument index
+        # packing (as the class's pack()): a numeric array is one argument, len items on the wire; a char array one item
+        self.wire = tuple((i, lengths[orders[i]] if lengths[orders[i]] > 1 and cls.fieldtypes[i] != "char" else 0)
+                          for i in xml_of_wire)
+        self.arrays = any(n for _i, n in self.wire)
+        # unpacking (as MAVLink.decode): per argument, its first item and item count
+        self.fields = tuple((sum(lengths[:orders[i]]), lengths[orders[i]]) for i in range(len(orders)))
+        self.plain = sum(lengths) == len(lengths)
+
+
+_PLANS: dict[type, _FramePlan] = {}
+_PLANS_BY_ID: dict[int, _FramePlan] = {}
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC16 = struct.Struct("<H")
+
+
+def _plan(cls) -> _FramePlan:
+    plan = _PLANS.get(cls)
+    if plan is None:
+        plan = _PLANS[cls] = _PLANS_BY_ID[cls.id] = _FramePlan(cls)
+    return plan
+
+
+def send_frame(mav: mavlink2.MAVLink, cls, *fields) -> None:
+    """``mav.send(cls(*fields))`` (the generated ``<message>_send(*fields)``: the fields in
+    the message definition's order) without building the message object: the same frame
+    bytes, sequence number and counters for an unsigned MAVLink 2 codec (payload packed
+    in wire order with the class's struct, trailing zeros cut, CRC with its CRC extra).
+    A signing codec, one with a send callback, no fast CRC, or not every field given:
+    pymavlink's own send."""
+    plan = _PLANS.get(cls) or _plan(cls)
+    if (_mcrf4xx is None or mav.signing.sign_outgoing or mav.send_callback is not None
+            or len(fields) != len(plan.wire)):  # (the class fills in default extension fields, or says what is missing)
+        mav.send(cls(*fields))
+        return
+    if plan.arrays:
+        wire = []
+        for i, n in plan.wire:
+            if n:
+                wire.extend(fields[i][:n])
+            else:
+                wire.append(fields[i])
+    else:
+        wire = [fields[i] for i, _n in plan.wire]
+    payload = plan.unpacker.pack(*wire)
+    payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2: trailing zeros cut, one byte at least
+    msgid = plan.msgid
+    buf = _HEADER_V2.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF,
+                          msgid >> 16) + payload
+    buf += _CRC16.pack(_mcrf4xx(buf[1:] + plan.extra, 0xFFFF))
+    mav.file.write(buf)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(buf)
+
+
+def decode_frame(frame: bytes):
+    """``mav.decode(bytearray(frame))`` of a frame :func:`split_clean_frames` returned (an
+    unsigned MAVLink 2 frame of a known message, CRC checked, payload not longer than the
+    message's): the same message object (fields, header, buffers), without checking
+    again what the split checked."""
+    plan = _PLANS_BY_ID.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
+    if plan is None:
+        plan = _plan(mavlink2.mavlink_map[frame[7] | (frame[8] << 8) | (frame[9] << 16)])
+    msgbuf = bytearray(frame)
+    mbuf = msgbuf[10:-2]
+    if len(mbuf) < plan.csize:
+        mbuf.extend(bytes(plan.csize - len(mbuf)))  # MAVLink 2: the cut trailing zeros
+    t = plan.unpacker.unpack(mbuf)
+    if plan.plain:
+        tlist = [t[tip] for tip, _n in plan.fields]
+    else:
+        tlist = []
+        for tip, n in plan.fields:
+            v = t[tip]
+            tlist.append(v if n == 1 or isinstance(v, bytes) else list(t[tip:tip + n]))
+    for i, v in enumerate(tlist):
+        if isinstance(v, bytes):
+            tlist[i] = v.rstrip(b"\x00")
+    m = plan.cls(*tlist)
+    m._signed = False
+    m._msgbuf = msgbuf
+    m._payload = msgbuf[6:-2]  # sic: what MAVLink.decode keeps
+    m._crc = frame[-2] | (frame[-1] << 8)
+    m._header = mavlink2.MAVLink_header(plan.msgid, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6])
+    return m
+
+
 def _decode_clean(mav: mavlink2.MAVLink, data: bytes) -> list | None:
     """The messages of a datagram of clean frames (:func:`split_clean_frames`), each
     decoded by the codec as its byte-by-byte parser would (same ``decode`` of the same
@@ -458,4 +559,4 @@ def finite(*values: float) -> bool:
 
 __all__ = [n for n in dir() if n.isupper() or n in (
     "px4_custom_mode", "personality_of", "mode_name", "CallbackWriter", "Codec", "new_codec", "setup_signing",
-    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "parse_datagram_selected", "frame_msgid", "parse_stream", "finite", "integral")]
+    "load_key_file", "signing_key_from_flag", "command_until_ack", "RxCounters", "parse_datagram", "parse_datagram_selected", "frame_msgid", "send_frame", "decode_frame", "parse_stream", "finite", "integral")]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -120,3 +121,76 @@ def test_split_clean_frames_gives_the_decoded_frames_bytes_or_none():
                   data + b"\xfd", b"\x00" * (P.MAX_DATAGRAM_BYTES + 1)):
         assert P.split_clean_frames(dirty) is None
     assert P.split_clean_frames(b"") == []
+
+
+def _fields(m) -> list[str]:
+    """A message's fields, compared as text (NaN equals NaN, -0.0 differs from 0.0)."""
+    return [repr(getattr(m, f)) for f in m.get_fieldnames()]
+
+
+def _random_frames(rng, per_class: int = 3):
+    """Per message class of the dialect, frames of random payloads (random length: cut
+    trailing zeros), packed by pymavlink, as they arrive."""
+    out = []
+    for msgid, cls in sorted(mavlink2.mavlink_map.items()):
+        for _ in range(per_class):
+            size = cls.unpacker.size
+            payload = bytearray(rng.bytes(size))
+            if rng.random() < 0.5:  # a zero tail: cut on the wire, padded again by the decoder
+                cut = int(rng.integers(0, size))
+                payload[cut:] = bytes(size - cut)
+            body = bytes(payload).rstrip(b"\x00") or b"\x00"
+            hdr = bytes((253, len(body), 0, 0, int(rng.integers(256)), int(rng.integers(1, 256)), int(rng.integers(256)),
+                         msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16))
+            crc = mavlink2.x25crc(hdr[1:] + body)
+            crc.accumulate(bytes((cls.crc_extra,)))
+            out.append(hdr + body + bytes((crc.crc & 0xFF, crc.crc >> 8)))
+    return out
+
+
+def test_decode_frame_is_pymavlinks_decode_for_every_message():
+    rng = np.random.default_rng(7)
+    mav = P.new_codec(lambda _b: None, 0, 0)
+    frames = _random_frames(rng)
+    assert len(frames) >= 3 * 200
+    assert P.split_clean_frames(b"".join(frames[:50])) == frames[:50]
+    for f in frames:
+        want = mav.decode(bytearray(f))
+        got = P.decode_frame(f)
+        assert type(got) is type(want)
+        assert _fields(got) == _fields(want), want.get_type()
+        assert got.get_msgbuf() == want.get_msgbuf() and got.get_payload() == want.get_payload()
+        assert got.get_crc() == want.get_crc() and got.get_signed() is want.get_signed() is False
+        assert vars(got.get_header()) == vars(want.get_header())
+
+
+def test_send_frame_sends_pymavlinks_bytes_for_every_message():
+    rng = np.random.default_rng(8)
+    mine, theirs = [], []
+    a = P.new_codec(mine.append, 7, 191)
+    b = P.new_codec(theirs.append, 7, 191)
+    for _ in range(3):  # the sequence numbers wrap
+        for f in _random_frames(rng, per_class=1):
+            m = P.decode_frame(f)
+            # as a sender gives them: a char field as bytes (the message keeps them as _<name>_raw)
+            values = [getattr(m, f"_{name}_raw", getattr(m, name)) for name in m.get_fieldnames()]
+            P.send_frame(a, type(m), *values)
+            b.send(type(m)(*values))
+            assert mine[-1] == theirs[-1], m.get_type()
+    assert (a.seq, a.total_packets_sent, a.total_bytes_sent) == (b.seq, b.total_packets_sent, b.total_bytes_sent)
+    assert a.total_packets_sent > 256
+    # the generated wrapper takes the same arguments
+    P.send_frame(a, mavlink2.MAVLink_local_position_ned_message, 5, 1.5, -2.25, -10.0, 0.5, 0.0, -0.0)
+    b.local_position_ned_send(5, 1.5, -2.25, -10.0, 0.5, 0.0, -0.0)
+    assert mine[-1] == theirs[-1]
+
+
+def test_send_frame_signs_as_pymavlink_does():
+    mine, theirs = [], []
+    a = P.new_codec(mine.append, 3, 1)
+    b = P.new_codec(theirs.append, 3, 1)
+    for mav in (a, b):
+        P.setup_signing(mav, bytes(range(32)), timestamp_10us=1000)
+    P.send_frame(a, mavlink2.MAVLink_attitude_message, 10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.5)
+    b.attitude_send(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.5)
+    assert mine == theirs and len(mine[0]) == 12 + 28 + 13
