@@ -310,12 +310,30 @@ MAX_FRAME_BYTES = 280
 MAX_DATAGRAM_BYTES = 8192
 
 
+#: the last datagram split and its frames: a received datagram is split by the link's
+#: tlog tap and then by its parser (the same bytes object, one after the other)
+_last_split: tuple[bytes | None, list[bytes] | None] = (None, None)
+
+
 def split_clean_frames(data: bytes) -> list[bytes] | None:
     """The frames of a datagram made only of whole, unsigned MAVLink 2 frames of known
     messages with a good CRC (what the bundled SITL and this bridge send), without
     decoding a field; None for anything else (signed, MAVLink 1, garbage, a bad CRC, an
     unknown message, a cut frame, no fast CRC): :func:`parse_datagram` then decodes and
-    counts it. A frame's bytes are what ``m.get_msgbuf()`` of its decoded message gives."""
+    counts it. A frame's bytes are what ``m.get_msgbuf()`` of its decoded message gives.
+    The list is not to be modified: the same ``bytes`` object split again (the next
+    caller of one received datagram) gets the same list."""
+    global _last_split
+    last, frames = _last_split
+    if data is last and type(data) is bytes:
+        return frames
+    frames = _split_clean_frames(data)
+    if type(data) is bytes:
+        _last_split = (data, frames)
+    return frames
+
+
+def _split_clean_frames(data: bytes) -> list[bytes] | None:
     n = len(data)
     if _mcrf4xx is None or n > MAX_DATAGRAM_BYTES:
         return None
@@ -448,7 +466,7 @@ def _decode_clean(mav: mavlink2.MAVLink, data: bytes) -> list | None:
     if frames is None:
         return None
     try:
-        out = [mav.decode(bytearray(f)) for f in frames]
+        out = [decode_frame(f) for f in frames]
     except Exception:  # noqa: BLE001 - the full parse says what it was
         return None
     mav.total_bytes_received += len(data)
@@ -475,7 +493,7 @@ def parse_datagram_selected(mav: mavlink2.MAVLink, data: bytes, counters: RxCoun
     if frames is None:
         return None
     try:
-        out = [(f[5], mav.decode(bytearray(f)) if wanted(f) else None) for f in frames]
+        out = [(f[5], decode_frame(f) if wanted(f) else None) for f in frames]
     except Exception:  # noqa: BLE001 - the full parse says what it was
         return None
     mav.total_bytes_received += len(data)

@@ -5,10 +5,11 @@ timestamp (µs since the epoch) followed by the raw message bytes; pymavlink's
 ``mavlogdump.py vehicle_1.tlog`` reads it. A UDP datagram may carry several MAVLink
 frames (the SITL packs a step's burst), so each datagram is split into its frames first.
 
-Crash safety: every record (one tlog message, one JSON line) is ONE ``os.write`` on a file
-opened with ``O_APPEND``: no user-space buffer to lose, and a process killed with SIGKILL
-leaves only complete records behind (the kernel has the bytes as soon as the call returns;
-a restarted agent appends to the same files).
+Crash safety: every record (one tlog message, one JSON line) is written by ONE ``os.write``
+on a file opened with ``O_APPEND`` (the records of one clean datagram's frames together, in
+one call): no user-space buffer to lose, and a process killed with SIGKILL leaves only
+complete records behind (the kernel has the bytes as soon as the call returns; a restarted
+agent appends to the same files).
 
 * :class:`TlogWriter` — one .tlog; ``write_datagram(raw)`` (the link tap: both directions).
 * :class:`JsonlWriter` — ``agent_<i>.jsonl``: one JSON object per line.
@@ -52,12 +53,12 @@ class _AppendFile:
         self.records = 0
         self.errors = 0
 
-    def _write(self, record: bytes) -> None:
+    def _write(self, record: bytes, records: int = 1) -> None:
         if self._fd is None:
             return
         try:
             os.write(self._fd, record)
-            self.records += 1
+            self.records += records
         except OSError as exc:  # a full disk must not stop a flight
             self.errors += 1
             if self.errors == 1:
@@ -112,12 +113,13 @@ class TlogWriter(_AppendFile):
             self.write_frames(frames)
 
     def write_frames(self, frames: list[bytes]) -> None:
-        """Write the frames of one clean datagram (:func:`~uavbridge.mavlink.protocol.split_clean_frames`)."""
+        """Write the frames of one clean datagram (:func:`~uavbridge.mavlink.protocol.split_clean_frames`),
+        their records (one time stamp) in one ``os.write``."""
         self._rx.rx_datagrams += 1
         self._rx.rx_packets += len(frames)
-        stamp = struct.pack(">Q", _now_us())
-        for f in frames:
-            self._write(stamp + f)
+        if frames:
+            stamp = struct.pack(">Q", _now_us())
+            self._write(stamp + stamp.join(frames), len(frames))
 
 
 def _json_default(x: Any):

@@ -194,3 +194,13 @@ def test_send_frame_signs_as_pymavlink_does():
     P.send_frame(a, mavlink2.MAVLink_attitude_message, 10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.5)
     b.attitude_send(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.5)
     assert mine == theirs and len(mine[0]) == 12 + 28 + 13
+
+
+def test_split_clean_frames_of_the_same_datagram_twice_is_one_split():
+    mav = P.new_codec(lambda _b: None, 1, 1)
+    data = b"".join(bytes(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav)) for _ in range(3))
+    first = P.split_clean_frames(data)
+    assert P.split_clean_frames(data) is first  # the link's tlog tap, then its parser
+    again = P.split_clean_frames(bytes(bytearray(data)))  # equal bytes, another datagram: split again
+    assert again == first and again is not first
+    assert P.split_clean_frames(data[:-1]) is None and P.split_clean_frames(data) == first
