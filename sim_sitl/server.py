@@ -804,6 +804,7 @@ class SitlServer:
                 if self.silences.get(sysid, (0, -1))[1] == k:
                     self._hb_state.pop(sysid, None)  # the outage is over: the state now, first
                 self._heartbeat_if_changed(self.vehicles[i])  # before this step's telemetry
+            values = ms = None  # what every stream of vehicle i needs this step, computed once
             for link in (api, gcs):
                 if link is None or (resend is not None and link.kind != "api"):
                     continue
@@ -815,7 +816,9 @@ class SitlServer:
                     if forced or (every and k % every == 0):
                         if name == "POSITION_TARGET_LOCAL_NED" and not v.under_setpoint_control(self.now_s):
                             continue
-                        self._send_stream(link, i, name)
+                        if ms is None:
+                            values, ms = self._step_values()[i], self.vehicle_ms(v.sysid) & 0xFFFFFFFF
+                        self._send_stream(link, i, name, values, ms)
                 if resend is None:
                     self._flush_text(link, v)
                 link.flush()
@@ -856,12 +859,16 @@ class SitlServer:
             self._values_step = self.step_index
         return self._values
 
-    def _send_stream(self, link: VehicleLink, i: int, name: str) -> None:
+    def _send_stream(self, link: VehicleLink, i: int, name: str, values: tuple | None = None,
+                     ms: int | None = None) -> None:
+        """One stream message of vehicle row i; ``values``, ``ms``: its :meth:`_step_values`
+        row and time_boot_ms of this step, when the caller has them."""
         v = self.vehicles[i]
         mav = link.mav
         send, M = P.send_frame, mavlink2  # the step's streams: pymavlink's frames, without its message objects
-        x, y, hdg, vn, ve, yaw, rate = self._step_values()[i]
-        ms = self.vehicle_ms(v.sysid) & 0xFFFFFFFF
+        x, y, hdg, vn, ve, yaw, rate = self._step_values()[i] if values is None else values
+        if ms is None:
+            ms = self.vehicle_ms(v.sysid) & 0xFFFFFFFF
         if name == "SYSTEM_TIME":
             send(mav, M.MAVLink_system_time_message, self.frames.unix_us(self.time_boot_ms), ms)
         elif name == "GPS_GLOBAL_ORIGIN":
