@@ -480,8 +480,9 @@ def test_link_decodes_only_the_frames_it_reads():
         lk = await MavlinkLink.open("udpout:127.0.0.1:9", target_system=1)
         lk.decoded_ids = ids
         decoded = []
-        dec = lk._mav.decode
+        dec, fast = lk._mav.decode, P.decode_frame  # the codec's decode, and the clean frames' one
         lk._mav.decode = lambda buf: decoded.append(P.frame_msgid(bytes(buf))) or dec(buf)
+        P.decode_frame = lambda f: decoded.append(P.frame_msgid(f)) or fast(f)
         try:
             for d in datagrams:
                 lk._on_datagram(d, ("127.0.0.1", 9))
@@ -489,6 +490,7 @@ def test_link_decodes_only_the_frames_it_reads():
             snap.pop("last_rx_mono")
             return snap, lk.stats, decoded, lk.last_rx_mono
         finally:
+            P.decode_frame = fast
             await lk.close()
 
     some, some_stats, some_decoded, _ = asyncio.run(feed(HANDLED_IDS, [b"".join(frames)]))
