@@ -65,7 +65,7 @@ BREAKDOWN = (("uavbridge.runtime.batching", "DecisionBatcher._run"), ("uavbridge
              ("uavbridge.step", "perception"), ("uavbridge.step", "obstacle_motion"),
              ("uavbridge.step", "follower_command"), ("uavbridge.step", "leader_command"),
              ("uavbridge.models.consensus", "follower_control"), ("uavbridge.step", "safety_filter"),
-             ("uavbridge.step", "crossing"),
+             ("uavbridge.step", "crossing"), ("uavbridge.models.trail", "LeaderTrail.update"),
              ("uavbridge.mavlink.link", "MavlinkLink._on_datagram"), ("uavbridge.mavlink.link", "MavlinkLink._send_setpoint"),
              ("uavbridge.runtime.agents", "Agent.on_sample"), ("uavbridge.runtime.agents", "Agent._publish"),
              ("uavbridge.runtime.agents", "Agent._estimates"), ("uavbridge.runtime.agents", "Agent._log_step"))
