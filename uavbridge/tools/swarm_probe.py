@@ -196,10 +196,78 @@ async def _main(a: argparse.Namespace) -> dict:
             **({"breakdown": a.breakdown.figures(steps)} if a.breakdown is not None else {})}
 
 
+def codec_figures(n: int, steps: int = 300, datagrams: int = 4000) -> dict:
+    """``--codec``: the MAVLink paths alone, no flight, no sockets (CPU per call,
+    ``time.process_time``). ``emit``: the SITL's ``_emit_step`` of ``n`` lockstep vehicles
+    (API and GCS links, their configured rates) with stub transports; ``receive``: a
+    :class:`~uavbridge.mavlink.link.MavlinkLink` with a tlog tap taking fresh copies of one
+    step's datagram as the SITL sends it (SYSTEM_TIME, OBSTACLE_DISTANCE, ATTITUDE,
+    LOCAL_POSITION_NED, GLOBAL_POSITION_INT, POSITION_TARGET_LOCAL_NED)."""
+    from sim_sitl import server as S
+    from sim_sitl.config import LOCKSTEP, SitlConfig
+    from uavbridge.flight.plan import with_vehicles
+    from uavbridge.mavlink import protocol as P
+    from uavbridge.mavlink.link import MavlinkLink
+    from uavbridge.runtime.tlog import TlogWriter
+    from uavbridge.scenario import builtin
+
+    class _Stub:
+        def sendto(self, data, addr) -> None:
+            pass
+
+        def is_closing(self) -> bool:
+            return False
+
+    srv = S.SitlServer(SitlConfig(n_vehicles=n, clock=LOCKSTEP), with_vehicles(builtin("several"), n))
+    for v in srv.vehicles:
+        links = (S.VehicleLink(srv, v, "api", ("127.0.0.1", 9)), S.VehicleLink(srv, v, "gcs", ("127.0.0.1", 9)))
+        for lk in links:
+            lk.transport = _Stub()
+        srv.links.append(links)
+    for k in range(20):
+        srv.step_index = k
+        srv._emit_step()
+    t = time.process_time()
+    for k in range(20, 20 + steps):
+        srv.step_index = k
+        srv._emit_step()
+    emit_ms = 1e3 * (time.process_time() - t) / steps
+
+    out: list[bytes] = []
+    mav = P.new_codec(out.append, 1, 1)
+    ms = 12345
+    mav.system_time_send(1_700_000_000_000_000, ms)
+    mav.obstacle_distance_send(ms * 1000, 0, [500 + i for i in range(72)], 0, 20, 1000, 5.0, 0.0, 1)
+    mav.attitude_send(ms, 0.0, 0.0, 1.2, 0.0, 0.0, 0.1)
+    mav.local_position_ned_send(ms, 1.0, 2.0, -10.0, 0.5, 0.3, 0.0)
+    mav.global_position_int_send(ms, 473977420, 85455940, 500000, 10000, 50, 30, 0, 4500)
+    mav.position_target_local_ned_send(ms, 1, 0, 0, 0, 0, 0.5, 0.3, 0, 0, 0, 0, 0, 0.1)
+    step = b"".join(out)
+
+    async def receive() -> float:
+        link = MavlinkLink(source_system=245, source_component=191, target_system=1, signing_key=None,
+                           stream_hz=20.0, stale_s=0.5, link_timeout_s=3.0)
+        with tempfile.TemporaryDirectory() as d:
+            tlog = TlogWriter(Path(d) / "v.tlog")
+            link.tap = tlog.tap
+            copies = [bytes(bytearray(step)) for _ in range(datagrams)]
+            for c in copies[:100]:
+                link._on_datagram(c, ("127.0.0.1", 9))
+            t0 = time.process_time()
+            for c in copies:
+                link._on_datagram(c, ("127.0.0.1", 9))
+            dt = time.process_time() - t0
+            tlog.close()
+        return 1e6 * dt / datagrams
+
+    return {"vehicles": n, "emit_ms_per_step": emit_ms, "emit_us_per_vehicle": 1e3 * emit_ms / n,
+            "receive_us_per_datagram": asyncio.run(receive())}
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--vehicles", type=int, required=True)
-    p.add_argument("--mode", choices=("lockstep", "realtime"), required=True)
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--warmup-max", type=float, default=120.0)
     p.add_argument("--speed", type=float, default=1.0)
@@ -207,7 +275,11 @@ def main() -> None:
     p.add_argument("--log", default=None)
     p.add_argument("--profile", default=None)
     p.add_argument("--breakdown", action="store_true")
+    p.add_argument("--codec", action="store_true", help="the MAVLink paths alone (codec_figures), no flight")
     a = p.parse_args()
+    if a.codec:
+        print(json.dumps(codec_figures(a.vehicles)), flush=True)
+        return
     a.log = a.log or tempfile.mkdtemp(prefix="uavbridge-probe-")
     import logging
 
