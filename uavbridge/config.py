@@ -250,10 +250,11 @@ class ConsensusConfig:
     escape_gain: float = 1.0  # the vortex is escape_gain·|F_avd| + escape_floor_m_s2
     #: CHOICE (not in the paper): the leader paces itself on its formation: its field's
     #: velocity is scaled by clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1), e = the largest
-    #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader). 1 = off,
-    #: the default: 0.3 (with pace_clear_m below) gave 85.0 % swarm success on validation
-    #: 200 seed 0 against 83.0 % off, within that set's noise (docs/models.md "Formation
-    #: figures"); the agents fly a paced flight as offline (test_fake_flight_reproduces_offline).
+    #: slot error (m) of the followers it hears (slot = leader + δ_i0 − δ_leader); 1 = off.
+    #: Shipped on the final approach only (pace_goal_m below): validation 200 seed 0 / 1
+    #: swarm success 85.0 / 88.0 % -> 90.0 / 89.5 % (docs/models.md "Final-approach
+    #: pacing"); over the whole flight it cost the leader its movers; the agents fly a paced
+    #: flight as offline (test_fake_flight_reproduces_offline).
     #: CHOICE (eq 10 allows obstacle velocities; models/obstacle_motion.py): followers
     #: estimate each perceived point's closing speed from successive scans and add it to
     #: their look-ahead and damping. Match gate (m) and cap (m/s) of the estimate.
@@ -269,10 +270,14 @@ class ConsensusConfig:
     pace_clear_m: float = 40.0
     pace_error_lo_m: float = 5.0
     pace_error_hi_m: float = 80.0
-    pace_min: float = 1.0
+    pace_min: float = 0.3
     #: CHOICE: nor while a perceived point closes in faster than this (m/s, obstacle motion):
     #: a slowed leader is what movers ran into
     pace_mover_m_s: float = 0.5
+    #: CHOICE: and only within this distance (m) of its goal: the final approach, where the
+    #: followers' error peaks (the wedge's slots swing as the leader comes at the goal from
+    #: its own side); inf: the whole flight
+    pace_goal_m: float = 120.0
     #: CHOICE (not in the paper; models/trail.py): a follower whose slot is farther than
     #: trail_engage_m behind an obstacle of its own scan (the line to the slot blocked
     #: within trail_corridor_m beyond its radius) flies the leader's trail (one point every
@@ -301,6 +306,8 @@ class ConsensusConfig:
             _require(i != j and {i, j} <= ids - {self.leader_id}, f"bad follower edge ({i}, {j})")
         _require(self.k_p > 0 and self.k_v > 0, "k_p, k_v must be > 0")
         _require(self.offsets_frame in ("mission", "ned"), "offsets_frame must be 'mission' or 'ned'")
+        _require(0.0 < self.pace_min <= 1.0, "pace_min must be in (0, 1]")
+        _require(self.pace_goal_m > 0, "pace_goal_m must be > 0")
 
     @property
     def follower_ids(self) -> tuple[int, ...]:
@@ -336,6 +343,11 @@ class SafetyConfig:
     #: validation 200 seed 0 / seed 1 it gave 84.5 / 87.0 % swarm success and 5 / 6
     #: follower-obstacle episodes against 85.0 / 88.0 % and 3 / 4 (the contact is gone)
     follower_fence: bool = False
+    #: CHOICE: the geofence's walls join the filter's hazards of a follower flying the
+    #: leader's trail only (the trail runs where the leader ran, along a wall too): it
+    #: removes validation-0-0093's contact at no cost off the trail (docs/models.md
+    #: "Final-approach pacing")
+    follower_fence_trail: bool = True
     #: CHOICE: with the filter on, the leader's field drops its separation term
     #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it
     #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of

@@ -162,7 +162,7 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
         near = np.min(np.where(ctx.mask, np.linalg.norm(ctx.rel_m, axis=-1), np.inf), axis=-1, initial=np.inf)
         if closing is not None:  # a mover in range: as if an obstacle were near
             near = np.where(np.any(closing > cc.pace_mover_m_s, axis=-1), 0.0, near)  # 0 where unmatched
-        v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc, near)[..., None]
+        v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc, near, ctx.goal_m)[..., None]
     cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
     sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)
     if sf.enabled and (others is not None or sees):
@@ -211,8 +211,10 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards[:3]
     safety = safety or SafetyConfig()
-    if fence is not None and safety.follower_fence:
+    if fence is not None and (safety.follower_fence or (safety.follower_fence_trail and guide is not None)):
         h_rel, h_mask = fence_points(view[..., :2], h_rel, h_mask, fence[0], fence[1], fence[2])
+        if not safety.follower_fence:  # the walls only for the followers on the trail
+            h_mask = np.concatenate([h_mask[..., :-4], h_mask[..., -4:] & guide[1][..., None]], axis=-1)
         if h_closing is not None:  # the fence's walls do not move
             h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
     return safety_filter(view, cmd, kin, safety, h_rel, h_mask, p_o, v_o, o_mask,

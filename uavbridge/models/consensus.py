@@ -283,17 +283,22 @@ def leader_separation_force(state_l: np.ndarray, p_o: np.ndarray, v_o: np.ndarra
 
 
 def formation_pace(p_l: np.ndarray, p_f: np.ndarray, off_rel: np.ndarray, mask: np.ndarray,
-                   cc: ConsensusConfig, obstacle_m: np.ndarray | None = None) -> np.ndarray:
+                   cc: ConsensusConfig, obstacle_m: np.ndarray | None = None,
+                   goal_m: np.ndarray | None = None) -> np.ndarray:
     """The leader's speed factor (...,) from its followers: p_l (..., 2) the leader, p_f
     (..., L, 2) the followers heard with their slots off_rel (..., L, 2) relative to the
     leader and mask (..., L): clip(1 − (e − e_lo)/(e_hi − e_lo), pace_min, 1) on the largest
     slot error e (1 with no follower heard, and wherever the leader's nearest perceived
     obstacle ``obstacle_m`` (...,) is nearer than ``cc.pace_clear_m``: a leader is never
-    slowed near an obstacle, where its policy flies at its own pace)."""
+    slowed near an obstacle, where its policy flies at its own pace; and 1 wherever the
+    leader is farther than ``cc.pace_goal_m`` from its goal ``goal_m`` (..., 2): it waits
+    for its formation on the final approach only)."""
     err = np.linalg.norm(p_f - (p_l[..., None, :] + off_rel), axis=-1)
     e = np.max(np.where(mask, err, 0.0), axis=-1, initial=0.0)
     span = max(cc.pace_error_hi_m - cc.pace_error_lo_m, 1e-9)
     pace = np.clip(1.0 - (e - cc.pace_error_lo_m) / span, cc.pace_min, 1.0)
     if obstacle_m is not None:
         pace = np.where(np.asarray(obstacle_m) < cc.pace_clear_m, 1.0, pace)
+    if goal_m is not None and cc.pace_goal_m < np.inf:
+        pace = np.where(np.linalg.norm(np.asarray(goal_m) - p_l, axis=-1) > cc.pace_goal_m, 1.0, pace)
     return pace

@@ -234,3 +234,20 @@ def test_formation_pace_slows_the_leader_for_lagging_followers():
     # a follower not heard does not slow the leader; nobody heard: full speed
     assert cons.formation_pace(p_l, p_f, off, np.array([[True, False]] * 4), cc).tolist() == [1.0] * 4
     assert cons.formation_pace(p_l, p_f[:, :0], off[:, :0], np.zeros((4, 0), bool), cc).tolist() == [1.0] * 4
+
+
+def test_formation_pace_only_on_the_final_approach():
+    from uavbridge.config import ConsensusConfig
+
+    cc = ConsensusConfig(pace_error_lo_m=5.0, pace_error_hi_m=45.0, pace_min=0.5, pace_goal_m=80.0)
+    p_l = np.array([[100.0, 100.0]] * 3)
+    off = np.array([[[-20.0, 0.0]]] * 3)
+    p_f = p_l[:, None, :] + off - np.array([25.0, 0.0])  # 25 m behind its slot: pace 0.5
+    goal = np.array([[100.0, 400.0], [100.0, 179.0], [100.0, 181.0]])  # 300, 79, 81 m away
+    pace = cons.formation_pace(p_l, p_f, off, np.ones((3, 1), bool), cc, goal_m=goal)
+    assert pace.tolist() == pytest.approx([1.0, 0.5, 1.0])
+    # no goal given (or pace_goal_m inf): the whole flight is paced
+    assert cons.formation_pace(p_l, p_f, off, np.ones((3, 1), bool), cc).tolist() == pytest.approx([0.5] * 3)
+    # a nearer obstacle than pace_clear_m still wins on the final approach
+    near = np.array([100.0, 10.0, 100.0])
+    assert cons.formation_pace(p_l, p_f, off, np.ones((3, 1), bool), cc, near, goal).tolist() == pytest.approx([1.0, 1.0, 1.0])
