@@ -134,7 +134,9 @@ class LeaderTrail:
         prog = np.where(on, np.take_along_axis(win, np.argmin(d_win, axis=-1)[:, None], -1)[:, 0], prog)
         win = np.minimum(prog[:, None] + 1 + np.arange(w)[None], usable[:, None])
         ahead = np.take_along_axis(pts, win[..., None].repeat(2, -1), axis=-2) - p[:, None, :]  # (C, W, 2)
-        free = ~corridor_blocked(rel, msk, ahead, half) & on[:, None]
+        free = np.zeros(win.shape, bool)
+        if on.any():  # the window's corridors of the followers on the trail only
+            free[on] = ~corridor_blocked(rel[on], msk[on], ahead[on], half)
         # the farthest free point of the window; none free (something came onto the trail
         # since the leader passed, a mover): off the trail, the field's avoidance handles it
         on = on & free.any(-1)
