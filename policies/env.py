@@ -70,6 +70,9 @@ class _GivenGains:
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
         self.leader.reset(batch, rows)
 
+    def keep(self, rows: np.ndarray) -> None:
+        self.leader.keep(rows)
+
     def act(self, ctx: LeaderContext):
         return self.leader.apply(ctx, self.gains)
 

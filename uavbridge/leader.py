@@ -79,6 +79,12 @@ class LeaderController(Protocol):
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None: ...
 
+    def keep(self, rows: np.ndarray) -> None:
+        """Keep only the batch rows ``rows`` (ascending indices; the others' episodes ended):
+        the next :meth:`act` gets those rows, in that order, and each goes on as it would have
+        in the whole batch."""
+        ...
+
     def act(self, ctx: LeaderContext) -> FieldOutput: ...
 
 
@@ -92,6 +98,9 @@ class ApfController:
     name: str = "apf"
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        pass
+
+    def keep(self, rows: np.ndarray) -> None:
         pass
 
     def act(self, ctx: LeaderContext) -> FieldOutput:
@@ -124,6 +133,10 @@ class EscapeController:
             self.side = np.ones(batch)
         else:
             self.hold[rows] = 0
+
+    def keep(self, rows: np.ndarray) -> None:
+        self.detector.keep(rows)
+        self.hold, self.side = self.hold[rows], self.side[rows]
 
     def act(self, ctx: LeaderContext) -> FieldOutput:
         e = self.cfg.escape

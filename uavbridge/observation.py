@@ -191,6 +191,12 @@ class ObsMemory:
             self.disp_l_m[rows] = 0.0
             self.prev_gains[rows] = initial_gains(self.cfg, len(rows))
 
+    def keep(self, rows: np.ndarray) -> None:
+        """Keep only the rows ``rows`` (the others ended)."""
+        for name in ("hist", "count", "prev_dist_m", "best_dist_m", "progress_m", "disp_w_m", "disp_l_m",
+                     "prev_gains"):
+            setattr(self, name, getattr(self, name)[rows])
+
     @property
     def step(self) -> np.ndarray:
         """(B,) steps flown before the current observation."""

@@ -38,16 +38,25 @@ class PolicyController:
         self.layout = get_layout(layout_version)
         self.name = name
         self.memory = ObsMemory(cfg, 0)
+        #: the batch's rows as :meth:`reset` numbered them, those :meth:`keep` kept: which
+        #: rows an observation batch holds, for a ``gains_fn`` that treats rows apart
+        self.row_ids = np.arange(0)
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
         self.memory.reset(batch, rows)
+        if rows is None or len(self.row_ids) != batch:
+            self.row_ids = np.arange(batch)
+
+    def keep(self, rows: np.ndarray) -> None:
+        self.memory.keep(rows)
+        self.row_ids = self.row_ids[rows]
 
     def observe(self, ctx: LeaderContext, rows: np.ndarray | None = None) -> np.ndarray:
         """Push this step into the memory (all rows, or only ``rows``) and return the
         observation of every row (B, D) float32."""
         b = ctx.state.shape[0]
         if self.memory.count.shape[0] != b:
-            self.memory.reset(b)
+            self.reset(b)
         self.memory.push(ctx.pos_m, ctx.goal_m, rows)
         return build_observation(self.layout.version, ctx.state, ctx.goal_m, ctx.rel_m, ctx.mask,
                                  self.memory.prev_gains, ctx.arena_min_m, ctx.arena_max_m, self.cfg, self.memory,

@@ -21,6 +21,7 @@ from uavbridge.leader import LeaderContext, LeaderController
 from uavbridge.models import consensus as cons
 from uavbridge.models import kinematics as kin_mod
 from uavbridge.models.airframe import Unicycle, airframe_of
+from uavbridge.models import memory_rows as rows
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, formation_rmse
 from uavbridge.models.sensor import distances_to_cm, max_runs, scan_m_from_surface
 from uavbridge.models.world import World, out_of_bounds, stack_worlds, surface_distance
@@ -30,7 +31,9 @@ from uavbridge.scenario import Scenario
 @dataclass
 class Trace:
     """Per-step record of one batch (T steps): positions (T, B, V, 2), commands (T, B, V, 2),
-    speed (T, B, V), rmse (T, B), gains (T, B, 3) = (k_att, k_rep, θ), obstacles (T, B, M, 2)."""
+    speed (T, B, V), rmse (T, B), gains (T, B, 3) = (k_att, k_rep, θ), obstacles (T, B, M, 2).
+    After its episode ended a row repeats its last positions, speeds, RMSE and obstacles;
+    its commands and gains are NaN (it is no longer stepped)."""
 
     pos: list = field(default_factory=list)
     cmd: list = field(default_factory=list)
@@ -91,6 +94,29 @@ class EpisodeResults:
         return out
 
 
+class _Ended:
+    """The rows of a batch whose episodes ended (:func:`run_episodes` steps only the others):
+    per name, a (B, ...) array of each ended row's last value."""
+
+    def __init__(self, b: int) -> None:
+        self.b = b
+        self.arrays: dict[str, np.ndarray] = {}
+
+    def put(self, gone: np.ndarray, ids: np.ndarray, **arrays: np.ndarray) -> None:
+        """The rows ``gone`` (bool over the working rows, whose episodes are ``ids``) of each array."""
+        for name, a in arrays.items():
+            if name not in self.arrays:
+                self.arrays[name] = np.zeros((self.b,) + a.shape[1:], a.dtype)
+            self.arrays[name][ids[gone]] = a[gone]
+
+    def full(self, name: str | None, ids: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """(B, ...) of the working rows' ``a`` (episodes ``ids``) and the ended rows' last
+        ``name`` (NaN where none is kept)."""
+        out = self.arrays[name].copy() if name in self.arrays else np.full((self.b,) + a.shape[1:], np.nan, a.dtype)
+        out[ids] = a
+        return out
+
+
 def _initial_states(scenarios: list[Scenario], formation: bool, cfg: Config) -> tuple[np.ndarray, int]:
     """(B, V, W) states of the airframe (:func:`uavbridge.step.spawn_states`) and the leader's row."""
     spawn = airframe_of(cfg.kin).spawn
@@ -121,7 +147,7 @@ def run_episodes(
     every controller sees its own vehicle as MAVLink telemetry reports it (float32 fields)
     and its setpoint crosses as float32, exactly as the agents fly the SITL; without it,
     controllers see the true float64 state."""
-    b = len(scenarios)
+    b = b_all = len(scenarios)
     world: World = stack_worlds([sc.world() for sc in scenarios])
     if formation:
         ccs = [sc.consensus(cfg.consensus) for sc in scenarios]
@@ -166,9 +192,23 @@ def run_episodes(
     trace = Trace() if record else None
     path = [] if record else None
     t = 0
+    # Only the rows still flying or settling are stepped: when episodes end their rows leave
+    # the batch (every per-row array, the memories, the controller: `ids` are the episodes
+    # of the rows left) and what they leave behind, their results and last state, is kept
+    # in `ended` (they are frozen).
+    ids = np.arange(b)
+    ended = _Ended(b)
+
+    def finals() -> dict[str, np.ndarray]:  # what a row leaves behind
+        out = dict(outcome=outcome, steps=steps, min_clear=min_clear, state=state, centers=world.centers_m)
+        if formation:
+            out.update(final_rmse=final_rmse, max_rmse=max_rmse, iv_coll=iv_coll, follower_dead=follower_dead,
+                       rmse_arrival=rmse_arrival, rm=rm, rmse_sum=rmse_sum, rmse_n=rmse_n, min_gap=min_gap,
+                       settled_n=settled_n, slot_err=slot_err)
+        return out
+
     # Surface distances of the current positions, computed once per step for the rows
-    # `sd_rows` and shared by this step's outcome checks and the next step's scan. A row
-    # that ended is frozen (state and world), so its last scan is kept, not recomputed.
+    # `sd_rows` and shared by this step's outcome checks and the next step's scan.
     ns = cfg.sensor.sectors
     scan = np.zeros((b, v, ns), np.uint16)  # (B, V, 72)
     rel = np.zeros((b, v, max_runs(cfg.sensor), 2))  # (B, V, K, 2)
@@ -179,6 +219,32 @@ def run_episodes(
     while np.any(outcome == RUNNING) or np.any(settling):
         flying = outcome == RUNNING
         active = flying | settling
+        if b > 2 and not active.all():  # rows that ended leave the batch
+            keep = np.flatnonzero(active)
+            if keep.size < 2:  # one ended row stays, frozen, beside the last: numpy sums some axes of a
+                # lone row in another order than a batch's (formation_rmse's edges), and a batch of
+                # one would fly its last bits apart from the batch it came from
+                keep = np.sort(np.concatenate([keep, np.flatnonzero(~active)[:1]]))
+            gone = np.ones(b, bool)
+            gone[keep] = False
+            ended.put(gone, ids, **finals())
+            (state, goal, goal_r, max_steps, outcome, steps, min_clear, settling, flying, active, scan, rel,
+             mask) = (a[keep] for a in (state, goal, goal_r, max_steps, outcome, steps, min_clear, settling, flying,
+                                        active, scan, rel, mask))
+            sd_keep = ~gone[sd_rows]  # the surface distances of the rows that stay
+            dist, normal, sd_rows = dist[sd_keep], normal[sd_keep], np.searchsorted(keep, sd_rows[sd_keep])
+            world = world.take(keep)
+            if formation:
+                (off, follower_dead, max_rmse, final_rmse, iv_coll, touch_prev, omask, settled_n, rmse_arrival,
+                 rmse_sum, rmse_n, min_gap, slot_err) = (a[keep] for a in (
+                    off, follower_dead, max_rmse, final_rmse, iv_coll, touch_prev, omask, settled_n, rmse_arrival,
+                    rmse_sum, rmse_n, min_gap, slot_err))
+                rows.keep(escape, keep)
+                rows.keep(trail, keep)
+            rows.keep(accel_memory, keep)
+            rows.keep(obstacle_memory, keep)
+            controller.keep(keep)
+            ids, b = ids[keep], keep.size
         pos = state[..., :2]
         if sd_rows.size:
             sub = world if sd_rows.size == b else world.take(sd_rows)
@@ -265,15 +331,27 @@ def run_episodes(
             settling = (settling & ~ends) | (arrived_now & ~calm & (settle_steps > 0))
         outcome = np.where(flying, new, outcome)
         if record:
-            trace.pos.append(pos.copy())
-            trace.cmd.append((cmd if unicycle else onboard_cmd).copy())  # [a_c, ω_c]
-            trace.speed.append(state[..., 3].copy())
-            trace.rmse.append(formation_rmse(pos, off, topo.edges) if formation else np.zeros(b))
-            trace.gains.append(np.stack([fo.k_att * np.ones(b), fo.k_rep * np.ones(b), fo.theta * np.ones(b)], -1))
-            trace.obstacles.append(world.centers_m.copy())
-            path.append(lp.copy())
+            st = ended.full("state", ids, state)
+            trace.pos.append(st[..., :2].copy())
+            flown = active[:, None, None]  # not the command of an ended row (frozen beside the last one)
+            trace.cmd.append(ended.full(None, ids, np.where(flown, cmd if unicycle else onboard_cmd,  # [a_c, ω_c]
+                                                            np.nan)))
+            trace.speed.append(st[..., 3].copy())
+            trace.rmse.append(ended.full("rm", ids, formation_rmse(pos, off, topo.edges)) if formation
+                              else np.zeros(b_all))
+            gains = np.stack([fo.k_att * np.ones(b), fo.k_rep * np.ones(b), fo.theta * np.ones(b)], -1)
+            trace.gains.append(ended.full(None, ids, np.where(flown[:, 0], gains, np.nan)))
+            trace.obstacles.append(ended.full("centers", ids, world.centers_m))
+            path.append(st[:, lead, :2].copy())
         if progress is not None:
-            progress(int(np.sum((outcome != RUNNING) & ~settling)))
+            progress(b_all - b + int(np.sum((outcome != RUNNING) & ~settling)))
+    ended.put(np.ones(b, bool), ids, **finals())
+    f = ended.arrays  # every episode's, in the scenarios' order
+    outcome, steps, min_clear = f["outcome"], f["steps"], f["min_clear"]
+    if formation:
+        (final_rmse, max_rmse, iv_coll, follower_dead, rmse_arrival, rm, rmse_sum, rmse_n, min_gap, settled_n,
+         slot_err) = (f[k] for k in ("final_rmse", "max_rmse", "iv_coll", "follower_dead", "rmse_arrival", "rm",
+                                     "rmse_sum", "rmse_n", "min_gap", "settled_n", "slot_err"))
     res = EpisodeResults([sc.name for sc in scenarios], outcome, steps, min_clear, trace=trace,
                          leader_path=np.asarray(path) if record else None)
     if formation:

@@ -52,11 +52,14 @@ def nudged(fn, mode: str, seed: int = 0, ulps: int = 1):
 def fly_variants(fns: list, layout_version: str, scenarios) -> np.ndarray:
     """(len(fns), len(scenarios)) outcome codes, every variant in one batched run."""
     n = len(scenarios)
+    ctl = PolicyController(None, DEFAULT, layout_version)
 
-    def blockwise(obs: np.ndarray) -> np.ndarray:
-        return np.concatenate([f(obs[i * n:(i + 1) * n]) for i, f in enumerate(fns)])
+    def blockwise(obs: np.ndarray) -> np.ndarray:  # each variant's rows still flying (run_episodes drops the rest)
+        block = ctl.row_ids // n
+        return np.concatenate([f(obs[block == i]) for i, f in enumerate(fns) if np.any(block == i)])
 
-    res = run_episodes(scenarios * len(fns), PolicyController(blockwise, DEFAULT, layout_version), DEFAULT)
+    ctl.gains_fn = blockwise
+    res = run_episodes(scenarios * len(fns), ctl, DEFAULT)
     return res.outcome.reshape(len(fns), n)
 
 

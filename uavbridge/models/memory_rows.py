@@ -9,12 +9,16 @@ agents in one batched call (:func:`uavbridge.runtime.cores.decide_followers`) st
 memories into one memory of n rows, runs the shared pipeline once, and splits the rows
 back. The memories' maths are not touched: a stacked memory holds exactly the rows the
 agents' memories held (a forgotten one as the memory itself would start afresh), so each
-row evolves as it would alone.
+row evolves as it would alone. The offline simulator's batch memory goes the other way:
+when episodes end, ``keep(memory, rows)`` drops every other row in place
+(:func:`uavbridge.sim.run_episodes` steps only the rows still flying).
 
 Per type: ``key(memory)`` - rows whose keys differ cannot share a batch (a memory that
 answers "nothing yet" (None, zeros) for a forgotten row gives that answer for the whole
 batch); ``stack(memories)`` -> the batch memory; ``unstack(batch, memories)`` writes row i
-back into memories[i]. A new memory type registers its three with :func:`register`.
+back into memories[i]; ``keep(batch, rows)`` keeps only the batch rows ``rows`` (indices along
+the first axis of the memory's arrays, ascending). A new memory type registers its four
+with :func:`register`.
 """
 
 from __future__ import annotations
@@ -29,13 +33,13 @@ from uavbridge.models.obstacle_motion import ObstacleMotion
 from uavbridge.models.trail import LeaderTrail
 
 _PROTOCOL: dict[type, tuple[Callable[[Any], Hashable], Callable[[Sequence[Any]], Any],
-                            Callable[[Any, Sequence[Any]], None]]] = {}
+                            Callable[[Any, Sequence[Any]], None], Callable[[Any, np.ndarray], None]]] = {}
 
 
 def register(cls: type, key: Callable[[Any], Hashable], stack: Callable[[Sequence[Any]], Any],
-             unstack: Callable[[Any, Sequence[Any]], None]) -> None:
+             unstack: Callable[[Any, Sequence[Any]], None], keep: Callable[[Any, np.ndarray], None]) -> None:
     """Make memories of ``cls`` batchable."""
-    _PROTOCOL[cls] = (key, stack, unstack)
+    _PROTOCOL[cls] = (key, stack, unstack, keep)
 
 
 def _of(memory: Any):
@@ -60,6 +64,11 @@ def unstack(batch: Any, memories: Sequence[Any]) -> None:
     _of(batch)[2](batch, memories)
 
 
+def keep(batch: Any, rows: np.ndarray) -> None:
+    """Keep only the rows ``rows`` of ``batch`` (in place; the others ended)."""
+    _of(batch)[3](batch, np.asarray(rows, int))
+
+
 def _rows(a: np.ndarray, i: int) -> np.ndarray:
     """Row i as a (1, ...) view of the batch's array: rows are disjoint, so a memory that
     updates its row in place (StagnationDetector) touches no other memory's."""
@@ -80,8 +89,13 @@ def _om_unstack(batch: ObstacleMotion, mems: Sequence[ObstacleMotion]) -> None:
         m._prev = None if prev is None else tuple(_rows(a, i) for a in prev)  # type: ignore[assignment]
 
 
+def _om_keep(batch: ObstacleMotion, rows: np.ndarray) -> None:
+    if batch._prev is not None:
+        batch._prev = tuple(a[rows] for a in batch._prev)  # type: ignore[assignment]
+
+
 register(ObstacleMotion, lambda m: (m._prev is None, None if m._prev is None else m._prev[0].shape[1:]),
-         _om_stack, _om_unstack)
+         _om_stack, _om_unstack, _om_keep)
 
 
 # -- AccelEstimate: the last velocity, or None
@@ -97,8 +111,13 @@ def _acc_unstack(batch: AccelEstimate, mems: Sequence[AccelEstimate]) -> None:
         m._prev = None if batch._prev is None else _rows(batch._prev, i)
 
 
+def _acc_keep(batch: AccelEstimate, rows: np.ndarray) -> None:
+    if batch._prev is not None:
+        batch._prev = batch._prev[rows]
+
+
 register(AccelEstimate, lambda m: (m._prev is None, None if m._prev is None else m._prev.shape[1:]),
-         _acc_stack, _acc_unstack)
+         _acc_stack, _acc_unstack, _acc_keep)
 
 
 # -- FollowerEscape: the stagnation window and the escape's hold / since / side; a row that
@@ -131,7 +150,17 @@ def _esc_unstack(batch: FollowerEscape, mems: Sequence[FollowerEscape]) -> None:
         m.hold, m.since, m.side = _rows(batch.hold, i), _rows(batch.since, i), _rows(batch.side, i)
 
 
-register(FollowerEscape, lambda m: None, _esc_stack, _esc_unstack)  # the cores of one batch share cc
+def _esc_keep(batch: FollowerEscape, rows: np.ndarray) -> None:
+    if batch.hold.size == 0:  # never ran, or forgotten: it starts afresh anyway
+        return
+    d = batch.detector  # its window runs over the vehicles flattened: (B * V, window, 2)
+    per = batch.hold.shape
+    d.hist = d.hist.reshape(per + d.hist.shape[1:])[rows].reshape((-1,) + d.hist.shape[1:])
+    d.count = d.count.reshape(per)[rows].reshape(-1)
+    batch.hold, batch.since, batch.side = batch.hold[rows], batch.since[rows], batch.side[rows]
+
+
+register(FollowerEscape, lambda m: None, _esc_stack, _esc_unstack, _esc_keep)  # the cores of one batch share cc
 
 
 # -- LeaderTrail: the trail's points (each row padded to the batch's longest capacity: points
@@ -164,7 +193,16 @@ def _trail_unstack(batch: LeaderTrail, mems: Sequence[LeaderTrail]) -> None:
             setattr(m, name, _rows(getattr(batch, name), i))
 
 
-register(LeaderTrail, lambda m: None if m.shape is None else m.k, _trail_stack, _trail_unstack)
+def _trail_keep(batch: LeaderTrail, rows: np.ndarray) -> None:
+    if batch.shape is None:
+        return
+    batch.pts = batch.pts[rows]
+    for name in _TRAIL_ROWS:
+        setattr(batch, name, getattr(batch, name)[rows])
+    batch.shape = (len(rows),) + batch.shape[1:]
 
 
-__all__ = ["register", "key", "stack", "unstack"]
+register(LeaderTrail, lambda m: None if m.shape is None else m.k, _trail_stack, _trail_unstack, _trail_keep)
+
+
+__all__ = ["register", "key", "stack", "unstack", "keep"]

@@ -23,6 +23,10 @@ class StagnationDetector:
         else:
             self.count[rows] = 0
 
+    def keep(self, rows: np.ndarray) -> None:
+        """Keep only the rows ``rows`` (the others ended)."""
+        self.hist, self.count = self.hist[rows], self.count[rows]
+
     def update(self, pos_m: np.ndarray) -> np.ndarray:
         """Push positions (B, 2); return (B,) bool stuck (needs a full window)."""
         idx = self.count % self.window

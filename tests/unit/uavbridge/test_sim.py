@@ -220,3 +220,46 @@ def test_twelve_vehicle_wedge_on_several_has_no_contact(cfg):
     res = run_episodes([sc], EscapeController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default), cfg, formation=True)
     assert res.outcome[0] == SUCCESS
     assert res.inter_vehicle_collisions[0] == 0 and res.follower_collisions[0] == 0 and res.min_gap_m[0] > 0.0
+
+
+def _free(name: str, goal: list, obstacles: list, max_steps: int = 400):
+    from uavbridge.scenario import parse_scenario
+    return parse_scenario({"name": name, "arena": {"width": 600, "height": 600}, "start": [100, 300], "goal": goal,
+                           "start_heading": 0.0, "obstacles": obstacles, "max_steps": max_steps})
+
+
+@pytest.mark.parametrize("airframe", ["unicycle", "multicopter"])
+def test_rows_that_ended_leave_the_batch_and_the_rest_fly_on_unchanged(cfg, airframe):
+    """run_episodes steps only the rows still flying or settling: every row of a formation
+    batch whose episodes end at different steps (arrivals and their settling, timeouts, a
+    mover) gives, to the bit, what it gives in a batch of two beside a copy of itself (a
+    batch that never shrinks); after its end its trace repeats its last state and its
+    commands and gains are NaN."""
+    from uavbridge.cli.airframe_flag import config_with_airframe
+    from uavbridge.cli.args import make_controller
+    from uavbridge.sim import EpisodeResults
+
+    cfg = config_with_airframe(cfg, airframe)
+    scs = [_free("near", [180, 300], []),
+           _free("round", [260, 320], [{"shape": "circle", "center": [180, 300], "radius": 10}]),
+           _free("mover", [230, 280], [{"shape": "circle", "center": [170, 260], "radius": 8, "velocity": [0, 4]}]),
+           _free("capped", [500, 300], [{"shape": "square", "center": [250, 300], "side": 30}], max_steps=50),
+           _free("blocked", [200, 300], [{"shape": "square", "center": [160, 300], "side": 40}], max_steps=130)]
+    ctl = make_controller("td3-apf", None, None, None, cfg)  # run_episodes resets it
+    res = run_episodes(scs, ctl, cfg, formation=True, record=True, settle_steps=40)
+    end = res.steps + res.settle_steps
+    assert len(set(end.tolist())) >= 4 and np.any(res.settle_steps > 0) and np.any(res.outcome == TIMEOUT)
+    tr = res.trace.arrays()
+    for i, sc in enumerate(scs):
+        ref = run_episodes([sc, sc], ctl, cfg, formation=True, record=True, settle_steps=40)
+        for key in EpisodeResults.ARRAYS:
+            assert np.array_equal(getattr(res, key)[i], getattr(ref, key)[0], equal_nan=True), (sc.name, key)
+        n = int(end[i])
+        for key, val in ref.trace.arrays().items():
+            mine = tr[key][:, i, :len(sc.obstacles)] if key == "obstacles" else tr[key][:, i]  # the batch pads them
+            assert np.array_equal(mine[:n], val[:, 0]), (sc.name, key)
+            after = mine[n:]
+            if key in ("cmd", "gains"):
+                assert np.all(np.isnan(after)), (sc.name, key)
+            else:  # frozen: its last positions, speeds, RMSE and obstacles
+                assert np.array_equal(after, np.broadcast_to(val[-1, 0], after.shape)), (sc.name, key)
