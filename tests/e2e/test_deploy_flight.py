@@ -54,9 +54,13 @@ def fly_variants(fns: list, layout_version: str, scenarios) -> np.ndarray:
     n = len(scenarios)
     ctl = PolicyController(None, DEFAULT, layout_version)
 
-    def blockwise(obs: np.ndarray) -> np.ndarray:  # each variant's rows still flying (run_episodes drops the rest)
-        block = ctl.row_ids // n
-        return np.concatenate([f(obs[block == i]) for i, f in enumerate(fns) if np.any(block == i)])
+    def blockwise(obs: np.ndarray) -> np.ndarray:
+        # run_episodes steps only the rows still flying (ctl.row_ids); a forward pass's last bits
+        # may depend on the batch's size and a row's place in it (BLAS, ONNX Runtime), so each
+        # variant still gets its whole block of n rows, at their places, those that ended as zeros
+        whole = np.zeros((len(fns) * n, obs.shape[1]), obs.dtype)
+        whole[ctl.row_ids] = obs
+        return np.concatenate([f(whole[i * n:(i + 1) * n]) for i, f in enumerate(fns)])[ctl.row_ids]
 
     ctl.gains_fn = blockwise
     res = run_episodes(scenarios * len(fns), ctl, DEFAULT)
