@@ -52,11 +52,18 @@ def nudged(fn, mode: str, seed: int = 0, ulps: int = 1):
 def fly_variants(fns: list, layout_version: str, scenarios) -> np.ndarray:
     """(len(fns), len(scenarios)) outcome codes, every variant in one batched run."""
     n = len(scenarios)
+    ctl = PolicyController(None, DEFAULT, layout_version)
 
     def blockwise(obs: np.ndarray) -> np.ndarray:
-        return np.concatenate([f(obs[i * n:(i + 1) * n]) for i, f in enumerate(fns)])
+        # run_episodes steps only the rows still flying (ctl.row_ids); a forward pass's last bits
+        # may depend on the batch's size and a row's place in it (BLAS, ONNX Runtime), so each
+        # variant still gets its whole block of n rows, at their places, those that ended as zeros
+        whole = np.zeros((len(fns) * n, obs.shape[1]), obs.dtype)
+        whole[ctl.row_ids] = obs
+        return np.concatenate([f(whole[i * n:(i + 1) * n]) for i, f in enumerate(fns)])[ctl.row_ids]
 
-    res = run_episodes(scenarios * len(fns), PolicyController(blockwise, DEFAULT, layout_version), DEFAULT)
+    ctl.gains_fn = blockwise
+    res = run_episodes(scenarios * len(fns), ctl, DEFAULT)
     return res.outcome.reshape(len(fns), n)
 
 
