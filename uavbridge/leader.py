@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from uavbridge.config import ApfConfig, Config, EscapeConfig
-from uavbridge.models.apf import attractive, clip_norm, repulsive, repulsive_magnitude, tangent_side, tangential
+from uavbridge.models.apf import attractive, clip_norm, escape_vortex, repulsive, repulsive_magnitude
 from uavbridge.models.stagnation import StagnationDetector
 
 
@@ -143,14 +143,9 @@ class EscapeController:
         b = ctx.state.shape[0]
         out = field_force(ctx, np.full(b, self.k_att), np.full(b, self.k_rep), np.zeros(b), self.cfg.apf)
         stuck = self.detector.update(ctx.pos_m)
-        fire = stuck & (self.hold == 0)
         # the vortex's turning side is latched when it fires, so it cannot dither
-        self.side = np.where(fire, tangent_side(out.f_rep, out.f_att), self.side)
-        self.hold = np.where(fire, e.hold_steps, np.maximum(self.hold - 1, 0))
-        tang = tangential(out.f_rep, self.side)
-        mag = e.tangential_gain * np.linalg.norm(out.f_rep, axis=-1) + e.tangential_floor
-        active = (self.hold > 0) & (np.linalg.norm(out.f_rep, axis=-1) > 0)
-        extra = np.where(active[:, None], tang * mag[:, None], 0.0)
+        extra, self.hold, self.side = escape_vortex(stuck & (self.hold == 0), out.f_rep, out.f_att, self.hold,
+                                                    self.side, e.hold_steps, e.tangential_gain, e.tangential_floor)
         out.force = out.force + extra
         out.f_rep = out.f_rep + extra
         return out

@@ -92,3 +92,24 @@ def tangential(f_rep: np.ndarray, side: np.ndarray) -> np.ndarray:
     t = perp * np.asarray(side, dtype=float)[..., None]
     n = np.linalg.norm(t, axis=-1, keepdims=True)
     return np.where(n > 1e-9, t / np.where(n > 1e-9, n, 1.0), 0.0)
+
+
+def escape_vortex(fire: np.ndarray, f_rep: np.ndarray, f_att: np.ndarray, hold: np.ndarray, side: np.ndarray,
+                  hold_steps: int, gain: float, floor: float,
+                  flip: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of the apf-escape latch, the leader's (``EscapeController``) and every
+    follower's (``consensus.FollowerEscape``): where ``fire`` (...,) (stuck, and not already
+    escaping) the turning side is latched — the side of the repulsion the attraction leans
+    to (:func:`tangent_side`), or the other side than the last one where ``flip`` — and
+    ``hold_steps`` start counting down; while the count runs and something repels, the
+    vortex is the tangential (gain·|F_rep| + floor)·R(side·π/2)·F̂_rep. Returns (the vortex
+    (..., 2), the hold count, the side)."""
+    lean = tangent_side(f_rep, f_att)
+    if flip is not None:
+        lean = np.where(flip, -side, lean)
+    side = np.where(fire, lean, side)
+    hold = np.where(fire, hold_steps, np.maximum(hold - 1, 0))
+    rep_n = np.linalg.norm(f_rep, axis=-1)
+    active = (hold > 0) & (rep_n > 0)
+    mag = gain * rep_n + floor
+    return np.where(active[..., None], tangential(f_rep, side) * mag[..., None], 0.0), hold, side

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavbridge.config import ConsensusConfig, KinematicsConfig
-from uavbridge.models.apf import clip_norm, repulsive_magnitude, rotate, tangent_side, tangential
+from uavbridge.models.apf import clip_norm, escape_vortex, repulsive_magnitude, rotate, tangent_side
 from uavbridge.models.stagnation import StagnationDetector
 from uavbridge.models.kinematics import clip_command
 
@@ -204,15 +204,12 @@ class FollowerEscape:
         stuck = self.detector.update(pos_m.reshape(-1, 2)).reshape(shape)
         repelled = np.linalg.norm(u_avd, axis=-1) > 0.0
         fire = stuck & repelled & (self.hold == 0) & (np.linalg.norm(u_form, axis=-1) >= cc.escape_pull_m_s2)
-        lean = tangent_side(u_avd, u_form)
-        again = self.since < cc.escape_window_steps
-        self.side = np.where(fire, np.where(again, -self.side, lean), self.side)
         ending = self.hold == 1
-        self.hold = np.where(fire, cc.escape_hold_steps, np.maximum(self.hold - 1, 0))
+        vortex, self.hold, self.side = escape_vortex(fire, u_avd, u_form, self.hold, self.side, cc.escape_hold_steps,
+                                                     cc.escape_gain, cc.escape_floor_m_s2,
+                                                     flip=self.since < cc.escape_window_steps)
         self.since = np.where(fire, 1 << 30, np.where(ending, 0, self.since + 1))
-        active = (self.hold > 0) & repelled
-        mag = cc.escape_gain * np.linalg.norm(u_avd, axis=-1) + cc.escape_floor_m_s2
-        return np.where(active[..., None], tangential(u_avd, self.side) * mag[..., None], 0.0)
+        return vortex
 
 
 def follower_control(

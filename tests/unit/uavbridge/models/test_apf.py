@@ -178,3 +178,25 @@ def test_geofence_pushes_inward_near_walls_only():
     assert f[0] == pytest.approx([1000.0, 0.0])
     f = fence_force(np.array([[-700.0, 2590.0]]), o, o + arena, apf)
     assert f[0] == pytest.approx([0.0, -400.0])
+
+
+def test_escape_vortex_latches_its_side_holds_and_flips():
+    from uavbridge.models.apf import escape_vortex
+
+    rep = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.0]])  # repelled northward (the last: not repelled)
+    att = np.array([[0.0, 1.0], [0.0, -1.0], [0.0, 1.0]])  # leaning east / west
+    hold, side = np.zeros(3, int), np.ones(3)
+    fire = np.array([True, True, True])
+    v, hold, side = escape_vortex(fire, rep, att, hold, side, 3, 2.0, 1.0)
+    assert side.tolist() == [1.0, -1.0, 1.0]  # the side the attraction leans to (+1: none)
+    # |v| = gain·|F_rep| + floor = 3, perpendicular to the repulsion, on the latched sides
+    assert np.allclose(v, [[0.0, 3.0], [0.0, -3.0], [0.0, 0.0]]) and hold.tolist() == [3, 3, 3]
+    # the side stays latched while the hold counts down, whatever the attraction does now
+    v2, hold, side2 = escape_vortex(np.zeros(3, bool), rep, -att, hold, side, 3, 2.0, 1.0)
+    assert side2.tolist() == side.tolist() and np.allclose(v2, v) and hold.tolist() == [2, 2, 2]
+    for _ in range(2):
+        v3, hold, _s = escape_vortex(np.zeros(3, bool), rep, att, hold, side, 3, 2.0, 1.0)
+    assert hold.tolist() == [0, 0, 0] and np.all(v3 == 0.0)
+    # fired again with flip: the other side than the last, not the attraction's
+    v4, _h, side4 = escape_vortex(fire, rep, att, hold, side, 3, 2.0, 1.0, flip=np.array([True, False, False]))
+    assert side4[0] == -side[0] and side4[1] == side[1]
