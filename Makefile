@@ -15,6 +15,7 @@ TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
 # two pytest-xdist workers (a dev extra); tests that share a fixed port or a session build
 # are pinned to one worker by xdist_group marks (--dist loadgroup). PYTEST_XDIST= runs serially.
+# Where the wall time goes, per worker: make test PYTEST_ARGS='-p suite_timing' (tests/suite_timing.py).
 PYTEST_XDIST ?= -n 2 --dist loadgroup
 
 .PHONY: setup setup-test cpp-toolchain fly test bench clean
