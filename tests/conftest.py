@@ -50,6 +50,19 @@ SHIPPED = REPO / "policies" / "shipped" / "leader.pt"
 CPP_SRC = REPO / "deploy" / "cpp"
 
 
+# ------------------------------------------------------------------- order
+#: long tests that spend most of their wall time off a CPU (the 2-minute real-time soak:
+#: ~20 s of CPU in ~130 s): collected first, so that with xdist they run beside the
+#: CPU-bound flights rather than last, with the other worker out of work (pytest-xdist hands
+#: out its units in collection order, the xdist_group ones before the rest)
+RUN_FIRST = ("tests/e2e/test_soak.py::test_two_minute_soak",)
+
+
+def pytest_collection_modifyitems(items):
+    first = [it for it in items if it.nodeid in RUN_FIRST]
+    items[:] = first + [it for it in items if it.nodeid not in RUN_FIRST]
+
+
 # ------------------------------------------------------------------- every test
 @pytest.fixture(autouse=True)
 def one_torch_thread():
