@@ -4,7 +4,6 @@
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -64,12 +63,13 @@ def test_lockstep_flight_of_builtin_scenario(tmp_path, scenario):
     check_outputs(s)
 
 
-def test_default_flight_is_quick(tmp_path):
-    t0 = time.monotonic()
+def test_default_flight_flies_in_lockstep_and_arrives(tmp_path):
+    """The README's main command with no flag: lockstep by default (its speed is a
+    benchmark's figure, `uavbridge bench runtime`, not a wall-clock bound here), the
+    td3-apf leader arrives, every vehicle lands."""
     p, s = fly(tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert time.monotonic() - t0 < 60
-    assert s["outcome"] == "success"
+    assert s["lockstep"] is True and s["outcome"] == "success" and all(s["landed"].values())
 
 
 def test_one_process_per_agent_flies(tmp_path):
