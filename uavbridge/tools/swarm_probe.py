@@ -93,6 +93,23 @@ class _Breakdown:
             name = f"{mod_name.rsplit('.', 1)[-1]}.{path}"
             self.calls[name], self.cpu_s[name] = 0, 0.0
             setattr(holder, attr, self._wrap(fn, name))
+        self.inside_s, self.whole_s = self._overhead()
+
+    def _overhead(self, n: int = 20000) -> tuple[float, float]:
+        """The timing's own CPU per timed call: what falls between its two clock reads (in
+        every part's figure: subtracted) and all of it (in the process's CPU: reported).
+        ``time.process_time`` is a system call (~1 µs): against a 2-5 µs part (on_sample,
+        N·(N-1) calls a step) it is half the figure."""
+        self.calls["_noop"], self.cpu_s["_noop"] = 0, 0.0
+        f = self._wrap(lambda: None, "_noop")
+        on, self.on = self.on, True
+        t = time.process_time()
+        for _ in range(n):
+            f()
+        whole = (time.process_time() - t) / n
+        self.on = on
+        inside = self.cpu_s.pop("_noop") / self.calls.pop("_noop")
+        return inside, whole
 
     def _wrap(self, fn, name: str):
         clock = time.process_time
@@ -109,9 +126,17 @@ class _Breakdown:
         return timed
 
     def figures(self, steps: int) -> dict:
-        return {k: {"calls": n, "us_per_call": 1e6 * self.cpu_s[k] / n if n else None,
-                    "ms_per_step": 1e3 * self.cpu_s[k] / steps if steps else None}
-                for k, n in self.calls.items()}
+        """Per part: calls, CPU per call and per world step, less the timing's own CPU
+        between its clock reads (a part that contains timed parts still carries their
+        whole timing cost); ``_timing``: the timing's whole CPU, in the process's figure."""
+        net = {k: max(0.0, self.cpu_s[k] - n * self.inside_s) for k, n in self.calls.items()}
+        out = {k: {"calls": n, "us_per_call": 1e6 * net[k] / n if n else None,
+                   "ms_per_step": 1e3 * net[k] / steps if steps else None}
+               for k, n in self.calls.items()}
+        total = sum(self.calls.values())
+        out["_timing"] = {"calls": total, "us_per_call": 1e6 * self.whole_s,
+                          "ms_per_step": 1e3 * total * self.whole_s / steps if steps else None}
+        return out
 
 
 def _pct(xs: list[float], q: float) -> float | None:
