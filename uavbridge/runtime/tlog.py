@@ -139,12 +139,17 @@ def _clean(x: Any) -> Any:
     return x
 
 
+#: what ``json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False)``
+#: builds on every call (one row per agent and step), built once
+_ROW_ENCODER = json.JSONEncoder(default=_json_default, separators=(",", ":"), allow_nan=False)
+
+
 class JsonlWriter(_AppendFile):
     """One JSON object per line (``write(obj)``), each line one ``os.write``."""
 
     def write(self, obj: dict) -> None:
         try:  # a row without NaN/inf (nearly every one) is written as it is: _clean would not change it
-            line = json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False)
+            line = _ROW_ENCODER.encode(obj)
         except ValueError:
             line = json.dumps(_clean(obj), default=_json_default, separators=(",", ":"))
         self._write((line + "\n").encode())
