@@ -139,6 +139,7 @@ class Agent:
         self.gate = SequenceGate(ac.stale_ms)
         self.faults = FaultInjector(ac.faults, salt=ac.uav_id, step_ms=int(round(ac.cfg.kin.dt_s * 1000)))
         self._faults_active = self.faults.cfg.active  # a frozen FaultConfig's
+        self._uid = ac.uav_id  # (a frozen AgentConfig's)
         self.sup = Supervisor(SupervisorConfig(
             ac.uav_id, ac.mission.consensus.leader_id, self.role == LEADER, ac.stale_ms,
             int(round(ac.leader_lost_s * 1000)), ac.link_gap_ms,
@@ -214,36 +215,41 @@ class Agent:
     # -- inbound: Zenoh samples -----------------------------------------------------
     def on_sample(self, s: StateSample, recv_ns: int) -> None:
         # N·(N-1) calls a step in one process: plain locals and ints, no property on the way
-        sid, stamp = s.sender_id, s.stamp_ms
-        if sid == self.ac.uav_id:
+        sid = s.sender_id
+        if sid == self._uid:
             return
-        if self.now_ms and stamp - self.now_ms > MAX_FUTURE_MS:
+        stamp = s.stamp_ms
+        now = self.now_ms
+        if now and stamp - now > MAX_FUTURE_MS:
             # a forged far-future stamp must not move the lockstep sync, the start barrier
             # or the leader's DONE before the sequence gate refuses it
             self.drops["implausible"] += 1
             return
         self.heard_ever.add(sid)
-        self.heard_flags[sid] = (stamp, s.flags)
+        flags = s.flags
+        self.heard_flags[sid] = (stamp, flags)
         heard = self.heard_stamp
         if stamp > heard.get(sid, -1):
             heard[sid] = stamp
         self.laggards.discard(sid)
-        fv = int(s.flags)  # int arithmetic: IntFlag's operators cost microseconds, N^2 times a step
+        fv = int(flags)  # int arithmetic: IntFlag's operators cost microseconds, N^2 times a step
         if fv & _READY:
             self.ready_ids.add(sid)
         if fv & _LEADER and fv & _DONE:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
-        self._heard_event.set()
-        if not self._faults_active:
-            self._accept(s)
+        ev = self._heard_event
+        if not ev.is_set():
+            ev.set()
+        if self._faults_active:
+            if self.k0_ms is None:
+                # faults are drawn relative to the first controlled step: wait until it is known
+                # (a flight is reproducible whatever its take-off took)
+                self._pre_k0.append(s)
+                return
+            self._inject(s)
             return
-        if self.k0_ms is None:
-            # faults are drawn relative to the first controlled step: wait until it is known
-            # (a flight is reproducible whatever its take-off took)
-            self._pre_k0.append(s)
-            return
-        self._inject(s)
+        self._accept(s)
 
     def _inject(self, s: StateSample) -> None:
         lost = self.faults.counts["lost"]
@@ -259,11 +265,12 @@ class Agent:
         except WireError as exc:
             self.drops[exc.reason] += 1
             return
-        est = self.estimators.get(s.sender_id)
+        sid = s.sender_id
+        est = self.estimators.get(sid)
         if est is None:
-            est = self.estimators[s.sender_id] = make_estimator(self.ac.use_kf, self.ac.kf)
+            est = self.estimators[sid] = make_estimator(self.ac.use_kf, self.ac.kf)
         est.update(s)
-        self.latest_heard[s.sender_id] = s
+        self.latest_heard[sid] = s
 
     def on_presence(self, uav_id: int, present: bool) -> None:
         if present:
@@ -306,9 +313,11 @@ class Agent:
         stops the swarm when an agent process exits before the flight started)."""
         deadline: float | None = None  # from when a known (present or heard) agent is waited for
         while True:
-            waiting = sorted(i for i in self._sync_ids(stamp_ms) if self.heard_stamp.get(i, -1) < stamp_ms)
+            heard = self.heard_stamp  # a list, sorted only when not empty: N per agent and wake
+            waiting = [i for i in self._sync_ids(stamp_ms) if heard.get(i, -1) < stamp_ms]
             if not waiting:
                 return
+            waiting.sort()
             hung = [i for i in waiting if i in self.heard_ever or i in self.bus.present]
             if not hung and self.done.is_set():
                 return  # stopped while agents were still starting
@@ -481,14 +490,21 @@ class Agent:
         fresh, acts = self.sup.on_neighbours(self.now_ms, {i: s.stamp_ms for i, s in self.latest_heard.items()})
         self._apply(acts, step.steps)
         t_s = self.now_ms / 1000.0
-        step.heard = {i: est.predict_to(t_s) for i, est in self.estimators.items()
-                      if est.t_s is not None and i in fresh}
+        heard: dict[int, Any] = {}
+        stale = []
+        for i, est in self.estimators.items():  # one pass (N·(N-1) a step in one process)
+            if est.t_s is not None:
+                if i in fresh:
+                    heard[i] = est.predict_to(t_s)
+                else:
+                    stale.append((i, est))
+        step.heard = heard
         # a vehicle whose state went stale (its link or agent is down) is still there: its
         # failsafe flies the last setpoint, then holds. It is kept clear of at its last
         # prediction (clamped to the estimator's horizon) until it reports DONE (landing)
-        step.others = dict(step.heard)
-        for i, est in self.estimators.items():
-            if i not in step.heard and est.t_s is not None and not self.latest_heard[i].flags & Flags.DONE:
+        step.others = dict(heard)  # (the heard first, then the stale: the decisions' order)
+        for i, est in stale:
+            if not int(self.latest_heard[i].flags) & _DONE:
                 step.others[i] = est.predict_to(t_s)
         return True
 

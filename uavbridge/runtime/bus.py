@@ -330,6 +330,7 @@ class Bus:
         if oversized:
             self.received += oversized
             self.drops["oversized"] += oversized
+        listeners = list(self._state_listeners)  # once a drain: N listeners x N samples in one process
         for key, (payload, recv_ns) in batch.items():
             self.received += 1
             try:
@@ -338,7 +339,7 @@ class Bus:
                 self.drops[exc.reason] += 1
                 log.debug("bus: dropped %s: %s", key, exc)
                 continue
-            for fn in list(self._state_listeners):
+            for fn in listeners:
                 try:
                     fn(s, recv_ns)
                 except Exception:  # one listener's bug must not starve the others

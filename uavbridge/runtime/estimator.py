@@ -224,10 +224,14 @@ class NeighbourEstimator:
         """(pos (2,), vel (2,)) extrapolated to ``t_s`` (never backwards, at most max_horizon);
         at age 0 the last sample itself (bit-exact, see the module docstring; read-only
         arrays, shared by the estimators at that posterior)."""
-        post = self._post
+        post = self._post  # N·(N-1) calls a step in one process: the age-0 case first
         assert post.t_s is not None, "no sample yet"
-        dt = min(max(0.0, t_s - post.t_s), self.cfg.max_horizon_s)
-        if dt <= 0.0:
+        dt = t_s - post.t_s
+        if not dt > 0.0:  # max(0.0, dt) <= 0.0
+            pv = post._sample
+            return post.sample() if pv is None else pv
+        dt = min(dt, self.cfg.max_horizon_s)
+        if dt <= 0.0:  # a horizon <= 0
             return post.sample()
         x = _transition_of(dt) @ post.x
         return x[:2].copy(), x[2:].copy()
