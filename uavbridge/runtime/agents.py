@@ -85,6 +85,17 @@ __all__ = ["LEADER", "Agent", "AgentConfig", "AgentConfigError", "AgentResult", 
 log = logging.getLogger(__name__)
 
 _READY, _LEADER, _DONE = int(Flags.READY), int(Flags.LEADER), int(Flags.DONE)
+_ARMED, _OFFBOARD = int(Flags.ARMED), int(Flags.OFFBOARD)
+_FLAGS: dict[int, Flags] = {}
+
+
+def _flags_of(value: int) -> Flags:
+    """``Flags(value)``, made once per value (a few a flight)."""
+    f = _FLAGS.get(value)
+    if f is None:
+        f = _FLAGS[value] = Flags(value)
+    return f
+
 
 #: lockstep: the one wall-clock limit (a hung agent or link), everything else is in steps
 LOCKSTEP_WALL_WATCHDOG_S = 30.0
@@ -345,15 +356,15 @@ class Agent:
             return
         state = state_from_telemetry(tel, self.cfg.kin)
         vel = velocity_ned(state)
-        flags = self.flags
+        fv = int(self.flags)  # ints: an IntFlag | is ~1 µs, twice per agent and step
         if tel.armed:
-            flags |= Flags.ARMED
+            fv |= _ARMED
         if tel.mode == "offboard" or tel.mode == "guided":
-            flags |= Flags.OFFBOARD
+            fv |= _OFFBOARD
         self.pub.put(StateSample(self.ac.uav_id, self.pub.next_seq(), self.now_ms,
                                  time.time_ns() // 1000, (float(state[0]), float(state[1])),
                                  (float(vel[0]), float(vel[1])), float(state[2]), float(state[3]),
-                                 clearance_m, flags))
+                                 clearance_m, _flags_of(fv)))
 
     # -- control: one telemetry, one step ---------------------------------------------
     async def _on_telemetry(self, tel: TelemetryView) -> None:
