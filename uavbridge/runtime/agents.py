@@ -211,6 +211,7 @@ class Agent:
         # _lc_go (a step's turn) and _lc_parked (it waits for the next step, or is over)
         self._lc_running = False
         self._lc_over = False
+        self._lc_flying = False  # parked in the controlled flight's loop (its turn only checks)
         self._lc_go = asyncio.Event()
         self._lc_parked = asyncio.Event()
         self._recover_pending = False
@@ -767,6 +768,8 @@ class Agent:
         _next_step, or ends) before the step is answered."""
         if self._lc_over:
             return
+        if self._lc_flying and not self._recover_pending and not self.done.is_set():
+            return  # its turn in the controlled flight would only park again: two task switches saved
         await self._lc_parked.wait()  # (it may still be starting: heartbeat)
         if self._lc_over:
             return
@@ -930,7 +933,9 @@ class Agent:
                     if rejoin:
                         self._event("rejoined", "")
                     while not self.done.is_set():
+                        self._lc_flying = True  # parked with nothing to do but the checks below (_turn)
                         await self._next_step()
+                        self._lc_flying = False
                         if self._recover_pending and not self.done.is_set():
                             self._recover_pending = False
                             await self._recover()
