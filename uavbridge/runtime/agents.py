@@ -191,6 +191,7 @@ class Agent:
         self.leader_done: StateSample | None = None
         self.pub: VehiclePublisher | None = None
         self._heard_event = asyncio.Event()
+        self._sync_waiting: tuple[int, set[int]] | None = None  # (stamp, ids) a _sync waits for
         self._scan_error_logged = False
         self._closing = False
         self.error: str | None = None
@@ -237,7 +238,9 @@ class Agent:
             # or the leader's DONE before the sequence gate refuses it
             self.drops["implausible"] += 1
             return
-        self.heard_ever.add(sid)
+        first = sid not in self.heard_ever
+        if first:
+            self.heard_ever.add(sid)
         flags = s.flags
         self.heard_flags[sid] = (stamp, flags)
         heard = self.heard_stamp
@@ -250,9 +253,14 @@ class Agent:
         if fv & _LEADER and fv & _DONE:
             self.leader_done = s
         self.bus_latency_us.append((recv_ns / 1000.0) - s.sent_us)
-        ev = self._heard_event
-        if not ev.is_set():
-            ev.set()
+        w = self._sync_waiting
+        if w is None or first:
+            self._heard_event.set()
+        elif stamp >= w[0]:  # a lockstep sync waits: woken once every vehicle it waits for is heard
+            ids = w[1]
+            ids.discard(sid)
+            if not ids:
+                self._heard_event.set()
         if self._faults_active:
             if self.k0_ms is None:
                 # faults are drawn relative to the first controlled step: wait until it is known
@@ -345,11 +353,17 @@ class Agent:
                         self.ac.sync_timeout_s)
                 return
             self._heard_event.clear()
+            # on_sample wakes this wait when the last of these is heard (not on every sample:
+            # N·(N-1) a step); a vehicle heard for the first time, a presence change, an
+            # outage or a stop wake it at once; every wake recomputes what it waits for
+            self._sync_waiting = (stamp_ms, set(waiting))
             try:
                 async with asyncio.timeout(left):  # no task per wait (wait_for makes one)
                     await self._heard_event.wait()
             except TimeoutError:
                 pass
+            finally:
+                self._sync_waiting = None
 
     # -- outbound ----------------------------------------------------------------------------
     def _publish(self, tel: Any, clearance_m: float) -> None:

@@ -421,3 +421,37 @@ async def test_real_time_agent_uses_no_telemetry_before_the_vehicle_frame_and_as
     assert [s.stamp_ms for s in pub.sent] == [300]
     a.stop("test")
     await asyncio.wait_for(task, 10)
+
+
+async def test_lockstep_sync_is_woken_by_the_last_sample_it_waits_for():
+    """A lockstep sync waits for every known vehicle's sample of its step; it is woken (and
+    recomputes what it waits for) when the last one is heard or the swarm changes (a
+    vehicle leaves), not on every sample: N·(N-1) deliveries a step in one process."""
+    cfg, m = mission()
+    bus = FakeBus(set(range(1, 7)))
+    a = A.Agent(A.AgentConfig(3, m, cfg, lockstep=True, sync_timeout_s=30.0), FakeLink(), bus)
+    hear_all(a, 0)  # every other vehicle known (heard once)
+    recomputes = []
+    ids_of = a._sync_ids
+    a._sync_ids = lambda stamp: recomputes.append(stamp) or ids_of(stamp)
+    task = asyncio.create_task(a._sync(100))
+    await asyncio.sleep(0)
+    assert recomputes == [100] and not task.done()
+    a.on_sample(sample(1, 0, seq=2), 0)  # an older step's sample: not what it waits for
+    for i in (1, 2, 4, 5):
+        a.on_sample(sample(i, 100), 0)
+        await asyncio.sleep(0)
+    assert not task.done() and recomputes == [100]
+    a.on_sample(sample(6, 100), 0)  # the last one
+    await asyncio.wait_for(task, 5.0)
+    assert recomputes == [100, 100] and a.sync_timeouts == 0
+    # a vehicle that leaves is not waited for: its leave wakes the sync
+    task = asyncio.create_task(a._sync(200))
+    for i in (1, 2, 4, 5):
+        a.on_sample(sample(i, 200), 0)
+    await asyncio.sleep(0)
+    assert not task.done()
+    bus.present.discard(6)
+    a.on_presence(6, False)
+    await asyncio.wait_for(task, 5.0)
+    assert a.sync_timeouts == 0 and 6 not in a.heard_stamp  # (forgotten: it left)
