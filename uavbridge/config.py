@@ -348,6 +348,12 @@ class SafetyConfig:
     #: removes validation-0-0093's contact at no cost off the trail (docs/models.md
     #: "Final-approach pacing")
     follower_fence_trail: bool = True
+    #: CHOICE: a vehicle heard within this distance (m) of a geofence wall is taken not to fly
+    #: through it: its velocity's component out through that wall is dropped before the
+    #: filter and the separation read it (eq 9's clip pins a unicycle on the wall while its
+    #: state still says it flies: a neighbour credited it with flying away and touched it,
+    #: validation-0-0007 with 48 UAVs); 0 = off
+    fence_pinned_m: float = 0.5
     #: CHOICE: with the filter on, the leader's field drops its separation term
     #: (ConsensusConfig.leader_separation_scale): the filter keeps it clear of the vehicles it
     #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of

@@ -153,6 +153,9 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
         ctx = replace(ctx, rel_m=hazards[3], mask=hazards[4])
     fo = controller.act(ctx)
     force = fo.force
+    if others is not None:
+        others = (others[0], fence_held_velocity(others[0], others[1], ctx.arena_min_m, ctx.arena_max_m,
+                                                 sf.fence_pinned_m), others[2])
     if others is not None and (sf.leader_separation or not sf.enabled):
         p_o, v_o, o_mask = others
         force = force + cons.leader_separation_force(ctx.state, p_o, v_o, o_mask, cc, cfg.kin)
@@ -201,6 +204,9 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     filter's hazards (``safety.follower_fence``; None: not known)."""
     if hazards is not None and len(hazards) > 3:  # the law reads the runs' nearest points
         rel_m, mask, obs_closing_m_s = hazards[3:6]
+    safety = safety or SafetyConfig()
+    if fence is not None:
+        v_o = fence_held_velocity(p_o, v_o, fence[0], fence[1], safety.fence_pinned_m)
     guide = None
     if trail is not None and lead is not None and cc.trail:
         leader_m, slot_m, seen, pts, pts_mask = lead
@@ -210,7 +216,6 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
                                    cc, kin, obs_closing_m_s, escape, guide)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards[:3]
-    safety = safety or SafetyConfig()
     if fence is not None and (safety.follower_fence or (safety.follower_fence_trail and guide is not None)):
         h_rel, h_mask = fence_points(view[..., :2], h_rel, h_mask, fence[0], fence[1], fence[2])
         if not safety.follower_fence:  # the walls only for the followers on the trail
@@ -219,6 +224,20 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
             h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
     return safety_filter(view, cmd, kin, safety, h_rel, h_mask, p_o, v_o, o_mask,
                          accel_m_s2=accel, obs_closing_m_s=h_closing)
+
+
+def fence_held_velocity(p_m: np.ndarray, v_m_s: np.ndarray, arena_min_m: np.ndarray, arena_max_m: np.ndarray,
+                        pinned_m: float) -> np.ndarray:
+    """The velocities (..., L, 2) of vehicles heard at ``p_m`` (..., L, 2) with the component
+    that would carry one within ``pinned_m`` of a geofence wall (bounds (..., 2)) out through
+    that wall dropped: eq 9's clip holds a vehicle there whatever its state says it flies
+    (``SafetyConfig.fence_pinned_m``; 0: unchanged)."""
+    if pinned_m <= 0.0:
+        return v_m_s
+    lo = np.asarray(arena_min_m, float)[..., None, :]
+    hi = np.asarray(arena_max_m, float)[..., None, :]
+    out = ((p_m <= lo + pinned_m) & (v_m_s < 0.0)) | ((p_m >= hi - pinned_m) & (v_m_s > 0.0))
+    return np.where(out, 0.0, v_m_s) if out.any() else v_m_s
 
 
 def trail_view(scan_cm: np.ndarray, leader_m: np.ndarray, off_self_m: np.ndarray, off_leader_m: np.ndarray,
