@@ -380,6 +380,40 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class LeaderConfig:
+    """The leader's trap escape (not in the paper; docs/models.md "Trap escape"): a layer
+    after the policy's field (:class:`uavbridge.leader.TrapEscape`) that knows only what the
+    onboard computer knows (its position, its goal, its range scan and geofence). A reactive
+    policy without memory circles inside a deep U; this layer remembers its progress and,
+    when stuck, follows the wall on one committed side (bug-like) until the goal is nearer
+    than where it got stuck."""
+
+    #: CHOICE: the switch (False: the policy's field as it stands).
+    trap_escape: bool = True
+    #: CHOICE: stuck = the goal distance has not improved on its best by trap_progress_m
+    #: over trap_window_steps steps (10 s) with an obstacle point perceived.
+    trap_window_steps: int = 100
+    trap_progress_m: float = 10.0
+    #: CHOICE: the wall-follower keeps this distance (m) to the nearest perceived point ...
+    trap_standoff_m: float = 20.0
+    #: ... steering toward / away from the wall with this gain on the relative distance error.
+    trap_radial_gain: float = 1.0
+    #: CHOICE: it leaves the wall once the goal is this much (m) nearer than where it got stuck ...
+    trap_leave_m: float = 10.0
+    #: ... or after this many steps (then a new trap in the same flight turns the other side).
+    trap_max_follow_steps: int = 300
+    #: CHOICE: never within this distance (m) of the goal (the warning range): there the
+    #: policy's field is left as it stands.
+    trap_goal_m: float = 50.0
+
+    def __post_init__(self) -> None:
+        _require(self.trap_window_steps >= 2 and self.trap_max_follow_steps >= 1, "bad trap window")
+        _require(self.trap_progress_m > 0 and self.trap_standoff_m > 0 and self.trap_leave_m >= 0,
+                 "bad trap distances")
+        _require(self.trap_radial_gain >= 0, "trap_radial_gain must be >= 0")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole model configuration, built once at an entry point."""
 
@@ -391,6 +425,7 @@ class Config:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     goal_radius_m: float = 10.0  # scenario default (issue schema)
     max_steps: int = 800  # Table III: maximum step length per round
+    leader: LeaderConfig = field(default_factory=LeaderConfig)
 
 
 DEFAULT = Config()
@@ -406,6 +441,7 @@ __all__ = [
     "SensorConfig",
     "ApfConfig",
     "EscapeConfig",
+    "LeaderConfig",
     "ConsensusConfig",
     "SafetyConfig",
     "Config",

@@ -9,13 +9,14 @@ k_att, k_rep and the deflection θ from the policy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
 from uavbridge.config import ApfConfig, Config, EscapeConfig
-from uavbridge.models.apf import attractive, clip_norm, escape_vortex, repulsive, repulsive_magnitude
+from uavbridge.models.apf import (attractive, clip_norm, escape_vortex, repulsive, repulsive_magnitude, tangent_side,
+                                  wall_follow, wall_normal)
 from uavbridge.models.stagnation import StagnationDetector
 
 
@@ -149,3 +150,82 @@ class EscapeController:
         out.force = out.force + extra
         out.f_rep = out.f_rep + extra
         return out
+
+
+class TrapEscape:
+    """The leader's trap escape (:class:`~uavbridge.config.LeaderConfig`), a layer after any
+    controller's field: a memory of B rows (its goal-distance progress, its mode) that only
+    knows what the onboard computer knows.
+
+    Stuck: the goal distance has not beaten its best by ``trap_progress_m`` for
+    ``trap_window_steps`` steps while an obstacle point is perceived. Then the field is
+    replaced by a wall-follower (:func:`uavbridge.models.apf.wall_follow` on the perceived
+    points, plus the geofence's repulsion) on a side latched once: the side the goal leans to, or the other side
+    than last time where the last following ran out (``trap_max_follow_steps``). It leaves
+    the wall once the goal is ``trap_leave_m`` nearer than the nearest it had been before
+    (Bug2's leave condition, on distance alone). Within ``trap_goal_m`` of the goal it
+    neither starts nor keeps following (the last metres are the policy's)."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.reset(0)
+
+    def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        if rows is None or self.best_m.shape[0] != batch:
+            self.best_m = np.full(batch, np.inf)  # best goal distance of the current window
+            self.since = np.zeros(batch, dtype=int)  # steps since it improved
+            self.following = np.zeros(batch, bool)
+            self.closest_m = np.full(batch, np.inf)  # the nearest it has been to the goal
+            self.hit_m = np.full(batch, np.inf)  # closest_m when it got stuck
+            self.follow_steps = np.zeros(batch, dtype=int)
+            self.side = np.ones(batch)
+            self.ran_out = np.zeros(batch, bool)  # the last following ran out of steps
+        else:
+            self.best_m[rows] = np.inf
+            self.since[rows] = 0
+            self.following[rows] = False
+            self.closest_m[rows] = np.inf
+            self.hit_m[rows] = np.inf
+            self.follow_steps[rows] = 0
+            self.side[rows] = 1.0
+            self.ran_out[rows] = False
+
+    def keep(self, rows: np.ndarray) -> None:
+        for name in ("best_m", "since", "following", "closest_m", "hit_m", "follow_steps", "side", "ran_out"):
+            setattr(self, name, getattr(self, name)[rows])
+
+    def act(self, ctx: LeaderContext, fo: FieldOutput) -> FieldOutput:
+        """Update the memory with this step and return ``fo``, its force replaced where following."""
+        lc, apf = self.cfg.leader, self.cfg.apf
+        b = ctx.state.shape[0]
+        if self.best_m.shape[0] != b:
+            self.reset(b)
+        d = np.linalg.norm(ctx.goal_m - ctx.pos_m, axis=-1)
+        better = d < self.best_m - lc.trap_progress_m
+        self.best_m = np.where(better, d, self.best_m)
+        self.since = np.where(better, 0, self.since + 1)
+        self.closest_m = np.minimum(self.closest_m, d)
+        normal, dist = wall_normal(ctx.rel_m, ctx.mask)
+        sees = np.any(ctx.mask, axis=-1)
+        far = d > lc.trap_goal_m
+        # leave: the goal nearer than where it got stuck (or near), or out of steps
+        self.follow_steps = np.where(self.following, self.follow_steps + 1, 0)
+        out = self.following & (self.follow_steps > lc.trap_max_follow_steps)
+        leave = self.following & ((d < self.hit_m - lc.trap_leave_m) | ~far | out)
+        self.ran_out = np.where(leave, out, self.ran_out)
+        self.following = self.following & ~leave
+        # a fresh window after each following
+        self.best_m = np.where(leave, d, self.best_m)
+        self.since = np.where(leave, 0, self.since)
+        fire = ~self.following & sees & far & (self.since >= lc.trap_window_steps)
+        lean = tangent_side(normal, ctx.goal_m - ctx.pos_m)
+        self.side = np.where(fire, np.where(self.ran_out, -self.side, lean), self.side)
+        self.hit_m = np.where(fire, self.closest_m, self.hit_m)
+        self.following = self.following | fire
+        u = wall_follow(normal, dist, self.side, lc.trap_standoff_m, lc.trap_radial_gain)
+        on = self.following & np.any(u != 0.0, axis=-1)  # a lost wall: the field as it stands
+        if np.any(on):
+            fence = fence_force(ctx.pos_m, ctx.arena_min_m, ctx.arena_max_m, apf) if apf.fence_range_m > 0 else 0.0
+            force = np.where(on[:, None], apf.f_full_speed * u + fence, fo.force)
+            fo = replace(fo, force=force, f_rep=np.where(on[:, None], force - fo.f_att, fo.f_rep))
+        return fo

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from uavbridge.config import Config
-from uavbridge.leader import FieldOutput, LeaderContext, field_force
+from uavbridge.leader import FieldOutput, LeaderContext, TrapEscape, field_force
 from uavbridge.observation import ObsMemory, build_observation, get_layout
 
 GainsFn = Callable[[np.ndarray], np.ndarray]
@@ -41,14 +41,20 @@ class PolicyController:
         #: the batch's rows as :meth:`reset` numbered them, those :meth:`keep` kept: which
         #: rows an observation batch holds, for a ``gains_fn`` that treats rows apart
         self.row_ids = np.arange(0)
+        #: the trap escape after the policy's field (None: off, ``LeaderConfig.trap_escape``)
+        self.trap = TrapEscape(cfg) if cfg.leader.trap_escape else None
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
         self.memory.reset(batch, rows)
+        if self.trap is not None:
+            self.trap.reset(batch, rows)
         if rows is None or len(self.row_ids) != batch:
             self.row_ids = np.arange(batch)
 
     def keep(self, rows: np.ndarray) -> None:
         self.memory.keep(rows)
+        if self.trap is not None:
+            self.trap.keep(rows)
         self.row_ids = self.row_ids[rows]
 
     def observe(self, ctx: LeaderContext, rows: np.ndarray | None = None) -> np.ndarray:
@@ -68,7 +74,8 @@ class PolicyController:
         gains = np.asarray(gains, dtype=float).reshape(ctx.state.shape[0], 4)
         self.memory.record_gains(gains)
         theta = np.arctan2(gains[:, 3], gains[:, 2])
-        return field_force(ctx, gains[:, 0], gains[:, 1], theta, self.cfg.apf)
+        fo = field_force(ctx, gains[:, 0], gains[:, 1], theta, self.cfg.apf)
+        return fo if self.trap is None else self.trap.act(ctx, fo)
 
     def act(self, ctx: LeaderContext) -> FieldOutput:
         obs = self.observe(ctx)

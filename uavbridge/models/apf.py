@@ -113,3 +113,29 @@ def escape_vortex(fire: np.ndarray, f_rep: np.ndarray, f_att: np.ndarray, hold: 
     active = (hold > 0) & (rep_n > 0)
     mag = gain * rep_n + floor
     return np.where(active[..., None], tangential(f_rep, side) * mag[..., None], 0.0), hold, side
+
+
+def wall_normal(rel_m: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit vector (..., 2) away from the perceived points, 1/ρ²-weighted; 0 where none,
+    the nearest point's distance (...,); inf where none) from offsets rel_m (..., K, 2)."""
+    rho = np.linalg.norm(rel_m, axis=-1)
+    ok = mask & (rho > 1e-9)
+    safe = np.where(ok, rho, 1.0)
+    away = -np.sum(np.where(ok[..., None], rel_m / (safe ** 3)[..., None], 0.0), axis=-2)
+    n = np.linalg.norm(away, axis=-1, keepdims=True)
+    unit = np.where(n > 1e-12, away / np.where(n > 1e-12, n, 1.0), 0.0)
+    return unit, np.min(np.where(ok, rho, np.inf), axis=-1, initial=np.inf)
+
+
+def wall_follow(normal: np.ndarray, dist_m: np.ndarray, side: np.ndarray, standoff_m: float,
+                gain: float) -> np.ndarray:
+    """Unit direction (..., 2) of a wall-follower (bug-like): along the wall, the tangent
+    R(side·π/2)·n̂ of the unit normal n̂ pointing away from it (side +1: the wall on the
+    right, NED), bent toward the wall where farther than ``standoff_m`` and away where nearer,
+    by gain × the relative distance error (clipped to ±1). 0 where the normal is 0."""
+    t = rotate(normal, np.asarray(side, dtype=float) * (np.pi / 2))
+    err = np.clip((np.asarray(dist_m, dtype=float) - standoff_m) / standoff_m, -1.0, 1.0)
+    err = np.where(np.isfinite(err), err, 0.0)
+    u = t - gain * err[..., None] * normal
+    n = np.linalg.norm(u, axis=-1, keepdims=True)
+    return np.where(n > 1e-9, u / np.where(n > 1e-9, n, 1.0), 0.0)
