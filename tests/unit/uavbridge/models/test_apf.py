@@ -200,3 +200,30 @@ def test_escape_vortex_latches_its_side_holds_and_flips():
     # fired again with flip: the other side than the last, not the attraction's
     v4, _h, side4 = escape_vortex(fire, rep, att, hold, side, 3, 2.0, 1.0, flip=np.array([True, False, False]))
     assert side4[0] == -side[0] and side4[1] == side[1]
+
+
+def test_wall_normal_points_away_from_the_nearest_points():
+    from uavbridge.models.apf import wall_normal
+
+    # a point 10 m north dominates one 40 m east (1/ρ² weights); none: a zero normal, dist inf
+    rel = np.array([[[10.0, 0.0], [0.0, 40.0]], [[0.0, 0.0], [0.0, 0.0]]])
+    mask = np.array([[True, True], [False, False]])
+    n, d = wall_normal(rel, mask)
+    w = np.array([-1.0 / 100.0, -1.0 / 1600.0])
+    assert n[0] == pytest.approx(w / np.linalg.norm(w)) and d[0] == pytest.approx(10.0)
+    assert np.all(n[1] == 0.0) and np.isinf(d[1])
+
+
+def test_wall_follow_runs_along_the_wall_and_holds_its_standoff():
+    from uavbridge.models.apf import wall_follow
+
+    away = np.array([[1.0, 0.0]] * 4)  # the wall lies south
+    side = np.array([1.0, -1.0, 1.0, 1.0])
+    dist = np.array([20.0, 20.0, 40.0, 10.0])
+    u = wall_follow(away, dist, side, 20.0, 1.0)
+    # at the standoff: along the wall, east for +1 (the wall on the right in NED), west for −1
+    assert u[0] == pytest.approx([0.0, 1.0]) and u[1] == pytest.approx([0.0, -1.0])
+    # twice as far: bent toward the wall by 45°; half as near: away from it by 26.6°
+    assert u[2] == pytest.approx(np.array([-1.0, 1.0]) / math.sqrt(2.0))
+    assert u[3] == pytest.approx(np.array([0.5, 1.0]) / math.sqrt(1.25))
+    assert np.all(wall_follow(np.zeros((1, 2)), np.array([np.inf]), np.ones(1), 20.0, 1.0) == 0.0)
