@@ -405,12 +405,16 @@ class LeaderConfig:
     #: CHOICE: never within this distance (m) of the goal (the warning range): there the
     #: policy's field is left as it stands.
     trap_goal_m: float = 50.0
+    #: CHOICE: and only a leader within this distance (m) of where it was trap_window_steps
+    #: ago (circling in a trap, or at rest; 0: any): one that is far from there is on a
+    #: detour, which the policy makes good.
+    trap_box_m: float = 80.0
 
     def __post_init__(self) -> None:
         _require(self.trap_window_steps >= 2 and self.trap_max_follow_steps >= 1, "bad trap window")
         _require(self.trap_progress_m > 0 and self.trap_standoff_m > 0 and self.trap_leave_m >= 0,
                  "bad trap distances")
-        _require(self.trap_radial_gain >= 0, "trap_radial_gain must be >= 0")
+        _require(self.trap_radial_gain >= 0 and self.trap_box_m >= 0, "trap_radial_gain and trap_box_m must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -168,9 +168,12 @@ class TrapEscape:
 
     def __init__(self, cfg: Config):
         self.cfg = cfg
+        lc = cfg.leader
+        self.box = StagnationDetector(lc.trap_window_steps, lc.trap_box_m if lc.trap_box_m > 0 else np.inf)
         self.reset(0)
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
+        self.box.reset(batch, rows)
         if rows is None or self.best_m.shape[0] != batch:
             self.best_m = np.full(batch, np.inf)  # best goal distance of the current window
             self.since = np.zeros(batch, dtype=int)  # steps since it improved
@@ -191,6 +194,7 @@ class TrapEscape:
             self.ran_out[rows] = False
 
     def keep(self, rows: np.ndarray) -> None:
+        self.box.keep(rows)
         for name in ("best_m", "since", "following", "closest_m", "hit_m", "follow_steps", "side", "ran_out"):
             setattr(self, name, getattr(self, name)[rows])
 
@@ -205,6 +209,7 @@ class TrapEscape:
         self.best_m = np.where(better, d, self.best_m)
         self.since = np.where(better, 0, self.since + 1)
         self.closest_m = np.minimum(self.closest_m, d)
+        boxed = self.box.update(ctx.pos_m)  # within trap_box_m of where it was a window ago
         normal, dist = wall_normal(ctx.rel_m, ctx.mask)
         sees = np.any(ctx.mask, axis=-1)
         far = d > lc.trap_goal_m
@@ -217,7 +222,7 @@ class TrapEscape:
         # a fresh window after each following
         self.best_m = np.where(leave, d, self.best_m)
         self.since = np.where(leave, 0, self.since)
-        fire = ~self.following & sees & far & (self.since >= lc.trap_window_steps)
+        fire = ~self.following & sees & far & boxed & (self.since >= lc.trap_window_steps)
         lean = tangent_side(normal, ctx.goal_m - ctx.pos_m)
         self.side = np.where(fire, np.where(self.ran_out, -self.side, lean), self.side)
         self.hit_m = np.where(fire, self.closest_m, self.hit_m)

@@ -134,3 +134,18 @@ def test_bad_trap_config_is_refused(field_name, value):
 
     with pytest.raises(ConfigError):
         LeaderConfig(**{field_name: value})
+
+
+def test_a_leader_on_a_detour_is_not_stuck():
+    """No progress toward the goal for the whole window, but far from where it was a window
+    ago (trap_box_m): a detour (or a leader swept along by movers), left to the policy."""
+    cfg = with_trap(True)
+    lc = cfg.leader
+    trap = TrapEscape(cfg)
+    trap.reset(2)
+    rel, mask = np.tile([[0.0, 30.0]], (2, 1, 1)), np.ones((2, 1), bool)
+    speed = 1.5 * lc.trap_box_m / lc.trap_window_steps  # m per step: 1.5 boxes over the window
+    for k in range(lc.trap_window_steps + 5):
+        pos = np.array([[100.0, 100.0], [100.0, 100.0 + speed * k]])  # at rest / flying east
+        trap.act(_ctx(pos, np.array([[500.0, 100.0], [500.0, 100.0 + speed * k]]), rel, mask), _field(2))
+    assert trap.following.tolist() == [True, False]
