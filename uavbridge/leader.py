@@ -158,10 +158,12 @@ class TrapEscape:
     knows what the onboard computer knows.
 
     Stuck: the goal distance has not beaten its best by ``trap_progress_m`` for
-    ``trap_window_steps`` steps while an obstacle point is perceived. Then the field is
-    replaced by a wall-follower (:func:`uavbridge.models.apf.wall_follow` on the perceived
-    points, plus the geofence's repulsion) on a side latched once: the side the goal leans to, or the other side
-    than last time where the last following ran out (``trap_max_follow_steps``). It leaves
+    ``trap_window_steps`` steps while an obstacle point is perceived and the leader is within
+    ``trap_box_m`` of where it was a window ago (circling or at rest, not on a detour). Then
+    the field is replaced by a wall-follower (:func:`uavbridge.models.apf.wall_follow` on the
+    perceived points, plus the geofence's repulsion) on a side latched once: the side the goal
+    leans to, or the other side than last time where the last following ran out
+    (``trap_max_follow_steps``). It leaves
     the wall once the goal is ``trap_leave_m`` nearer than the nearest it had been before
     (Bug2's leave condition, on distance alone). Within ``trap_goal_m`` of the goal it
     neither starts nor keeps following (the last metres are the policy's)."""
