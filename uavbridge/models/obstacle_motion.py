@@ -32,18 +32,56 @@ def closing_speed(rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, prev_w
     A point's bearing is known to ``bearing_tol_rad`` (half a sector), so the own motion's
     share is uncertain by |p − p'|·sin(tol), and both ranges are floored to the cm: that
     much is taken off as noise."""
+    out_shape = rel_m.shape[:-1]
+    if mask.shape != out_shape or prev_mask.shape != prev_world_m.shape[:-1]:
+        return _closing_speed(rel_m, mask, pos_m, prev_world_m, prev_mask, prev_pos_m, dt_s, gate_m, cap_m_s,
+                              bearing_tol_rad)
+    # Only the points up to the last one perceived in any row can close in (a masked point's
+    # speed is 0), and only the last scan's points up to its last perceived one can be
+    # matched (a masked one is infinitely far): perception's points are a prefix of K, so
+    # the (..., K, K') matching shrinks to (..., k, k'); every kept entry is computed as on
+    # the whole arrays, the rest is 0.
+    k = _perceived(mask)
+    if k == 0:
+        return np.zeros(out_shape)
+    kp = max(_perceived(prev_mask), 1)  # none perceived: one column, inf, matches nothing as before
+    c = _closing_speed(rel_m[..., :k, :], mask[..., :k], pos_m, prev_world_m[..., :kp, :], prev_mask[..., :kp],
+                       prev_pos_m, dt_s, gate_m, cap_m_s, bearing_tol_rad)
+    if k == out_shape[-1]:
+        return c
+    out = np.zeros(out_shape)
+    out[..., :k] = c
+    return out
+
+
+def _perceived(mask: np.ndarray) -> int:
+    """1 + the last index along the last axis that is True in some row (0: none)."""
+    cols = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
+    return int(cols[-1]) + 1 if cols.size else 0
+
+
+def _closing_speed(rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, prev_world_m: np.ndarray,
+                   prev_mask: np.ndarray, prev_pos_m: np.ndarray, dt_s: float, gate_m: float,
+                   cap_m_s: float, bearing_tol_rad: float) -> np.ndarray:
+    """:func:`closing_speed` on whole arrays. The norms over the last axis of 2 are written
+    out as np.linalg.norm computes them, sqrt(x·x + y·y), without its temporaries."""
     world = pos_m[..., None, :] + rel_m
-    d = np.linalg.norm(world[..., :, None, :] - prev_world_m[..., None, :, :], axis=-1)  # (..., K, K')
+    dx = world[..., :, None, 0] - prev_world_m[..., None, :, 0]  # (..., K, K')
+    dy = world[..., :, None, 1] - prev_world_m[..., None, :, 1]
+    d = np.sqrt(dx * dx + dy * dy)
     d = np.where(prev_mask[..., None, :], d, np.inf)
     j = np.argmin(d, axis=-1)
     ok = mask & (np.take_along_axis(d, j[..., None], -1)[..., 0] <= gate_m)
     prev_pt = np.take_along_axis(prev_world_m, j[..., None].repeat(2, -1), axis=-2)
-    rho = np.linalg.norm(rel_m, axis=-1)
-    rho_prev = np.linalg.norm(prev_pt - prev_pos_m[..., None, :], axis=-1)
+    rx, ry = rel_m[..., 0], rel_m[..., 1]
+    rho = np.sqrt(rx * rx + ry * ry)
+    px, py = prev_pt[..., 0] - prev_pos_m[..., None, 0], prev_pt[..., 1] - prev_pos_m[..., None, 1]
+    rho_prev = np.sqrt(px * px + py * py)
     r_hat = rel_m / np.where(rho > 1e-9, rho, 1.0)[..., None]
     step = pos_m - prev_pos_m
     own = np.sum(r_hat * step[..., None, :], axis=-1)
-    noise = np.linalg.norm(step, axis=-1)[..., None] * np.sin(bearing_tol_rad) + 2 * RANGE_RESOLUTION_M
+    sx, sy = step[..., 0], step[..., 1]
+    noise = np.sqrt(sx * sx + sy * sy)[..., None] * np.sin(bearing_tol_rad) + 2 * RANGE_RESOLUTION_M
     c = -(rho - rho_prev + own) / dt_s - noise / dt_s
     return np.where(ok, np.clip(c, 0.0, cap_m_s), 0.0)
 

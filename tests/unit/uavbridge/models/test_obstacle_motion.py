@@ -59,3 +59,25 @@ def test_forget_starts_over():
             mem.forget()
         got = mem.update(rel, mask, p[None, None], DT, 3.0, 10.0)[mask]
         assert (got > 4.0).all() if k == 1 else (got == 0.0).all()
+
+
+def test_closing_speed_on_the_perceived_prefix_equals_the_whole_arrays_bit_for_bit():
+    """closing_speed matches only the columns up to the last point perceived in any row
+    (now and in the last scan); the masked tail must change nothing, not even a bit."""
+    from uavbridge.models.obstacle_motion import _closing_speed, closing_speed
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        k, kp = rng.integers(0, 9), rng.integers(0, 9)
+        shape = (int(rng.integers(1, 4)), int(rng.integers(1, 4)))
+        rel = rng.normal(0.0, 6.0, shape + (12, 2))
+        mask = np.zeros(shape + (12,), bool)
+        mask[..., :k] = rng.random(shape + (int(k),)) < 0.7  # perceived points, then a masked tail
+        pos = rng.normal(0.0, 20.0, shape + (2,))
+        prev_pos = pos - rng.normal(0.0, 0.4, shape + (2,))
+        prev_world = prev_pos[..., None, :] + rel + rng.normal(0.0, 0.3, rel.shape)
+        prev_mask = np.zeros(shape + (12,), bool)
+        prev_mask[..., :kp] = rng.random(shape + (int(kp),)) < 0.7
+        args = (rel, mask, pos, prev_world, prev_mask, prev_pos, 0.1, 3.0, 10.0, 0.0436)
+        got, whole = closing_speed(*args), _closing_speed(*args)
+        assert got.shape == whole.shape and got.dtype == whole.dtype
+        assert got.tobytes() == whole.tobytes(), trial
