@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from uavbridge.models.sensor import perceived_prefix
+
 #: OBSTACLE_DISTANCE's resolution (distances in cm, floored)
 RANGE_RESOLUTION_M = 0.01
 
@@ -41,10 +43,10 @@ def closing_speed(rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, prev_w
     # matched (a masked one is infinitely far): perception's points are a prefix of K, so
     # the (..., K, K') matching shrinks to (..., k, k'); every kept entry is computed as on
     # the whole arrays, the rest is 0.
-    k = _perceived(mask)
+    k = perceived_prefix(mask)
     if k == 0:
         return np.zeros(out_shape)
-    kp = max(_perceived(prev_mask), 1)  # none perceived: one column, inf, matches nothing as before
+    kp = max(perceived_prefix(prev_mask), 1)  # none perceived: one column, inf, matches nothing as before
     c = _closing_speed(rel_m[..., :k, :], mask[..., :k], pos_m, prev_world_m[..., :kp, :], prev_mask[..., :kp],
                        prev_pos_m, dt_s, gate_m, cap_m_s, bearing_tol_rad)
     if k == out_shape[-1]:
@@ -52,12 +54,6 @@ def closing_speed(rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, prev_w
     out = np.zeros(out_shape)
     out[..., :k] = c
     return out
-
-
-def _perceived(mask: np.ndarray) -> int:
-    """1 + the last index along the last axis that is True in some row (0: none)."""
-    cols = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
-    return int(cols[-1]) + 1 if cols.size else 0
 
 
 def _closing_speed(rel_m: np.ndarray, mask: np.ndarray, pos_m: np.ndarray, prev_world_m: np.ndarray,

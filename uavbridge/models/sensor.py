@@ -11,10 +11,39 @@ miss an obstacle whose surface is inside R_sense, whatever its size.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from uavbridge.config import UINT16_MAX, SensorConfig
 from uavbridge.models.world import SQUARE, World, surface_distance
+
+
+_INT64_MAX = int(np.iinfo(np.int64).max)
+
+
+def _roll1(a: np.ndarray, shift: int) -> np.ndarray:
+    """np.roll(a, shift, axis=-1) for shift ±1 (the same array, without np.roll's generic
+    index bookkeeping)."""
+    if shift == 1:
+        return np.concatenate((a[..., -1:], a[..., :-1]), axis=-1)
+    return np.concatenate((a[..., 1:], a[..., :1]), axis=-1)
+
+
+def _polar(d_m: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """(..., 2) [d·cos(ang), d·sin(ang)]: np.stack of the two products, written in place."""
+    out = np.empty(np.broadcast_shapes(np.shape(d_m), np.shape(ang)) + (2,))
+    np.multiply(d_m, np.cos(ang), out=out[..., 0])
+    np.multiply(d_m, np.sin(ang), out=out[..., 1])
+    return out
+
+
+def perceived_prefix(mask: np.ndarray) -> int:
+    """1 + the last index along the last axis of ``mask`` (..., K) that is True in some row
+    (0: none): perception's points fill a prefix of K, the rest of an array of points is
+    padding a computation per point may skip."""
+    cols = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
+    return int(cols[-1]) + 1 if cols.size else 0
 
 
 def sector_bearings_rad(sensor: SensorConfig) -> np.ndarray:
@@ -90,7 +119,7 @@ def scan_m_from_surface(points_m: np.ndarray, world: World, sensor: SensorConfig
         inc = np.deg2rad(sensor.increment_deg)
         edges = (np.arange(ns) - 0.5) * inc  # edge k is the lower edge of sector k
         edge_t = _ray_hits_pairs(q, world.half_m[b_idx, m_idx], world.kind[b_idx, m_idx] == SQUARE, edges)
-        best = np.minimum(edge_t, np.roll(edge_t, -1, axis=-1))  # (P, 72): both edges of sector k
+        best = np.minimum(edge_t, _roll1(edge_t, -1))  # (P, 72): both edges of sector k
         d = d_flat[n_idx, m_idx]
         nrm = normal.reshape(bsz * nv, m, 2)[n_idx, m_idx]
         bearing = np.arctan2(-nrm[:, 1], -nrm[:, 0])  # vehicle -> nearest point
@@ -124,11 +153,11 @@ def max_runs(sensor: SensorConfig) -> int:
 def _run_labels(valid: np.ndarray) -> np.ndarray:
     """(..., 72) the run (0-based, in bearing order of its first sector) each sector with a
     return belongs to; runs wrap around north (other sectors: meaningless)."""
-    start = valid & ~np.roll(valid, 1, axis=-1)
+    start = valid & ~_roll1(valid, 1)
     label = np.cumsum(start, axis=-1) - 1
     last = label[..., -1:]
     label = np.where(label < 0, last, label)  # sectors before the first start: wrapped run
-    return np.where(np.all(valid, axis=-1, keepdims=True), 0, label)
+    return np.where(valid.all(axis=-1, keepdims=True), 0, label)
 
 
 def sector_runs(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> np.ndarray:
@@ -153,10 +182,10 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     k = max_runs(sensor)
     valid = cm <= sensor.max_distance_cm
     label = _run_labels(valid)
-    big = np.iinfo(np.int64).max
+    big = _INT64_MAX
     key = cm * 128 + np.arange(ns)  # nearest first, then lowest sector
     lead = cm.shape[:-1]
-    rows = int(np.prod(lead, dtype=np.int64))
+    rows = math.prod(lead)
     slot = (np.arange(rows).reshape(lead + (1,)) * k + label)[valid]
     per_run = np.full(rows * k, big)
     np.minimum.at(per_run, slot, key[valid])
@@ -165,8 +194,7 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     sec = np.where(mask, per_run % 128, 0)
     d_m = np.where(mask, (per_run // 128) / 100.0, 0.0)
     ang = sec * np.deg2rad(sensor.increment_deg)
-    rel = np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1)
-    return rel, mask
+    return _polar(d_m, ang), mask
 
 
 def local_minima(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -181,16 +209,16 @@ def local_minima(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[n
     if cm.shape[-1] != sensor.sectors:
         raise ValueError(f"scan has {cm.shape[-1]} sectors, expected {sensor.sectors}")
     valid = cm <= sensor.max_distance_cm
-    far = np.iinfo(np.int64).max // 4
+    far = _INT64_MAX // 4
     d = np.where(valid, cm, far)
-    lm = valid & (d < np.roll(d, 1, axis=-1)) & (d <= np.roll(d, -1, axis=-1))
+    lm = valid & (d < _roll1(d, 1)) & (d <= _roll1(d, -1))
     flat = valid.any(axis=-1) & ~lm.any(axis=-1)  # a ring at one distance: its first sector
     lm[..., 0] |= flat
     order = np.argsort(np.where(lm, d, far), axis=-1, kind="stable")[..., :max_runs(sensor)]
     mask = np.take_along_axis(lm, order, axis=-1)
     d_m = np.where(mask, np.take_along_axis(d, order, axis=-1) / 100.0, 0.0)
     ang = sector_bearings_rad(sensor)[order]
-    return np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1), mask
+    return _polar(d_m, ang), mask
 
 
 def point_sectors(rel_m: np.ndarray, sensor: SensorConfig) -> np.ndarray:
@@ -207,12 +235,16 @@ def nearest_minimum(scan_distances_cm: np.ndarray, rel_m: np.ndarray, mask: np.n
     mask (..., K) of the one nearest in bearing within the sector's run (0 where the sector
     has no return or its run none)."""
     runs = sector_runs(scan_distances_cm, sensor)
+    mask = np.asarray(mask, bool)
+    if mask.shape == rel_m.shape[:-1]:  # points past the last perceived one never win the argmin below
+        k = max(perceived_prefix(mask), 1)
+        rel_m, mask = rel_m[..., :k, :], mask[..., :k]
     at = point_sectors(rel_m, sensor)  # (..., K)
     run_of = np.take_along_axis(runs, at, axis=-1)
     ns = sensor.sectors
     gap = np.abs(np.arange(ns)[:, None] - at[..., None, :])
     gap = np.minimum(gap, ns - gap)  # (..., 72, K)
-    same = (runs[..., :, None] == run_of[..., None, :]) & np.asarray(mask, bool)[..., None, :]
+    same = (runs[..., :, None] == run_of[..., None, :]) & mask[..., None, :]
     return np.argmin(np.where(same, gap, ns + 1), axis=-1)
 
 
@@ -225,7 +257,7 @@ def sector_points(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[
     mask = cm <= sensor.max_distance_cm
     d_m = np.where(mask, cm / 100.0, 0.0)
     ang = sector_bearings_rad(sensor)
-    return np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1), mask
+    return _polar(d_m, ang), mask
 
 
 def nearest_obstacle(rel_m: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
