@@ -28,14 +28,23 @@ def corridor_blocked(rel_m: np.ndarray, mask: np.ndarray, to_m: np.ndarray, half
     """(..., Q) bool: some perceived point (rel_m (..., K, 2) from the vehicle, mask (..., K))
     lies within ``half_width_m`` of the segment from the vehicle to each of the targets
     ``to_m`` (..., Q, 2) (relative, m) and not behind the vehicle."""
-    d = to_m[..., :, None, :]  # (..., Q, 1, 2)
-    r = rel_m[..., None, :, :]  # (..., 1, K, 2)
-    dd = np.sum(d * d, axis=-1)
-    along = np.sum(r * d, axis=-1)
+    dx, dy = to_m[..., :, None, 0], to_m[..., :, None, 1]  # (..., Q, 1)
+    rx, ry = rel_m[..., None, :, 0], rel_m[..., None, :, 1]  # (..., 1, K)
+    # the sums and the norm over the last axis of 2 as np.sum / np.linalg.norm compute them
+    # (a sum starts from +0.0: "+ 0.0" keeps its sign of zero)
+    dd = dx * dx + dy * dy
+    along = rx * dx + ry * dy + 0.0
     t = np.clip(along / np.where(dd > 1e-12, dd, 1.0), 0.0, 1.0)
-    gap = np.linalg.norm(r - t[..., None] * d, axis=-1)
+    gx, gy = rx - t * dx, ry - t * dy
+    gap = np.sqrt(gx * gx + gy * gy)
     hit = mask[..., None, :] & (along > 0.0) & (gap < half_width_m)
-    return np.any(hit, axis=-1)
+    return hit.any(axis=-1)
+
+
+def _norm2(a: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(a, axis=-1) of (..., 2) vectors, as it computes it: sqrt(x·x + y·y)."""
+    x, y = a[..., 0], a[..., 1]
+    return np.sqrt(x * x + y * y)
 
 
 class LeaderTrail:
@@ -68,8 +77,10 @@ class LeaderTrail:
             self.clear_n[...] = 0
 
     def _record(self, leader_m: np.ndarray, seen: np.ndarray) -> None:
-        last = np.take_along_axis(self.pts, np.maximum(self.n - 1, 0)[..., None, None], axis=-2)[..., 0, :]
-        add = seen & ((self.n == 0) | (np.linalg.norm(leader_m - last, axis=-1) >= self.cc.trail_spacing_m))
+        pts = self.pts
+        rows = pts.reshape((-1,) + pts.shape[-2:])
+        last = rows[np.arange(rows.shape[0]), np.maximum(self.n - 1, 0).reshape(-1)].reshape(pts.shape[:-2] + (2,))
+        add = seen & ((self.n == 0) | (_norm2(leader_m - last) >= self.cc.trail_spacing_m))
         if not add.any():
             return
         if int(self.n.max()) + 1 > self.pts.shape[-2]:
@@ -94,7 +105,8 @@ class LeaderTrail:
         self._record(leader_m, seen)
         u = np.zeros(shape + (2,))
         to_slot = np.where(seen[..., None], slot_m - pos_m, 0.0)
-        e = np.where(seen, np.linalg.norm(to_slot, axis=-1), np.nan)
+        slot_dist = _norm2(to_slot)
+        e = np.where(seen, slot_dist, np.nan)
         # not closing in on its slot: less than trail_min_closing_m nearer than
         # trail_closing_steps ago (a follower the field brings in is left to it)
         j = self.k % cc.trail_closing_steps
@@ -116,24 +128,27 @@ class LeaderTrail:
         on, clear_n, prog = self.on[ix], self.clear_n[ix], self.prog[ix]
         pts, n = self.pts[ix], self.n[ix]
         clear_n = np.where(blocked, 0, clear_n + 1)
-        near_slot = np.linalg.norm(to_slot[ix], axis=-1) < cc.trail_release_m
+        near_slot = slot_dist[ix] < cc.trail_release_m
         # the trail's last trail_engage_m lead to the leader itself, not to the slot: never
         # flown (the follower leaves the trail there, its slot is near)
         usable = np.maximum(n - 1 - int(np.ceil(cc.trail_engage_m / cc.trail_spacing_m)), 0)
         leave = on & (near_slot | (clear_n >= cc.trail_release_steps) | ~seen[ix] | (prog >= usable))
         engage = ~on & far[ix] & blocked & (usable >= 2)
+        # only the points up to the last usable one of any candidate are ever read
+        pts = pts[:, :int(usable.max()) + 1]
         t_idx = np.arange(pts.shape[-2])
-        dist = np.linalg.norm(pts - p[:, None, :], axis=-1)  # (C, T)
+        dist = _norm2(pts - p[:, None, :])  # (C, T)
         dist = np.where(t_idx[None] <= usable[:, None], dist, np.inf)
+        c_idx = np.arange(pts.shape[0])[:, None]
         prog = np.where(engage, np.argmin(dist, axis=-1), prog)
         on = (on & ~leave) | (engage & (prog < usable))
         # progress along the trail: the nearest point of the window ahead (never back)
         w = cc.trail_window
         win = np.minimum(prog[:, None] + np.arange(w)[None], usable[:, None])  # (C, W)
-        d_win = np.take_along_axis(dist, win, axis=-1)
-        prog = np.where(on, np.take_along_axis(win, np.argmin(d_win, axis=-1)[:, None], -1)[:, 0], prog)
+        d_win = dist[c_idx, win]
+        prog = np.where(on, win[c_idx[:, 0], np.argmin(d_win, axis=-1)], prog)
         win = np.minimum(prog[:, None] + 1 + np.arange(w)[None], usable[:, None])
-        ahead = np.take_along_axis(pts, win[..., None].repeat(2, -1), axis=-2) - p[:, None, :]  # (C, W, 2)
+        ahead = pts[c_idx, win] - p[:, None, :]  # (C, W, 2)
         free = np.zeros(win.shape, bool)
         if on.any():  # the window's corridors of the followers on the trail only
             free[on] = ~corridor_blocked(rel[on], msk[on], ahead[on], half)
@@ -141,8 +156,8 @@ class LeaderTrail:
         # since the leader passed, a mover): off the trail, the field's avoidance handles it
         on = on & free.any(-1)
         k = w - 1 - np.argmax(free[:, ::-1], axis=-1)
-        aim = np.take_along_axis(ahead, k[:, None, None].repeat(2, -1), axis=-2)[:, 0]
-        a_n = np.linalg.norm(aim, axis=-1, keepdims=True)
+        aim = ahead[c_idx[:, 0], k]
+        a_n = _norm2(aim)[:, None]
         v_des = v_max_m_s * aim / np.where(a_n > 1e-9, a_n, 1.0)
         u_c = clip_norm(cc.k_v * (v_des - v), cc.u_form_max_m_s2)
         u[ix] = np.where(on[:, None], u_c, 0.0)
