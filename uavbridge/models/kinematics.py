@@ -63,11 +63,20 @@ def step(
     return out
 
 
+def polar(r: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """(..., 2) r·[cos ang, sin ang] (float), the two products written in place (what
+    np.stack of them gives, without its per-call cost on small arrays)."""
+    shape, shape_a = np.shape(r), np.shape(ang)
+    out = np.empty((shape if shape == shape_a else np.broadcast_shapes(shape, shape_a)) + (2,))
+    np.multiply(r, np.cos(ang), out=out[..., 0])
+    np.multiply(r, np.sin(ang), out=out[..., 1])
+    return out
+
+
 def velocity_ned(state: np.ndarray) -> np.ndarray:
     """(..., 2) NED velocity of the unicycle: v·[cos ψ, sin ψ]."""
     state = np.asarray(state, dtype=float)
-    v = state[..., SPEED]
-    return np.stack([v * np.cos(state[..., HEADING]), v * np.sin(state[..., HEADING])], axis=-1)
+    return polar(state[..., SPEED], state[..., HEADING])
 
 
 def body_velocity(state: np.ndarray) -> np.ndarray:

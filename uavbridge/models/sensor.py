@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 from uavbridge.config import UINT16_MAX, SensorConfig
+from uavbridge.models.kinematics import polar as _polar
 from uavbridge.models.world import SQUARE, World, surface_distance
 
 
@@ -28,14 +29,6 @@ def _roll1(a: np.ndarray, shift: int) -> np.ndarray:
     if shift == 1:
         return np.concatenate((a[..., -1:], a[..., :-1]), axis=-1)
     return np.concatenate((a[..., 1:], a[..., :1]), axis=-1)
-
-
-def _polar(d_m: np.ndarray, ang: np.ndarray) -> np.ndarray:
-    """(..., 2) [d·cos(ang), d·sin(ang)]: np.stack of the two products, written in place."""
-    out = np.empty(np.broadcast_shapes(np.shape(d_m), np.shape(ang)) + (2,))
-    np.multiply(d_m, np.cos(ang), out=out[..., 0])
-    np.multiply(d_m, np.sin(ang), out=out[..., 1])
-    return out
 
 
 def perceived_prefix(mask: np.ndarray) -> int:
