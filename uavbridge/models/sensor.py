@@ -35,8 +35,9 @@ def perceived_prefix(mask: np.ndarray) -> int:
     """1 + the last index along the last axis of ``mask`` (..., K) that is True in some row
     (0: none): perception's points fill a prefix of K, the rest of an array of points is
     padding a computation per point may skip."""
-    cols = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
-    return int(cols[-1]) + 1 if cols.size else 0
+    cols = mask.reshape(-1, mask.shape[-1]).any(axis=0)
+    k = cols.shape[0] - int(cols[::-1].argmax())  # the last True (argmax: the first of the reversed)
+    return k if cols[k - 1] else 0
 
 
 def sector_bearings_rad(sensor: SensorConfig) -> np.ndarray:
@@ -147,7 +148,7 @@ def _run_labels(valid: np.ndarray) -> np.ndarray:
     """(..., 72) the run (0-based, in bearing order of its first sector) each sector with a
     return belongs to; runs wrap around north (other sectors: meaningless)."""
     start = valid & ~_roll1(valid, 1)
-    label = np.cumsum(start, axis=-1) - 1
+    label = start.cumsum(axis=-1) - 1
     last = label[..., -1:]
     label = np.where(label < 0, last, label)  # sectors before the first start: wrapped run
     return np.where(valid.all(axis=-1, keepdims=True), 0, label)
