@@ -51,7 +51,7 @@ def _ray_hits_pairs(q: np.ndarray, h: np.ndarray, is_sq: np.ndarray, angles: np.
     q (P, 2) vehicle − obstacle centre, h (P,) radius / half side, is_sq (P,) bool,
     angles (R,). Returns (P, R), inf where the ray misses (t = 0 from inside).
     """
-    ux, uy = np.cos(angles), np.sin(angles)
+    ux, uy, slab_x, slab_y = _rays(angles)
     t = np.empty((q.shape[0], angles.shape[0]))
     ci = np.flatnonzero(~is_sq)
     if ci.size:  # circle: |q + t u|^2 = h^2
@@ -64,23 +64,48 @@ def _ray_hits_pairs(q: np.ndarray, h: np.ndarray, is_sq: np.ndarray, angles: np.
     si = np.flatnonzero(is_sq)
     if si.size:  # square: slab method on the box [-h, h]^2 in the obstacle's frame
         qx, qy, hs = q[si, 0:1], q[si, 1:2], h[si, None]
-        lo_x, hi_x = _slab(qx, hs, ux)
-        lo_y, hi_y = _slab(qy, hs, uy)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo_x, hi_x = _slab(qx, hs, *slab_x)
+            lo_y, hi_y = _slab(qy, hs, *slab_y)
         t_in = np.maximum(np.maximum(lo_x, lo_y), 0.0)
         t_out = np.minimum(hi_x, hi_y)
         t[si] = np.where(t_out >= t_in, t_in, np.inf)
     return t
 
 
-def _slab(qa: np.ndarray, h: np.ndarray, ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Entry/exit ray parameters of one slab |q_a + t u_a| <= h: (P, 1) x (R,) -> (P, R)."""
-    par = ua == 0  # a ray parallel to the slab: inside it -> (-inf, inf), outside -> empty
-    inside = np.abs(qa) <= h
+#: the rays' directions and slab inverses per angles array (they depend on nothing else)
+_RAYS: dict[tuple, tuple] = {}
+
+
+def _rays(angles: np.ndarray) -> tuple:
+    """(cos, sin, (parallel, 1/cos), (parallel, 1/sin)) of the rays ``angles`` (R,);
+    ``parallel`` is None when no ray is parallel to that axis (u_a == 0)."""
+    key = (angles.shape, angles.dtype.str, angles.tobytes())
+    rays = _RAYS.get(key)
+    if rays is None:
+        ux, uy = np.cos(angles), np.sin(angles)
+        rays = (ux, uy, _slab_inverse(ux), _slab_inverse(uy))
+        if len(_RAYS) < 64:
+            _RAYS[key] = rays
+    return rays
+
+
+def _slab_inverse(ua: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    par = ua == 0  # a ray parallel to the slab
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(par, np.inf, 1.0 / np.where(par, 1.0, ua))
-        t1, t2 = (-h - qa) * inv, (h - qa) * inv
-        lo = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
-        hi = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    return (par if par.any() else None), inv
+
+
+def _slab(qa: np.ndarray, h: np.ndarray, par: np.ndarray | None, inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry/exit ray parameters of one slab |q_a + t u_a| <= h: (P, 1) x (R,) -> (P, R);
+    ``par``/``inv`` of :func:`_slab_inverse` (called with floating-point errors ignored)."""
+    t1, t2 = (-h - qa) * inv, (h - qa) * inv
+    lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+    if par is not None:  # a ray parallel to the slab: inside it -> (-inf, inf), outside -> empty
+        inside = np.abs(qa) <= h
+        lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
+        hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
     return lo, hi
 
 

@@ -216,3 +216,15 @@ def test_sector_minimum_matches_a_dense_ray_fan(obs, px, py):
     assert np.all(np.isfinite(exact[np.isfinite(fan)]))
     assert np.all(exact[np.isfinite(fan)] <= fan[np.isfinite(fan)] + 1e-4)  # a grazing trace stops short
     assert np.all(exact[np.isfinite(exact)] <= SENSOR.range_m)
+
+
+def test_ray_parallel_to_a_square_side_hits_inside_its_slab_and_misses_outside():
+    """A ray along north (sin 0 == 0: parallel to the east slab) from 5 m south of a 2 m
+    square hits its face at 4 m when it is level with the square and misses beside it; a
+    ray 45 deg east of north (parallel to neither slab) from 2 m south of the square's
+    south-west corner hits that corner at 2 sqrt(2) m."""
+    from uavbridge.models.sensor import _ray_hits_pairs
+    q = np.array([[-5.0, 0.0], [-5.0, 2.0], [-3.0, -3.0]])  # vehicle - square centre
+    t = _ray_hits_pairs(q, np.ones(3), np.ones(3, bool), np.array([0.0, np.pi / 4]))
+    assert t[0, 0] == 4.0 and np.isinf(t[1, 0])
+    assert np.isclose(t[2, 1], 2 * math.sqrt(2), rtol=0, atol=1e-9) and np.isinf(t[2, 0])
