@@ -11,10 +11,33 @@ miss an obstacle whose surface is inside R_sense, whatever its size.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from uavbridge.config import UINT16_MAX, SensorConfig
+from uavbridge.models.kinematics import polar as _polar
 from uavbridge.models.world import SQUARE, World, surface_distance
+
+
+_INT64_MAX = int(np.iinfo(np.int64).max)
+
+
+def _roll1(a: np.ndarray, shift: int) -> np.ndarray:
+    """np.roll(a, shift, axis=-1) for shift ±1 (the same array, without np.roll's generic
+    index bookkeeping)."""
+    if shift == 1:
+        return np.concatenate((a[..., -1:], a[..., :-1]), axis=-1)
+    return np.concatenate((a[..., 1:], a[..., :1]), axis=-1)
+
+
+def perceived_prefix(mask: np.ndarray) -> int:
+    """1 + the last index along the last axis of ``mask`` (..., K) that is True in some row
+    (0: none): perception's points fill a prefix of K, the rest of an array of points is
+    padding a computation per point may skip."""
+    cols = mask.reshape(-1, mask.shape[-1]).any(axis=0)
+    k = cols.shape[0] - int(cols[::-1].argmax())  # the last True (argmax: the first of the reversed)
+    return k if cols[k - 1] else 0
 
 
 def sector_bearings_rad(sensor: SensorConfig) -> np.ndarray:
@@ -28,7 +51,7 @@ def _ray_hits_pairs(q: np.ndarray, h: np.ndarray, is_sq: np.ndarray, angles: np.
     q (P, 2) vehicle − obstacle centre, h (P,) radius / half side, is_sq (P,) bool,
     angles (R,). Returns (P, R), inf where the ray misses (t = 0 from inside).
     """
-    ux, uy = np.cos(angles), np.sin(angles)
+    ux, uy, slab_x, slab_y = _rays(angles)
     t = np.empty((q.shape[0], angles.shape[0]))
     ci = np.flatnonzero(~is_sq)
     if ci.size:  # circle: |q + t u|^2 = h^2
@@ -41,23 +64,48 @@ def _ray_hits_pairs(q: np.ndarray, h: np.ndarray, is_sq: np.ndarray, angles: np.
     si = np.flatnonzero(is_sq)
     if si.size:  # square: slab method on the box [-h, h]^2 in the obstacle's frame
         qx, qy, hs = q[si, 0:1], q[si, 1:2], h[si, None]
-        lo_x, hi_x = _slab(qx, hs, ux)
-        lo_y, hi_y = _slab(qy, hs, uy)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo_x, hi_x = _slab(qx, hs, *slab_x)
+            lo_y, hi_y = _slab(qy, hs, *slab_y)
         t_in = np.maximum(np.maximum(lo_x, lo_y), 0.0)
         t_out = np.minimum(hi_x, hi_y)
         t[si] = np.where(t_out >= t_in, t_in, np.inf)
     return t
 
 
-def _slab(qa: np.ndarray, h: np.ndarray, ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Entry/exit ray parameters of one slab |q_a + t u_a| <= h: (P, 1) x (R,) -> (P, R)."""
-    par = ua == 0  # a ray parallel to the slab: inside it -> (-inf, inf), outside -> empty
-    inside = np.abs(qa) <= h
+#: the rays' directions and slab inverses per angles array (they depend on nothing else)
+_RAYS: dict[tuple, tuple] = {}
+
+
+def _rays(angles: np.ndarray) -> tuple:
+    """(cos, sin, (parallel, 1/cos), (parallel, 1/sin)) of the rays ``angles`` (R,);
+    ``parallel`` is None when no ray is parallel to that axis (u_a == 0)."""
+    key = (angles.shape, angles.dtype.str, angles.tobytes())
+    rays = _RAYS.get(key)
+    if rays is None:
+        ux, uy = np.cos(angles), np.sin(angles)
+        rays = (ux, uy, _slab_inverse(ux), _slab_inverse(uy))
+        if len(_RAYS) < 64:
+            _RAYS[key] = rays
+    return rays
+
+
+def _slab_inverse(ua: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    par = ua == 0  # a ray parallel to the slab
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(par, np.inf, 1.0 / np.where(par, 1.0, ua))
-        t1, t2 = (-h - qa) * inv, (h - qa) * inv
-        lo = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
-        hi = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    return (par if par.any() else None), inv
+
+
+def _slab(qa: np.ndarray, h: np.ndarray, par: np.ndarray | None, inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry/exit ray parameters of one slab |q_a + t u_a| <= h: (P, 1) x (R,) -> (P, R);
+    ``par``/``inv`` of :func:`_slab_inverse` (called with floating-point errors ignored)."""
+    t1, t2 = (-h - qa) * inv, (h - qa) * inv
+    lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+    if par is not None:  # a ray parallel to the slab: inside it -> (-inf, inf), outside -> empty
+        inside = np.abs(qa) <= h
+        lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
+        hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
     return lo, hi
 
 
@@ -90,7 +138,7 @@ def scan_m_from_surface(points_m: np.ndarray, world: World, sensor: SensorConfig
         inc = np.deg2rad(sensor.increment_deg)
         edges = (np.arange(ns) - 0.5) * inc  # edge k is the lower edge of sector k
         edge_t = _ray_hits_pairs(q, world.half_m[b_idx, m_idx], world.kind[b_idx, m_idx] == SQUARE, edges)
-        best = np.minimum(edge_t, np.roll(edge_t, -1, axis=-1))  # (P, 72): both edges of sector k
+        best = np.minimum(edge_t, _roll1(edge_t, -1))  # (P, 72): both edges of sector k
         d = d_flat[n_idx, m_idx]
         nrm = normal.reshape(bsz * nv, m, 2)[n_idx, m_idx]
         bearing = np.arctan2(-nrm[:, 1], -nrm[:, 0])  # vehicle -> nearest point
@@ -124,11 +172,11 @@ def max_runs(sensor: SensorConfig) -> int:
 def _run_labels(valid: np.ndarray) -> np.ndarray:
     """(..., 72) the run (0-based, in bearing order of its first sector) each sector with a
     return belongs to; runs wrap around north (other sectors: meaningless)."""
-    start = valid & ~np.roll(valid, 1, axis=-1)
-    label = np.cumsum(start, axis=-1) - 1
+    start = valid & ~_roll1(valid, 1)
+    label = start.cumsum(axis=-1) - 1
     last = label[..., -1:]
     label = np.where(label < 0, last, label)  # sectors before the first start: wrapped run
-    return np.where(np.all(valid, axis=-1, keepdims=True), 0, label)
+    return np.where(valid.all(axis=-1, keepdims=True), 0, label)
 
 
 def sector_runs(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> np.ndarray:
@@ -153,10 +201,10 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     k = max_runs(sensor)
     valid = cm <= sensor.max_distance_cm
     label = _run_labels(valid)
-    big = np.iinfo(np.int64).max
+    big = _INT64_MAX
     key = cm * 128 + np.arange(ns)  # nearest first, then lowest sector
     lead = cm.shape[:-1]
-    rows = int(np.prod(lead, dtype=np.int64))
+    rows = math.prod(lead)
     slot = (np.arange(rows).reshape(lead + (1,)) * k + label)[valid]
     per_run = np.full(rows * k, big)
     np.minimum.at(per_run, slot, key[valid])
@@ -165,8 +213,7 @@ def perceive(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.nd
     sec = np.where(mask, per_run % 128, 0)
     d_m = np.where(mask, (per_run // 128) / 100.0, 0.0)
     ang = sec * np.deg2rad(sensor.increment_deg)
-    rel = np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1)
-    return rel, mask
+    return _polar(d_m, ang), mask
 
 
 def local_minima(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -181,16 +228,16 @@ def local_minima(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[n
     if cm.shape[-1] != sensor.sectors:
         raise ValueError(f"scan has {cm.shape[-1]} sectors, expected {sensor.sectors}")
     valid = cm <= sensor.max_distance_cm
-    far = np.iinfo(np.int64).max // 4
+    far = _INT64_MAX // 4
     d = np.where(valid, cm, far)
-    lm = valid & (d < np.roll(d, 1, axis=-1)) & (d <= np.roll(d, -1, axis=-1))
+    lm = valid & (d < _roll1(d, 1)) & (d <= _roll1(d, -1))
     flat = valid.any(axis=-1) & ~lm.any(axis=-1)  # a ring at one distance: its first sector
     lm[..., 0] |= flat
     order = np.argsort(np.where(lm, d, far), axis=-1, kind="stable")[..., :max_runs(sensor)]
     mask = np.take_along_axis(lm, order, axis=-1)
     d_m = np.where(mask, np.take_along_axis(d, order, axis=-1) / 100.0, 0.0)
     ang = sector_bearings_rad(sensor)[order]
-    return np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1), mask
+    return _polar(d_m, ang), mask
 
 
 def point_sectors(rel_m: np.ndarray, sensor: SensorConfig) -> np.ndarray:
@@ -207,12 +254,16 @@ def nearest_minimum(scan_distances_cm: np.ndarray, rel_m: np.ndarray, mask: np.n
     mask (..., K) of the one nearest in bearing within the sector's run (0 where the sector
     has no return or its run none)."""
     runs = sector_runs(scan_distances_cm, sensor)
+    mask = np.asarray(mask, bool)
+    if mask.shape == rel_m.shape[:-1]:  # points past the last perceived one never win the argmin below
+        k = max(perceived_prefix(mask), 1)
+        rel_m, mask = rel_m[..., :k, :], mask[..., :k]
     at = point_sectors(rel_m, sensor)  # (..., K)
     run_of = np.take_along_axis(runs, at, axis=-1)
     ns = sensor.sectors
     gap = np.abs(np.arange(ns)[:, None] - at[..., None, :])
     gap = np.minimum(gap, ns - gap)  # (..., 72, K)
-    same = (runs[..., :, None] == run_of[..., None, :]) & np.asarray(mask, bool)[..., None, :]
+    same = (runs[..., :, None] == run_of[..., None, :]) & mask[..., None, :]
     return np.argmin(np.where(same, gap, ns + 1), axis=-1)
 
 
@@ -225,7 +276,7 @@ def sector_points(scan_distances_cm: np.ndarray, sensor: SensorConfig) -> tuple[
     mask = cm <= sensor.max_distance_cm
     d_m = np.where(mask, cm / 100.0, 0.0)
     ang = sector_bearings_rad(sensor)
-    return np.stack([d_m * np.cos(ang), d_m * np.sin(ang)], axis=-1), mask
+    return _polar(d_m, ang), mask
 
 
 def nearest_obstacle(rel_m: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
