@@ -15,7 +15,7 @@ from unit_worlds import PROPERTY, make_world
 from uavbridge import step as S
 from uavbridge.config import MULTICOPTER, Config, KinematicsConfig, SafetyConfig, SensorConfig
 from uavbridge.models import kinematics as kin_mod
-from uavbridge.models.airframe import AE, AN, VE, VN, AccelEstimate, Multicopter
+from uavbridge.models.airframe import AE, AN, VE, VN, AccelEstimate, Multicopter, clip_norm
 from uavbridge.models.safety import (fence_points, safety_filter, speed_for_distance, stopping_distance,
                                      stopping_distance_known)
 from uavbridge.models.sensor import perceive, scan_cm, sector_points
@@ -257,3 +257,34 @@ def test_a_multicopter_at_rest_gets_out_of_a_movers_way():
     # static, the same block leaves it alone
     assert np.array_equal(safety_filter(view, np.zeros((1, 2)), MC, SF, pts, valid, accel_m_s2=np.zeros((1, 2)),
                                         obs_closing_m_s=np.zeros_like(w)), np.zeros((1, 2)))
+
+
+def _filtered_pair(sf, a, b, v_des, steps):
+    """Fly two multicopters (each knows its acceleration, hears the other) toward their
+    velocities v_des (2, 2) under the filter; the smallest disc gap flown."""
+    state, gap = np.array([a, b]), np.inf
+    for _ in range(steps):
+        view = S.telemetry_view(state, False, MC)
+        vel = kin_mod.velocity_ned(view)
+        nominal = clip_norm((v_des - vel) / MC.dt_s, A_MAX)
+        cmd = safety_filter(view, nominal, MC, sf, None, None, view[::-1, None, :2], vel[::-1, None],
+                            np.ones((2, 1), bool), accel_m_s2=state[:, AN:AE + 1])
+        state = _step(state, cmd)
+        gap = min(gap, np.linalg.norm(state[0, :2] - state[1, :2]) - 2.0 * MC.vehicle_radius_m)
+    return gap
+
+
+@pytest.mark.parametrize("angle_deg", [180.0, 90.0, 45.0])
+@pytest.mark.parametrize("v0", [5.0, 15.0, 25.0])
+def test_two_multicopters_on_a_collision_course_keep_apart(v0, angle_deg):
+    """Both flying at v0 for the same point, 100 m out, each holding its course: the
+    vehicle barrier keeps them from touching; the same flight without the filter collides
+    (the test can fail)."""
+    th = np.deg2rad(angle_deg)
+    a = _vehicle((-100.0, 0.0), (v0, 0.0))
+    b = _vehicle((-100.0 * np.cos(th), -100.0 * np.sin(th)), (v0 * np.cos(th), v0 * np.sin(th)))
+    v_des = np.array([[v0, 0.0], [v0 * np.cos(th), v0 * np.sin(th)]])
+    assert _filtered_pair(SF, a, b, v_des, 250) > 0.0
+    off = replace(SF, enabled=False)
+    assert _filtered_pair(off, a, b, v_des, 250) < 0.0
+
