@@ -326,10 +326,16 @@ class SafetyConfig:
 
     #: CHOICE: the switch. On: measured in docs/models.md (swarm success, contacts).
     enabled: bool = True
-    #: CHOICE: the leader's filter also keeps clear of obstacles. Off: the leader's obstacle
-    #: avoidance is its policy's own (the leader-alone figures stay those of the policy);
-    #: the leader always keeps clear of the vehicles it hears.
-    leader_obstacles: bool = False
+    #: CHOICE: the leader's filter also keeps clear of obstacles and of its geofence (and may
+    #: turn). On (session 10, with the trap escape, LeaderConfig): the leader alone on
+    #: validation 200 seed 0 / 1 97.5 / 96.0 % (collisions 2.5 / 4.0 %, every one the policy
+    #: grazing a static obstacle) -> 99.0 / 97.5 % (0.0 / 1.5 %), dynamic 92.5 -> 97.5 %,
+    #: local-minima 100 -> 97.5 %; in formation the leader 98.0 / 97.0 -> 98.5 / 99.0 %
+    #: (docs/models.md "Safety filter"). Off: the leader's obstacle avoidance is its policy's
+    #: own; the leader always keeps clear of the vehicles it hears.
+    leader_obstacles: bool = True
+    #: CHOICE: a unicycle leader's filter may turn it (off: it only brakes, never steers).
+    leader_turns: bool = True
     #: CHOICE: a multicopter leader's filter keeps clear of obstacles and of its geofence
     #: (the arena walls) whatever ``leader_obstacles`` says: braking along its velocity is a
     #: holonomic vehicle's exact stopping path, the turns of the policy's field assume the

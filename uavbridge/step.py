@@ -175,7 +175,7 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
         if sees and h_closing is not None:  # the fence's walls do not move
             h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
         cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3),
-                            turns=sees, accel_m_s2=accel,
+                            turns=sees and (sf.leader_turns or cfg.kin.airframe == MULTICOPTER), accel_m_s2=accel,
                             obs_closing_m_s=h_closing if sees else None)  # blind to obstacles here: brake, never steer
     return cmd, fo
 

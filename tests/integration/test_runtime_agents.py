@@ -6,7 +6,7 @@ import asyncio
 import numpy as np
 import pytest
 
-from uavbridge.config import Config
+from uavbridge.config import Config, SafetyConfig
 from uavbridge.leader import EscapeController
 from uavbridge.runtime.agents import AgentConfig
 from uavbridge.runtime.cores import FollowerCore, LeaderCore, Mission
@@ -21,8 +21,8 @@ def controller(cfg):
     return EscapeController(cfg, cfg.apf.k_att_default, cfg.apf.k_rep_default)
 
 
-async def fly_fake(fake_sitl, bus_config, name, **ac_kw):
-    cfg = Config()
+async def fly_fake(fake_sitl, bus_config, name, cfg: Config | None = None, **ac_kw):
+    cfg = cfg or Config()
     sc = builtin(name)
     sitl = fake_sitl(sc, cfg)
     m = Mission.from_scenario(sc, cfg)
@@ -37,9 +37,16 @@ async def fly_fake(fake_sitl, bus_config, name, **ac_kw):
     return cfg, sc, m, sitl, res
 
 
+#: the leader's filter blind to obstacles: its path is then continuous in the µm round-off
+#: between the agents' and the simulator's views (MAVLink's float32), which the flight may
+#: amplify but never turns into another branch; with obstacles in it (shipped) a turn
+#: candidate picked instead of another flips on that round-off: see the next test
+PLUMBING = Config(safety=SafetyConfig(leader_obstacles=False))
+
+
 @pytest.mark.parametrize("name", ["open", "several"])
 async def test_fake_flight_reproduces_offline(fake_sitl, bus_config, name):
-    cfg, sc, m, sitl, res = await fly_fake(fake_sitl, bus_config, name)
+    cfg, sc, m, sitl, res = await fly_fake(fake_sitl, bus_config, name, PLUMBING)
     off = run_episodes([sc], controller(cfg), cfg, formation=True, record=True)
     summ, _ = flight_summary(res.results, m, cfg)
     lead = res.results[m.consensus.leader_id]
@@ -64,6 +71,21 @@ async def test_fake_flight_reproduces_offline(fake_sitl, bus_config, name):
     assert summ["rmse_arrival_m"] == pytest.approx(float(off.rmse_arrival_m[0]), abs=0.05)
     assert all(r.landed for r in res.results.values())
     assert all(sitl.landed)
+
+
+async def test_fake_flight_with_the_shipped_filter_gives_the_offline_verdict(fake_sitl, bus_config):
+    """The shipped configuration (the leader's filter sees obstacles and may turn it): the same
+    outcome and swarm verdict as offline, the settled RMSE within 0.5 m (issue 12's parity
+    criterion; the 50-flight full stack is tests/e2e/test_parity.py)."""
+    cfg, sc, m, sitl, res = await fly_fake(fake_sitl, bus_config, "several")
+    off = run_episodes([sc], controller(cfg), cfg, formation=True, record=True)
+    summ, _ = flight_summary(res.results, m, cfg)
+    lead = res.results[m.consensus.leader_id]
+    assert lead.outcome == summarize(off)["per_scenario"][sc.name]["outcome"] == "success"
+    assert summ["swarm_success"] == bool(off.swarm_success[0])
+    assert summ["rmse_settled_m"] == pytest.approx(float(off.rmse_settled_m[0]), abs=0.5)
+    assert summ["inter_vehicle_collisions"] == 0
+    assert all(r.landed for r in res.results.values())
 
 
 async def test_fault_injection_counts_and_formation_holds(fake_sitl, bus_config):

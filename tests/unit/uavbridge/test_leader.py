@@ -49,10 +49,14 @@ def test_a_memoryless_field_stays_in_a_deep_u_and_the_trap_escape_leaves_it():
     sc = u_trap()
     off = run_episodes([sc], PolicyController(fixed_gains, with_trap(False), DEFAULT_LAYOUT), with_trap(False))
     assert off.outcome[0] == TIMEOUT
-    cfg = with_trap(True)
+    # the layer's own wall-following (the leader's filter blind to obstacles) keeps its standoff
+    cfg = with_trap(True, replace(DEFAULT, safety=replace(DEFAULT.safety, leader_obstacles=False)))
     ctl = PolicyController(fixed_gains, cfg, DEFAULT_LAYOUT)
     res = run_episodes([sc], ctl, cfg, record=True)
     assert res.outcome[0] == SUCCESS and res.min_clearance_m[0] > 5.0
+    # the shipped filter (obstacles too) flies it out as well, never touching
+    shipped = run_episodes([sc], PolicyController(fixed_gains, with_trap(True), DEFAULT_LAYOUT), with_trap(True))
+    assert shipped.outcome[0] == SUCCESS and shipped.min_clearance_m[0] > 0.0
     path = res.trace.arrays()["pos"][:, 0, 0]
     # it left by one arm's end: west of the mouth (east < 300 - 45) off the U's axis
     beside = np.abs(path[:, 0] - 300.0) > 70.0
@@ -64,10 +68,14 @@ def test_the_shipped_policy_leaves_the_deep_u_traps_only_with_the_trap_escape():
     from deploy.loader import load_leader_controller
 
     scs = [load_scenario(LM / f"lm-u-0-{k}.json") for k in ("006", "026")]
-    for on, want in ((False, TIMEOUT), (True, SUCCESS)):
-        cfg = with_trap(on)
-        res = run_episodes(scs, load_leader_controller(None, cfg), cfg)
-        assert res.outcome.tolist() == [want, want], on
+    off = with_trap(False)
+    res = run_episodes(scs, load_leader_controller(None, off), off)
+    # without it the policy circles until its time runs out (or, its filter turning it by a
+    # U wall, ends on one): never out
+    assert SUCCESS not in res.outcome.tolist()
+    on = with_trap(True)
+    res = run_episodes(scs, load_leader_controller(None, on), on)
+    assert res.outcome.tolist() == [SUCCESS, SUCCESS]
 
 
 def _ctx(pos: np.ndarray, goal: np.ndarray, rel: np.ndarray, mask: np.ndarray) -> LeaderContext:
