@@ -115,7 +115,10 @@ class SensorConfig:
     #: multicopter's, set by ``--airframe multicopter``): with these, the controllers (the
     #: policy, the follower law) still read the runs' nearest points, rebuilt from the scan
     #: by :func:`uavbridge.step.filter_hazards`.
-    motion_points: str = "runs"
+    #: Both airframes: "local_minima" (the unicycle since session 11, for the followers'
+    #: hidden movers, ConsensusConfig.hidden_movers; its leader's policy and filter read the
+    #: runs' points as before).
+    motion_points: str = "local_minima"
 
     def __post_init__(self) -> None:
         _require(self.motion_points in ("runs", "local_minima"), "motion_points must be 'runs' or 'local_minima'")
@@ -295,6 +298,30 @@ class ConsensusConfig:
     trail_closing_steps: int = 20
     trail_min_closing_m: float = 5.0
     trail_static_m_s: float = 0.5
+    #: CHOICE (not in the paper; consensus.mover_escape, docs/models.md "Movers and the
+    #: followers"): a follower that a perceived point closes in on faster than
+    #: mover_escape_closing_m_s, within mover_escape_horizon_s of contact (range less its
+    #: radius over the closing speed), is threatened: its formation pull loses its component
+    #: against its way out. The way out is straight away from the mover (the law's own
+    #: repulsion) where its own scan and geofence leave it mover_escape_free_m that way (a
+    #: corridor mover_escape_width_m either side); where not, the free direction nearest
+    #: straight away, up to 90° sideways (out of the mover's line of approach), onto which
+    #: that mover's repulsion is turned, at least mover_escape_floor_m_s2. Validation 200
+    #: seed 0 / seed 1 follower-obstacle episodes 3 / 5 -> 1 / 1 with hidden_movers below.
+    #: The unicycle's followers only (a multicopter's filter flees movers itself; with both
+    #: on, its validation seed 0 read leader 91.5 / swarm 79.5 % / 7 episodes, main 92.5 /
+    #: 82.0 % / 4).
+    mover_escape: bool = True
+    mover_escape_closing_m_s: float = 0.5
+    mover_escape_horizon_s: float = 3.0
+    mover_escape_free_m: float = 10.0
+    mover_escape_width_m: float = 3.0
+    mover_escape_floor_m_s2: float = 6.0
+    #: CHOICE (with SensorConfig.motion_points "local_minima"): a follower's law also reads
+    #: the local range minima closing in faster than mover_escape_closing_m_s that are no
+    #: run's nearest point (a mover one run with an obstacle behind it, which the law did not
+    #: see until it was the nearer: validation-1-0099; step.hidden_movers). Unicycle only.
+    hidden_movers: bool = True
 
     def __post_init__(self) -> None:
         _require(self.n_uav >= 1, "n_uav must be >= 1")

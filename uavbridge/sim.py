@@ -269,7 +269,8 @@ def run_episodes(
         # the closing speeds feed the followers' law and a multicopter's filter: a lone
         # unicycle leader reads none of them
         closing = S.obstacle_motion(obstacle_memory, view, rel, mask, cfg) if formation or not unicycle else None
-        hz = None if unicycle else S.filter_hazards(scan, rel, mask, cfg, closing)  # the filter's obstacle points
+        hz = None if unicycle and cfg.sensor.motion_points == "runs" else \
+            S.filter_hazards(scan, rel, mask, cfg, closing)  # the filter's obstacle points
         acc = S.own_acceleration(accel_memory, view, cfg)
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard,
                                             None if hz is None else tuple(None if h is None else h[:, lead] for h in hz),

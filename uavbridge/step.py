@@ -109,11 +109,19 @@ def filter_hazards(scan_cm: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, cfg
     run's nearest point hides an obstacle ahead that is one run with a wall beside the
     vehicle); the unicycle's the runs' points, static. With ``cfg.sensor.motion_points``
     "local_minima" (the points and closing speeds given are the range profile's local
-    minima) each sector gets the closing speed of the minimum nearest it in its run, and
-    three more entries follow: the runs' nearest points, mask and closing speeds, which
+    minima; both airframes' default) a multicopter's sectors get the closing speed of the
+    minimum nearest each in its run, and three more entries follow (the unicycle's too): the runs' nearest points, mask and closing speeds, which
     :func:`leader_command` and :func:`follower_command` hand their controllers instead."""
     if cfg.kin.airframe != MULTICOPTER:
-        return rel_m, mask, None
+        if cfg.sensor.motion_points != "local_minima":
+            return rel_m, mask, None
+        # the unicycle's filter keeps the runs' points, static; its controllers read the runs'
+        # nearest points, each with the closing speed of its own minimum
+        runs, runs_mask = perceive(scan_cm, cfg.sensor)
+        if closing_m_s is None:
+            return runs, runs_mask, None, runs, runs_mask, None
+        return runs, runs_mask, None, runs, runs_mask, _minima_closing(scan_cm, rel_m, mask, runs, runs_mask,
+                                                                       closing_m_s, cfg)[1]
     pts, valid = sector_points(scan_cm, cfg.sensor)
     if cfg.sensor.motion_points != "local_minima":
         if closing_m_s is None:
@@ -124,9 +132,17 @@ def filter_hazards(scan_cm: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, cfg
     runs, runs_mask = perceive(scan_cm, cfg.sensor)
     if closing_m_s is None:
         return pts, valid, None, runs, runs_mask, None
+    sector_closing, runs_closing = _minima_closing(scan_cm, rel_m, mask, runs, runs_mask, closing_m_s, cfg)
+    return pts, valid, sector_closing, runs, runs_mask, runs_closing
+
+
+def _minima_closing(scan_cm: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, runs: np.ndarray,
+                    runs_mask: np.ndarray, closing_m_s: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """From the local minima's closing speeds (..., K): each sector's (..., 72), the one of the
+    minimum nearest it in its run, and each run's nearest point's (..., K), its own minimum's."""
     sector_closing = np.take_along_axis(closing_m_s, nearest_minimum(scan_cm, rel_m, mask, cfg.sensor), axis=-1)
     runs_closing = np.take_along_axis(sector_closing, point_sectors(runs, cfg.sensor), axis=-1)
-    return pts, valid, sector_closing, runs, runs_mask, np.where(runs_mask, runs_closing, 0.0)
+    return sector_closing, np.where(runs_mask, runs_closing, 0.0)
 
 
 def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config,
@@ -203,7 +219,10 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     ``fence`` = (arena_min, arena_max (..., 2), sensor): the geofence's walls join the
     filter's hazards (``safety.follower_fence``; None: not known)."""
     if hazards is not None and len(hazards) > 3:  # the law reads the runs' nearest points
+        minima = (rel_m, mask, obs_closing_m_s)
         rel_m, mask, obs_closing_m_s = hazards[3:6]
+        if cc.hidden_movers and obs_closing_m_s is not None and kin.airframe != MULTICOPTER:
+            rel_m, mask, obs_closing_m_s = hidden_movers(rel_m, mask, obs_closing_m_s, *minima, cc)
     safety = safety or SafetyConfig()
     if fence is not None:
         v_o = fence_held_velocity(p_o, v_o, fence[0], fence[1], safety.fence_pinned_m)
@@ -212,8 +231,13 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
         leader_m, slot_m, seen, pts, pts_mask = lead
         guide = trail.update(view[..., :2], velocity_ned(view), leader_m, slot_m, seen, pts, pts_mask,
                              kin.vehicle_radius_m, cc.v_follower_max_m_s)
+    free = None
+    if cc.mover_escape and obs_closing_m_s is not None and kin.airframe != MULTICOPTER:
+        # where it can fly: its scan's sectors, its geofence (a multicopter's filter flees movers itself)
+        pts, pts_mask = (lead[3], lead[4]) if lead is not None else (rel_m, mask)
+        free = (pts, pts_mask) + ((fence[0], fence[1]) if fence is not None else (None, None))
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
-                                   cc, kin, obs_closing_m_s, escape, guide)
+                                   cc, kin, obs_closing_m_s, escape, guide, free)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards[:3]
     if fence is not None and (safety.follower_fence or (safety.follower_fence_trail and guide is not None)):
@@ -224,6 +248,23 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
             h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
     return safety_filter(view, cmd, kin, safety, h_rel, h_mask, p_o, v_o, o_mask,
                          accel_m_s2=accel, obs_closing_m_s=h_closing)
+
+
+def hidden_movers(rel_m: np.ndarray, mask: np.ndarray, closing_m_s: np.ndarray, min_rel_m: np.ndarray,
+                  min_mask: np.ndarray, min_closing_m_s: np.ndarray, cc: ConsensusConfig
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runs' nearest points (..., K, 2), mask and closing speeds a follower's law reads,
+    with every local range minimum (..., K', 2) that closes in faster than
+    ``cc.mover_escape_closing_m_s`` and is no run's nearest point appended (CHOICE,
+    ``cc.hidden_movers``): a mover that is one run with a wall or a block behind it is no
+    run's nearest point, and the law would not see it until it is the nearer."""
+    moving = min_mask & (min_closing_m_s > cc.mover_escape_closing_m_s)
+    if not moving.any():
+        return rel_m, mask, closing_m_s
+    d = np.linalg.norm(min_rel_m[..., :, None, :] - rel_m[..., None, :, :], axis=-1)  # (..., K', K)
+    moving &= ~np.any(mask[..., None, :] & (d < 1e-6), axis=-1)
+    return (np.concatenate([rel_m, min_rel_m], axis=-2), np.concatenate([mask, moving], axis=-1),
+            np.concatenate([closing_m_s, np.where(moving, min_closing_m_s, 0.0)], axis=-1))
 
 
 def fence_held_velocity(p_m: np.ndarray, v_m_s: np.ndarray, arena_min_m: np.ndarray, arena_max_m: np.ndarray,
@@ -424,6 +465,6 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
 
 __all__ = ["formation_settled", "SLOT_TOLERANCE_M", "SETTLE_STEPS", "SETTLED_SPEED_M_S", "spawn_states", "telemetry_view",
            "perception", "filter_hazards", "leader_command", "follower_command", "trail_view", "obstacle_motion", "own_acceleration",
-           "hold_command", "crossing", "crossing_telemetry",
+           "hold_command", "crossing", "crossing_telemetry", "hidden_movers",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

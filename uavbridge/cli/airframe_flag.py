@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from uavbridge.config import AIRFRAMES, MULTICOPTER, UNICYCLE, Config
+from uavbridge.config import AIRFRAMES, UNICYCLE, Config
 
 
 def add_airframe_argument(p: argparse.ArgumentParser) -> None:
@@ -18,10 +18,10 @@ def add_airframe_argument(p: argparse.ArgumentParser) -> None:
 
 
 def config_with_airframe(cfg: Config, airframe: str) -> Config:
-    """``cfg`` whose vehicle side flies ``airframe``; a multicopter's perception also hands its
-    obstacle-motion estimate and filter the range profile's local minima
-    (``SensorConfig.motion_points``), the unicycle's the runs' nearest points."""
-    if cfg.kin.airframe == airframe:
+    """``cfg`` whose vehicle side flies ``airframe``; its perception hands the obstacle-motion
+    estimate the range profile's local minima (``SensorConfig.motion_points``: a multicopter's
+    filter reads every sector with them, the followers' law of both airframes the movers among
+    them, ``ConsensusConfig.hidden_movers``)."""
+    if cfg.kin.airframe == airframe and cfg.sensor.motion_points == "local_minima":
         return cfg
-    points = "local_minima" if airframe == MULTICOPTER else "runs"
-    return replace(cfg, kin=replace(cfg.kin, airframe=airframe), sensor=replace(cfg.sensor, motion_points=points))
+    return replace(cfg, kin=replace(cfg.kin, airframe=airframe), sensor=replace(cfg.sensor, motion_points="local_minima"))

@@ -80,8 +80,9 @@ def swarm_consensus(pos_m: np.ndarray, vel_m_s: np.ndarray, topo: Topology, cc: 
 
 
 def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None,
-                   obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
-    """A follower's own eq-19 repulsion from its perceived points, as m/s^2 (..., 2).
+                   obs_closing_m_s: np.ndarray | None = None, per_point: bool = False) -> np.ndarray:
+    """A follower's own eq-19 repulsion from its perceived points, as m/s^2 (..., 2)
+    (``per_point``: each point's magnitude (..., K) instead).
 
     With its velocity (..., 2), eq 19 is evaluated on the look-ahead distance
     ρ − T·max(0, v·r̂) − T_o·c (cc.lookahead_s, cc.obstacle_lookahead_s), never below
@@ -98,7 +99,79 @@ def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel
         rho_eff = np.maximum(rho - ahead, 0.05 * rho)
     mag = repulsive_magnitude(rho_eff, cc.k_rep_follower, cc.rho0_follower_m, 0.02)
     mag = np.where(mask & (rho > 1e-9), mag, 0.0)
+    if per_point:
+        return mag
     return np.sum(mag[..., None] * (-rel_m / safe[..., None]), axis=-2)
+
+
+#: the escape directions a follower tries from a mover, relative to straight away from it
+#: (rad): straight away first, then either side in turn, out to 90° (CHOICE, mover_escape)
+ESCAPE_FAN_RAD = np.array([0.0, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0]) * (np.pi / 6.0)
+
+
+def free_length(pos_m: np.ndarray, dirs: np.ndarray, pts_m: np.ndarray, pts_mask: np.ndarray, width_m: float,
+                range_m: float, arena_min_m: np.ndarray | None = None,
+                arena_max_m: np.ndarray | None = None) -> np.ndarray:
+    """(..., D) how far a vehicle at ``pos_m`` (..., 2) can fly along each unit direction
+    ``dirs`` (..., D, 2) before a corridor ``width_m`` either side of its path meets one of
+    its scan's points ``pts_m`` (..., S, 2) relative to it (mask (..., S)) or, with the
+    bounds (..., 2), its geofence; ``range_m`` (the sensor's) where nothing is in the way."""
+    a = np.einsum("...dx,...sx->...ds", dirs, pts_m)  # along the path
+    e2 = np.sum(pts_m * pts_m, axis=-1)[..., None, :] - a * a  # squared distance off it
+    blocked = pts_mask[..., None, :] & (a > 0.0) & (e2 < width_m * width_m)
+    at = a - np.sqrt(np.maximum(width_m * width_m - e2, 0.0))
+    free = np.min(np.where(blocked, np.maximum(at, 0.0), range_m), axis=-1, initial=range_m)
+    if arena_min_m is not None:
+        p = np.asarray(pos_m, float)[..., None, :]
+        lo = np.asarray(arena_min_m, float)[..., None, :] + width_m
+        hi = np.asarray(arena_max_m, float)[..., None, :] - width_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wall = np.where(dirs > 1e-9, (hi - p) / dirs, np.where(dirs < -1e-9, (lo - p) / dirs, np.inf))
+        free = np.minimum(free, np.maximum(np.min(wall, axis=-1), 0.0))
+    return free
+
+
+def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_closing_m_s: np.ndarray,
+                 free: tuple, cc: ConsensusConfig, kin: KinematicsConfig
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Which followers a mover threatens and how they get away (CHOICE, ``cc.mover_escape``):
+    (threatened (...,), escaping sideways (...,), the mover's point index (...,), the way
+    out (..., 2): the escape direction where sideways, else straight away from the mover);
+    None where no follower is threatened.
+
+    The threat is the perceived point (rel_m (..., K, 2), mask) closing in faster than
+    ``cc.mover_escape_closing_m_s`` (``obs_closing_m_s`` (..., K)) that would reach the
+    vehicle's disc soonest, within ``cc.mover_escape_horizon_s``. Straight away from it is
+    kept (the law's own repulsion does that) when its own scan's points and geofence
+    (``free`` = (points (..., S, 2), mask (..., S), arena_min, arena_max (..., 2) or None))
+    leave it :func:`free_length` ≥ ``cc.mover_escape_free_m`` that way; otherwise the
+    direction of :data:`ESCAPE_FAN_RAD` nearest straight away that does (the longest free
+    one when none does) is the escape: out of the mover's line of approach, not into the
+    obstacle behind the vehicle. :func:`follower_control` drops, for every threatened
+    follower, its formation pull's component against the way out (the pull toward its slot
+    held followers in a mover's path, between two movers: validation-0-0094)."""
+    rho = np.linalg.norm(rel_m, axis=-1)
+    w = np.where(mask, obs_closing_m_s, 0.0)
+    movers = w > cc.mover_escape_closing_m_s
+    if not movers.any():
+        return None
+    tau = np.where(movers, np.maximum(rho - kin.vehicle_radius_m, 0.0) / np.where(movers, w, 1.0), np.inf)
+    j = np.argmin(tau, axis=-1)
+    threat = np.take_along_axis(tau, j[..., None], axis=-1)[..., 0] < cc.mover_escape_horizon_s
+    if not threat.any():
+        return None
+    r = np.take_along_axis(rel_m, j[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
+    rn = np.linalg.norm(r, axis=-1, keepdims=True)
+    away = -r / np.where(rn > 1e-9, rn, 1.0)
+    dirs = rotate(away[..., None, :], ESCAPE_FAN_RAD)  # (..., D, 2)
+    pts, pts_mask, lo, hi = free
+    length = free_length(pos_m, dirs, pts, pts_mask, cc.mover_escape_width_m, np.inf, lo, hi)
+    ok = length >= cc.mover_escape_free_m
+    # the free direction nearest straight away (the longest when none is free)
+    pick = np.where(ok.any(axis=-1), np.argmax(ok, axis=-1), np.argmax(length, axis=-1))
+    on = threat & ~ok[..., 0] & (pick > 0)
+    d = np.take_along_axis(dirs, pick[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
+    return threat, on, j, np.where(on[..., None], d, away)
 
 
 def separation_accel(p_i: np.ndarray, p_others: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
@@ -221,6 +294,7 @@ def follower_control(
     obs_closing_m_s: np.ndarray | None = None,
     escape: FollowerEscape | None = None,
     guide: tuple[np.ndarray, np.ndarray] | None = None,
+    free: tuple | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A follower's whole control law: returns (u (..., 2) m/s^2, cmd (..., 2) [a_c, ω_c]).
 
@@ -230,7 +304,9 @@ def follower_control(
     (None: static); p_o/v_o (..., L, 2) + o_mask every other vehicle heard; ``escape`` the
     followers' :class:`FollowerEscape` memory (None, or ``cc.escape`` off: no escape);
     ``guide`` = (u (..., 2), on (...,)): a guidance acceleration that replaces the formation
-    pull where on (the leader's trail, :class:`uavbridge.models.trail.LeaderTrail`).
+    pull where on (the leader's trail, :class:`uavbridge.models.trail.LeaderTrail`);
+    ``free`` = (its scan's points (..., S, 2), mask (..., S), arena_min, arena_max (..., 2)
+    or None): where it can fly, for :func:`mover_escape` (None: no mover escape).
 
     u = clip(clip(eq 21, u_form_max) + F_avd + damping + separation + damping, u_max)
     """
@@ -241,7 +317,25 @@ def follower_control(
         u_form = np.where(guide[1][..., None], guide[0], u_form)
     u_avd = obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s)
     vortex = escape.vortex(p_i, u_avd, u_form) if escape is not None and cc.escape else None
-    u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
+    flee = None
+    if cc.mover_escape and free is not None and obs_closing_m_s is not None:
+        flee = mover_escape(p_i, rel_m, mask, obs_closing_m_s, free, cc, kin)
+    if flee is not None:
+        # a mover threatens: the formation pull may not hold the follower against its way out
+        threat, on, j, d = flee
+        back = np.minimum(np.sum(u_form * d, axis=-1, keepdims=True), 0.0)
+        u_form = np.where(threat[..., None], u_form - back * d, u_form)
+    if flee is not None and np.any(on):
+        # boxed in straight away from it: that mover's repulsion is turned onto the way out
+        mag = np.take_along_axis(obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s, per_point=True),
+                                 j[..., None], axis=-1)[..., 0]
+        r = np.take_along_axis(rel_m, j[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
+        rn = np.linalg.norm(r, axis=-1, keepdims=True)
+        u_avd = np.where(on[..., None], u_avd + mag[..., None] * r / np.where(rn > 1e-9, rn, 1.0), u_avd)
+        u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
+        u_avd = np.where(on[..., None], u_avd + np.maximum(mag, cc.mover_escape_floor_m_s2)[..., None] * d, u_avd)
+    else:
+        u_avd = rotate(u_avd, cc.avoid_deflection_rad * tangent_side(u_avd, u_form))
     if vortex is not None:
         u_avd = u_avd + vortex
     if guide is not None and np.any(guide[1]):

@@ -20,7 +20,7 @@ from uavbridge.models.sensor import local_minima, perceive, scan_cm
 from uavbridge.models.world import step_obstacles
 
 MC = replace(KinematicsConfig(), airframe=MULTICOPTER)
-RUNS = Config(kin=MC)
+RUNS = Config(kin=MC, sensor=SensorConfig(motion_points="runs"))
 MINIMA = Config(kin=MC, sensor=SensorConfig(motion_points="local_minima"))
 SENSOR = MINIMA.sensor
 HOME = np.array([300.0, 300.0])
@@ -39,9 +39,9 @@ def _block(pts, valid):
     return valid & (np.abs(pts[..., 0]) < 5.0) & (pts[..., 1] > 20.0)
 
 
-def test_the_multicopters_config_asks_for_the_local_minima():
+def test_both_airframes_configs_ask_for_the_local_minima():
     assert config_with_airframe(DEFAULT, MULTICOPTER).sensor.motion_points == "local_minima"
-    assert DEFAULT.sensor.motion_points == "runs"
+    assert DEFAULT.sensor.motion_points == "local_minima"  # the unicycle's followers: hidden movers
 
 
 def test_local_minima_split_a_block_from_the_wall_it_is_one_run_with():
@@ -122,13 +122,20 @@ def test_the_controllers_read_the_runs_nearest_points():
     assert np.array_equal(seen[0].rel_m, runs) and np.array_equal(seen[0].mask, runs_mask)
 
 
-def test_the_unicycle_keeps_the_runs():
+def test_the_unicycles_filter_and_controllers_keep_the_runs():
+    """Its perception hands the obstacle-motion estimate the local minima (the followers'
+    hidden movers); its filter (static) and its controllers read the runs' nearest points."""
     scan = scan_cm(HOME[None, None], _wall_and_block(), DEFAULT.sensor)[:, 0]
     rel, mask = S.perception(scan, DEFAULT.sensor)
     want = perceive(scan, DEFAULT.sensor)
-    assert np.array_equal(rel, want[0]) and np.array_equal(mask, want[1])
-    assert len(S.filter_hazards(scan, rel, mask, DEFAULT)) == 3
-    assert len(S.filter_hazards(scan, rel, mask, RUNS, np.zeros(mask.shape))) == 3
+    assert np.array_equal((rel, mask)[1].sum(), want[1].sum() + 1)  # the block is a minimum of its own
+    hz = S.filter_hazards(scan, rel, mask, DEFAULT, np.zeros(mask.shape))
+    assert len(hz) == 6 and hz[2] is None
+    for pts, pts_mask in (hz[:2], hz[3:5]):
+        assert np.array_equal(pts, want[0]) and np.array_equal(pts_mask, want[1])
+    runs = replace(DEFAULT, sensor=replace(DEFAULT.sensor, motion_points="runs"))
+    rel, mask = S.perception(scan, runs.sensor)
+    assert np.array_equal(rel, want[0]) and len(S.filter_hazards(scan, rel, mask, runs)) == 3
 
 
 def test_a_bad_motion_points_is_refused():
