@@ -143,9 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", help="a scenario directory for names that are not validation-S-NNNN")
     p.add_argument("--every", type=int, default=4)
     p.add_argument("--before", type=int, default=40)
-    a = p.parse_args(argv)
+    a, extra = p.parse_known_args(argv)
+    if any("=" not in x for x in extra):
+        p.error(f"unrecognized arguments: {' '.join(x for x in extra if '=' not in x)}")
     names = [x for x in a.episodes if "=" not in x]
-    settings = [x for x in a.episodes if "=" in x]
+    settings = [x for x in a.episodes + extra if "=" in x]
     points = [x for x in settings if x.startswith("sensor.motion_points=")]
     cfg = _config(DEFAULT, [x for x in settings if x not in points])
     if points:
