@@ -10,6 +10,7 @@ All configs are frozen dataclasses, validated once in ``__post_init__``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 #: OBSTACLE_DISTANCE "no return" value (MAVLink common.xml: UINT16_MAX = no obstacle).
@@ -317,6 +318,8 @@ class ConsensusConfig:
     mover_escape_free_m: float = 10.0
     mover_escape_width_m: float = 3.0
     mover_escape_floor_m_s2: float = 6.0
+    mover_escape_fan_step_rad: float = math.pi / 6.0  # the sideways directions tried: ±30°, ±60°, ±90°
+    mover_escape_fan_steps: int = 3
     #: CHOICE (with SensorConfig.motion_points "local_minima"): a follower's law also reads
     #: the local range minima closing in faster than mover_escape_closing_m_s that are no
     #: run's nearest point (a mover one run with an obstacle behind it, which the law did not

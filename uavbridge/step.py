@@ -210,7 +210,9 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
     the default :class:`SafetyConfig`). ``obs_closing_m_s`` (..., K): the obstacle points'
     closing speeds of :func:`obstacle_motion` (None: taken as static); ``hazards``: the
-    obstacle points of the filter (:func:`filter_hazards`; None: ``rel_m``, ``mask``);
+    obstacle points of the filter (:func:`filter_hazards`; None: ``rel_m``, ``mask``, which
+    the law then reads as they are: with ``motion_points`` "local_minima", the default, pass
+    them, and the law reads the runs' nearest points and the hidden movers);
     ``accel``: the followers' own accelerations (:func:`own_acceleration`); ``escape`` the
     followers' :class:`uavbridge.models.consensus.FollowerEscape` memory (one per batch,
     called every step); ``trail`` their :class:`uavbridge.models.trail.LeaderTrail` memory

@@ -104,9 +104,12 @@ def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel
     return np.sum(mag[..., None] * (-rel_m / safe[..., None]), axis=-2)
 
 
-#: the escape directions a follower tries from a mover, relative to straight away from it
-#: (rad): straight away first, then either side in turn, out to 90° (CHOICE, mover_escape)
-ESCAPE_FAN_RAD = np.array([0.0, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0]) * (np.pi / 6.0)
+def escape_fan(cc: ConsensusConfig) -> np.ndarray:
+    """The escape directions a follower tries from a mover, relative to straight away from
+    it (rad): straight away first, then either side in turn, ``cc.mover_escape_fan_step_rad``
+    apart, ``cc.mover_escape_fan_steps`` each side (CHOICE: ±30°, ±60°, ±90°)."""
+    k = np.arange(1, cc.mover_escape_fan_steps + 1, dtype=float)
+    return np.concatenate([[0.0], np.stack([k, -k], axis=-1).ravel()]) * cc.mover_escape_fan_step_rad
 
 
 def free_length(pos_m: np.ndarray, dirs: np.ndarray, pts_m: np.ndarray, pts_mask: np.ndarray, width_m: float,
@@ -145,7 +148,7 @@ def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_clo
     kept (the law's own repulsion does that) when its own scan's points and geofence
     (``free`` = (points (..., S, 2), mask (..., S), arena_min, arena_max (..., 2) or None))
     leave it :func:`free_length` ≥ ``cc.mover_escape_free_m`` that way; otherwise the
-    direction of :data:`ESCAPE_FAN_RAD` nearest straight away that does (the longest free
+    direction of :func:`escape_fan` nearest straight away that does (the longest free
     one when none does) is the escape: out of the mover's line of approach, not into the
     obstacle behind the vehicle. :func:`follower_control` drops, for every threatened
     follower, its formation pull's component against the way out (the pull toward its slot
@@ -163,7 +166,7 @@ def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_clo
     r = np.take_along_axis(rel_m, j[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
     rn = np.linalg.norm(r, axis=-1, keepdims=True)
     away = -r / np.where(rn > 1e-9, rn, 1.0)
-    dirs = rotate(away[..., None, :], ESCAPE_FAN_RAD)  # (..., D, 2)
+    dirs = rotate(away[..., None, :], escape_fan(cc))  # (..., D, 2)
     pts, pts_mask, lo, hi = free
     length = free_length(pos_m, dirs, pts, pts_mask, cc.mover_escape_width_m, np.inf, lo, hi)
     ok = length >= cc.mover_escape_free_m

@@ -37,11 +37,13 @@ def _fly(escape: bool, lateral_m: float, kind: int, steps: int = 600):
     z = np.zeros((1, 1, 1, 2))
     err = np.inf
     for k in range(steps):
-        rel, mask = S.perception(distances_to_cm(scan_m(st[..., :2], w, cfg.sensor)), cfg.sensor)
+        scan = distances_to_cm(scan_m(st[..., :2], w, cfg.sensor))
+        rel, mask = S.perception(scan, cfg.sensor)
         view = S.telemetry_view(st)
         closing = S.obstacle_motion(mem, view, rel, mask, cfg)
         cmd = S.follower_command(view, lead[None, None, None], z, z, np.ones((1, 1, 1)), off_i, rel, mask, z, z,
-                                 np.zeros((1, 1, 1), bool), cc, cfg.kin, cfg.safety, closing, escape=esc)
+                                 np.zeros((1, 1, 1), bool), cc, cfg.kin, cfg.safety, closing,
+                                 S.filter_hazards(scan, rel, mask, cfg, closing), escape=esc)
         st, _ = S.advance(st, cmd, w, cfg.kin)
         err = float(np.linalg.norm(st[0, 0, :2] - SLOT))
         if err < 5.0:

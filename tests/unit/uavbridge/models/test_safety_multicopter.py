@@ -154,7 +154,7 @@ def test_the_fence_is_a_hazard_of_the_leaders_filter():
 def _fly_known(state, push, world, steps, cmd_of=None):
     """Fly (1, 8) under the filter with its telemetry's acceleration estimate and every
     sector's return (step.filter_hazards); returns the states flown."""
-    cfg_mc = Config(kin=MC)
+    cfg_mc = Config(kin=MC, sensor=replace(SENSOR, motion_points="runs"))  # the runs: perceive() below
     mem = AccelEstimate()
     mem.update(Multicopter.velocity_ned(state) - state[:, AN:AE + 1] * MC.dt_s, MC.dt_s)  # as if flown before
     out = []
@@ -174,7 +174,7 @@ def _fly_known(state, push, world, steps, cmd_of=None):
 def test_the_acceleration_estimate_is_the_flown_one():
     """From successive telemetry velocities: the acceleration the vehicle flew (its state's
     AN/AE), None on the first velocity and after forget."""
-    cfg_mc = Config(kin=MC)
+    cfg_mc = Config(kin=MC, sensor=replace(SENSOR, motion_points="runs"))  # the runs: perceive() below
     state = _vehicle((0.0, 0.0), (3.0, -1.0))[None]
     mem = AccelEstimate()
     assert S.own_acceleration(mem, S.telemetry_view(state, False, MC), cfg_mc) is None
@@ -243,7 +243,7 @@ def test_every_sector_is_a_hazard_of_the_multicopters_filter():
 def test_a_multicopter_at_rest_gets_out_of_a_movers_way():
     """A block closing in at 5 m/s (its closing speed from the scan, obstacle_motion):
     a hovering multicopter is not safe where it is; the filter moves it away."""
-    cfg_mc = Config(kin=MC)
+    cfg_mc = Config(kin=MC, sensor=replace(SENSOR, motion_points="runs"))  # the runs: perceive() below
     state = _vehicle((0.0, 0.0), (0.0, 0.0))[None]
     world = make_world([("square", (12.0, 0.0), 5.0)], velocities=[(-5.0, 0.0)])
     scan = scan_cm(state[:, None, :2], world, SENSOR)[:, 0]
