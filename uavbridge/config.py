@@ -414,6 +414,13 @@ class LeaderConfig:
     trap_leave_m: float = 10.0
     #: ... or after this many steps (then a new trap in the same flight turns the other side).
     trap_max_follow_steps: int = 300
+    #: CHOICE: ... or once the following has led this much (m) farther from the goal than where
+    #: it got stuck (the wall leads away; then too the other side next time); inf: never. A U
+    #: trap's following leads ~80 m away at most; the multicopter's slow detours passed the
+    #: stuck test and were followed up to 225 m away until the time ran out: leader alone,
+    #: validation 200 seed 0 / 1, dynamic 96.5 / 96.5 / 97.5 -> 97.0 / 98.0 / 100 % on the
+    #: multicopter, the unicycle's flights unchanged (docs/models.md "Airframes", session 11).
+    trap_regress_m: float = 100.0
     #: CHOICE: never within this distance (m) of the goal (the warning range): there the
     #: policy's field is left as it stands.
     trap_goal_m: float = 50.0
@@ -427,6 +434,7 @@ class LeaderConfig:
         _require(self.trap_progress_m > 0 and self.trap_standoff_m > 0 and self.trap_leave_m >= 0,
                  "bad trap distances")
         _require(self.trap_radial_gain >= 0 and self.trap_box_m >= 0, "trap_radial_gain and trap_box_m must be >= 0")
+        _require(self.trap_regress_m > 0, "trap_regress_m must be > 0")
 
 
 @dataclass(frozen=True)

@@ -163,9 +163,11 @@ class TrapEscape:
     the field is replaced by a wall-follower (:func:`uavbridge.models.apf.wall_follow` on the
     perceived points, plus the geofence's repulsion) on a side latched once: the side the goal
     leans to, or the other side than last time where the last following ran out
-    (``trap_max_follow_steps``). It leaves
+    (``trap_max_follow_steps``) or led ``trap_regress_m`` farther from the goal than where it
+    got stuck. It leaves
     the wall once the goal is ``trap_leave_m`` nearer than the nearest it had been before
-    (Bug2's leave condition, on distance alone). Within ``trap_goal_m`` of the goal it
+    (Bug2's leave condition, on distance alone), and gives up a following that leads away
+    (those two limits). Within ``trap_goal_m`` of the goal it
     neither starts nor keeps following (the last metres are the policy's)."""
 
     def __init__(self, cfg: Config):
@@ -182,6 +184,7 @@ class TrapEscape:
             self.following = np.zeros(batch, bool)
             self.closest_m = np.full(batch, np.inf)  # the nearest it has been to the goal
             self.hit_m = np.full(batch, np.inf)  # closest_m when it got stuck
+            self.fire_m = np.full(batch, np.inf)  # the goal distance when it got stuck
             self.follow_steps = np.zeros(batch, dtype=int)
             self.side = np.ones(batch)
             self.ran_out = np.zeros(batch, bool)  # the last following ran out of steps
@@ -191,13 +194,14 @@ class TrapEscape:
             self.following[rows] = False
             self.closest_m[rows] = np.inf
             self.hit_m[rows] = np.inf
+            self.fire_m[rows] = np.inf
             self.follow_steps[rows] = 0
             self.side[rows] = 1.0
             self.ran_out[rows] = False
 
     def keep(self, rows: np.ndarray) -> None:
         self.box.keep(rows)
-        for name in ("best_m", "since", "following", "closest_m", "hit_m", "follow_steps", "side", "ran_out"):
+        for name in ("best_m", "since", "following", "closest_m", "hit_m", "fire_m", "follow_steps", "side", "ran_out"):
             setattr(self, name, getattr(self, name)[rows])
 
     def act(self, ctx: LeaderContext, fo: FieldOutput) -> FieldOutput:
@@ -217,7 +221,8 @@ class TrapEscape:
         far = d > lc.trap_goal_m
         # leave: the goal nearer than where it got stuck (or near), or out of steps
         self.follow_steps = np.where(self.following, self.follow_steps + 1, 0)
-        out = self.following & (self.follow_steps > lc.trap_max_follow_steps)
+        # out of steps, or led too far from the goal (the wall leads away): the other side next time
+        out = self.following & ((self.follow_steps > lc.trap_max_follow_steps) | (d > self.fire_m + lc.trap_regress_m))
         leave = self.following & ((d < self.hit_m - lc.trap_leave_m) | ~far | out)
         self.ran_out = np.where(leave, out, self.ran_out)
         self.following = self.following & ~leave
@@ -228,6 +233,7 @@ class TrapEscape:
         lean = tangent_side(normal, ctx.goal_m - ctx.pos_m)
         self.side = np.where(fire, np.where(self.ran_out, -self.side, lean), self.side)
         self.hit_m = np.where(fire, self.closest_m, self.hit_m)
+        self.fire_m = np.where(fire, d, self.fire_m)
         self.following = self.following | fire
         u = wall_follow(normal, dist, self.side, lc.trap_standoff_m, lc.trap_radial_gain)
         on = self.following & np.any(u != 0.0, axis=-1)  # a lost wall: the field as it stands

@@ -136,7 +136,7 @@ def test_a_row_flies_the_same_in_any_batch():
 
 
 @pytest.mark.parametrize("field_name,value", [("trap_window_steps", 1), ("trap_standoff_m", 0.0),
-                                              ("trap_radial_gain", -1.0)])
+                                              ("trap_radial_gain", -1.0), ("trap_regress_m", 0.0)])
 def test_bad_trap_config_is_refused(field_name, value):
     from uavbridge.config import ConfigError, LeaderConfig
 
@@ -157,3 +157,31 @@ def test_a_leader_on_a_detour_is_not_stuck():
         pos = np.array([[100.0, 100.0], [100.0, 100.0 + speed * k]])  # at rest / flying east
         trap.act(_ctx(pos, np.array([[500.0, 100.0], [500.0, 100.0 + speed * k]]), rel, mask), _field(2))
     assert trap.following.tolist() == [True, False]
+
+
+def test_a_following_that_leads_away_from_the_goal_is_given_up_and_the_other_side_taken_next():
+    """Once the wall has led the leader trap_regress_m farther from its goal than where it got
+    stuck, the following ends (not only after trap_max_follow_steps) and the next one takes
+    the other side (the multicopter's slow detours: docs/models.md "Trap escape of the leader")."""
+    cfg = with_trap(True)
+    lc = cfg.leader
+    assert np.isfinite(lc.trap_regress_m) and 2.0 * lc.trap_max_follow_steps > lc.trap_regress_m + 10.0
+    trap = TrapEscape(cfg)
+    trap.reset(1)
+    start, goal = np.array([[300.0, 300.0]]), np.array([[500.0, 300.0]])
+    rel, mask = np.tile([[15.0, 0.0]], (1, 1, 1)), np.ones((1, 1), bool)
+    for _ in range(lc.trap_window_steps + 1):
+        trap.act(_ctx(start, goal, rel, mask), _field(1))
+    assert trap.following[0]
+    side = trap.side[0]
+    left = None
+    for k in range(1, lc.trap_max_follow_steps):  # the wall leads south, away from the goal, 2 m a step
+        trap.act(_ctx(start - [2.0 * k, 0.0], goal, rel, mask), _field(1))
+        if not trap.following[0]:
+            left = k
+            break
+    assert left == int(lc.trap_regress_m / 2.0) + 1  # the first step beyond d_fire + trap_regress_m
+    here = start - [2.0 * left, 0.0]
+    for _ in range(lc.trap_window_steps + 1):
+        trap.act(_ctx(here, goal, rel, mask), _field(1))
+    assert trap.following[0] and trap.side[0] == -side
