@@ -52,7 +52,7 @@ import numpy as np
 from uavbridge.config import MULTICOPTER, UNICYCLE, KinematicsConfig
 from uavbridge.models import kinematics as kin_mod
 from uavbridge.models.control import command_to_setpoint, mavlink_state_view, setpoint_to_command
-from uavbridge.models.kinematics import HEADING, SPEED, TWO_PI, X, Y, wrap_pi
+from uavbridge.models.kinematics import HEADING, SPEED, TWO_PI, X, Y, norm, wrap_pi
 
 #: multicopter state columns beyond the common four
 VN, VE, AN, AE = 4, 5, 6, 7
@@ -60,7 +60,7 @@ VN, VE, AN, AE = 4, 5, 6, 7
 
 def clip_norm(vec: np.ndarray, limit: np.ndarray | float) -> np.ndarray:
     """``vec`` (..., 2) scaled down where its norm exceeds ``limit`` (..., or scalar)."""
-    n = np.linalg.norm(vec, axis=-1, keepdims=True)
+    n = norm(vec, keepdims=True)
     lim = np.asarray(limit, dtype=float)[..., None] if np.ndim(limit) else float(limit)
     return np.where(n > lim, vec * (lim / np.where(n > 0, n, 1.0)), vec)
 
@@ -161,7 +161,7 @@ class Multicopter:
         state = np.asarray(state, dtype=float)
         vel = clip_norm(np.asarray(vel_ned_m_s, dtype=float), mc.v_max_m_s)
         psi = state[..., HEADING]
-        moving = np.linalg.norm(vel, axis=-1) > 1e-6
+        moving = norm(vel) > 1e-6
         servo = np.where(moving, kin.k_heading * wrap_pi(np.arctan2(vel[..., 1], vel[..., 0]) - psi), 0.0)
         if yaw_rate_rad_s is None:
             rate = servo
@@ -180,7 +180,7 @@ class Multicopter:
         v = state[..., VN:VE + 1]
         a = state[..., AN:AE + 1]
         err = clip_norm(cmd[..., :2], mc.v_max_m_s) - v
-        cap = np.minimum(mc.acc_max_m_s2, np.sqrt(2.0 * mc.jerk_max_m_s3 * np.linalg.norm(err, axis=-1)))
+        cap = np.minimum(mc.acc_max_m_s2, np.sqrt(2.0 * mc.jerk_max_m_s3 * norm(err)))
         a_des = clip_norm(err / mc.tau_s, cap)
         a_new = clip_norm(a + clip_norm(a_des - a, mc.jerk_max_m_s3 * dt), mc.acc_max_m_s2)
         v_new = clip_norm(v + a_new * dt, mc.v_max_m_s)
@@ -191,7 +191,7 @@ class Multicopter:
         out[..., X] = np.clip(state[..., X] + v_new[..., 0] * dt, lo[..., 0], hi[..., 0])
         out[..., Y] = np.clip(state[..., Y] + v_new[..., 1] * dt, lo[..., 1], hi[..., 1])
         out[..., HEADING] = np.mod(state[..., HEADING] + rate * dt, TWO_PI)
-        out[..., SPEED] = np.linalg.norm(v_new, axis=-1)
+        out[..., SPEED] = norm(v_new)
         out[..., VN:VE + 1] = v_new
         out[..., AN:AE + 1] = (v_new - v) / dt
         return out
@@ -243,7 +243,7 @@ class Multicopter:
         mc = kin.multicopter
         err = clip_norm(np.asarray(v_des, dtype=float), mc.v_max_m_s) - kin_mod.velocity_ned(view)
         step_j = mc.jerk_max_m_s3 * kin.dt_s
-        ramp = step_j * (np.sqrt(0.25 + 2.0 * np.linalg.norm(err, axis=-1) / (step_j * kin.dt_s)) - 0.5)
+        ramp = step_j * (np.sqrt(0.25 + 2.0 * norm(err) / (step_j * kin.dt_s)) - 0.5)
         return clip_norm(err / kin.dt_s, np.minimum(mc.acc_max_m_s2, ramp))
 
     @staticmethod
@@ -258,7 +258,7 @@ class Multicopter:
         ``v_cap_m_s`` (the unicycle split ``cmd`` is not needed: the vehicle is holonomic)."""
         v = kin_mod.velocity_ned(view)
         a = clip_norm(np.asarray(u, dtype=float), kin.multicopter.acc_max_m_s2)
-        v_next = clip_norm(v + a * kin.dt_s, np.maximum(v_cap_m_s, np.linalg.norm(v, axis=-1)))
+        v_next = clip_norm(v + a * kin.dt_s, np.maximum(v_cap_m_s, norm(v)))
         return (v_next - v) / kin.dt_s
 
     @staticmethod
@@ -277,7 +277,7 @@ class Multicopter:
         if yaw_rad is None:
             rate = np.zeros(v.shape[:-1])
         else:
-            moving = np.linalg.norm(v_next, axis=-1) > 1e-6
+            moving = norm(v_next) > 1e-6
             course = np.arctan2(v_next[..., 1], v_next[..., 0])
             rate = np.where(moving, kin.k_heading * wrap_pi(course - np.asarray(yaw_rad, dtype=float)), 0.0)
             rate = np.clip(rate, -mc.yaw_rate_max_rad_s, mc.yaw_rate_max_rad_s)

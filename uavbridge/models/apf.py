@@ -11,11 +11,12 @@ from __future__ import annotations
 import numpy as np
 
 from uavbridge.config import ApfConfig
+from uavbridge.models.kinematics import norm
 
 
 def clip_norm(vec: np.ndarray, max_norm: float) -> np.ndarray:
     """Scale (..., 2) vectors down to at most max_norm."""
-    n = np.linalg.norm(vec, axis=-1, keepdims=True)
+    n = norm(vec, keepdims=True)
     scale = np.where(n > max_norm, max_norm / np.where(n > 0, n, 1.0), 1.0)
     return vec * scale
 
@@ -53,7 +54,10 @@ def rotate(vec: np.ndarray, theta: np.ndarray | float) -> np.ndarray:
     th = np.asarray(theta, dtype=float)
     c, s = np.cos(th), np.sin(th)
     x, y = vec[..., 0], vec[..., 1]
-    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+    out = np.empty(np.broadcast_shapes(np.shape(c), x.shape) + (2,))
+    out[..., 0] = c * x - s * y
+    out[..., 1] = s * x + c * y
+    return out
 
 
 def repulsive(
@@ -69,20 +73,19 @@ def repulsive(
     mask (..., K). Returns (..., 2), norm limited to 1000 (Table II). R(θ) is linear, so
     deflecting each radial direction equals deflecting the sum.
     """
-    rho = np.linalg.norm(rel_m, axis=-1)
+    rho = norm(rel_m)
     safe = np.where(rho > 1e-9, rho, 1.0)
     n = -rel_m / safe[..., None]
     eta = np.asarray(k_rep, dtype=float)[..., None]
     mag = repulsive_magnitude(rho, eta, apf.rho0_m, apf.rho_floor)
     mag = np.where(mask & (rho > 1e-9), mag, 0.0)
-    f = np.sum(mag[..., None] * n, axis=-2)
+    f = (mag[..., None] * n).sum(axis=-2)
     return rotate(clip_norm(f, apf.f_rep_max), theta)
 
 
 def tangent_side(f_rep: np.ndarray, f_att: np.ndarray) -> np.ndarray:
     """+1 or −1: the side of the repulsion the attraction leans to (+1 when collinear)."""
-    perp = np.stack([-f_rep[..., 1], f_rep[..., 0]], axis=-1)
-    side = np.sign(np.sum(perp * f_att, axis=-1))
+    side = np.sign(-f_rep[..., 1] * f_att[..., 0] + f_rep[..., 0] * f_att[..., 1])  # perp(f_rep)·f_att
     return np.where(side == 0, 1.0, side)
 
 
@@ -90,7 +93,7 @@ def tangential(f_rep: np.ndarray, side: np.ndarray) -> np.ndarray:
     """Unit vector perpendicular to the repulsion, R(side·π/2)·F̂_rep. Used by apf-escape."""
     perp = np.stack([-f_rep[..., 1], f_rep[..., 0]], axis=-1)
     t = perp * np.asarray(side, dtype=float)[..., None]
-    n = np.linalg.norm(t, axis=-1, keepdims=True)
+    n = norm(t, keepdims=True)
     return np.where(n > 1e-9, t / np.where(n > 1e-9, n, 1.0), 0.0)
 
 
@@ -109,7 +112,7 @@ def escape_vortex(fire: np.ndarray, f_rep: np.ndarray, f_att: np.ndarray, hold: 
         lean = np.where(flip, -side, lean)
     side = np.where(fire, lean, side)
     hold = np.where(fire, hold_steps, np.maximum(hold - 1, 0))
-    rep_n = np.linalg.norm(f_rep, axis=-1)
+    rep_n = norm(f_rep)
     active = (hold > 0) & (rep_n > 0)
     mag = gain * rep_n + floor
     return np.where(active[..., None], tangential(f_rep, side) * mag[..., None], 0.0), hold, side
@@ -118,11 +121,11 @@ def escape_vortex(fire: np.ndarray, f_rep: np.ndarray, f_att: np.ndarray, hold: 
 def wall_normal(rel_m: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(unit vector (..., 2) away from the perceived points, 1/ρ²-weighted; 0 where none,
     the nearest point's distance (...,); inf where none) from offsets rel_m (..., K, 2)."""
-    rho = np.linalg.norm(rel_m, axis=-1)
+    rho = norm(rel_m)
     ok = mask & (rho > 1e-9)
     safe = np.where(ok, rho, 1.0)
     away = -np.sum(np.where(ok[..., None], rel_m / (safe ** 3)[..., None], 0.0), axis=-2)
-    n = np.linalg.norm(away, axis=-1, keepdims=True)
+    n = norm(away, keepdims=True)
     unit = np.where(n > 1e-12, away / np.where(n > 1e-12, n, 1.0), 0.0)
     return unit, np.min(np.where(ok, rho, np.inf), axis=-1, initial=np.inf)
 
@@ -137,5 +140,5 @@ def wall_follow(normal: np.ndarray, dist_m: np.ndarray, side: np.ndarray, stando
     err = np.clip((np.asarray(dist_m, dtype=float) - standoff_m) / standoff_m, -1.0, 1.0)
     err = np.where(np.isfinite(err), err, 0.0)
     u = t - gain * err[..., None] * normal
-    n = np.linalg.norm(u, axis=-1, keepdims=True)
+    n = norm(u, keepdims=True)
     return np.where(n > 1e-9, u / np.where(n > 1e-9, n, 1.0), 0.0)

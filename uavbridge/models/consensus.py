@@ -17,7 +17,7 @@ import numpy as np
 from uavbridge.config import ConsensusConfig, KinematicsConfig
 from uavbridge.models.apf import clip_norm, escape_vortex, repulsive_magnitude, rotate, tangent_side
 from uavbridge.models.stagnation import StagnationDetector
-from uavbridge.models.kinematics import clip_command
+from uavbridge.models.kinematics import clip_command, norm, velocity_ned
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ def consensus_accel(
     """eq 21 for followers: self (..., 2), neighbours (..., J, 2), weights (..., J)."""
     e_p = (p_i[..., None, :] - p_j) - (off_i[..., None, :] - off_j)
     e_v = v_i[..., None, :] - v_j
-    return -np.sum(w_ij[..., None] * (k_p * e_p + k_v * e_v), axis=-2)
+    return -(w_ij[..., None] * (k_p * e_p + k_v * e_v)).sum(axis=-2)
 
 
 def swarm_consensus(pos_m: np.ndarray, vel_m_s: np.ndarray, topo: Topology, cc: ConsensusConfig) -> np.ndarray:
@@ -87,18 +87,18 @@ def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel
     ρ − T·max(0, v·r̂) − T_o·c (cc.lookahead_s, cc.obstacle_lookahead_s), never below
     5 % of ρ, with c (..., K) the
     points' own closing speed (:mod:`uavbridge.models.obstacle_motion`; None: 0)."""
-    rho = np.linalg.norm(rel_m, axis=-1)
+    rho = norm(rel_m)
     safe = np.where(rho > 1e-9, rho, 1.0)
     rho_eff = rho
     if vel_m_s is not None:
-        closing = np.maximum(0.0, np.sum(vel_m_s[..., None, :] * rel_m, axis=-1) / safe)
+        closing = np.maximum(0.0, (vel_m_s[..., None, :] * rel_m).sum(axis=-1) / safe)
         ahead = cc.lookahead_s * closing
         if obs_closing_m_s is not None:
             ahead = ahead + cc.obstacle_lookahead_s * obs_closing_m_s
         rho_eff = np.maximum(rho - ahead, 0.05 * rho)
     mag = repulsive_magnitude(rho_eff, cc.k_rep_follower, cc.rho0_follower_m, 0.02)
     mag = np.where(mask & (rho > 1e-9), mag, 0.0)
-    return np.sum(mag[..., None] * (-rel_m / safe[..., None]), axis=-2)
+    return (mag[..., None] * (-rel_m / safe[..., None])).sum(axis=-2)
 
 
 def separation_accel(p_i: np.ndarray, p_others: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, kin: KinematicsConfig,
@@ -108,15 +108,15 @@ def separation_accel(p_i: np.ndarray, p_others: np.ndarray, mask: np.ndarray, cc
     With the velocities relative to the others (..., L, 2), the gap is the look-ahead gap
     minus T·(closing speed), as for obstacles."""
     rel = p_others - p_i[..., None, :]
-    dist = np.linalg.norm(rel, axis=-1)
+    dist = norm(rel)
     gap = dist - 2.0 * kin.vehicle_radius_m
     safe = np.where(dist > 1e-9, dist, 1.0)
     if rel_vel_m_s is not None:
-        closing = np.maximum(0.0, np.sum(rel_vel_m_s * rel, axis=-1) / safe)
+        closing = np.maximum(0.0, (rel_vel_m_s * rel).sum(axis=-1) / safe)
         gap = np.minimum(gap, np.maximum(gap - cc.lookahead_s * closing, 0.05 * gap))
     mag = repulsive_magnitude(np.maximum(gap, 0.0), cc.k_sep, cc.separation_range_m, 0.05)
     mag = np.where(mask & (dist > 1e-9), mag, 0.0)
-    return np.sum(mag[..., None] * (-rel / safe[..., None]), axis=-2)
+    return (mag[..., None] * (-rel / safe[..., None])).sum(axis=-2)
 
 
 def follower_accel(
@@ -136,12 +136,12 @@ def approach_damping(rel_m: np.ndarray, mask: np.ndarray, rel_vel_m_s: np.ndarra
 
     rel_m (..., K, 2) offsets to the points, rel_vel_m_s (..., K, 2) the vehicle's velocity
     relative to each point (closing when along r̂)."""
-    rho = np.linalg.norm(rel_m, axis=-1)
+    rho = norm(rel_m)
     safe = np.where(rho > 1e-9, rho, 1.0)
     r_hat = rel_m / safe[..., None]
-    closing = np.maximum(0.0, np.sum(rel_vel_m_s * r_hat, axis=-1))
+    closing = np.maximum(0.0, (rel_vel_m_s * r_hat).sum(axis=-1))
     w = np.where(mask & (rho > 1e-9) & (rho < range_m), k * (1.0 - rho / range_m) * closing, 0.0)
-    return -np.sum(w[..., None] * r_hat, axis=-2)
+    return -(w[..., None] * r_hat).sum(axis=-2)
 
 
 def accel_to_command(state: np.ndarray, u: np.ndarray, kin: KinematicsConfig, v_turn_min_m_s: float) -> np.ndarray:
@@ -158,7 +158,7 @@ def accel_to_command(state: np.ndarray, u: np.ndarray, kin: KinematicsConfig, v_
     u_n = -u[..., 0] * s + u[..., 1] * c
     fast = v >= v_turn_min_m_s
     omega_fast = u_n / np.where(fast, v, 1.0)
-    un = np.linalg.norm(u, axis=-1)
+    un = norm(u)
     err = np.where(un > 1e-9, np.arctan2(u_n, u_t), 0.0)
     omega_slow = kin.k_heading * err
     a_slow = un * np.maximum(0.0, np.cos(err)) - np.where(np.cos(err) < 0, v / kin.dt_s, 0.0)
@@ -202,8 +202,8 @@ class FollowerEscape:
             self.since = np.full(shape, 1 << 30)
             self.side = np.ones(shape)
         stuck = self.detector.update(pos_m.reshape(-1, 2)).reshape(shape)
-        repelled = np.linalg.norm(u_avd, axis=-1) > 0.0
-        fire = stuck & repelled & (self.hold == 0) & (np.linalg.norm(u_form, axis=-1) >= cc.escape_pull_m_s2)
+        repelled = norm(u_avd) > 0.0
+        fire = stuck & repelled & (self.hold == 0) & (norm(u_form) >= cc.escape_pull_m_s2)
         ending = self.hold == 1
         vortex, self.hold, self.side = escape_vortex(fire, u_avd, u_form, self.hold, self.side, cc.escape_hold_steps,
                                                      cc.escape_gain, cc.escape_floor_m_s2,
@@ -235,7 +235,7 @@ def follower_control(
     u = clip(clip(eq 21, u_form_max) + F_avd + damping + separation + damping, u_max)
     """
     p_i = state_i[..., :2]
-    v_i = np.stack([state_i[..., 3] * np.cos(state_i[..., 2]), state_i[..., 3] * np.sin(state_i[..., 2])], axis=-1)
+    v_i = velocity_ned(state_i)
     u_form = clip_norm(consensus_accel(p_i, v_i, off_i, p_j, v_j, off_j, w_ij, cc.k_p, cc.k_v), cc.u_form_max_m_s2)
     if guide is not None:
         u_form = np.where(guide[1][..., None], guide[0], u_form)
@@ -249,14 +249,14 @@ def follower_control(
         # stop it: their repulsion's component against the trail's direction is dropped; a
         # mover's (closing faster than trail_static_m_s) is kept whole
         static = mask if obs_closing_m_s is None else mask & (obs_closing_m_s <= cc.trail_static_m_s)
-        g_n = np.linalg.norm(guide[0], axis=-1, keepdims=True)
+        g_n = norm(guide[0], keepdims=True)
         g_hat = guide[0] / np.where(g_n > 1e-9, g_n, 1.0)
         u_static = obstacle_accel(rel_m, static, cc, v_i, obs_closing_m_s)
-        back = np.minimum(np.sum(u_static * g_hat, axis=-1, keepdims=True), 0.0)
+        back = np.minimum((u_static * g_hat).sum(axis=-1, keepdims=True), 0.0)
         u_avd = np.where(guide[1][..., None], u_avd - back * g_hat, u_avd)
     rel_v = np.broadcast_to(v_i[..., None, :], rel_m.shape)
     if obs_closing_m_s is not None:  # a mover closing in adds its speed along the line of sight
-        rho = np.linalg.norm(rel_m, axis=-1, keepdims=True)
+        rho = norm(rel_m, keepdims=True)
         rel_v = rel_v + obs_closing_m_s[..., None] * rel_m / np.where(rho > 1e-9, rho, 1.0)
     u_avd = u_avd + approach_damping(rel_m, mask, rel_v, cc.rho0_follower_m, cc.k_damp_obstacle)
     u_sep = separation_accel(p_i, p_o, o_mask, cc, kin, v_i[..., None, :] - v_o)
@@ -275,7 +275,7 @@ def leader_separation_force(state_l: np.ndarray, p_o: np.ndarray, v_o: np.ndarra
     """The leader's own separation from the vehicles it hears, in field units (..., 2):
     leader_separation_scale x separation_accel (with look-ahead on the closing speed)."""
     p = state_l[..., :2]
-    v = np.stack([state_l[..., 3] * np.cos(state_l[..., 2]), state_l[..., 3] * np.sin(state_l[..., 2])], axis=-1)
+    v = velocity_ned(state_l)
     return cc.leader_separation_scale * separation_accel(p, p_o, o_mask, cc, kin, v[..., None, :] - v_o)
 
 
@@ -290,12 +290,12 @@ def formation_pace(p_l: np.ndarray, p_f: np.ndarray, off_rel: np.ndarray, mask: 
     slowed near an obstacle, where its policy flies at its own pace; and 1 wherever the
     leader is farther than ``cc.pace_goal_m`` from its goal ``goal_m`` (..., 2): it waits
     for its formation on the final approach only)."""
-    err = np.linalg.norm(p_f - (p_l[..., None, :] + off_rel), axis=-1)
+    err = norm(p_f - (p_l[..., None, :] + off_rel))
     e = np.max(np.where(mask, err, 0.0), axis=-1, initial=0.0)
     span = max(cc.pace_error_hi_m - cc.pace_error_lo_m, 1e-9)
     pace = np.clip(1.0 - (e - cc.pace_error_lo_m) / span, cc.pace_min, 1.0)
     if obstacle_m is not None:
         pace = np.where(np.asarray(obstacle_m) < cc.pace_clear_m, 1.0, pace)
     if goal_m is not None and cc.pace_goal_m < np.inf:
-        pace = np.where(np.linalg.norm(np.asarray(goal_m) - p_l, axis=-1) > cc.pace_goal_m, 1.0, pace)
+        pace = np.where(norm(np.asarray(goal_m) - p_l) > cc.pace_goal_m, 1.0, pace)
     return pace

@@ -63,6 +63,23 @@ def step(
     return out
 
 
+def norm(vec: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """np.linalg.norm(vec, axis=-1, keepdims=keepdims) of real vectors (..., n), bit for bit:
+    the sqrt of the sum of the squares, without its per-call argument handling (a few µs a
+    call, dozens of calls a step on (1, ...) arrays). For 2-vectors the sum is x² + y²
+    written out: add.reduce over a last axis of 2 runs its inner loop once per vector (~20 ns
+    each, 0.9 ms on an offline batch's (200, 6, 36, 2) points against 35 µs), and adds the
+    same two non-negative squares (its +0.0 start, where it uses one, changes nothing)."""
+    x = np.asarray(vec)
+    if x.dtype.kind != "f":
+        x = x.astype(float)
+    if x.shape[-1:] != (2,):
+        return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+    a, b = x[..., 0], x[..., 1]
+    out = np.sqrt(a * a + b * b)
+    return out[..., None] if keepdims else out
+
+
 def polar(r: np.ndarray, ang: np.ndarray) -> np.ndarray:
     """(..., 2) r·[cos ang, sin ang] (float), the two products written in place (what
     np.stack of them gives, without its per-call cost on small arrays)."""

@@ -41,11 +41,13 @@ next velocities within a_max·Δt of v (:func:`_holonomic_filter`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from uavbridge.config import MULTICOPTER, KinematicsConfig, SafetyConfig, SensorConfig
 from uavbridge.models.airframe import clip_norm
-from uavbridge.models.kinematics import HEADING, SPEED, clip_command, velocity_ned
+from uavbridge.models.kinematics import HEADING, SPEED, clip_command, norm, velocity_ned
 
 
 def _braking(kin: KinematicsConfig) -> tuple[float, float, float]:
@@ -98,6 +100,15 @@ def speed_for_distance(s_m: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     return a * (np.sqrt(t * t + 2.0 * s / a) - t)
 
 
+@functools.lru_cache(maxsize=64)
+def _turn_rates(w_lim: float, n_turn: int) -> np.ndarray:
+    """The candidate turn rates np.linspace(−w_lim, w_lim, n_turn), made once per pair
+    (read-only: shared by every call)."""
+    out = np.linspace(-w_lim, w_lim, n_turn)
+    out.flags.writeable = False
+    return out
+
+
 def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray | None,
              p_o: np.ndarray | None, v_o: np.ndarray | None, o_mask: np.ndarray | None,
              sf: SafetyConfig, kin: KinematicsConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -106,7 +117,7 @@ def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray
     lead = state.shape[:-1]
     dirs, budgets, widen, masks = [], [], [], []
     if obs_rel is not None:
-        rho = np.linalg.norm(obs_rel, axis=-1)
+        rho = norm(obs_rel)
         safe = np.where(rho > 1e-9, rho, 1.0)
         dirs.append(obs_rel / safe[..., None])
         budgets.append(rho - kin.vehicle_radius_m - sf.margin_obstacle_m)
@@ -114,11 +125,11 @@ def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray
         masks.append(np.asarray(obs_mask, bool) & (rho > 1e-9))
     if p_o is not None:
         rel = p_o - state[..., None, :2]
-        dist = np.linalg.norm(rel, axis=-1)
+        dist = norm(rel)
         safe = np.where(dist > 1e-9, dist, 1.0)
         r_hat = rel / safe[..., None]
-        sp_o = np.linalg.norm(v_o, axis=-1)
-        c_o = -np.sum(v_o * r_hat, axis=-1) / np.where(sp_o > 1e-9, sp_o, 1.0)  # the other's path toward us
+        sp_o = norm(v_o)
+        c_o = -(v_o * r_hat).sum(axis=-1) / np.where(sp_o > 1e-9, sp_o, 1.0)  # the other's path toward us
         gap = dist - 2.0 * kin.vehicle_radius_m
         dirs.append(r_hat)
         budgets.append(0.5 * (gap - sf.margin_vehicle_m) - stopping_distance(sp_o, kin) * c_o)
@@ -135,7 +146,8 @@ def _path_share(psi_next: np.ndarray, dirs: np.ndarray, widen: np.ndarray,
                 mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(c, ahead) (..., C, H): the share c of a straight stopping path along each candidate
     heading psi_next (..., C) that goes toward each hazard (widened), and where c > 0."""
-    t = np.stack([np.cos(psi_next), np.sin(psi_next)], axis=-1)  # (..., C, 2)
+    t = np.empty(np.shape(psi_next) + (2,))  # (..., C, 2)
+    t[..., 0], t[..., 1] = np.cos(psi_next), np.sin(psi_next)
     cos_a = np.clip(np.einsum("...cx,...hx->...ch", t, dirs), -1.0, 1.0)  # (..., C, H)
     # cos(max(angle − widen, 0)): 1 inside the widening, else the cosine of the difference
     cw, sw = np.cos(widen)[..., None, :], np.sin(widen)[..., None, :]
@@ -150,7 +162,8 @@ def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, wid
     c, ahead = _path_share(psi_next, dirs, widen, mask)
     limit = np.where(ahead, budgets[..., None, :] / np.where(ahead, c, 1.0), np.inf)
     s_max = np.min(limit, axis=-1, initial=np.inf)
-    return np.where(np.isfinite(s_max), speed_for_distance(np.where(np.isfinite(s_max), s_max, 0.0), kin), np.inf)
+    finite = np.isfinite(s_max)
+    return np.where(finite, speed_for_distance(np.where(finite, s_max, 0.0), kin), np.inf)
 
 
 def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
@@ -195,8 +208,10 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
         return psi[..., None] + np.clip(kin.k_omega * w, -kin.omega_max_rad_s, kin.omega_max_rad_s) * kin.dt_s
 
     v_safe0 = _safe_speed(turned(nominal[..., 1:2]), dirs, budgets, widen, mask, kin)[..., 0]
+    if np.all((v_safe0 >= v_lo) & (v_nom <= v_safe0) & ~np.isnan(nominal[..., 1])):
+        return cmd  # the nominal turn feasible and its speed within the bound in every row: `keep` below
     n_turn = sf.turn_candidates
-    cand_w = np.concatenate([nominal[..., 1:2], np.broadcast_to(np.linspace(-w_lim, w_lim, n_turn),
+    cand_w = np.concatenate([nominal[..., 1:2], np.broadcast_to(_turn_rates(w_lim, n_turn),
                                                                  v.shape + (n_turn,))], axis=-1)  # (..., C)
     v_safe = np.concatenate([v_safe0[..., None], np.full(v.shape + (n_turn,), -np.inf)], axis=-1)
     stuck = (v_safe0 < v_lo) & turns  # the nominal turn cannot be made safe: try the others (rare)
@@ -227,10 +242,10 @@ def fence_points(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, arena_m
     pos = np.asarray(pos_m, float)
     lo = np.broadcast_to(np.asarray(arena_min_m, float), pos.shape) - pos  # (..., 2) to the S / W walls
     hi = np.broadcast_to(np.asarray(arena_max_m, float), pos.shape) - pos  # to the N / E walls
-    z = np.zeros(pos.shape[:-1])
-    walls = np.stack([np.stack([lo[..., 0], z], -1), np.stack([hi[..., 0], z], -1),
-                      np.stack([z, lo[..., 1]], -1), np.stack([z, hi[..., 1]], -1)], axis=-2)
-    near = np.linalg.norm(walls, axis=-1) <= sensor.range_m
+    walls = np.zeros(pos.shape[:-1] + (4, 2))  # S, N, W, E: (lo_n, 0), (hi_n, 0), (0, lo_e), (0, hi_e)
+    walls[..., 0, 0], walls[..., 1, 0] = lo[..., 0], hi[..., 0]
+    walls[..., 2, 1], walls[..., 3, 1] = lo[..., 1], hi[..., 1]
+    near = norm(walls) <= sensor.range_m
     return np.concatenate([rel_m, walls], axis=-2), np.concatenate([np.asarray(mask, bool), near], axis=-1)
 
 
@@ -259,7 +274,7 @@ def _holonomic_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
     lead = v.shape[:-1]
     every = (slice(None),) * len(lead)
     bound0 = v_safe(v_nom[..., None, :], every)[..., 0]
-    speed0 = np.linalg.norm(v_nom, axis=-1)
+    speed0 = norm(v_nom)
     bad = speed0 > bound0
     if not bad.any():
         return cmd
@@ -274,11 +289,11 @@ def _holonomic_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
         ring = np.stack([np.cos(phi), np.sin(phi)], axis=-1) * reach
         cands.append(clip_norm(vb[:, None, :] + ring[None], mc.v_max_m_s))
     cand = np.concatenate(cands, axis=1)  # (n, C, 2)
-    sp = np.linalg.norm(cand, axis=-1)
+    sp = norm(cand)
     bound = v_safe(cand, bad)
-    reachable = np.linalg.norm(cand - vb[:, None, :], axis=-1) <= reach * (1.0 + 1e-9)
+    reachable = norm(cand - vb[:, None, :]) <= reach * (1.0 + 1e-9)
     ok = (sp <= bound) & reachable
-    near = np.where(ok, np.linalg.norm(cand - nb[:, None, :], axis=-1), np.inf)
+    near = np.where(ok, norm(cand - nb[:, None, :]), np.inf)
     slack = np.where(reachable, bound - sp, -np.inf)
     pick = np.where(ok.any(axis=-1), np.argmin(near, axis=-1), np.argmax(slack, axis=-1))
     chosen = cand[np.arange(n), pick]
@@ -313,42 +328,51 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
     def realised(a_cmd: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
         return clip_norm(a_prev + clip_norm(a_cmd - a_prev, dj), a_m)
 
-    def slack(a1: np.ndarray, rows) -> np.ndarray:
-        """(n, C) min over hazards of h for the accelerations a1 (n, C, 2) of the rows."""
-        return np.minimum(*slacks(a1, rows))
-
-    def slacks(a1: np.ndarray, rows) -> tuple[np.ndarray, np.ndarray]:
-        """(n, C) each: the stopping barriers' min h and the movers' (inf where none)."""
-        vn = clip_norm(v[rows][..., None, :] + a1 * dt, mc.v_max_m_s)
-        sp = np.linalg.norm(vn, axis=-1)
-        v_hat = vn / np.where(sp > 1e-9, sp, 1.0)[..., None]
-        a_e = np.where(sp > 1e-9, np.linalg.norm(a1 + a_m * v_hat, axis=-1) - a_m, np.linalg.norm(a1, axis=-1))
-        stop = stopping_distance_known(sp, a_e, kin)
-        c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs[rows], widen[rows], mask[rows])
-        h = np.where(ahead & (sp[..., None] > 0.0), budgets[rows][..., None, :] - stop[..., None] * c, np.inf)
-        hard = np.min(h, axis=-1, initial=np.inf)
+    def hazards_of(rows) -> tuple:
+        """What :func:`slacks` reads of the rows, taken once per set of rows (it is called
+        fifteen times a filter call: the nominal, the brake, the bisection, the candidates)."""
         w = closing[rows][..., None, :]  # a mover: away at its closing speed within the horizon
-        if not np.any(w > 0.0):
+        movers = bool(np.any(w > 0.0))
+        return (v[rows][..., None, :], dirs[rows], budgets[rows][..., None, :], widen[rows], mask[rows], w,
+                movers, mask[rows][..., None, :] & (w > 0.0) if movers else None)
+
+    def slack(a1: np.ndarray, hz: tuple) -> np.ndarray:
+        """(n, C) min over hazards of h for the accelerations a1 (n, C, 2) of the rows."""
+        return np.minimum(*slacks(a1, hz))
+
+    def slacks(a1: np.ndarray, hz: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """(n, C) each: the stopping barriers' min h and the movers' (inf where none)."""
+        v_rows, dirs_r, budgets_r, widen_r, mask_r, w, movers, flees = hz
+        vn = clip_norm(v_rows + a1 * dt, mc.v_max_m_s)
+        sp = norm(vn)
+        v_hat = vn / np.where(sp > 1e-9, sp, 1.0)[..., None]
+        a_e = np.where(sp > 1e-9, norm(a1 + a_m * v_hat) - a_m, norm(a1))
+        stop = stopping_distance_known(sp, a_e, kin)
+        c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs_r, widen_r, mask_r)
+        h = np.where(ahead & (sp[..., None] > 0.0), budgets_r - stop[..., None] * c, np.inf)
+        hard = np.min(h, axis=-1, initial=np.inf)
+        if not movers:
             return hard, np.full(hard.shape, np.inf)
-        away = -np.einsum("...cx,...hx->...ch", vn, dirs[rows])
-        flee = budgets[rows][..., None, :] - stop[..., None] * np.maximum(c, 0.0) \
+        away = -np.einsum("...cx,...hx->...ch", vn, dirs_r)
+        flee = budgets_r - stop[..., None] * np.maximum(c, 0.0) \
             - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
-        return hard, np.min(np.where(mask[rows][..., None, :] & (w > 0.0), flee, np.inf), axis=-1, initial=np.inf)
+        return hard, np.min(np.where(flees, flee, np.inf), axis=-1, initial=np.inf)
 
     every = (slice(None),) * (v.ndim - 1)
     a_nom = realised(clip_norm(cmd, a_m), a0)
-    bad = slack(a_nom[..., None, :], every)[..., 0] < 0.0
+    bad = slack(a_nom[..., None, :], hazards_of(every))[..., 0] < 0.0
     if not bad.any():
         return cmd
     vb, ab, nb = v[bad], a0[bad], a_nom[bad]  # (n, 2)
     n = vb.shape[0]
-    sp = np.linalg.norm(vb, axis=-1, keepdims=True)
+    hz = hazards_of(bad)
+    sp = norm(vb, keepdims=True)
     brake = realised(np.where(sp > 1e-9, -a_m * vb / np.maximum(sp, 1e-12), 0.0), ab)
-    ok_b = slack(brake[:, None], bad)[:, 0] >= 0.0
+    ok_b = slack(brake[:, None], hz)[:, 0] >= 0.0
     lo, hi = np.zeros(n), np.ones(n)  # the largest feasible step from the brake toward the nominal
     for _ in range(12):
         mid = 0.5 * (lo + hi)
-        fine = slack((brake + mid[:, None] * (nb - brake))[:, None], bad)[:, 0] >= 0.0
+        fine = slack((brake + mid[:, None] * (nb - brake))[:, None], hz)[:, 0] >= 0.0
         lo, hi = np.where(fine, mid, lo), np.where(fine, hi, mid)
     cands = [(brake + lo[:, None] * (nb - brake))[:, None], brake[:, None]]
     if turns:
@@ -356,10 +380,10 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         ring = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
         cands += [clip_norm(ab[:, None] + ring[None] * r, a_m) for r in (dj, 0.5 * dj)]
     cand = np.concatenate(cands, axis=1)  # (n, C, 2)
-    hard, soft = slacks(cand, bad)
+    hard, soft = slacks(cand, hz)
     ok = (hard >= 0.0) & (soft >= 0.0)
     ok[:, 0] &= ok_b
-    near = np.where(ok, np.linalg.norm(cand - nb[:, None], axis=-1), np.inf)
+    near = np.where(ok, norm(cand - nb[:, None]), np.inf)
     # none feasible: among those that keep the stopping barriers, the one that flees the
     # movers best; none of those either: the most slack of the stopping barriers
     stops = hard >= 0.0

@@ -7,8 +7,9 @@ the outputs compared bit for bit, the CPU per call timed.
 ``capture`` runs ``python -m MODULE ARGS`` (e.g. ``uavbridge eval ...`` or
 ``uavbridge.tools.swarm_probe ...``) with the functions of :data:`PURE` and the memories'
 ``update`` methods of :data:`METHODS` wrapped: up to :data:`MAX_CALLS` calls of each
-(the first 150, then every 7th) are written with their arguments and results (a method's:
-its memory's state before and after). ``replay`` (run with ``PYTHONPATH`` = the tree to
+(the first :data:`FIRST_CALLS`, then every 7th; both can be set from the environment) are
+written with their arguments and results (a method's: its memory's state before and after;
+a function's: its arguments after it too, for a memory passed in). ``replay`` (run with ``PYTHONPATH`` = the tree to
 test) calls the same functions of the tree it imports on the recorded arguments and
 compares every result and memory state byte for byte (dtype, shape, the bytes: -0.0 is
 not 0.0, NaN payloads count), then times each function over its recorded calls (best of
@@ -34,10 +35,20 @@ PURE = {"uavbridge.models.sensor": ["perceive", "local_minima", "sector_points",
                                     "point_sectors", "nearest_obstacle", "distances_to_cm", "scan_m_from_surface"],
         "uavbridge.models.obstacle_motion": ["closing_speed"],
         "uavbridge.models.trail": ["corridor_blocked"],
-        "uavbridge.models.kinematics": ["velocity_ned", "step", "wrap_pi", "clip_command"]}
+        "uavbridge.models.kinematics": ["velocity_ned", "step", "wrap_pi", "clip_command"],
+        "uavbridge.models.safety": ["safety_filter", "fence_points", "_hazards", "_safe_speed", "_path_share",
+                                    "_jerk_filter", "_holonomic_filter", "stopping_distance",
+                                    "stopping_distance_known", "speed_for_distance"],
+        "uavbridge.models.consensus": ["follower_control", "consensus_accel", "obstacle_accel", "separation_accel",
+                                       "approach_damping", "accel_to_command", "formation_pace",
+                                       "leader_separation_force"],
+        "uavbridge.models.apf": ["clip_norm", "rotate", "tangent_side", "repulsive", "escape_vortex"],
+        "uavbridge.models.airframe": ["clip_norm"]}
 #: the wrapped memory methods, "Class.method" -> module
 METHODS = {"LeaderTrail.update": "uavbridge.models.trail", "ObstacleMotion.update": "uavbridge.models.obstacle_motion"}
-MAX_CALLS = 400
+MAX_CALLS = int(os.environ.get("CALL_REPLAY_MAX", "400"))
+#: every call up to this many, then every 7th (``CALL_REPLAY_FIRST``; a batch of 200 rows is large)
+FIRST_CALLS = int(os.environ.get("CALL_REPLAY_FIRST", "150"))
 _PRELOAD = ("uavbridge.step", "uavbridge.sim", "uavbridge.runtime.cores", "policies.env")
 
 
@@ -47,23 +58,25 @@ def _capture(out_path: str, target: str, argv: list[str]) -> None:
     def keep(name: str) -> bool:
         r = rec.setdefault(name, {"n": 0, "calls": []})
         r["n"] += 1
-        return len(r["calls"]) < MAX_CALLS and (r["n"] <= 150 or r["n"] % 7 == 0)
+        return len(r["calls"]) < MAX_CALLS and (r["n"] <= FIRST_CALLS or r["n"] % 7 == 0)
 
     def wrap(name, f):
         def w(*a, **k):
+            if not keep(name):
+                return f(*a, **k)
             a0, k0 = copy.deepcopy(a), copy.deepcopy(k)
-            r = f(*a, **k)
-            if keep(name):
-                rec[name]["calls"].append((a0, k0, copy.deepcopy(r)))
+            r = f(*a, **k)  # the arguments after it too: a memory passed in (an escape) is updated in place
+            rec[name]["calls"].append((a0, k0, copy.deepcopy(r), copy.deepcopy((a, k))))
             return r
         return w
 
     def wrap_method(name, f):
         def w(self, *a, **k):
+            if not keep(name):
+                return f(self, *a, **k)
             before, a0, k0 = copy.deepcopy(self.__dict__), copy.deepcopy(a), copy.deepcopy(k)
             r = f(self, *a, **k)
-            if keep(name):
-                rec[name]["calls"].append((before, a0, k0, copy.deepcopy(r), copy.deepcopy(self.__dict__)))
+            rec[name]["calls"].append((before, a0, k0, copy.deepcopy(r), copy.deepcopy(self.__dict__)))
             return r
         return w
 
@@ -128,10 +141,28 @@ def same(a: Any, b: Any, path: str = "result") -> str | None:
         return None if np.float64(a).tobytes() == np.float64(b).tobytes() else f"{path}: {a!r} vs {b!r}"
     if type(a) is not type(b):
         return f"{path}: {type(a).__name__} vs {type(b).__name__}"
+    if type(a).__eq__ is object.__eq__ and hasattr(a, "__dict__"):  # a memory: its state
+        return same(vars(a), vars(b), f"{path}.__dict__")
     try:
         return None if a == b else f"{path}: {a!r} vs {b!r}"
     except (TypeError, ValueError):  # an object without a plain equality (a config): not compared
         return None
+
+
+def _batch(args: tuple) -> int:
+    """The rows of a call: the leading size of its first argument of two dimensions or more."""
+    return next((a.shape[0] for a in args if isinstance(a, np.ndarray) and a.ndim >= 2), 1)
+
+
+def _by_batch(calls: list) -> dict[str, list]:
+    """A function's calls by their rows (B=1, B=2-9, B=10-99, B>=100): per-call cost is
+    numpy's per-call overhead at one row, the arithmetic at 200."""
+    out: dict[str, list] = {}
+    for c in calls:
+        b = _batch(c[0])
+        key = "B=1" if b == 1 else "B=2-9" if b < 10 else "B=10-99" if b < 100 else "B>=100"
+        out.setdefault(key, []).append(c)
+    return dict(sorted(out.items(), key=lambda kv: ["B=1", "B=2-9", "B=10-99", "B>=100"].index(kv[0])))
 
 
 def _replay(paths: list[str], reps: int, only: str | None) -> int:
@@ -170,19 +201,25 @@ def _replay(paths: list[str], reps: int, only: str | None) -> int:
             else:
                 mod, fn = name.rsplit(".", 1)
                 f = getattr(importlib.import_module(mod), fn)
-                for i, (a, k, r) in enumerate(calls):
-                    d = same(r, f(*copy.deepcopy(a), **copy.deepcopy(k)))
+                for i, (a, k, r, *after) in enumerate(calls):
+                    a1, k1 = copy.deepcopy(a), copy.deepcopy(k)
+                    d = same(r, f(*a1, **k1)) or (same(after[0], (a1, k1), "arguments after") if after else None)
                     if d:
                         bad += 1
                         print(f"DIFF {path} {name} call {i}: {d}")
                         break
-                best = float("inf")
-                for _ in range(reps):
-                    t0 = time.process_time()
-                    for a, k, _r in calls:
-                        f(*a, **k)
-                    best = min(best, time.process_time() - t0)
-            print(f"{os.path.basename(path):16s} {name:50s} {len(calls):4d} calls {best / len(calls) * 1e6:9.1f} us/call")
+                for bucket, group in _by_batch(calls).items():
+                    best = float("inf")
+                    for _ in range(reps):
+                        t0 = time.process_time()
+                        for a, k, *_r in group:
+                            f(*a, **k)
+                        best = min(best, time.process_time() - t0)
+                    print(f"{os.path.basename(path):16s} {name:50s} {bucket:>7s} {len(group):4d} calls "
+                          f"{best / len(group) * 1e6:9.1f} us/call")
+                continue
+            print(f"{os.path.basename(path):16s} {name:50s} {'all':>7s} {len(calls):4d} calls "
+                  f"{best / len(calls) * 1e6:9.1f} us/call")
     print("differences:", bad)
     return 1 if bad else 0
 
