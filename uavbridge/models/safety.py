@@ -142,15 +142,30 @@ def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray
             np.concatenate(masks, axis=-1))
 
 
-def _path_share(psi_next: np.ndarray, dirs: np.ndarray, widen: np.ndarray,
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a (..., C, 2) · b (..., H, 2) -> (..., C, H): np.einsum("...cx,...hx->...ch", a, b) bit
+    for bit, its sum from +0.0 included ((0 + a_x b_x) + a_y b_y: the sign of a zero), without
+    its per-call subscript parsing and its inner loop over x of 2 (the filter's costliest op
+    on an offline batch)."""
+    return (a[..., :, None, 0] * b[..., None, :, 0] + 0.0) + a[..., :, None, 1] * b[..., None, :, 1]
+
+
+def _widening(widen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(cos, sin) (..., 1, H) of the hazards' widening half-angles (..., H), as
+    :func:`_path_share` reads them (taken once for the many calls of :func:`_jerk_filter`)."""
+    return np.cos(widen)[..., None, :], np.sin(widen)[..., None, :]
+
+
+def _path_share(psi_next: np.ndarray, dirs: np.ndarray, widening: tuple[np.ndarray, np.ndarray],
                 mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(c, ahead) (..., C, H): the share c of a straight stopping path along each candidate
-    heading psi_next (..., C) that goes toward each hazard (widened), and where c > 0."""
+    heading psi_next (..., C) that goes toward each hazard (widened: :func:`_widening`), and
+    where c > 0."""
     t = np.empty(np.shape(psi_next) + (2,))  # (..., C, 2)
     t[..., 0], t[..., 1] = np.cos(psi_next), np.sin(psi_next)
-    cos_a = np.clip(np.einsum("...cx,...hx->...ch", t, dirs), -1.0, 1.0)  # (..., C, H)
+    cos_a = np.clip(_dot(t, dirs), -1.0, 1.0)  # (..., C, H)
     # cos(max(angle − widen, 0)): 1 inside the widening, else the cosine of the difference
-    cw, sw = np.cos(widen)[..., None, :], np.sin(widen)[..., None, :]
+    cw, sw = widening
     c = np.where(cos_a >= cw, 1.0, cos_a * cw + np.sqrt(1.0 - cos_a * cos_a) * sw)
     return c, mask[..., None, :] & (c > 1e-9)
 
@@ -159,7 +174,7 @@ def _safe_speed(psi_next: np.ndarray, dirs: np.ndarray, budgets: np.ndarray, wid
                 mask: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     """v_safe (..., C) for candidate headings psi_next (..., C): the largest speed whose
     stopping path keeps every barrier h ≥ 0 (inf when nothing is ahead)."""
-    c, ahead = _path_share(psi_next, dirs, widen, mask)
+    c, ahead = _path_share(psi_next, dirs, _widening(widen), mask)
     limit = np.where(ahead, budgets[..., None, :] / np.where(ahead, c, 1.0), np.inf)
     s_max = np.min(limit, axis=-1, initial=np.inf)
     finite = np.isfinite(s_max)
@@ -333,7 +348,7 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         fifteen times a filter call: the nominal, the brake, the bisection, the candidates)."""
         w = closing[rows][..., None, :]  # a mover: away at its closing speed within the horizon
         movers = bool(np.any(w > 0.0))
-        return (v[rows][..., None, :], dirs[rows], budgets[rows][..., None, :], widen[rows], mask[rows], w,
+        return (v[rows][..., None, :], dirs[rows], budgets[rows][..., None, :], _widening(widen[rows]), mask[rows], w,
                 movers, mask[rows][..., None, :] & (w > 0.0) if movers else None)
 
     def slack(a1: np.ndarray, hz: tuple) -> np.ndarray:
@@ -342,18 +357,18 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
 
     def slacks(a1: np.ndarray, hz: tuple) -> tuple[np.ndarray, np.ndarray]:
         """(n, C) each: the stopping barriers' min h and the movers' (inf where none)."""
-        v_rows, dirs_r, budgets_r, widen_r, mask_r, w, movers, flees = hz
+        v_rows, dirs_r, budgets_r, widening, mask_r, w, movers, flees = hz
         vn = clip_norm(v_rows + a1 * dt, mc.v_max_m_s)
         sp = norm(vn)
         v_hat = vn / np.where(sp > 1e-9, sp, 1.0)[..., None]
         a_e = np.where(sp > 1e-9, norm(a1 + a_m * v_hat) - a_m, norm(a1))
         stop = stopping_distance_known(sp, a_e, kin)
-        c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs_r, widen_r, mask_r)
+        c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs_r, widening, mask_r)
         h = np.where(ahead & (sp[..., None] > 0.0), budgets_r - stop[..., None] * c, np.inf)
         hard = np.min(h, axis=-1, initial=np.inf)
         if not movers:
             return hard, np.full(hard.shape, np.inf)
-        away = -np.einsum("...cx,...hx->...ch", vn, dirs_r)
+        away = -_dot(vn, dirs_r)
         flee = budgets_r - stop[..., None] * np.maximum(c, 0.0) \
             - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
         return hard, np.min(np.where(flees, flee, np.inf), axis=-1, initial=np.inf)

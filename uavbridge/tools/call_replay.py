@@ -36,7 +36,7 @@ PURE = {"uavbridge.models.sensor": ["perceive", "local_minima", "sector_points",
         "uavbridge.models.obstacle_motion": ["closing_speed"],
         "uavbridge.models.trail": ["corridor_blocked"],
         "uavbridge.models.kinematics": ["velocity_ned", "step", "wrap_pi", "clip_command"],
-        "uavbridge.models.safety": ["safety_filter", "fence_points", "_hazards", "_safe_speed", "_path_share",
+        "uavbridge.models.safety": ["safety_filter", "fence_points", "_hazards", "_safe_speed",
                                     "_jerk_filter", "_holonomic_filter", "stopping_distance",
                                     "stopping_distance_known", "speed_for_distance"],
         "uavbridge.models.consensus": ["follower_control", "consensus_accel", "obstacle_accel", "separation_accel",
@@ -200,6 +200,9 @@ def _replay(paths: list[str], reps: int, only: str | None) -> int:
                     best = min(best, time.process_time() - t0)
             else:
                 mod, fn = name.rsplit(".", 1)
+                if fn not in PURE.get(mod, ()):  # captured by another version of this list
+                    print(f"{os.path.basename(path):16s} {name:50s} skipped (not in PURE)")
+                    continue
                 f = getattr(importlib.import_module(mod), fn)
                 for i, (a, k, r, *after) in enumerate(calls):
                     a1, k1 = copy.deepcopy(a), copy.deepcopy(k)
