@@ -23,9 +23,9 @@ def wrap_pi(angle: np.ndarray) -> np.ndarray:
 def clip_command(cmd: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     """Clip [a_c, ω_c] to the actuator limits: |a_c| <= a_max, |K_ω ω_c| <= Ω_max."""
     out = np.empty_like(cmd, dtype=float)
-    out[..., 0] = np.clip(cmd[..., 0], -kin.a_max_m_s2, kin.a_max_m_s2)
+    out[..., 0] = cmd[..., 0].clip(-kin.a_max_m_s2, kin.a_max_m_s2)  # np.clip's ufunc, without its wrapper
     w_lim = kin.omega_max_rad_s / kin.k_omega
-    out[..., 1] = np.clip(cmd[..., 1], -w_lim, w_lim)
+    out[..., 1] = cmd[..., 1].clip(-w_lim, w_lim)
     return out
 
 

@@ -163,7 +163,7 @@ def _path_share(psi_next: np.ndarray, dirs: np.ndarray, widening: tuple[np.ndarr
     where c > 0."""
     t = np.empty(np.shape(psi_next) + (2,))  # (..., C, 2)
     t[..., 0], t[..., 1] = np.cos(psi_next), np.sin(psi_next)
-    cos_a = np.clip(_dot(t, dirs), -1.0, 1.0)  # (..., C, H)
+    cos_a = _dot(t, dirs).clip(-1.0, 1.0)  # (..., C, H)
     # cos(max(angle − widen, 0)): 1 inside the widening, else the cosine of the difference
     cw, sw = widening
     c = np.where(cos_a >= cw, 1.0, cos_a * cw + np.sqrt(1.0 - cos_a * cos_a) * sw)
@@ -216,11 +216,11 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     v = state[..., SPEED]
     psi = state[..., HEADING]
     w_lim = kin.omega_max_rad_s / kin.k_omega
-    v_lo = np.clip(v - kin.a_max_m_s2 * kin.k_a, kin.v_min_m_s, kin.v_max_m_s)  # full braking
-    v_nom = np.clip(v + kin.k_a * nominal[..., 0], kin.v_min_m_s, kin.v_max_m_s)
+    v_lo = (v - kin.a_max_m_s2 * kin.k_a).clip(kin.v_min_m_s, kin.v_max_m_s)  # full braking
+    v_nom = (v + kin.k_a * nominal[..., 0]).clip(kin.v_min_m_s, kin.v_max_m_s)
 
     def turned(w: np.ndarray) -> np.ndarray:
-        return psi[..., None] + np.clip(kin.k_omega * w, -kin.omega_max_rad_s, kin.omega_max_rad_s) * kin.dt_s
+        return psi[..., None] + (kin.k_omega * w).clip(-kin.omega_max_rad_s, kin.omega_max_rad_s) * kin.dt_s
 
     v_safe0 = _safe_speed(turned(nominal[..., 1:2]), dirs, budgets, widen, mask, kin)[..., 0]
     if np.all((v_safe0 >= v_lo) & (v_nom <= v_safe0) & ~np.isnan(nominal[..., 1])):
