@@ -142,14 +142,6 @@ def _hazards(state: np.ndarray, obs_rel: np.ndarray | None, obs_mask: np.ndarray
             np.concatenate(masks, axis=-1))
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a (..., C, 2) · b (..., H, 2) -> (..., C, H): np.einsum("...cx,...hx->...ch", a, b) bit
-    for bit, its sum from +0.0 included ((0 + a_x b_x) + a_y b_y: the sign of a zero), without
-    its per-call subscript parsing and its inner loop over x of 2 (the filter's costliest op
-    on an offline batch)."""
-    return (a[..., :, None, 0] * b[..., None, :, 0] + 0.0) + a[..., :, None, 1] * b[..., None, :, 1]
-
-
 def _widening(widen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(cos, sin) (..., 1, H) of the hazards' widening half-angles (..., H), as
     :func:`_path_share` reads them (taken once for the many calls of :func:`_jerk_filter`)."""
@@ -163,7 +155,7 @@ def _path_share(psi_next: np.ndarray, dirs: np.ndarray, widening: tuple[np.ndarr
     where c > 0."""
     t = np.empty(np.shape(psi_next) + (2,))  # (..., C, 2)
     t[..., 0], t[..., 1] = np.cos(psi_next), np.sin(psi_next)
-    cos_a = _dot(t, dirs).clip(-1.0, 1.0)  # (..., C, H)
+    cos_a = np.einsum("...cx,...hx->...ch", t, dirs).clip(-1.0, 1.0)  # (..., C, H)
     # cos(max(angle − widen, 0)): 1 inside the widening, else the cosine of the difference
     cw, sw = widening
     c = np.where(cos_a >= cw, 1.0, cos_a * cw + np.sqrt(1.0 - cos_a * cos_a) * sw)
@@ -368,7 +360,7 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         hard = np.min(h, axis=-1, initial=np.inf)
         if not movers:
             return hard, np.full(hard.shape, np.inf)
-        away = -_dot(vn, dirs_r)
+        away = -np.einsum("...cx,...hx->...ch", vn, dirs_r)
         flee = budgets_r - stop[..., None] * np.maximum(c, 0.0) \
             - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
         return hard, np.min(np.where(flees, flee, np.inf), axis=-1, initial=np.inf)

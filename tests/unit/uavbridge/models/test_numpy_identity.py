@@ -14,7 +14,7 @@ import pytest
 
 from uavbridge.config import MULTICOPTER, KinematicsConfig, SafetyConfig
 from uavbridge.models.kinematics import norm
-from uavbridge.models.safety import _dot, safety_filter
+from uavbridge.models.safety import safety_filter
 
 SPECIAL = np.array([0.0, -0.0, 1.5, -2.25, 1e-310, -1e-310, 1e200, -1e200, np.inf, -np.inf, 3.0, 1e-160])
 
@@ -39,16 +39,6 @@ def test_norm_is_numpys_norm_bit_for_bit(shape):
                 want, got = np.linalg.norm(x, axis=-1, keepdims=keepdims), norm(x, keepdims=keepdims)
             assert type(got) is type(want) and _bits(got) == _bits(want)
     assert _bits(norm(np.array([[3, 4]]))) == _bits(np.linalg.norm(np.array([[3, 4]]), axis=-1))  # ints: as floats
-
-
-@pytest.mark.parametrize("shapes", [((1, 1, 2), (1, 45, 2)), ((7, 1, 2), (7, 45, 2)), ((80, 15, 2), (80, 82, 2)),
-                                    ((3, 10, 2), (3, 40, 2)), ((2, 3, 1, 2), (2, 3, 9, 2))])
-def test_dot_is_einsum_bit_for_bit(shapes):
-    # signed zeros tell einsum's +0.0 start apart: (0 + -0·x) + -0·y is +0.0, -0 + -0 is -0.0
-    rng = np.random.default_rng(sum(shapes[1]))
-    for a, b in zip(_samples(rng, shapes[0]), _samples(rng, shapes[1])):
-        with np.errstate(all="ignore"):
-            assert _bits(_dot(a, b)) == _bits(np.einsum("...cx,...hx->...ch", a, b))
 
 
 def _scenes(rng: np.random.Generator, b: int) -> tuple[np.ndarray, ...]:
