@@ -23,9 +23,9 @@ def wrap_pi(angle: np.ndarray) -> np.ndarray:
 def clip_command(cmd: np.ndarray, kin: KinematicsConfig) -> np.ndarray:
     """Clip [a_c, ω_c] to the actuator limits: |a_c| <= a_max, |K_ω ω_c| <= Ω_max."""
     out = np.empty_like(cmd, dtype=float)
-    out[..., 0] = np.clip(cmd[..., 0], -kin.a_max_m_s2, kin.a_max_m_s2)
+    out[..., 0] = cmd[..., 0].clip(-kin.a_max_m_s2, kin.a_max_m_s2)  # np.clip's ufunc, without its wrapper
     w_lim = kin.omega_max_rad_s / kin.k_omega
-    out[..., 1] = np.clip(cmd[..., 1], -w_lim, w_lim)
+    out[..., 1] = cmd[..., 1].clip(-w_lim, w_lim)
     return out
 
 
@@ -61,6 +61,23 @@ def step(
     out[..., HEADING] = psi_new
     out[..., SPEED] = v_new
     return out
+
+
+def norm(vec: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """np.linalg.norm(vec, axis=-1, keepdims=keepdims) of real vectors (..., n), bit for bit:
+    the sqrt of the sum of the squares, without its per-call argument handling (a few µs a
+    call, dozens of calls a step on (1, ...) arrays). For 2-vectors the sum is x² + y²
+    written out: add.reduce over a last axis of 2 runs its inner loop once per vector (~20 ns
+    each, 0.9 ms on an offline batch's (200, 6, 36, 2) points against 35 µs), and adds the
+    same two non-negative squares (its +0.0 start, where it uses one, changes nothing)."""
+    x = np.asarray(vec)
+    if x.dtype.kind != "f":
+        x = x.astype(float)
+    if x.shape[-1:] != (2,):
+        return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+    a, b = x[..., 0], x[..., 1]
+    out = np.sqrt(a * a + b * b)
+    return out[..., None] if keepdims else out
 
 
 def polar(r: np.ndarray, ang: np.ndarray) -> np.ndarray:
