@@ -143,6 +143,8 @@ SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENS
            | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY | mavlink2.MAV_SYS_STATUS_SENSOR_PROXIMITY)
 #: the arena is a geofence (sim_sitl.fence): always present and enabled, healthy unless in breach
 GEOFENCE = mavlink2.MAV_SYS_STATUS_GEOFENCE
+#: BATTERY_STATUS.voltages: four 4.05 V cells, the other six slots unused (UINT16_MAX)
+BATTERY_CELLS_MV = (4050,) * 4 + (UINT16_MAX,) * 6
 PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -176,6 +178,9 @@ MAX_SILENCE_STEPS = 10_000
 #: re-send of that step waits twice as long as the one before, up to REEMIT_MAX_S
 REEMIT_S = 0.25
 REEMIT_MAX_S = 2.0
+#: a link's due streams are kept per step residue while the streams' common period (steps)
+#: is at most this (the default rates: 20 API, 50 GCS); a longer one is computed every step
+DUE_PERIOD_MAX = 1000
 
 
 def _f(x: float) -> float | None:
@@ -218,12 +223,34 @@ class VehicleLink:
                             link_id=1 if kind == "api" else 2)
         dt = server.cfg.model.kin.dt_s
         self.every_steps: dict[str, int] = {}
+        self._due: dict[tuple[int, bool], tuple[str, ...]] = {}  # (k mod _period, lockstep) -> due()
+        self._period = 0
         for name, hz in server.cfg.rates_hz[kind].items():
             self.set_rate(name, hz, dt)
 
     def set_rate(self, name: str, hz: float, dt_s: float) -> None:
         """0 Hz (or less) disables; faster than 1/Δt is served once per step."""
         self.every_steps[name] = 0 if hz <= 0 else max(1, int(round(1.0 / (hz * dt_s))))
+        self._due.clear()
+
+    def due(self, k: int, lock: bool) -> tuple[str, ...]:
+        """The streams this link sends at step ``k``, in :data:`STREAM_ORDER`: a stream every
+        ``every_steps`` steps (at k % every == 0), and in lockstep the API link's
+        :data:`LOCKSTEP_TRIO` every step. Kept per residue of ``k`` modulo the streams'
+        common period (while that is short); a rate change forgets them."""
+        key = (k % self._period if self._period else k, lock)
+        names = self._due.get(key)
+        if names is None:
+            if not self._due:
+                period = math.lcm(*(e for e in self.every_steps.values() if e > 0), 1)
+                self._period = period if period <= DUE_PERIOD_MAX else 0
+                key = (k % self._period if self._period else k, lock)
+            forced = lock and self.kind == "api"
+            names = tuple(name for name in STREAM_ORDER
+                          if (forced and name in LOCKSTEP_TRIO) or ((e := self.every_steps.get(name, 0)) and k % e == 0))
+            if self._period:
+                self._due[key] = names
+        return names
 
     async def start(self, host: str, port: int = 0) -> None:
         """Bind to ``host:port`` (0: an ephemeral port)."""
@@ -280,6 +307,7 @@ class VehicleLink:
         """The configured stream rates (a reboot forgets SET_MESSAGE_INTERVAL)."""
         dt = self.server.cfg.model.kin.dt_s
         self.every_steps = {}
+        self._due.clear()
         for name, hz in self.server.cfg.rates_hz[self.kind].items():
             self.set_rate(name, hz, dt)
 
@@ -344,6 +372,7 @@ class SitlServer:
         self._values_step = -1
         self._values: list[tuple] = []
         self._world_xy: list[tuple[float, float]] = []
+        self._geo_values: dict[int, tuple[int, float, tuple[int, int, int, int]]] = {}  # row -> (step, down, _geo)
         self._scan_lists: list[list[int]] = []  # lockstep: vehicles active when this step's telemetry went out
         self.steps_done = 0
         self.heartbeats_sent = 0  # by the 1 Hz timer
@@ -810,15 +839,12 @@ class SitlServer:
                     continue
                 link.begin_burst()
                 v = link.vehicle
-                for name in STREAM_ORDER:
-                    every = link.every_steps.get(name, 0)
-                    forced = lock and link.kind == "api" and name in LOCKSTEP_TRIO
-                    if forced or (every and k % every == 0):
-                        if name == "POSITION_TARGET_LOCAL_NED" and not v.under_setpoint_control(self.now_s):
-                            continue
-                        if ms is None:
-                            values, ms = self._step_values()[i], self.vehicle_ms(v.sysid) & 0xFFFFFFFF
-                        self._send_stream(link, i, name, values, ms)
+                for name in link.due(k, lock):
+                    if name == "POSITION_TARGET_LOCAL_NED" and not v.under_setpoint_control(self.now_s):
+                        continue
+                    if ms is None:
+                        values, ms = self._step_values()[i], self.vehicle_ms(v.sysid) & 0xFFFFFFFF
+                    self._send_stream(link, i, name, values, ms)
                 if resend is None:
                     self._flush_text(link, v)
                 link.flush()
@@ -840,10 +866,17 @@ class SitlServer:
             link.mav.statustext_send(sev, text.encode("ascii", "replace"))
 
     def _geo(self, i: int) -> tuple[int, int, int, int]:
-        """(lat e7, lon e7, alt AMSL mm, relative alt mm) of vehicle row i."""
+        """(lat e7, lon e7, alt AMSL mm, relative alt mm) of vehicle row i (kept for the
+        step's other links while its altitude is the same)."""
         self._step_values()
+        down = self.vehicles[i].down_m
+        got = self._geo_values.get(i)
+        if got is not None and got[0] == self._values_step and got[1] == down:
+            return got[2]
         x, y = self._world_xy[i]
-        return self.frames.global_int(x, y, self.vehicles[i].down_m)
+        geo = self.frames.global_int(x, y, down)
+        self._geo_values[i] = (self._values_step, down, geo)
+        return geo
 
     def _step_values(self) -> list[tuple]:
         """Per vehicle, the floats every stream of this step needs (computed once per step):
@@ -893,19 +926,21 @@ class SitlServer:
             send(mav, M.MAVLink_position_target_local_ned_message, ms, mavlink2.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0,
                  0.0, float(vv[0]), float(vv[1]), float(vz or 0.0), 0.0, 0.0, 0.0, 0.0, float(wr or 0.0))
         elif name == "SYS_STATUS":
+            # every field given, the extensions at pymavlink's defaults (0): the frame of sys_status_send
             health = SENSORS | (PREARM if v.prearm_ok() or v.armed else 0) | (0 if v.fence.breached else GEOFENCE)
-            mav.sys_status_send(SENSORS | PREARM | GEOFENCE, SENSORS | PREARM | GEOFENCE, health, 100, 16200, 500, 90,
-                                0, 0, 0, 0, 0, 0)
+            send(mav, M.MAVLink_sys_status_message, SENSORS | PREARM | GEOFENCE, SENSORS | PREARM | GEOFENCE, health,
+                 100, 16200, 500, 90, 0, 0, 0, 0, 0, 0, 0, 0, 0)
         elif name == "MISSION_CURRENT":
             self._send_out(link, [v.mission.current_message()])
         elif name == "FENCE_STATUS":
-            mav.fence_status_send(**v.fence.status_fields())
+            f = v.fence.status_fields()
+            send(mav, M.MAVLink_fence_status_message, f["breach_status"], f["breach_count"], f["breach_type"],
+                 f["breach_time"], f["breach_mitigation"])
         elif name == "EXTENDED_SYS_STATE":
-            mav.extended_sys_state_send(mavlink2.MAV_VTOL_STATE_UNDEFINED, v.landed_state())
+            send(mav, M.MAVLink_extended_sys_state_message, mavlink2.MAV_VTOL_STATE_UNDEFINED, v.landed_state())
         elif name == "BATTERY_STATUS":
-            cells = [4050] * 4 + [UINT16_MAX] * 6
-            mav.battery_status_send(0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LIPO, 2500, cells,
-                                    500, -1, -1, 90)
+            send(mav, M.MAVLink_battery_status_message, 0, mavlink2.MAV_BATTERY_FUNCTION_ALL,
+                 mavlink2.MAV_BATTERY_TYPE_LIPO, 2500, BATTERY_CELLS_MV, 500, -1, -1, 90, 0, 0, (0, 0, 0, 0), 0, 0)
         elif name == "HOME_POSITION":
             self._send_home(link, i)
 
