@@ -547,8 +547,9 @@ class SitlServer:
         """Lockstep: the sysids the world waits for (expected or attached; without
         ``lockstep_expect``, also a legacy client's vehicle that was under setpoint control
         when this step's telemetry went out and still is)."""
-        out = [i for i, st in self.attachment.items() if st in (LOCK_EXPECTED, LOCK_ATTACHED)
-               and not self.silenced(i)]
+        silences = self.silences  # (no outage scheduled: none to look up)
+        out = [i for i, st in self.attachment.items() if (st == LOCK_ATTACHED or st == LOCK_EXPECTED)
+               and not (silences and self.silenced(i))]
         if self.cfg.lockstep_expect == 0 and self._active_at_emit:
             now = self.now_s
             out += [v.sysid for v in self.vehicles if v.sysid in self._active_at_emit and v.sysid not in out
@@ -562,7 +563,10 @@ class SitlServer:
         return span is not None and span[0] <= self.step_index < span[1]
 
     def _missing(self) -> list[int]:
-        return [i for i in self.gated() if self._answered.get(i) != self.vehicle_ms(i)]
+        """The gated vehicles whose answer to this step (their :meth:`vehicle_ms` stamp) is
+        not in yet (recomputed at each wake of a waiting step: N entries)."""
+        answered, stamp, sim_ms = self._answered, self.frames.time_boot_ms, self.time_boot_ms
+        return [i for i in self.gated() if answered.get(i) != stamp(i - 1, sim_ms)]
 
     def _set_attachment(self, sysid: int, state: str, why: str) -> None:
         old = self.attachment.get(sysid)
