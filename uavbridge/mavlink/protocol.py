@@ -11,6 +11,7 @@ import asyncio
 import hashlib
 import hmac
 import math
+import operator
 import struct
 import time
 from dataclasses import dataclass
@@ -360,7 +361,8 @@ class _FramePlan:
     """What :func:`send_frame` and :func:`decode_frame` need of one message class, computed
     once from the class pymavlink generated (its wire order, array lengths, CRC extra)."""
 
-    __slots__ = ("cls", "msgid", "unpacker", "csize", "extra", "wire", "arrays", "fields", "plain")
+    __slots__ = ("cls", "msgid", "unpacker", "csize", "extra", "wire", "arrays", "fields", "plain", "take", "nwire",
+                 "id_lo", "id_hi")
 
     def __init__(self, cls) -> None:
         self.cls = cls
@@ -374,6 +376,12 @@ class _FramePlan:
         self.wire = tuple((i, lengths[orders[i]] if lengths[orders[i]] > 1 and cls.fieldtypes[i] != "char" else 0)
                           for i in xml_of_wire)
         self.arrays = any(n for _i, n in self.wire)
+        self.nwire = len(self.wire)
+        # the arguments in wire order at once (a C call; itemgetter of one index returns the item, not a tuple)
+        order = [i for i, _n in self.wire]
+        getter = operator.itemgetter(*order) if order else (lambda _f: ())
+        self.take = getter if len(order) != 1 else (lambda f, _i=order[0]: (f[_i],))
+        self.id_lo, self.id_hi = self.msgid & 0xFFFF, self.msgid >> 16
         # unpacking (as MAVLink.decode): per argument, its first item and item count
         self.fields = tuple((sum(lengths[:orders[i]]), lengths[orders[i]]) for i in range(len(orders)))
         self.plain = sum(lengths) == len(lengths)
@@ -401,7 +409,7 @@ def send_frame(mav: mavlink2.MAVLink, cls, *fields) -> None:
     pymavlink's own send."""
     plan = _PLANS.get(cls) or _plan(cls)
     if (_mcrf4xx is None or mav.signing.sign_outgoing or mav.send_callback is not None
-            or len(fields) != len(plan.wire)):  # (the class fills in default extension fields, or says what is missing)
+            or len(fields) != plan.nwire):  # (the class fills in default extension fields, or says what is missing)
         mav.send(cls(*fields))
         return
     if plan.arrays:
@@ -412,12 +420,11 @@ def send_frame(mav: mavlink2.MAVLink, cls, *fields) -> None:
             else:
                 wire.append(fields[i])
     else:
-        wire = [fields[i] for i, _n in plan.wire]
+        wire = plan.take(fields)
     payload = plan.unpacker.pack(*wire)
     payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2: trailing zeros cut, one byte at least
-    msgid = plan.msgid
-    buf = _HEADER_V2.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msgid & 0xFFFF,
-                          msgid >> 16) + payload
+    buf = _HEADER_V2.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, plan.id_lo,
+                          plan.id_hi) + payload
     buf += _CRC16.pack(_mcrf4xx(buf[1:] + plan.extra, 0xFFFF))
     mav.file.write(buf)
     mav.seq = (mav.seq + 1) % 256
