@@ -145,16 +145,24 @@ def decode_local(m, pose: Pose) -> Setpoint | None:
     if frame not in FRAMES_NED + FRAMES_BODY:
         return None
     mask = int(m.type_mask)
+    if mask & _XY and mask & P.POSITION_TARGET_TYPEMASK_Z_IGNORE:
+        pos = None  # no position component used (a velocity setpoint): _decode never reads it
+    else:
+        pos = _local_position(m, frame, pose)
+    return _decode(mask, frame in FRAMES_BODY, pos, (m.vx, m.vy, m.vz), m.yaw, m.yaw_rate, int(m.time_boot_ms))
+
+
+def _local_position(m, frame: int, pose: Pose) -> tuple:
+    """A SET_POSITION_TARGET_LOCAL_NED's (north, east, down) target in the local frame
+    (None entries: malformed)."""
     px, py, pz = (_bounded(c, P.MAX_ABS_POS_M) for c in (m.x, m.y, m.z))
     if frame in FRAMES_OFFSET:
         bx, by = (px or 0.0), (py or 0.0)
         if frame != mavlink2.MAV_FRAME_LOCAL_OFFSET_NED:
             bx, by = _rot(pose.heading_rad, bx, by)
-        pos = (None if px is None else pose.x_m + bx, None if py is None else pose.y_m + by,
-               None if pz is None else pose.down_m + pz)
-    else:
-        pos = (px, py, pz)
-    return _decode(mask, frame in FRAMES_BODY, pos, (m.vx, m.vy, m.vz), m.yaw, m.yaw_rate, int(m.time_boot_ms))
+        return (None if px is None else pose.x_m + bx, None if py is None else pose.y_m + by,
+                None if pz is None else pose.down_m + pz)
+    return px, py, pz
 
 
 def decode_global(m, to_ned, home_alt_m: float) -> Setpoint | None:
