@@ -58,7 +58,9 @@ DEFINED_PREFIXES = ("left_offboard:", "failsafe:")
 #: the collision row's candidates: a generated set (kind, count, seed); the row flies the
 #: first scenario in which the offline simulator (which predicts the flight) has the leader
 #: arrive and a follower hit an obstacle on the way (dynamic-0-0012 with the default
-#: formation law; with the leader pacing on, none of these: validation-0-0067 has one)
+#: formation law; with the leader pacing on, none of these: validation-0-0067 has one; with
+#: the followers' mover escape (session 11) none of these even without the filter, so the
+#: row flies without it too: validation-0-0030)
 COLLISION_SCENARIO = ("validation", 40, 0)
 
 
@@ -156,9 +158,11 @@ def row_plan(row: Row, out_dir: Path, scenario: str, speed: float, controller: s
     name = controller or A.default_controller()
     ctl = A.make_onboard_controller(name, None, None, None, cfg)
     if row.name == "collision":
-        # the drill needs a follower that does hit an obstacle: the safety filter (on by
-        # default) keeps followers off them, so this row flies (and predicts) without it
-        cfg = replace(cfg, safety=replace(cfg.safety, enabled=False))
+        # the drill needs a follower that does hit an obstacle: the safety filter and the
+        # followers' mover escape (both on by default) keep followers off them, so this row
+        # flies (and predicts) without either
+        cfg = replace(cfg, safety=replace(cfg.safety, enabled=False),
+                      consensus=replace(cfg.consensus, mover_escape=False))
         scenario = str(collision_scenario(out_dir, ctl, cfg))
         ctl.reset(1)
     sc = A.load_one_scenario(scenario)
