@@ -395,6 +395,12 @@ class SafetyConfig:
     #: hears, and the term's push from followers close behind drove a 12-wedge's leader out of
     #: bounds (validation 50: leader 44 % -> 96 %). True keeps the term as well.
     leader_separation: bool = False
+    #: CHOICE (a multicopter leader that knows its acceleration only, docs/models.md
+    #: "Airframes", session 12): its filter keeps clear of the vehicles it hears by the pair's
+    #: closest approach while both brake to rest (safety._pair_slack), among the movers'
+    #: barriers, instead of the reciprocal budgets that charge a follower's whole stopping
+    #: path toward it (its followers' filters keep theirs). The unicycle's flights unchanged.
+    leader_pair_vehicles_multicopter: bool = True
     #: CHOICE (a multicopter that knows its acceleration only, docs/models.md "Safety
     #: filter"): a perceived point closing in at w must find the vehicle flying away from it
     #: at w, or the shortfall times this horizon (s) comes off its budget.

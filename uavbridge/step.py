@@ -192,7 +192,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
             h_closing = np.concatenate([h_closing, np.zeros(h_closing.shape[:-1] + (4,))], axis=-1)
         cmd = safety_filter(ctx.state, cmd, cfg.kin, sf, *obs, *(others if others is not None else (None,) * 3),
                             turns=sees and (sf.leader_turns or cfg.kin.airframe == MULTICOPTER), accel_m_s2=accel,
-                            obs_closing_m_s=h_closing if sees else None)  # blind to obstacles here: brake, never steer
+                            obs_closing_m_s=h_closing if sees else None,  # blind to obstacles here: brake, never steer
+                            pair_vehicles=sf.leader_pair_vehicles_multicopter)  # a multicopter's only
     return cmd, fo
 
 

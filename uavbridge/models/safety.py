@@ -177,7 +177,8 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
                   obs_rel: np.ndarray | None = None, obs_mask: np.ndarray | None = None,
                   p_o: np.ndarray | None = None, v_o: np.ndarray | None = None,
                   o_mask: np.ndarray | None = None, turns: bool = True,
-                  accel_m_s2: np.ndarray | None = None, obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
+                  accel_m_s2: np.ndarray | None = None, obs_closing_m_s: np.ndarray | None = None,
+                  pair_vehicles: bool = False) -> np.ndarray:
     """The safe [a_c, ω_c] (..., 2) nearest ``cmd`` for vehicles in (onboard) ``state`` (..., 4).
 
     ``obs_rel``/``obs_mask`` (..., K, 2)/(..., K): perceived obstacle points (None: ignore
@@ -187,21 +188,28 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     one). ``accel_m_s2`` (..., 2): a multicopter's own acceleration as its telemetry gives
     it (None: unknown, the worst case is assumed; the unicycle ignores it);
     ``obs_closing_m_s`` (..., K): the obstacle points' closing speeds (None: static; used
-    with ``accel_m_s2`` only, :func:`_jerk_filter`). See the module
-    docstring for the barrier."""
+    with ``accel_m_s2`` only, :func:`_jerk_filter`); ``pair_vehicles`` (a multicopter that
+    knows its acceleration only): the vehicles heard are kept clear of by the pair's closest
+    approach while both brake (:func:`_pair_slack`) instead of the reciprocal budgets. See the
+    module docstring for the barrier."""
     state = np.asarray(state, float)
     cmd = np.asarray(cmd, float)
     if not sf.enabled:
         return cmd
-    dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, p_o, v_o, o_mask, sf, kin)
-    if mask.shape[-1] == 0 or not mask.any():
+    pair = pair_vehicles and kin.airframe == MULTICOPTER and accel_m_s2 is not None and p_o is not None
+    dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, *((None,) * 3 if pair else (p_o, v_o, o_mask)),
+                                          sf, kin)
+    if pair:
+        heard = np.asarray(o_mask, bool)
+        pair = (p_o - state[..., None, :2], np.asarray(v_o, float), heard) if heard.any() else None
+    if (mask.shape[-1] == 0 or not mask.any()) and not pair:
         return cmd
     if kin.airframe == MULTICOPTER and accel_m_s2 is not None:
         closing = np.zeros(mask.shape)
         if obs_closing_m_s is not None and obs_rel is not None:
             closing[..., :obs_rel.shape[-2]] = obs_closing_m_s
         return _jerk_filter(state, cmd, np.asarray(accel_m_s2, float), kin, sf, dirs, budgets, widen, mask, turns,
-                            closing)
+                            closing, pair or None)
     if kin.airframe == MULTICOPTER:
         return _holonomic_filter(state, cmd, kin, sf, dirs, budgets, widen, mask, turns)
     nominal = clip_command(cmd, kin)
@@ -311,7 +319,8 @@ def _holonomic_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig,
 
 def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: KinematicsConfig, sf: SafetyConfig,
                  dirs: np.ndarray, budgets: np.ndarray, widen: np.ndarray, mask: np.ndarray,
-                 turns: bool, closing: np.ndarray) -> np.ndarray:
+                 turns: bool, closing: np.ndarray,
+                 pair: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The barrier of a multicopter that knows its acceleration a₀ (CHOICE, docs/models.md
     "Safety filter"). Its velocity loop moves the acceleration by at most jΔt a step, so this
     step it flies a₁ = clip(a₀ + clip(a − a₀, jΔt), a_max) whatever it commands, and
@@ -324,7 +333,10 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
     and jΔt/2 around a₀; none feasible: among those that keep the stopping barriers the one
     that flees the movers best (a mover's barrier is a horizon, an obstacle's is physical),
     else the most slack of the stopping barriers. The command sent is the chosen a₁ itself
-    (within jΔt of a₀: the loop flies it)."""
+    (within jΔt of a₀: the loop flies it). ``pair`` = (positions relative to the vehicle
+    (..., L, 2), velocities (..., L, 2), mask (..., L)) of the vehicles heard, kept clear of
+    by :func:`_pair_slack` among the movers' barriers (a horizon: the others' filters keep
+    clear of this vehicle too) instead of the reciprocal budgets in ``dirs``/``budgets``."""
     mc = kin.multicopter
     dt = kin.dt_s
     a_m = mc.acc_max_m_s2
@@ -341,15 +353,16 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         w = closing[rows][..., None, :]  # a mover: away at its closing speed within the horizon
         movers = bool(np.any(w > 0.0))
         return (v[rows][..., None, :], dirs[rows], budgets[rows][..., None, :], _widening(widen[rows]), mask[rows], w,
-                movers, mask[rows][..., None, :] & (w > 0.0) if movers else None)
+                movers, mask[rows][..., None, :] & (w > 0.0) if movers else None,
+                None if pair is None else tuple(x[rows] for x in pair))
 
     def slack(a1: np.ndarray, hz: tuple) -> np.ndarray:
         """(n, C) min over hazards of h for the accelerations a1 (n, C, 2) of the rows."""
         return np.minimum(*slacks(a1, hz))
 
     def slacks(a1: np.ndarray, hz: tuple) -> tuple[np.ndarray, np.ndarray]:
-        """(n, C) each: the stopping barriers' min h and the movers' (inf where none)."""
-        v_rows, dirs_r, budgets_r, widening, mask_r, w, movers, flees = hz
+        """(n, C) each: the stopping barriers' min h and the movers' and the pair's (inf where none)."""
+        v_rows, dirs_r, budgets_r, widening, mask_r, w, movers, flees, pair_r = hz
         vn = clip_norm(v_rows + a1 * dt, mc.v_max_m_s)
         sp = norm(vn)
         v_hat = vn / np.where(sp > 1e-9, sp, 1.0)[..., None]
@@ -358,12 +371,14 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
         c, ahead = _path_share(np.arctan2(vn[..., 1], vn[..., 0]), dirs_r, widening, mask_r)
         h = np.where(ahead & (sp[..., None] > 0.0), budgets_r - stop[..., None] * c, np.inf)
         hard = np.min(h, axis=-1, initial=np.inf)
+        soft = np.full(hard.shape, np.inf) if pair_r is None else \
+            _pair_slack(stopping_distance(sp, kin)[..., None] * v_hat, *pair_r, sf, kin)
         if not movers:
-            return hard, np.full(hard.shape, np.inf)
+            return hard, soft
         away = -np.einsum("...cx,...hx->...ch", vn, dirs_r)
         flee = budgets_r - stop[..., None] * np.maximum(c, 0.0) \
             - sf.mover_horizon_s * np.maximum(0.0, w - np.maximum(away, 0.0))
-        return hard, np.min(np.where(flees, flee, np.inf), axis=-1, initial=np.inf)
+        return hard, np.minimum(soft, np.min(np.where(flees, flee, np.inf), axis=-1, initial=np.inf))
 
     every = (slice(None),) * (v.ndim - 1)
     a_nom = realised(clip_norm(cmd, a_m), a0)
@@ -400,6 +415,30 @@ def _jerk_filter(state: np.ndarray, cmd: np.ndarray, accel: np.ndarray, kin: Kin
     out = np.array(cmd, dtype=float, copy=True)
     out[bad] = cand[np.arange(n), pick]
     return out
+
+
+def _pair_slack(path: np.ndarray, rel: np.ndarray, v_o: np.ndarray, o_mask: np.ndarray, sf: SafetyConfig,
+                kin: KinematicsConfig) -> np.ndarray:
+    """(n, C) the least, over the vehicles heard, of the pair's closest approach less
+    2R + ``margin_vehicle_m`` while both brake to rest (CHOICE, docs/models.md "Airframes",
+    session 12): this vehicle along its stopping path ``path`` (n, C, 2) (the candidate's
+    next velocity's direction times its worst-case :func:`stopping_distance`), each other
+    (at ``rel`` (n, L, 2) from it, flying ``v_o`` (n, L, 2), heard where ``o_mask``) along
+    its own velocity by the same :func:`stopping_distance` (one model for both: its
+    acceleration is not heard, and a pair at one velocity then stops at one offset). The
+    other's position relative to this vehicle runs from rel to rel + s_o·v̂_o − path; it is
+    taken on that segment (exact where both stop at one time). Two vehicles side by side at
+    one velocity keep their gap, where the reciprocal budgets charge the other's whole
+    stopping path toward this vehicle."""
+    sp_o = norm(v_o)
+    s_o = stopping_distance(sp_o, kin)[..., None] * v_o / np.where(sp_o > 1e-9, sp_o, 1.0)[..., None]
+    r0 = rel[..., None, :, :]  # (n, 1, L, 2)
+    seg = s_o[..., None, :, :] - path[..., :, None, :]  # (n, C, L, 2)
+    ss = np.einsum("...x,...x->...", seg, seg)
+    t = np.clip(-np.einsum("...x,...x->...", r0, seg) / np.where(ss > 1e-12, ss, 1.0), 0.0, 1.0)
+    closest = norm(r0 + t[..., None] * seg)
+    h = closest - 2.0 * kin.vehicle_radius_m - sf.margin_vehicle_m
+    return np.min(np.where(o_mask[..., None, :], h, np.inf), axis=-1, initial=np.inf)
 
 
 __all__ = ["stopping_distance", "stopping_distance_known", "speed_for_distance", "safety_filter", "fence_points"]

@@ -288,3 +288,55 @@ def test_two_multicopters_on_a_collision_course_keep_apart(v0, angle_deg):
     off = replace(SF, enabled=False)
     assert _filtered_pair(off, a, b, v_des, 250) < 0.0
 
+
+
+def _leader_cmd(sf, leader, follower, nominal, pair):
+    """The filtered command (1, 2) of a multicopter leader (knows its acceleration) that hears
+    one follower, with or without ``pair_vehicles``."""
+    view = S.telemetry_view(np.array([leader]), False, MC)
+    fview = S.telemetry_view(np.array([follower]), False, MC)
+    return safety_filter(view, nominal, MC, sf, None, None, fview[:, None, :2],
+                         kin_mod.velocity_ned(fview)[:, None], np.ones((1, 1), bool),
+                         accel_m_s2=np.zeros((1, 2)), pair_vehicles=pair)
+
+
+def test_a_multicopter_leader_turns_toward_a_follower_flying_beside_it():
+    """A leader turning west (course −45°, 14 m/s) with a follower 12 m west of it still
+    flying north at 14 m/s: while both brake to rest the pair stays apart, so the leader may
+    go on turning west at a_max (pair_vehicles); the reciprocal budget charges the
+    follower's whole stopping path toward the leader (about 27 m) and forbids it (the test
+    can fail)."""
+    c = 14.0 * np.cos(np.pi / 4)
+    leader = _vehicle((0.0, 0.0), (c, -c))
+    follower = _vehicle((0.0, -12.0), (14.0, 0.0))
+    west = np.array([[0.0, -A_MAX]])
+    assert np.array_equal(_leader_cmd(SF, leader, follower, west, True), west)
+    assert _leader_cmd(SF, leader, follower, west, False)[0, 1] > 0.0
+    # a follower 12 m ahead flying at the leader still bounds it: the pair would meet while
+    # both brake, and the filter changes the command
+    at_it = _vehicle((12.0 * np.cos(np.pi / 4), -12.0 * np.cos(np.pi / 4)), (-c, c))
+    assert not np.array_equal(_leader_cmd(SF, leader, at_it, west, True), west)
+
+
+@pytest.mark.parametrize("angle_deg", [180.0, 90.0, 45.0])
+@pytest.mark.parametrize("v0", [5.0, 15.0, 25.0])
+def test_a_pair_barrier_leader_and_a_reciprocal_follower_on_a_collision_course_keep_apart(v0, angle_deg):
+    """The course of test_two_multicopters_on_a_collision_course_keep_apart with vehicle 0
+    a leader on the pair's barrier (pair_vehicles) and vehicle 1 on the reciprocal budgets:
+    they do not touch."""
+    th = np.deg2rad(angle_deg)
+    state = np.array([_vehicle((-100.0, 0.0), (v0, 0.0)),
+                      _vehicle((-100.0 * np.cos(th), -100.0 * np.sin(th)), (v0 * np.cos(th), v0 * np.sin(th)))])
+    v_des = np.array([[v0, 0.0], [v0 * np.cos(th), v0 * np.sin(th)]])
+    gap = np.inf
+    for _ in range(250):
+        view = S.telemetry_view(state, False, MC)
+        vel = kin_mod.velocity_ned(view)
+        nominal = clip_norm((v_des - vel) / MC.dt_s, A_MAX)
+        cmd = np.concatenate([
+            safety_filter(view[i:i + 1], nominal[i:i + 1], MC, SF, None, None, view[None, 1 - i:2 - i, :2],
+                          vel[None, 1 - i:2 - i], np.ones((1, 1), bool), accel_m_s2=state[i:i + 1, AN:AE + 1],
+                          pair_vehicles=i == 0) for i in range(2)])
+        state = _step(state, cmd)
+        gap = min(gap, np.linalg.norm(state[0, :2] - state[1, :2]) - 2.0 * MC.vehicle_radius_m)
+    assert gap > 0.0
