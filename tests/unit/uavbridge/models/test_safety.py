@@ -140,3 +140,21 @@ def test_a_blocked_turn_is_replaced_by_a_feasible_one():
     toward = np.array([[0.0, KIN.omega_max_rad_s]])  # clockwise = toward east in NED
     out = safety_filter(state, toward, KIN, SF, pts, np.ones((1, 6), bool))
     assert out[0, 1] < toward[0, 1]  # the turn into the wall is not flown
+
+
+@given(st.integers(0, 2**31 - 1))
+def test_the_unicycle_ignores_the_multicopters_pair_barrier(seed):
+    """``pair_vehicles`` (a multicopter leader's, SafetyConfig.leader_pair_vehicles_multicopter)
+    leaves the unicycle's filter bit for bit as it was, with and without an acceleration."""
+    rng = np.random.default_rng(seed)
+    b, k, L = 16, 6, 4
+    state = np.c_[rng.uniform(-20, 20, (b, 2)), rng.uniform(0, 2 * np.pi, b), rng.uniform(0, KIN.v_max_m_s, b)]
+    cmd = rng.uniform(-12.0, 12.0, (b, 2))
+    rel = rng.uniform(-30, 30, (b, k, 2))
+    mask = rng.random((b, k)) < 0.7
+    p_o = state[:, None, :2] + rng.uniform(-15, 15, (b, L, 2))
+    v_o = rng.uniform(-25, 25, (b, L, 2))
+    args = (state, cmd, KIN, SF, rel, mask, p_o, v_o, np.ones((b, L), bool))
+    acc = rng.uniform(-5, 5, (b, 2))
+    for extra in ({}, {"accel_m_s2": acc}):
+        assert np.array_equal(safety_filter(*args, pair_vehicles=True, **extra), safety_filter(*args, **extra))
