@@ -320,24 +320,6 @@ class ConsensusConfig:
     mover_escape_floor_m_s2: float = 6.0
     mover_escape_fan_step_rad: float = math.pi / 6.0  # the sideways directions tried: ±30°, ±60°, ±90°
     mover_escape_fan_steps: int = 3
-    #: CHOICE (consensus.mover_escape's side, FollowerEscape.mover_sidestep; docs/models.md
-    #: "Movers and the followers (session 12)"): a threatened follower's preferred way out is
-    #: straight away turned mover_escape_sidestep_rad to one side (0: straight away), the side
-    #: its formation pull leans to when the threat begins, held while threatened and
-    #: mover_escape_side_hold_steps after. Straight away from a mover coming head-on is
-    #: along its path: the follower ran ahead of it the whole settling (validation-0-0192).
-    mover_escape_sidestep_rad: float = math.pi / 3.0
-    mover_escape_side_hold_steps: int = 20
-    #: with the sidestep on, a follower is threatened within this horizon (s) of contact (the
-    #: law's own look-ahead repulsion from a 5 m/s mover acts from ~20 m, i.e. ~4 s out: a
-    #: follower it chases straight away is never within the 3 s). CHOICE
-    mover_escape_sidestep_horizon_s: float = 5.0
-    #: the sidestep ends once the mover's bearing has turned this far from the one it began
-    #: at (out of its line of approach; a mover not coming head-on turns it too). CHOICE
-    mover_escape_sidestep_turn_rad: float = math.pi / 6.0
-    #: ... and flips to the other side once the bearing has turned this far against it (the
-    #: mover carries itself across the follower's way). CHOICE
-    mover_escape_sidestep_flip_rad: float = math.pi / 12.0
     #: CHOICE (with SensorConfig.motion_points "local_minima"): a follower's law also reads
     #: the local range minima closing in faster than mover_escape_closing_m_s that are no
     #: run's nearest point (a mover one run with an obstacle behind it, which the law did not

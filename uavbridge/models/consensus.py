@@ -135,8 +135,7 @@ def free_length(pos_m: np.ndarray, dirs: np.ndarray, pts_m: np.ndarray, pts_mask
 
 
 def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_closing_m_s: np.ndarray,
-                 free: tuple, cc: ConsensusConfig, kin: KinematicsConfig, side: np.ndarray | None = None,
-                 horizon_s: float | None = None
+                 free: tuple, cc: ConsensusConfig, kin: KinematicsConfig
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Which followers a mover threatens and how they get away (CHOICE, ``cc.mover_escape``):
     (threatened (...,), escaping sideways (...,), the mover's point index (...,), the way
@@ -153,14 +152,7 @@ def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_clo
     one when none does) is the escape: out of the mover's line of approach, not into the
     obstacle behind the vehicle. :func:`follower_control` drops, for every threatened
     follower, its formation pull's component against the way out (the pull toward its slot
-    held followers in a mover's path, between two movers: validation-0-0094).
-
-    With ``side`` (...,) ±1 (the side :class:`FollowerEscape` committed to, 0: none) and
-    ``cc.mover_escape_sidestep_rad`` > 0, the preferred way out is straight away turned by
-    side·sidestep instead of straight away (CHOICE: straight away from a mover coming
-    head-on is along its path, and the follower runs ahead of it: validation-0-0192): the
-    free fan direction nearest that one is the escape. ``horizon_s``: the threat's horizon
-    (None: ``cc.mover_escape_horizon_s``)."""
+    held followers in a mover's path, between two movers: validation-0-0094)."""
     rho = np.linalg.norm(rel_m, axis=-1)
     w = np.where(mask, obs_closing_m_s, 0.0)
     movers = w > cc.mover_escape_closing_m_s
@@ -168,8 +160,7 @@ def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_clo
         return None
     tau = np.where(movers, np.maximum(rho - kin.vehicle_radius_m, 0.0) / np.where(movers, w, 1.0), np.inf)
     j = np.argmin(tau, axis=-1)
-    horizon = cc.mover_escape_horizon_s if horizon_s is None else horizon_s
-    threat = np.take_along_axis(tau, j[..., None], axis=-1)[..., 0] < horizon
+    threat = np.take_along_axis(tau, j[..., None], axis=-1)[..., 0] < cc.mover_escape_horizon_s
     if not threat.any():
         return None
     r = np.take_along_axis(rel_m, j[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
@@ -179,13 +170,9 @@ def mover_escape(pos_m: np.ndarray, rel_m: np.ndarray, mask: np.ndarray, obs_clo
     pts, pts_mask, lo, hi = free
     length = free_length(pos_m, dirs, pts, pts_mask, cc.mover_escape_width_m, np.inf, lo, hi)
     ok = length >= cc.mover_escape_free_m
-    fan = escape_fan(cc)
-    want = np.zeros(threat.shape) if side is None else np.asarray(side, float) * cc.mover_escape_sidestep_rad
-    # the free direction nearest the preferred one (the longest when none is free); ties:
-    # the fan's order (straight away, then +, −)
-    off = np.abs(fan - want[..., None]) + 1e-6 * np.arange(fan.size)
-    pick = np.where(ok.any(axis=-1), np.argmin(np.where(ok, off, np.inf), axis=-1), np.argmax(length, axis=-1))
-    on = threat & (pick > 0)
+    # the free direction nearest straight away (the longest when none is free)
+    pick = np.where(ok.any(axis=-1), np.argmax(ok, axis=-1), np.argmax(length, axis=-1))
+    on = threat & ~ok[..., 0] & (pick > 0)
     d = np.take_along_axis(dirs, pick[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
     return threat, on, j, np.where(on[..., None], d, away)
 
@@ -276,45 +263,10 @@ class FollowerEscape:
         self.hold = np.zeros(0, int)
         self.since = np.zeros(0, int)
         self.side = np.ones(0)
-        self.mover_side = np.zeros(0)
-        self.mover_quiet = np.zeros(0, int)
-        self.mover_bearing = np.zeros(0)
 
     def forget(self) -> None:
         """Start afresh (a follower that skipped its law)."""
         self.hold = np.zeros(0, int)
-        self.mover_side = np.zeros(0)
-
-    def mover_sidestep(self, threat: np.ndarray, lean: np.ndarray, bearing: np.ndarray) -> np.ndarray:
-        """The side (...,) ±1 of its mover escape a follower keeps (:func:`mover_escape`'s
-        ``side``; 0 where none): latched to ``lean`` (the side of straight away its
-        formation pull leans to, :func:`uavbridge.models.apf.tangent_side`) when a mover
-        threatens it (``threat`` (...,)) and none is held, with the mover's ``bearing``
-        (...,) (rad, mission frame) then; held while threatened and
-        ``cc.mover_escape_side_hold_steps`` after (CHOICE: the threat flickers as the
-        mover's range and closing speed do; a side chosen afresh each time would dither).
-        Stepping aside to side s turns the mover's bearing by s·(own lateral motion)/range;
-        the sidestep is done (0 returned, the side still held) once the bearing has turned
-        ``cc.mover_escape_sidestep_turn_rad`` that way from the latched one (out of the line
-        it came in on: straight away is the way out again), and the side flips (and the
-        bearing is latched afresh) once it has turned ``cc.mover_escape_sidestep_flip_rad``
-        the other way (the mover's own motion carries it across faster: the follower was
-        stepping into its path)."""
-        if self.mover_side.shape != threat.shape:
-            self.mover_side = np.zeros(threat.shape)
-            self.mover_quiet = np.zeros(threat.shape, int)
-            self.mover_bearing = np.zeros(threat.shape)
-        self.mover_quiet = np.where(threat, 0, self.mover_quiet + 1)
-        held = (self.mover_side != 0) & (self.mover_quiet <= self.cc.mover_escape_side_hold_steps)
-        fresh = ~held & threat
-        self.mover_side = np.where(held, self.mover_side, np.where(threat, lean, 0.0))
-        self.mover_bearing = np.where(fresh, bearing, self.mover_bearing)
-        turn = np.angle(np.exp(1j * (bearing - self.mover_bearing))) * self.mover_side
-        flip = threat & (turn <= -self.cc.mover_escape_sidestep_flip_rad)
-        self.mover_side = np.where(flip, -self.mover_side, self.mover_side)
-        self.mover_bearing = np.where(flip, bearing, self.mover_bearing)
-        done = ~flip & (turn >= self.cc.mover_escape_sidestep_turn_rad)
-        return np.where(threat & ~done, self.mover_side, 0.0)
 
     def vortex(self, pos_m: np.ndarray, u_avd: np.ndarray, u_form: np.ndarray) -> np.ndarray:
         """The tangential acceleration (..., 2) to add this step (0 while not escaping)."""
@@ -371,24 +323,6 @@ def follower_control(
     flee = None
     if cc.mover_escape and free is not None and obs_closing_m_s is not None:
         flee = mover_escape(p_i, rel_m, mask, obs_closing_m_s, free, cc, kin)
-        if cc.mover_escape_sidestep_rad > 0.0 and escape is not None:  # the side is a memory
-            # out of the path of a mover coming at it: straight away turned to the side it commits to
-            h = max(cc.mover_escape_horizon_s, cc.mover_escape_sidestep_horizon_s)
-            near = mover_escape(p_i, rel_m, mask, obs_closing_m_s, free, cc, kin, horizon_s=h)
-            threat = np.zeros(p_i.shape[:-1], bool) if near is None else near[0]
-            lean, bearing = np.ones(threat.shape), np.zeros(threat.shape)
-            if near is not None:
-                r = np.take_along_axis(rel_m, near[2][..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
-                lean, bearing = tangent_side(-r, u_form), np.arctan2(r[..., 1], r[..., 0])
-            side = escape.mover_sidestep(threat, lean, bearing)
-            if np.any(side != 0):
-                step = mover_escape(p_i, rel_m, mask, obs_closing_m_s, free, cc, kin, side, h)
-                act = side != 0
-                if flee is None:
-                    flee = (act, step[1] & act, step[2], step[3])
-                else:
-                    flee = (flee[0] | act, np.where(act, step[1], flee[1]), np.where(act, step[2], flee[2]),
-                            np.where(act[..., None], step[3], flee[3]))
     if flee is not None:
         # a mover threatens: the formation pull may not hold the follower against its way out
         threat, on, j, d = flee

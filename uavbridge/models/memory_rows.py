@@ -160,40 +160,7 @@ def _esc_keep(batch: FollowerEscape, rows: np.ndarray) -> None:
     batch.hold, batch.since, batch.side = batch.hold[rows], batch.since[rows], batch.side[rows]
 
 
-# -- its mover escape's committed side (FollowerEscape.mover_sidestep): side / quiet steps;
-# a row that never ran (or was forgotten) is stacked as mover_sidestep starts one afresh
-def _side_row(m: FollowerEscape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    if m.mover_side.shape == (1,):
-        return m.mover_side, m.mover_quiet, m.mover_bearing
-    return np.zeros(1), np.zeros(1, int), np.zeros(1)
-
-
-def _esc_stack_all(mems: Sequence[FollowerEscape]) -> FollowerEscape:
-    out = _esc_stack(mems)
-    if out.cc.mover_escape and out.cc.mover_escape_sidestep_rad > 0.0:
-        rows = [_side_row(m) for m in mems]
-        out.mover_side = np.concatenate([r[0] for r in rows])
-        out.mover_quiet = np.concatenate([r[1] for r in rows])
-        out.mover_bearing = np.concatenate([r[2] for r in rows])
-    return out
-
-
-def _esc_unstack_all(batch: FollowerEscape, mems: Sequence[FollowerEscape]) -> None:
-    _esc_unstack(batch, mems)
-    if batch.mover_side.shape == (len(mems),):
-        for i, m in enumerate(mems):
-            m.mover_side, m.mover_quiet = _rows(batch.mover_side, i), _rows(batch.mover_quiet, i)
-            m.mover_bearing = _rows(batch.mover_bearing, i)
-
-
-def _esc_keep_all(batch: FollowerEscape, rows: np.ndarray) -> None:
-    _esc_keep(batch, rows)
-    if batch.mover_side.size:
-        batch.mover_side, batch.mover_quiet = batch.mover_side[rows], batch.mover_quiet[rows]
-        batch.mover_bearing = batch.mover_bearing[rows]
-
-
-register(FollowerEscape, lambda m: None, _esc_stack_all, _esc_unstack_all, _esc_keep_all)  # the cores of one batch share cc
+register(FollowerEscape, lambda m: None, _esc_stack, _esc_unstack, _esc_keep)  # the cores of one batch share cc
 
 
 # -- LeaderTrail: the trail's points (each row padded to the batch's longest capacity: points

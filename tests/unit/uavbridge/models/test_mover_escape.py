@@ -32,11 +32,9 @@ def _boxed(mover_x: float = 340.0, wall: bool = True):
     return make_world(obstacles, velocities=vel)
 
 
-def _fly(cfg: Config, world, steps: int = 200, escape: bool = False) -> tuple[bool, np.ndarray]:
-    """Fly the follower alone (its law and filter, the unicycle) for ``steps``; (hit, path).
-    ``escape``: with its :class:`consensus.FollowerEscape` memory (the committed sidestep)."""
+def _fly(cfg: Config, world, steps: int = 200) -> tuple[bool, np.ndarray]:
+    """Fly the follower alone (its law and filter, the unicycle) for ``steps``; (hit, path)."""
     cc, kin = cfg.consensus, cfg.kin
-    memory_escape = cons.FollowerEscape(cc) if escape else None
     state = np.array([[[*HOME, 0.0, 0.0]]])  # (B, V, 4)
     memory = ObstacleMotion()
     lo, hi = world.arena_min_m[:, None, :], world.arena_max_m[:, None, :]
@@ -52,7 +50,7 @@ def _fly(cfg: Config, world, steps: int = 200, escape: bool = False) -> tuple[bo
         cmd = S.follower_command(view, LEADER[None, None, None], np.zeros((1, 1, 1, 2)),
                                  np.zeros((1, 1, 1, 2)), np.ones((1, 1, 1)), (HOME - LEADER)[None, None],
                                  rel, mask, LEADER[None, None, None], np.zeros((1, 1, 1, 2)), none, cc, kin,
-                                 cfg.safety, closing, None if len(hz) == 3 else hz, None, memory_escape, None, lead,
+                                 cfg.safety, closing, None if len(hz) == 3 else hz, None, None, None, lead,
                                  (lo, hi, cfg.sensor))
         vel, rate = S.crossing(view, cmd, kin, False)
         state, world = S.advance(state, S.inner_loop(state, vel, rate, kin), world, kin)
@@ -131,67 +129,3 @@ def test_the_law_sees_a_mover_that_is_one_run_with_a_wall():
     # with the escape's closing-speed gate above every mover, nothing is added
     hi = replace(cfg.consensus, mover_escape_closing_m_s=20.0)
     np.testing.assert_array_equal(S.hidden_movers(runs, runs_mask, runs_closing, rel, mask, closing, hi)[1], runs_mask)
-
-
-SIDE_OFF = replace(ON, consensus=replace(ON.consensus, mover_escape_sidestep_rad=0.0))
-
-
-@pytest.mark.parametrize("sidestep", [True, False])
-def test_a_follower_a_mover_comes_at_head_on_steps_aside_and_returns(sidestep):
-    """Nothing behind the follower, a mover straight at it (consensus.mover_escape's side,
-    FollowerEscape.mover_sidestep): straight away from it is along its path, and the
-    follower runs ahead of it (validation-0-0192's UAV 3, chased out of its slot through the
-    whole settling); turned 60° to one side it leaves the path and is back in its slot."""
-    hit, path = _fly(ON if sidestep else SIDE_OFF, _boxed(wall=False), steps=400, escape=True)
-    assert not hit
-    err = np.linalg.norm(path - HOME, axis=-1)
-    if sidestep:
-        assert np.abs(path[:, 1] - HOME[1]).max() > 10.0  # out of the mover's line of approach
-        assert err[-1] < 5.0 and (HOME[0] - path[:, 0]).max() < 20.0  # back in its slot, never chased far
-    else:
-        assert err[-1] > 50.0  # chased along the mover's path
-
-
-def test_the_sidestep_turns_the_way_out_to_the_committed_side():
-    """A mover 8 m north closing at 5 m/s, nothing else: straight away (south) turned 60°
-    toward the side given (+1: clockwise in NED, i.e. south-west; −1: south-east), and with a
-    block in that corridor the free fan direction nearest it."""
-    cc, kin = DEFAULT.consensus, DEFAULT.kin
-    rel = np.array([[[8.0, 0.0], [-5.0, -5.0]]])
-    closing = np.array([[5.0, 0.0]])
-    for side, blocked, want_deg in ((1.0, False, 60.0), (-1.0, False, -60.0), (1.0, True, 90.0)):
-        mask = np.array([[True, blocked]])
-        threat, on, j, d = cons.mover_escape(HOME[None], rel, mask, closing, (rel, mask, None, None), cc, kin,
-                                             np.array([side]))
-        assert threat[0] and on[0] and j[0] == 0
-        np.testing.assert_allclose(d[0], [np.cos(np.radians(180.0 + want_deg)), np.sin(np.radians(180.0 + want_deg))],
-                                   atol=1e-9)
-    # side 0 (none committed): straight away, as without the sidestep
-    mask = np.array([[True, False]])
-    threat, on, _, d = cons.mover_escape(HOME[None], rel, mask, closing, (rel, mask, None, None), cc, kin,
-                                         np.array([0.0]))
-    assert threat[0] and not on[0]
-    np.testing.assert_allclose(d[0], [-1.0, 0.0])
-
-
-def test_the_committed_side_is_held_through_the_threat_and_a_while_after():
-    cc = DEFAULT.consensus
-    esc = cons.FollowerEscape(cc)
-    t, f, b = np.array([True]), np.array([False]), np.array([0.0])
-    assert esc.mover_sidestep(f, np.array([1.0]), b)[0] == 0.0  # no threat: no side
-    assert esc.mover_sidestep(t, np.array([-1.0]), b)[0] == -1.0  # latched where the pull leans
-    assert esc.mover_sidestep(t, np.array([1.0]), b)[0] == -1.0  # the pull swings over: held
-    for _ in range(cc.mover_escape_side_hold_steps):
-        assert esc.mover_sidestep(f, np.array([1.0]), b)[0] == 0.0  # the threat flickers off
-    assert esc.mover_sidestep(t, np.array([1.0]), b)[0] == -1.0  # ... and back: the side was held
-    turned = -np.array([cc.mover_escape_sidestep_turn_rad + 0.01])  # side −1: the bearing turns negative
-    assert esc.mover_sidestep(t, np.array([1.0]), turned)[0] == 0.0  # out of its line: done
-    assert esc.mover_sidestep(t, np.array([1.0]), b)[0] == -1.0
-    against = np.array([cc.mover_escape_sidestep_flip_rad + 0.01])
-    assert esc.mover_sidestep(t, np.array([-1.0]), against)[0] == 1.0  # the mover comes its way: flipped
-    assert esc.mover_sidestep(t, np.array([-1.0]), against)[0] == 1.0  # ... latched afresh there
-    for _ in range(cc.mover_escape_side_hold_steps + 1):
-        esc.mover_sidestep(f, np.array([1.0]), b)
-    assert esc.mover_sidestep(t, np.array([-1.0]), b)[0] == -1.0  # long quiet: a new threat latches afresh
-    esc.forget()
-    assert esc.mover_sidestep(f, np.array([1.0]), b)[0] == 0.0
