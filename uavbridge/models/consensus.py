@@ -79,10 +79,10 @@ def swarm_consensus(pos_m: np.ndarray, vel_m_s: np.ndarray, topo: Topology, cc: 
     return u
 
 
-def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None,
-                   obs_closing_m_s: np.ndarray | None = None, per_point: bool = False) -> np.ndarray:
-    """A follower's own eq-19 repulsion from its perceived points, as m/s^2 (..., 2)
-    (``per_point``: each point's magnitude (..., K) instead).
+def obstacle_repulsion(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None,
+                       obs_closing_m_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A follower's own eq-19 repulsion from its perceived points: (the sum as m/s^2 (..., 2),
+    each point's magnitude (..., K)).
 
     With its velocity (..., 2), eq 19 is evaluated on the look-ahead distance
     ρ − T·max(0, v·r̂) − T_o·c (cc.lookahead_s, cc.obstacle_lookahead_s), never below
@@ -99,9 +99,13 @@ def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel
         rho_eff = np.maximum(rho - ahead, 0.05 * rho)
     mag = repulsive_magnitude(rho_eff, cc.k_rep_follower, cc.rho0_follower_m, 0.02)
     mag = np.where(mask & (rho > 1e-9), mag, 0.0)
-    if per_point:
-        return mag
-    return (mag[..., None] * (-rel_m / safe[..., None])).sum(axis=-2)
+    return (mag[..., None] * (-rel_m / safe[..., None])).sum(axis=-2), mag
+
+
+def obstacle_accel(rel_m: np.ndarray, mask: np.ndarray, cc: ConsensusConfig, vel_m_s: np.ndarray | None = None,
+                   obs_closing_m_s: np.ndarray | None = None) -> np.ndarray:
+    """The sum (..., 2) of :func:`obstacle_repulsion`."""
+    return obstacle_repulsion(rel_m, mask, cc, vel_m_s, obs_closing_m_s)[0]
 
 
 def escape_fan(cc: ConsensusConfig) -> np.ndarray:
@@ -318,7 +322,7 @@ def follower_control(
     u_form = clip_norm(consensus_accel(p_i, v_i, off_i, p_j, v_j, off_j, w_ij, cc.k_p, cc.k_v), cc.u_form_max_m_s2)
     if guide is not None:
         u_form = np.where(guide[1][..., None], guide[0], u_form)
-    u_avd = obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s)
+    u_avd, mags = obstacle_repulsion(rel_m, mask, cc, v_i, obs_closing_m_s)
     vortex = escape.vortex(p_i, u_avd, u_form) if escape is not None and cc.escape else None
     flee = None
     if cc.mover_escape and free is not None and obs_closing_m_s is not None:
@@ -330,8 +334,7 @@ def follower_control(
         u_form = np.where(threat[..., None], u_form - back * d, u_form)
     if flee is not None and np.any(on):
         # boxed in straight away from it: that mover's repulsion is turned onto the way out
-        mag = np.take_along_axis(obstacle_accel(rel_m, mask, cc, v_i, obs_closing_m_s, per_point=True),
-                                 j[..., None], axis=-1)[..., 0]
+        mag = np.take_along_axis(mags, j[..., None], axis=-1)[..., 0]
         r = np.take_along_axis(rel_m, j[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
         rn = np.linalg.norm(r, axis=-1, keepdims=True)
         u_avd = np.where(on[..., None], u_avd + mag[..., None] * r / np.where(rn > 1e-9, rn, 1.0), u_avd)
