@@ -1,7 +1,8 @@
 """`uavbridge bench soak`: the long real-time loop's figures and verdict (CI runs 2 minutes
-and requires the whole verdict: RSS, tick latency and state age; the 30-minute run is
-reported in the issue's note). The figures and verdict on synthetic samples:
-tests/unit/uavbridge/tools/test_soak.py."""
+and requires the whole verdict: RSS, CPU time per tick and state age; the 30-minute run is
+reported in the issue's note). The tick is judged by its CPU time, which a load swing of the
+machine does not move (its wall latency, which it does, is reported only). The figures and
+verdict on synthetic samples: tests/unit/uavbridge/tools/test_soak.py."""
 
 import json
 import subprocess
@@ -35,7 +36,7 @@ def test_two_minute_soak(tmp_path):
     assert len(r["flights"]) >= 2 and any(f["outcome"] == "success" for f in r["flights"])
     assert all(f["inter_vehicle_collisions"] == 0 for f in r["flights"])
     st, en, v = r["start"], r["end"], r["verdict"]
-    for k in ("rss_mib", "tick_p99_us", "state_age_p99_ms", "state_age_max_ms"):
+    for k in ("rss_mib", "tick_cpu_us", "tick_p99_us", "state_age_p99_ms", "state_age_max_ms"):
         assert st[k] > 0 and en[k] > 0, k
     assert r["ratios"]["rss_mib"] == pytest.approx(en["rss_mib"] / st["rss_mib"])
     assert set(v) >= {"rss_ok", "tick_ok", "state_age_ok", "pass"}
@@ -43,10 +44,11 @@ def test_two_minute_soak(tmp_path):
     assert v["rss_ok"] == (en["rss_mib"] - st["rss_mib"] < 0.1 * st["rss_mib"] + 20.0)
     # two minutes can show warm-up, never a leak of this size
     assert v["rss_ok"], (st["rss_mib"], en["rss_mib"])
-    # nor creep: soak.verdict's own end/start ratios (p99 tick latency, mean state age)
+    # nor creep: soak.verdict's own end/start ratios (CPU time per tick, mean state age)
     ra = r["ratios"]
-    assert v["tick_ok"], ("tick p99 end/start", ra["tick_p99_us"], st["tick_p99_us"], en["tick_p99_us"],
-                          "load1", st.get("load1"), en.get("load1"))
+    assert v["tick_ok"] == (ra["tick_cpu_us"] < 1.5)
+    assert v["tick_ok"], ("tick CPU end/start", ra["tick_cpu_us"], st["tick_cpu_us"], en["tick_cpu_us"],
+                          "p99 wall", ra["tick_p99_us"], "load1", st.get("load1"), en.get("load1"))
     assert v["state_age_ok"], ("state age mean end/start", ra["state_age_mean_ms"], st["state_age_mean_ms"],
                                en["state_age_mean_ms"], "load1", st.get("load1"), en.get("load1"))
     assert v["pass"] and p.returncode == 0

@@ -6,19 +6,28 @@ ONE Zenoh session (``Bus``) lives for the whole run and every flight goes throug
 runs. The built-in scenarios are flown one after the other in real time (a fresh SITL
 process per flight; the bus, the controller and this process persist). Every
 ``--sample-s`` seconds (default 10) a sample is taken of this process's RSS and the
-SITL's (psutil), the window's agent tick latency p50/p99 (state in -> setpoint out, the
-step rows' ``tick_us``), neighbour state age (the rows' ``max_state_age_ms``: p99 and max)
-and Zenoh latency (publish -> receive, p50/p99), with the machine's 1-min load average (a
-shared machine's load explains latency noise); each sample prints a progress line.
+SITL's (psutil), this process's CPU time per agent tick (user + system, every thread: the
+agents, their controllers and Zenoh; counted from one step row to the next while the rows
+come less than ``ROW_GAP_S`` apart, i.e. in flight: a flight's start and landing, whose cost
+does not scale with the ticks, stay out), the window's agent tick latency p50/p99 (state in
+-> setpoint out, the step rows' ``tick_us``), neighbour state age (the rows'
+``max_state_age_ms``: p99 and max) and Zenoh latency (publish -> receive, p50/p99), with the
+machine's 1-min load average (a shared machine's load explains latency noise); each sample
+prints a progress line.
 
-At the end: the first and last 20 % of the run side by side (RSS, p99 tick latency, state
-age p99, max and mean, the share of rows older than one control period, bus p99, load)
-with end/start ratios, and a linear fit of RSS (MiB/h). In real time the state age comes
-in whole 100 ms periods, so its p99 can only jump (100 -> 200 ms when 1 % of rows are a
-period late, e.g. while the machine is starved); the mean and the late share show how much.
-Verdict: pass when RSS grew less than 10 % + 20 MiB and the p99 tick latency and the mean
-state age end/start ratios are below 1.5. ``--json FILE`` writes every sample and the
-verdict, ``--plot FILE`` a PNG of RSS, p99 tick and state age against time.
+At the end: the first and last 20 % of the run side by side (RSS, CPU per tick, p99 tick
+latency, state age p99, max and mean, the share of rows older than one control period, bus
+p99, load) with end/start ratios, and a linear fit of RSS (MiB/h). In real time the state
+age comes in whole 100 ms periods, so its p99 can only jump (100 -> 200 ms when 1 % of rows
+are a period late, e.g. while the machine is starved); the mean and the late share show how
+much. Verdict: pass when RSS grew less than 10 % + 20 MiB and the CPU time per tick and the
+mean state age end/start ratios are below 1.5. The tick is judged by its CPU time, not its
+wall latency: the latency holds every wait for a CPU (two CPU hogs started half-way through a
+2-minute run doubled its p99, 2.21, with the CPU per tick 1.09), while CPU time counts the
+work done, which a leak or a growing per-tick cost increases (an injected scan of a list
+growing every tick: 1.95); the p99 latency is reported beside it. ``--json FILE`` writes
+every sample and the verdict, ``--plot FILE`` a PNG of RSS, tick CPU and latency and state
+age against time.
 """
 
 from __future__ import annotations
@@ -58,7 +67,8 @@ log = logging.getLogger(__name__)
 MIB = 1024.0 * 1024.0
 RSS_GROWTH_FRACTION = 0.10  # verdict: RSS end - start < 10 % of start + 20 MiB
 RSS_GROWTH_SLACK_MIB = 20.0
-MAX_RATIO = 1.5  # verdict: p99 tick latency and mean state age end/start
+MAX_RATIO = 1.5  # verdict: CPU time per tick and mean state age end/start
+ROW_GAP_S = 1.0  # CPU per tick: counted between step rows less than 1 s (10 control periods) apart
 EDGE_FRACTION = 0.2  # start = first 20 % of the run, end = last 20 %
 BUILTINS = ("open", "several", "symmetric-trap")
 
@@ -71,7 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     A.add_controller_arguments(p)  # the default: as `uavbridge fly`
     p.add_argument("--speed", type=float, default=1.0, help="SITL speed factor (default 1 = real time)")
     p.add_argument("--json", metavar="FILE", help="write the samples, figures and verdict as JSON")
-    p.add_argument("--plot", metavar="FILE", help="PNG of RSS, p99 tick latency and state age vs time")
+    p.add_argument("--plot", metavar="FILE", help="PNG of RSS, tick CPU and latency and state age vs time")
 
 
 # ---------------------------------------------------------------------------- pure figures
@@ -88,10 +98,13 @@ def _ratio(end: float | None, start: float | None) -> float | None:
 
 def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION, period_ms: float = 100.0) -> dict:
     """Start (first ``fraction`` of the run, by time) vs end (last ``fraction``) figures:
-    mean RSS, pooled p99 tick latency, pooled p99 and max state age, pooled bus p99.
+    mean RSS, CPU time per tick (the windows' CPU seconds over their rows, pooled), pooled
+    p99 tick latency, pooled p99 and max state age, pooled bus p99.
 
-    ``samples``: dicts with ``t_s``, ``rss_mib``, ``sitl_rss_mib`` and (where kept) the
-    raw window arrays ``ticks_us``, ``ages_ms``, ``bus_us``."""
+    ``samples``: dicts with ``t_s``, ``rss_mib``, ``sitl_rss_mib``, ``cpu_s`` and
+    ``cpu_rows`` (this process's CPU time in flight in the window and the rows it was spent
+    over; optional) and (where kept) the raw window arrays ``ticks_us``, ``ages_ms``,
+    ``bus_us``."""
     if not samples:
         return {"start": {}, "end": {}, "ratios": {}}
     t_end = samples[-1]["t_s"]
@@ -107,6 +120,8 @@ def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION, period_ms
         ticks, ages, bus = pooled(ss, "ticks_us"), pooled(ss, "ages_ms"), pooled(ss, "bus_us")
         sitl = [s["sitl_rss_mib"] for s in ss if s.get("sitl_rss_mib") is not None]
         loads = [s["load1"] for s in ss if s.get("load1") is not None]
+        cpu = [(s["cpu_s"], s["cpu_rows"]) for s in ss if s.get("cpu_s") is not None]
+        cpu_rows = sum(r for _c, r in cpu)
         return {"rss_mib": float(np.mean([s["rss_mib"] for s in ss])),
                 "state_age_mean_ms": float(np.mean(ages)) if ages else None,
                 # ages come in whole control periods (100 ms) in real time: the share of
@@ -115,13 +130,14 @@ def edge_figures(samples: list[dict], fraction: float = EDGE_FRACTION, period_ms
                                                if ages else None),
                 "load1": float(np.mean(loads)) if loads else None,
                 "sitl_rss_mib": float(np.mean(sitl)) if sitl else None,
+                "tick_cpu_us": (1e6 * sum(c for c, _r in cpu) / cpu_rows) if cpu_rows else None,
                 "tick_p50_us": _pct(ticks, 50), "tick_p99_us": _pct(ticks, 99),
                 "state_age_p99_ms": _pct(ages, 99), "state_age_max_ms": (float(max(ages)) if ages else None),
                 "bus_p99_us": _pct(bus, 99), "rows": len(ticks), "samples": len(ss),
                 "t_s": [ss[0]["t_s"], ss[-1]["t_s"]]}
 
     start, end = figs(first), figs(last)
-    ratios = {k: _ratio(end[k], start[k]) for k in ("rss_mib", "tick_p99_us", "state_age_p99_ms",
+    ratios = {k: _ratio(end[k], start[k]) for k in ("rss_mib", "tick_cpu_us", "tick_p99_us", "state_age_p99_ms",
                                                   "state_age_max_ms", "state_age_mean_ms", "bus_p99_us")}
     return {"start": start, "end": end, "ratios": ratios}
 
@@ -138,8 +154,10 @@ def rss_slope_mib_h(samples: list[dict]) -> float | None:
 
 
 def verdict(edges: dict) -> dict:
-    """pass = RSS growth < 10 % + 20 MiB and p99 tick / mean state age end/start < 1.5
-    (a ratio that cannot be computed fails: no data is no evidence). State age is judged
+    """pass = RSS growth < 10 % + 20 MiB and CPU per tick / mean state age end/start < 1.5
+    (a ratio that cannot be computed fails: no data is no evidence). The tick is judged by
+    its CPU time, not its wall latency (reported, not judged): the latency holds the waits for
+    a CPU, which follow the machine's load, not this process. State age is judged
     by its mean: in real time ages come in whole 100 ms periods, so a p99 can only jump
     (100 -> 200 ms once 1 % of rows are a period late, e.g. one starved minute), while a
     creep moves the whole distribution and so the mean."""
@@ -148,7 +166,7 @@ def verdict(edges: dict) -> dict:
         return {"rss_ok": False, "tick_ok": False, "state_age_ok": False, "pass": False}
     growth = en["rss_mib"] - st["rss_mib"]
     rss_ok = growth < RSS_GROWTH_FRACTION * st["rss_mib"] + RSS_GROWTH_SLACK_MIB
-    tick_ok = r["tick_p99_us"] is not None and r["tick_p99_us"] < MAX_RATIO
+    tick_ok = r.get("tick_cpu_us") is not None and r["tick_cpu_us"] < MAX_RATIO
     age_ok = r["state_age_mean_ms"] is not None and r["state_age_mean_ms"] < MAX_RATIO
     return {"rss_growth_mib": growth, "rss_limit_mib": RSS_GROWTH_FRACTION * st["rss_mib"] + RSS_GROWTH_SLACK_MIB,
             "rss_ok": bool(rss_ok), "tick_ok": bool(tick_ok), "state_age_ok": bool(age_ok),
@@ -163,10 +181,25 @@ class Window:
     ticks_us: list[float] = field(default_factory=list)
     ages_ms: list[float] = field(default_factory=list)
     bus_us: list[float] = field(default_factory=list)
+    cpu_s: float = 0.0  # this process's CPU time between step rows in flight ...
+    cpu_rows: int = 0  # ... and the rows it was spent over
+    last_row: tuple[float, float] | None = None  # (CPU time, monotonic time) at the last row, kept by take()
+
+    def add_row(self, row: dict, cpu_s: float, now_s: float) -> None:
+        """A step row seen at process CPU time ``cpu_s`` and monotonic time ``now_s``: the
+        CPU time since the previous row counts when that row came less than ``ROW_GAP_S``
+        before (the same flight in the air), not across a flight's end and the next start."""
+        self.ticks_us.append(float(row["tick_us"]))
+        if row.get("max_state_age_ms") is not None:
+            self.ages_ms.append(float(row["max_state_age_ms"]))
+        if self.last_row is not None and now_s - self.last_row[1] < ROW_GAP_S:
+            self.cpu_s += cpu_s - self.last_row[0]
+            self.cpu_rows += 1
+        self.last_row = (cpu_s, now_s)
 
     def take(self) -> "Window":
-        w = Window(self.ticks_us, self.ages_ms, self.bus_us)
-        self.ticks_us, self.ages_ms, self.bus_us = [], [], []
+        w = Window(self.ticks_us, self.ages_ms, self.bus_us, self.cpu_s, self.cpu_rows, self.last_row)
+        self.ticks_us, self.ages_ms, self.bus_us, self.cpu_s, self.cpu_rows = [], [], [], 0.0, 0
         return w
 
 
@@ -216,9 +249,7 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
         win.bus_us.append(recv_ns / 1000.0 - s.sent_us)
 
     def on_row(row: dict) -> None:
-        win.ticks_us.append(float(row["tick_us"]))
-        if row.get("max_state_age_ms") is not None:
-            win.ages_ms.append(float(row["max_state_age_ms"]))
+        win.add_row(row, time.process_time(), time.monotonic())
 
     def take_sample() -> None:
         w = win.take()
@@ -228,6 +259,8 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
             with contextlib.suppress(psutil.Error):
                 sitl_rss = psutil.Process(proc.pid).memory_info().rss / MIB
         s = {"t_s": time.monotonic() - t0, "rss_mib": me.memory_info().rss / MIB, "sitl_rss_mib": sitl_rss,
+             "cpu_s": w.cpu_s, "cpu_rows": w.cpu_rows,
+             "tick_cpu_us": 1e6 * w.cpu_s / w.cpu_rows if w.cpu_rows else None,
              "tick_p50_us": _pct(w.ticks_us, 50), "tick_p99_us": _pct(w.ticks_us, 99),
              "state_age_p99_ms": _pct(w.ages_ms, 99), "state_age_max_ms": max(w.ages_ms) if w.ages_ms else None,
              "bus_p50_us": _pct(w.bus_us, 50), "bus_p99_us": _pct(w.bus_us, 99), "rows": len(w.ticks_us),
@@ -247,7 +280,7 @@ async def _soak(args, cfg: Config, scenarios, controllers: dict, name: str) -> d
 
         print(f"[soak {s['t_s'] / 60:5.1f}/{args.minutes:g} min] flights {len(flights):3d}  "
               f"RSS {s['rss_mib']:6.1f} MiB (SITL {f(sitl_rss, '{:.1f}')})  "
-              f"tick p50/p99 {f(s['tick_p50_us'])}/{f(s['tick_p99_us'])} us  "
+              f"tick CPU {f(s['tick_cpu_us'])} us, p50/p99 {f(s['tick_p50_us'])}/{f(s['tick_p99_us'])} us  "
               f"state age p99/max {f(s['state_age_p99_ms'])}/{f(s['state_age_max_ms'])} ms  "
               f"bus p99 {f(s['bus_p99_us'])} us  rows {s['rows']}  load {s['load1']:.1f}", file=sys.stderr, flush=True)
 
@@ -333,6 +366,7 @@ def _print_table(r: dict, f) -> None:
     f.write(f"soak: {r['minutes']:g} min, {len(r['flights'])} flights ({', '.join(f'{k} {n}' for k, n in outcomes.items())}), "
             f"controller {r['controller']}, speed x{r['speed']:g}, {len(r['samples'])} samples\n")
     rows = [("RSS (MiB)", "rss_mib", "{:.1f}"), ("SITL RSS (MiB)", "sitl_rss_mib", "{:.1f}"),
+            ("tick CPU (us)", "tick_cpu_us", "{:.0f}"),
             ("tick p50 (us)", "tick_p50_us", "{:.0f}"), ("tick p99 (us)", "tick_p99_us", "{:.0f}"),
             ("state age p99 (ms)", "state_age_p99_ms", "{:.0f}"), ("state age max (ms)", "state_age_max_ms", "{:.0f}"),
             ("state age mean (ms)", "state_age_mean_ms", "{:.1f}"),
@@ -345,7 +379,7 @@ def _print_table(r: dict, f) -> None:
     f.write(f"  RSS slope {v(r['rss_slope_mib_h'], '{:+.2f}')} MiB/h; growth {v(vd.get('rss_growth_mib'), '{:+.1f}')} MiB "
             f"(limit {v(vd.get('rss_limit_mib'), '{:.1f}')})\n")
     f.write(f"verdict: {'PASS' if vd['pass'] else 'FAIL'} (rss {'ok' if vd['rss_ok'] else 'GREW'}, "
-            f"p99 tick {'ok' if vd['tick_ok'] else 'CREPT'}, state age {'ok' if vd['state_age_ok'] else 'CREPT'}; "
+            f"tick CPU {'ok' if vd['tick_ok'] else 'CREPT'}, state age {'ok' if vd['state_age_ok'] else 'CREPT'}; "
             f"ratios < {MAX_RATIO})\n")
     f.flush()
 
@@ -369,6 +403,7 @@ def plot(r: dict, path: str | Path) -> None:
     axes[0].legend(loc="best", fontsize=8)
     axes[1].plot(t_min, series("tick_p99_us"), label="p99")
     axes[1].plot(t_min, series("tick_p50_us"), label="p50")
+    axes[1].plot(t_min, series("tick_cpu_us"), label="CPU per tick (judged)")
     axes[1].set_ylabel("tick latency (µs)")
     axes[1].legend(loc="upper left", fontsize=8)
     load = axes[1].twinx()
