@@ -8,8 +8,9 @@ process per flight; the bus, the controller and this process persist). Every
 ``--sample-s`` seconds (default 10) a sample is taken of this process's RSS and the
 SITL's (psutil), this process's CPU time per agent tick (user + system, every thread: the
 agents, their controllers and Zenoh; counted from one step row to the next while the rows
-come less than ``ROW_GAP_S`` apart, i.e. in flight: a flight's start and landing, whose cost
-does not scale with the ticks, stay out), the window's agent tick latency p50/p99 (state in
+come less than ``ROW_GAP_S`` apart and both are past a flight's first ``WARMUP_STEPS``: what
+lies between flights and a flight's start, whose cost does not scale with the ticks, stay
+out), the window's agent tick latency p50/p99 (state in
 -> setpoint out, the step rows' ``tick_us``), neighbour state age (the rows'
 ``max_state_age_ms``: p99 and max) and Zenoh latency (publish -> receive, p50/p99), with the
 machine's 1-min load average (a shared machine's load explains latency noise); each sample
@@ -68,7 +69,8 @@ MIB = 1024.0 * 1024.0
 RSS_GROWTH_FRACTION = 0.10  # verdict: RSS end - start < 10 % of start + 20 MiB
 RSS_GROWTH_SLACK_MIB = 20.0
 MAX_RATIO = 1.5  # verdict: CPU time per tick and mean state age end/start
-ROW_GAP_S = 1.0  # CPU per tick: counted between step rows less than 1 s (10 control periods) apart
+ROW_GAP_S = 1.0  # CPU per tick: counted between step rows less than 1 s (10 control periods) apart ...
+WARMUP_STEPS = 50  # ... once both rows' vehicles have flown 50 control steps (5 s) of their flight
 EDGE_FRACTION = 0.2  # start = first 20 % of the run, end = last 20 %
 BUILTINS = ("open", "several", "symmetric-trap")
 
@@ -183,19 +185,24 @@ class Window:
     bus_us: list[float] = field(default_factory=list)
     cpu_s: float = 0.0  # this process's CPU time between step rows in flight ...
     cpu_rows: int = 0  # ... and the rows it was spent over
-    last_row: tuple[float, float] | None = None  # (CPU time, monotonic time) at the last row, kept by take()
+    #: (CPU time, monotonic time, step) at the last row; kept by take()
+    last_row: tuple[float, float, int] | None = None
 
     def add_row(self, row: dict, cpu_s: float, now_s: float) -> None:
         """A step row seen at process CPU time ``cpu_s`` and monotonic time ``now_s``: the
         CPU time since the previous row counts when that row came less than ``ROW_GAP_S``
-        before (the same flight in the air), not across a flight's end and the next start."""
+        before (the same flight in the air, not across a flight's end and the next start) and
+        both rows' steps are ``WARMUP_STEPS`` or more (a flight's start: under load its first
+        seconds cost up to ~4x a tick, e.g. 6.2 ms against 1.6)."""
         self.ticks_us.append(float(row["tick_us"]))
         if row.get("max_state_age_ms") is not None:
             self.ages_ms.append(float(row["max_state_age_ms"]))
-        if self.last_row is not None and now_s - self.last_row[1] < ROW_GAP_S:
-            self.cpu_s += cpu_s - self.last_row[0]
+        step = int(row["step"])
+        last = self.last_row
+        if last is not None and now_s - last[1] < ROW_GAP_S and min(step, last[2]) >= WARMUP_STEPS:
+            self.cpu_s += cpu_s - last[0]
             self.cpu_rows += 1
-        self.last_row = (cpu_s, now_s)
+        self.last_row = (cpu_s, now_s, step)
 
     def take(self) -> "Window":
         w = Window(self.ticks_us, self.ages_ms, self.bus_us, self.cpu_s, self.cpu_rows, self.last_row)

@@ -70,19 +70,30 @@ def test_tick_verdict_is_the_cpu_per_tick_not_the_wall_latency():
 
 def test_window_counts_cpu_between_rows_in_flight_only():
     """soak.Window: the CPU time from one step row to the next, over the rows, while they come
-    less than ROW_GAP_S apart; across a gap (a flight landed, the next one starting: a SITL
-    process to start, work that no tick does) nothing counts; a window taken keeps the last row."""
+    less than ROW_GAP_S apart and both are past the flight's first WARMUP_STEPS; across a gap
+    (a flight landed, the next one starting: a SITL process to start, work that no tick does)
+    and in a flight's first steps nothing counts; a window taken keeps the last row."""
     w = soak.Window()
-    row = {"tick_us": 900.0, "max_state_age_ms": 100.0}
-    w.add_row(row, 10.0, 100.0)  # the first row: nothing before it to count
-    w.add_row(row, 10.002, 100.1)
-    w.add_row(row, 10.005, 100.2)
+    k = soak.WARMUP_STEPS
+
+    def row(step):
+        return {"tick_us": 900.0, "max_state_age_ms": 100.0, "step": step}
+
+    w.add_row(row(k), 10.0, 100.0)  # the first row: nothing before it to count
+    w.add_row(row(k), 10.002, 100.1)
+    w.add_row(row(k + 1), 10.005, 100.2)
     taken = w.take()
     assert (taken.cpu_rows, taken.ticks_us, taken.ages_ms) == (2, [900.0] * 3, [100.0] * 3)
     assert taken.cpu_s == pytest.approx(0.005)
-    w.add_row(row, 10.006, 100.3)  # after the take: counted from the last row before it
-    w.add_row(row, 13.0, 100.3 + soak.ROW_GAP_S)  # after a gap: the between-flights CPU stays out
-    w.add_row(row, 13.001, 100.4 + soak.ROW_GAP_S)
+    w.add_row(row(k + 2), 10.006, 100.3)  # after the take: counted from the last row before it
+    w.add_row(row(k + 3), 13.0, 100.3 + soak.ROW_GAP_S)  # after a gap: the between-flights CPU stays out
+    w.add_row(row(k + 4), 13.001, 100.4 + soak.ROW_GAP_S)
     taken = w.take()
     assert taken.cpu_rows == 2 and taken.cpu_s == pytest.approx(0.002)
     assert (w.cpu_rows, w.cpu_s, w.ticks_us) == (0, 0.0, [])
+    # a new flight's first steps (its start costs more than its ticks) stay out too
+    w.add_row(row(k - 1), 13.05, 100.5 + soak.ROW_GAP_S)
+    w.add_row(row(k), 13.1, 100.6 + soak.ROW_GAP_S)
+    w.add_row(row(k), 13.101, 100.7 + soak.ROW_GAP_S)
+    taken = w.take()
+    assert taken.cpu_rows == 1 and taken.cpu_s == pytest.approx(0.001)
