@@ -21,6 +21,7 @@ def trained(tmp_path_factory):
     return out
 
 
+@pytest.mark.xdist_group("train")  # with xdist: one worker trains the module fixture, not each
 def test_train_smoke_writes_csv_checkpoints_and_policy(trained):
     with (trained / "episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -36,6 +37,7 @@ def test_train_smoke_writes_csv_checkpoints_and_policy(trained):
     assert side["obs_layout_hash"] == meta["obs_layout_hash"]
 
 
+@pytest.mark.xdist_group("train")  # with xdist: one worker trains the module fixture, not each
 def test_train_resume_continues(trained, tmp_path):
     import shutil
     out = tmp_path / "r"
@@ -50,6 +52,7 @@ def test_train_resume_continues(trained, tmp_path):
     assert len((out / "episodes.csv").read_text().splitlines()) >= before
 
 
+@pytest.mark.xdist_group("train")  # with xdist: one worker trains the module fixture, not each
 def test_eval_td3_apf_on_every_kind_of_set(trained, capsys, tmp_path):
     pol = str(trained / "shipped" / "leader.pt")
     sc_file = tmp_path / "s.json"
@@ -79,6 +82,7 @@ def test_train_bad_flags(capsys):
     assert main(["train", "--envs", "0"]) == 2
 
 
+@pytest.mark.xdist_group("train")  # with xdist: one worker trains the module fixture, not each
 def test_plot_training(trained, tmp_path, capsys):
     csv_path = tmp_path / "ep.csv"
     rng = np.random.default_rng(0)
