@@ -26,7 +26,8 @@ mean state age end/start ratios are below 1.5. The tick is judged by its CPU tim
 wall latency: the latency holds every wait for a CPU (two CPU hogs started half-way through a
 2-minute run doubled its p99, 2.21, with the CPU per tick 1.09), while CPU time counts the
 work done, which a leak or a growing per-tick cost increases (an injected scan of a list
-growing every tick: 1.95); the p99 latency is reported beside it. ``--json FILE`` writes
+growing every tick: 2.58, with its p99 at 0.98 as the load eased); the p99 latency is
+reported beside it. ``--json FILE`` writes
 every sample and the verdict, ``--plot FILE`` a PNG of RSS, tick CPU and latency and state
 age against time.
 """
