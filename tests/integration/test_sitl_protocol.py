@@ -54,10 +54,20 @@ async def _stream(cl: RawClient, seconds: float, *args, **kw) -> None:
         await asyncio.sleep(0.03)
 
 
-async def _offboard(cl: RawClient, personality: str) -> None:
+async def _offboard(cl: RawClient, personality: str, tries: int = 10) -> None:
+    """Stream setpoints, then (PX4) OFFBOARD as a real client asks for it: a fresh setpoint
+    right before the request, and again after a TEMPORARILY_REJECTED. PX4 (and this SITL)
+    wants a setpoint within 0.5 s of simulated time; at ``speed=10`` in lockstep that is
+    50 ms of wall time, which a starved test loop oversleeps between two stream sends."""
     await _stream(cl, 0.2, 0.0, 0.0)
-    if personality == "px4":
-        assert await cl.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_ACCEPTED
+    if personality != "px4":
+        return
+    for _ in range(tries):
+        _sp(cl, 0.0, 0.0)  # no await between: the setpoint is on the wire before the command
+        res = await cl.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        if res != M.MAV_RESULT_TEMPORARILY_REJECTED:
+            break
+    assert res == M.MAV_RESULT_ACCEPTED, res
 
 
 async def test_heartbeat_keeps_1hz_while_lockstep_physics_stalls(sitl_factory):
