@@ -267,3 +267,26 @@ async def test_tcp_link_to_nobody_is_a_link_error():
     port = free_tcp_port()
     with pytest.raises(LinkError, match="cannot connect"):
         await MavlinkLink.open(f"tcp:127.0.0.1:{port}")
+
+
+async def test_takeoff_after_an_auto_disarm_is_refused_and_flies_once_armed_again(sitl_factory):
+    """What the agent's real-time take-off retry (Agent._take_off) stands on, on the real
+    link and SITL: a vehicle that auto-disarmed on the ground after the armed HEARTBEAT
+    refuses the take-off ("refused" in the LinkError; the link may still believe it
+    armed), and arming again makes the same take-off fly."""
+    srv = await sitl_factory(1, speed=4.0)
+    v = srv.vehicles[0]
+    link = await MavlinkLink.open(f"udpin:127.0.0.1:{srv.api_port(1)}")
+    try:
+        await link.wait_heartbeat(5)
+        assert v.set_param("COM_DISARM_PRFLT", 0.5)  # a starved client's take-off comes later than this
+        await link.arm()
+        await until(lambda: not v.armed, 10, "the auto-disarm")
+        with pytest.raises(LinkError, match="refused"):
+            await link.takeoff(3.0)
+        v.set_param("COM_DISARM_PRFLT", 10.0)
+        await link.arm()
+        await link.takeoff(3.0)
+        assert v.armed and link.reached_altitude(3.0)  # flown up, on the refused-then-re-armed path
+    finally:
+        await link.close()

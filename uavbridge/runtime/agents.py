@@ -108,6 +108,9 @@ STEP_STREAMS = (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink2.MAVLINK_MSG_ID_OBS
 #: real time: telemetry stamped this much before the previous one means the vehicle's
 #: clock restarted (less is a reordered datagram); lockstep: any step back does
 CLOCK_RESTART_JUMP_MS = 1000
+#: real time: take-off commands in all, each refusal followed by arming again (a vehicle
+#: auto-disarmed before the take-off: :meth:`Agent._take_off`); CHOICE (docs/models.md)
+TAKEOFF_TRIES = 3
 
 
 @dataclass
@@ -892,7 +895,7 @@ class Agent:
             await link.arm()
         try:
             if not rejoin:
-                await link.takeoff(self.mission.takeoff_alt_m)
+                await self._take_off()
             self.flags |= Flags.READY
             if not rejoin:
                 await self._wait_start()
@@ -976,6 +979,27 @@ class Agent:
                 return
             if res != mavlink2.MAV_RESULT_ACCEPTED:
                 log.info("uav %d: SET_MESSAGE_INTERVAL(%d) refused (MAV_RESULT %d)", self.ac.uav_id, msg_id, res)
+
+    async def _take_off(self) -> None:
+        """Real time: the take-off (command and climb) right after arming. The vehicle's
+        preflight auto-disarm (PX4 COM_DISARM_PRFLT, ArduCopter DISARM_DELAY: 10 s by
+        default) runs on its own clock, which at ``--speed 8`` is 1.25 s of wall time: an
+        agent process starved that long (a loaded machine) between the armed HEARTBEAT and
+        the take-off finds the vehicle disarmed and the take-off refused (DENIED). A refused
+        take-off (the link's "... refused: MAV_RESULT" error) is sent again after arming again
+        (arming an armed vehicle is accepted), :data:`TAKEOFF_TRIES` commands in all; any
+        other failure (no ACK, a climb that timed out) is raised at once. (Lockstep: the gap
+        is in steps, :meth:`_takeoff_steps`.)"""
+        link = self.link
+        for attempt in range(1, TAKEOFF_TRIES + 1):
+            try:
+                await link.takeoff(self.mission.takeoff_alt_m)
+                return
+            except Exception as exc:
+                if attempt == TAKEOFF_TRIES or "refused" not in str(exc):
+                    raise
+                log.warning("uav %d: take-off refused (try %d: %s): arming again", self.ac.uav_id, attempt, exc)
+                await link.arm()
 
     async def _takeoff_steps(self) -> None:
         alt = self.mission.takeoff_alt_m

@@ -151,6 +151,49 @@ async def test_reboot_ends_the_flight_and_skips_landing():
 
 
 
+async def test_takeoff_refused_after_an_auto_disarm_is_armed_again_and_retried():
+    """Real time on a loaded machine: the vehicle auto-disarmed (its preflight timer runs on
+    its clock, 1.25 s of wall time at --speed 8) before the take-off came, which it refuses;
+    the agent arms again and takes off (a refusal twice more is raised: TAKEOFF_TRIES)."""
+
+    class AutoDisarmed(FakeLink):
+        refusals = 1
+
+        async def takeoff(self, alt_m: float, timeout_s: float = 30.0) -> None:
+            await asyncio.sleep(0)  # (the agent's helper tasks start meanwhile)
+            if self.refusals:
+                self.refusals -= 1
+                self.calls.append("takeoff")
+                self.armed = False  # auto-disarmed on the ground meanwhile
+                raise RuntimeError("takeoff refused: MAV_RESULT_DENIED")
+            assert self.armed, "take-off sent to a disarmed vehicle"
+            await super().takeoff(alt_m, timeout_s)
+
+    cfg, m = mission()
+    link = AutoDisarmed()
+    a = A.Agent(A.AgentConfig(1, m, cfg, start_barrier_s=0.0), link, FakeBus(set(range(1, 7))))
+    task = asyncio.create_task(a.run())
+    try:
+        await asyncio.wait_for(until_call(link, "start_offboard", task), 10)
+        assert [c for c in link.calls if c in ("arm", "takeoff")] == ["arm", "takeoff", "arm", "takeoff"]
+    finally:
+        a.done.set()
+        await asyncio.wait_for(task, 10)
+
+    link = AutoDisarmed()
+    link.refusals = A.TAKEOFF_TRIES
+    res = await asyncio.wait_for(A.Agent(A.AgentConfig(1, m, cfg, start_barrier_s=0.0), link,
+                                         FakeBus(set(range(1, 7)))).run(), 10)
+    assert "refused" in (res.error or ""), res.error
+    assert link.calls.count("takeoff") == A.TAKEOFF_TRIES and "start_offboard" not in link.calls
+
+
+async def until_call(link, name: str, task) -> None:
+    """Until ``name`` is among the fake link's calls (or the agent ended)."""
+    while name not in link.calls and not task.done():
+        await asyncio.sleep(0.005)
+
+
 async def test_restarted_agent_rejoins_an_airborne_vehicle():
     cfg, m = mission()
     link = FakeLink(armed=True, mode="hold", down_m=-10.0)  # the failsafe held it while the agent was dead
