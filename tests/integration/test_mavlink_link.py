@@ -15,6 +15,7 @@ from sitl_helpers import RawClient
 from zenoh_helpers import until
 from uavbridge.mavlink.ports import free_udp_port
 from uavbridge.mavlink.link import LinkError, MavlinkLink
+from uavbridge.runtime.link_api import CommandRefused
 
 pytestmark = pytest.mark.timeout(60)
 M = mavlink2
@@ -198,7 +199,7 @@ async def test_request_rates_disarm_and_refusals(sitl_factory):
         assert t1 - t0 == 500  # 2 Hz in simulated time
         with pytest.raises(LinkError, match="refused"):
             await link.request_rates({424242: 1.0})
-        with pytest.raises(LinkError, match="refused"):
+        with pytest.raises(CommandRefused, match="refused"):
             await link.takeoff(3.0)  # not armed
         await link.arm()
         await link.disarm()
@@ -272,7 +273,7 @@ async def test_tcp_link_to_nobody_is_a_link_error():
 async def test_takeoff_after_an_auto_disarm_is_refused_and_flies_once_armed_again(sitl_factory):
     """What the agent's real-time take-off retry (Agent._take_off) stands on, on the real
     link and SITL: a vehicle that auto-disarmed on the ground after the armed HEARTBEAT
-    refuses the take-off ("refused" in the LinkError; the link may still believe it
+    refuses the take-off (a CommandRefused LinkError; the link may still believe it
     armed), and arming again makes the same take-off fly."""
     srv = await sitl_factory(1, speed=4.0)
     v = srv.vehicles[0]
@@ -282,7 +283,7 @@ async def test_takeoff_after_an_auto_disarm_is_refused_and_flies_once_armed_agai
         assert v.set_param("COM_DISARM_PRFLT", 0.5)  # a starved client's take-off comes later than this
         await link.arm()
         await until(lambda: not v.armed, 10, "the auto-disarm")
-        with pytest.raises(LinkError, match="refused"):
+        with pytest.raises(CommandRefused, match="refused"):
             await link.takeoff(3.0)
         v.set_param("COM_DISARM_PRFLT", 10.0)
         await link.arm()

@@ -38,6 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from uavbridge.mavlink import protocol as P
 from uavbridge.models.geodesy import GeodesyError, GeoPoint, from_e7
+from uavbridge.runtime.link_api import CommandRefused
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,10 @@ HANDLED_IDS = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{n}") for n in (
 
 class LinkError(RuntimeError):
     """A command was refused or timed out; the message says which and why."""
+
+
+class LinkCommandRefused(LinkError, CommandRefused):
+    """A command the vehicle answered with a result other than MAV_RESULT_ACCEPTED."""
 
 
 @dataclass(frozen=True)
@@ -634,7 +639,7 @@ class MavlinkLink:
         res = await self.command_long(command, params, timeout_s=timeout_s)
         if res != mavlink2.MAV_RESULT_ACCEPTED:
             name = mavlink2.enums["MAV_RESULT"][res].name if res in mavlink2.enums["MAV_RESULT"] else str(res)
-            raise LinkError(f"{what} refused: {name}")
+            raise LinkCommandRefused(f"{what} refused: {name}")
 
     async def _wait_for(self, pred, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s

@@ -72,7 +72,7 @@ from uavbridge.runtime.cores import (LEADER, Decision, FollowerCore, FollowerInp
 from uavbridge.runtime.estimator import make_estimator
 from uavbridge.runtime.faults import FaultInjector
 from uavbridge.runtime.frames import MissionFrame, VehicleClock
-from uavbridge.runtime.link_api import Link, TelemetryView
+from uavbridge.runtime.link_api import CommandRefused, Link, TelemetryView
 from uavbridge.runtime.results import AgentResult, FlightLog
 from uavbridge.runtime.supervision import (MAV_CMD_REQUEST_MESSAGE, MAVLINK_MSG_ID_HEARTBEAT, OFFBOARD_MODES,
                                            Action, EndFlight, Hold, ReEngage, Report, Supervisor,
@@ -986,7 +986,7 @@ class Agent:
         default) runs on its own clock, which at ``--speed 8`` is 1.25 s of wall time: an
         agent process starved that long (a loaded machine) between the armed HEARTBEAT and
         the take-off finds the vehicle disarmed and the take-off refused (DENIED). A refused
-        take-off (the link's "... refused: MAV_RESULT" error) is sent again after arming again
+        take-off (:class:`CommandRefused`, the link's "... refused: MAV_RESULT" error) is sent again after arming again
         (arming an armed vehicle is accepted), :data:`TAKEOFF_TRIES` commands in all; any
         other failure (no ACK, a climb that timed out) is raised at once. (Lockstep: the gap
         is in steps, :meth:`_takeoff_steps`.)"""
@@ -995,8 +995,8 @@ class Agent:
             try:
                 await link.takeoff(self.mission.takeoff_alt_m)
                 return
-            except Exception as exc:
-                if attempt == TAKEOFF_TRIES or "refused" not in str(exc):
+            except CommandRefused as exc:
+                if attempt == TAKEOFF_TRIES:
                     raise
                 log.warning("uav %d: take-off refused (try %d: %s): arming again", self.ac.uav_id, attempt, exc)
                 await link.arm()

@@ -34,6 +34,11 @@ class TelemetryView(Protocol):
     def mode(self) -> str: ...
 
 
+class CommandRefused(RuntimeError):
+    """A command the vehicle answered with a COMMAND_ACK result other than ACCEPTED (a link
+    raises it, or a subclass of it, for such an answer: :meth:`Agent._take_off` retries on it)."""
+
+
 @runtime_checkable
 class Link(Protocol):
     """The part of ``MavlinkLink`` an agent uses: state from the vehicle, then commands."""

@@ -13,6 +13,7 @@ from fakes import FakeLink
 from matrix_helpers import STEP_MS, FakeBus, follower, hear_all, mission, sample
 from uavbridge.runtime import agents as A
 from uavbridge.runtime import supervision as S
+from uavbridge.runtime.link_api import CommandRefused
 from uavbridge.runtime.wire import Flags
 
 
@@ -165,7 +166,7 @@ async def test_takeoff_refused_after_an_auto_disarm_is_armed_again_and_retried()
                 self.refusals -= 1
                 self.calls.append("takeoff")
                 self.armed = False  # auto-disarmed on the ground meanwhile
-                raise RuntimeError("takeoff refused: MAV_RESULT_DENIED")
+                raise CommandRefused("takeoff refused: MAV_RESULT_DENIED")
             assert self.armed, "take-off sent to a disarmed vehicle"
             await super().takeoff(alt_m, timeout_s)
 
