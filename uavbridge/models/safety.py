@@ -196,20 +196,20 @@ def safety_filter(state: np.ndarray, cmd: np.ndarray, kin: KinematicsConfig, sf:
     cmd = np.asarray(cmd, float)
     if not sf.enabled:
         return cmd
-    pair = pair_vehicles and kin.airframe == MULTICOPTER and accel_m_s2 is not None and p_o is not None
-    dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, *((None,) * 3 if pair else (p_o, v_o, o_mask)),
+    by_pair = pair_vehicles and kin.airframe == MULTICOPTER and accel_m_s2 is not None and p_o is not None
+    dirs, budgets, widen, mask = _hazards(state, obs_rel, obs_mask, *((None,) * 3 if by_pair else (p_o, v_o, o_mask)),
                                           sf, kin)
-    if pair:
-        heard = np.asarray(o_mask, bool)
-        pair = (p_o - state[..., None, :2], np.asarray(v_o, float), heard) if heard.any() else None
-    if (mask.shape[-1] == 0 or not mask.any()) and not pair:
+    pair = None  # (relative positions, velocities, mask) of the vehicles the pair barrier keeps clear of
+    if by_pair and np.asarray(o_mask, bool).any():
+        pair = (p_o - state[..., None, :2], np.asarray(v_o, float), np.asarray(o_mask, bool))
+    if (mask.shape[-1] == 0 or not mask.any()) and pair is None:
         return cmd
     if kin.airframe == MULTICOPTER and accel_m_s2 is not None:
         closing = np.zeros(mask.shape)
         if obs_closing_m_s is not None and obs_rel is not None:
             closing[..., :obs_rel.shape[-2]] = obs_closing_m_s
         return _jerk_filter(state, cmd, np.asarray(accel_m_s2, float), kin, sf, dirs, budgets, widen, mask, turns,
-                            closing, pair or None)
+                            closing, pair)
     if kin.airframe == MULTICOPTER:
         return _holonomic_filter(state, cmd, kin, sf, dirs, budgets, widen, mask, turns)
     nominal = clip_command(cmd, kin)
