@@ -13,10 +13,11 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
-# two pytest-xdist workers (a dev extra); tests that share a fixed port or a session build
-# are pinned to one worker by xdist_group marks (--dist loadgroup). PYTEST_XDIST= runs serially.
+# three pytest-xdist workers on the 2-core box (a dev extra; the third fills the cores the real-time
+# soak and the waiting flight tests leave idle: docs/performance.md, "Test suite wall time");
+# tests that share a fixed port or a session build are pinned to one worker by xdist_group marks (--dist loadgroup). PYTEST_XDIST= runs serially.
 # Where the wall time goes, per worker: make test PYTEST_ARGS='-p suite_timing' (tests/suite_timing.py).
-PYTEST_XDIST ?= -n 2 --dist loadgroup
+PYTEST_XDIST ?= -n 3 --dist loadgroup
 
 .PHONY: setup setup-test cpp-toolchain fly test bench clean
 
