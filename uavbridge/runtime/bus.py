@@ -31,7 +31,10 @@ publish which key) is the router's job: see ``deploy/zenoh/README.md``.
 
 zenoh-python has no asyncio API and forbids Zenoh calls inside callbacks, so callbacks
 only store the payload (latest per key wins) and hand the batch to the event loop with
-``loop.call_soon_threadsafe``; decoding and everything else happens on the loop.
+``loop.call_soon_threadsafe``; decoding and everything else happens on the loop. A
+vehicle's own publications reach this session's listeners without Zenoh (its publisher is
+REMOTE-only; :meth:`Bus.local_put` puts them into the same keep-latest table on the loop):
+no Zenoh thread takes the GIL per sample of an in-process swarm.
 Everything declared is undeclared, in reverse order, before the session closes.
 """
 
@@ -178,10 +181,9 @@ class VehiclePublisher:
     uav_id: int
     publisher: object
     token: object
+    key: str  # its state key (this session's own listeners get its samples by Bus.local_put)
     seq: int = 0
     closed: bool = False
-
-    key: str = ""
 
     def put(self, sample: StateSample) -> None:
         """To the other sessions through Zenoh, and to this session's own listeners by
