@@ -97,93 +97,53 @@ async def test_zenoh_config_file_is_used(tmp_path, bus_config):
         p.close()
 
 
-async def test_keep_latest_per_key(bus_config):
-    """A consumer blocked through a burst from another session reads only the newest sample
-    of each key, once."""
+async def test_keep_latest_per_key(bus):
+    """A consumer blocked through a burst reads only the newest sample of each key, once."""
     import threading
     import time
 
     from uavbridge.runtime.bus import state_key
     from uavbridge.runtime.wire import decode
 
-    port = free_tcp_port()
-    async with Bus(BusConfig(swarm=bus_config.swarm, listen=(f"tcp/127.0.0.1:{port}",))) as bus, \
-            Bus(BusConfig(swarm=bus_config.swarm, connect=(f"tcp/127.0.0.1:{port}",))) as other:
-        got: dict[int, list[int]] = {2: [], 3: []}
-        bus.add_state_listener(lambda s, ns: got[s.sender_id].append(s.seq))
-        pubs = {uid: other.declare_vehicle(uid) for uid in got}
-        # a raw subscriber of our own, called in Zenoh's thread, tells when the whole burst has
-        # reached this session while the event loop (the bus's consumer) is still blocked
-        last_seen: dict[int, int] = {}
-        all_in = threading.Event()
+    got: dict[int, list[int]] = {2: [], 3: []}
+    bus.add_state_listener(lambda s, ns: got[s.sender_id].append(s.seq))
+    pubs = {uid: bus.declare_vehicle(uid) for uid in got}
+    # a raw subscriber of our own, called in Zenoh's thread, tells when the whole burst has
+    # reached this session while the event loop (the bus's consumer) is still blocked
+    last_seen: dict[int, int] = {}
+    all_in = threading.Event()
 
-        def raw(smp):
-            s = decode(smp.payload.to_bytes())
-            last_seen[s.sender_id] = s.seq
-            if all(last_seen.get(uid) == 200 for uid in got):
-                all_in.set()
+    def raw(smp):
+        s = decode(smp.payload.to_bytes())
+        last_seen[s.sender_id] = s.seq
+        if all(last_seen.get(uid) == 200 for uid in got):
+            all_in.set()
 
-        sub = bus.session.declare_subscriber(f"{state_key(bus.cfg.swarm, '*')}", raw)
-        try:
-            await until(lambda: all(uid in bus.present for uid in got))
-            await asyncio.sleep(0.2)  # the subscription known to the publishing session
-            for k in range(1, 201):  # no await: the loop cannot drain during the burst
-                for uid, pub in pubs.items():
-                    pub.put(sample(uid, k))
-            assert all_in.wait(10.0), last_seen  # blocks the loop on purpose
-            # the bus's own callback may run after ours for the last sample: wait (the loop
-            # still blocked) until the bus holds the newest sample of each key
-            def bus_holds_the_newest() -> bool:
-                with bus._lock:
-                    held = [decode(raw) for raw, _t in bus._pending.values()]
-                return all(any(h.sender_id == uid and h.seq == 200 for h in held) for uid in got)
-
-            deadline = time.monotonic() + 30.0
-            while not bus_holds_the_newest():
-                assert time.monotonic() < deadline, "the bus never held the burst's last samples"
-                time.sleep(0.01)
-            await until(lambda: all(got[uid] for uid in got))
-            await asyncio.sleep(0.3)  # anything more would be a queued backlog arriving
-        finally:
-            sub.undeclare()
-        # keep-latest: one sample per key, the newest; a FIFO would deliver all 200 of each
-        assert got == {2: [200], 3: [200]}, {uid: (len(v), v[:3]) for uid, v in got.items()}
-        for pub in pubs.values():
-            pub.close()
-
-
-async def test_own_samples_reach_this_session_once_without_zenoh(bus_config, monkeypatch):
-    """A sample published by this session reaches its own listeners from the event loop
-    (Bus.local_put: the same checks, keep-latest per key), not also through Zenoh's
-    subscriber (it would be a replay, counted as a drop), and still reaches other sessions."""
-    port = free_tcp_port()
-    async with Bus(BusConfig(swarm=bus_config.swarm, listen=(f"tcp/127.0.0.1:{port}",))) as bus, \
-            Bus(BusConfig(swarm=bus_config.swarm, connect=(f"tcp/127.0.0.1:{port}",))) as other:
-        through_zenoh = []
-        real = bus._on_sample
-        monkeypatch.setattr(bus, "_on_sample", lambda smp: (through_zenoh.append(str(smp.key_expr)), real(smp)))
-        # (the subscription was declared with the bound method: re-declare it with the spy)
-        bus._declared.append(bus.session.declare_subscriber(f"uavbridge/{bus.cfg.swarm}/**", bus._on_sample))
-        got, far = [], []
-        bus.add_state_listener(lambda s, ns: got.append((s.sender_id, s.seq)))
-        other.add_state_listener(lambda s, ns: far.append((s.sender_id, s.seq)))
-        pubs = {uid: bus.declare_vehicle(uid) for uid in (2, 3)}
-        await until(lambda: all(uid in other.present for uid in pubs))
-        await asyncio.sleep(0.2)
-        for k in range(1, 4):  # no await: keep-latest, as for samples from Zenoh
+    sub = bus.session.declare_subscriber(f"{state_key(bus.cfg.swarm, '*')}", raw)
+    try:
+        for k in range(1, 201):  # no await: the loop cannot drain during the burst
             for uid, pub in pubs.items():
                 pub.put(sample(uid, k))
-        await until(lambda: len(got) == 2)
-        await until(lambda: len(far) >= 2 and far[-1][1] == 3 and (2, 3) in far and (3, 3) in far)
-        await asyncio.sleep(0.3)  # a second delivery through Zenoh would arrive meanwhile
-        assert sorted(got) == [(2, 3), (3, 3)]
-        assert through_zenoh == [] and not bus.drops and bus.received == 2
-        for k in range(4, 6):  # one at a time: every one heard, in order
-            pubs[2].put(sample(2, k))
-            await until(lambda: got[-1] == (2, k))
-        assert not bus.drops and bus.received == 4
-        for pub in pubs.values():
-            pub.close()
+        assert all_in.wait(10.0), last_seen  # blocks the loop on purpose
+        # the bus's own callback may run after ours for the last sample: wait (the loop still
+        # blocked) until the bus holds the newest sample of each key
+        def bus_holds_the_newest() -> bool:
+            with bus._lock:
+                held = [decode(raw) for raw, _t in bus._pending.values()]
+            return all(any(h.sender_id == uid and h.seq == 200 for h in held) for uid in got)
+
+        deadline = time.monotonic() + 30.0
+        while not bus_holds_the_newest():
+            assert time.monotonic() < deadline, "the bus never held the burst's last samples"
+            time.sleep(0.01)
+        await until(lambda: all(got[uid] for uid in got))
+        await asyncio.sleep(0.3)  # anything more would be a queued backlog arriving
+    finally:
+        sub.undeclare()
+    # keep-latest: one sample per key, the newest; a FIFO would deliver all 200 of each
+    assert got == {2: [200], 3: [200]}, {uid: (len(v), v[:3]) for uid, v in got.items()}
+    for pub in pubs.values():
+        pub.close()
 
 
 async def test_identity_expands_in_the_file_name_and_text(tmp_path, bus_config):

@@ -31,10 +31,7 @@ publish which key) is the router's job: see ``deploy/zenoh/README.md``.
 
 zenoh-python has no asyncio API and forbids Zenoh calls inside callbacks, so callbacks
 only store the payload (latest per key wins) and hand the batch to the event loop with
-``loop.call_soon_threadsafe``; decoding and everything else happens on the loop. A
-vehicle's own publications reach this session's listeners without Zenoh (its publisher is
-REMOTE-only; :meth:`Bus.local_put` puts them into the same keep-latest table on the loop):
-no Zenoh thread takes the GIL per sample of an in-process swarm.
+``loop.call_soon_threadsafe``; decoding and everything else happens on the loop.
 Everything declared is undeclared, in reverse order, before the session closes.
 """
 
@@ -181,17 +178,12 @@ class VehiclePublisher:
     uav_id: int
     publisher: object
     token: object
-    key: str  # its state key (this session's own listeners get its samples by Bus.local_put)
     seq: int = 0
     closed: bool = False
 
     def put(self, sample: StateSample) -> None:
-        """To the other sessions through Zenoh, and to this session's own listeners by
-        :meth:`Bus.local_put` (on the event loop, never through a Zenoh thread)."""
         if not self.closed:
-            payload = encode(sample)
-            self.publisher.put(payload)
-            self.bus.local_put(self.key, payload)
+            self.publisher.put(encode(sample))
 
     def next_seq(self) -> int:
         self.seq += 1
@@ -270,14 +262,11 @@ class Bus:
     def declare_vehicle(self, uav_id: int) -> VehiclePublisher:
         assert self.session is not None, "bus not open"
         self._gate.forget(uav_id)  # a fresh sequence (a new flight on a reused bus)
-        key = state_key(self.cfg.swarm, uav_id)
-        # Zenoh carries it to the other sessions only: this session's own subscriber gets
-        # it from local_put, without a Zenoh thread taking the GIL once per sample
-        pub = self.session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE)
+        pub = self.session.declare_publisher(state_key(self.cfg.swarm, uav_id))
         self._declared.append(pub)
         tok = self.session.liveliness().declare_token(alive_key(self.cfg.swarm, uav_id))
         self._declared.append(tok)
-        return VehiclePublisher(self, uav_id, pub, tok, key=key)
+        return VehiclePublisher(self, uav_id, pub, tok)
 
     def add_state_listener(self, fn: StateListener) -> None:
         self._state_listeners.append(fn)
@@ -317,22 +306,6 @@ class Bus:
                 return
             self._scheduled = True
         self._hand_off(self._drain)
-
-    def local_put(self, key: str, payload: bytes) -> None:
-        """A payload this session published on ``key`` (on the event loop): handed to the
-        listeners as Zenoh's own subscriber would have handed it (keep-latest per key, the
-        same :meth:`_drain` and checks), in a later turn of the loop, without the round trip
-        through Zenoh's threads (each delivery took the GIL from the loop: ~35 µs of CPU a
-        sample, and the wake-ups of a lockstep step)."""
-        if self._closing:
-            return
-        item = (payload, time.time_ns())
-        with self._lock:
-            self._pending[key] = item
-            if self._scheduled:
-                return
-            self._scheduled = True
-        self._loop.call_soon(self._drain)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         if self._closing:
