@@ -182,6 +182,8 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
         if closing is not None:  # a mover in range: as if an obstacle were near
             near = np.where(np.any(closing > cc.pace_mover_m_s, axis=-1), 0.0, near)  # 0 where unmatched
         v_des = v_des * cons.formation_pace(ctx.pos_m, p_f, off_f, f_mask, cc, near, ctx.goal_m)[..., None]
+    if followers is not None and cc.turn_lat_max_m_s2 < np.inf and cfg.kin.airframe != MULTICOPTER:
+        v_des = cons.turn_pace(ctx.state, v_des, _turn_bound_on(ctx, fo, followers, closing, cc), cc, cfg.kin)
     cmd = airframe_of(cfg.kin).velocity_command(ctx.state, v_des, cfg.kin)
     sees = sf.leader_obstacles or (sf.leader_obstacles_multicopter and cfg.kin.airframe == MULTICOPTER)
     if sf.enabled and (others is not None or sees):
@@ -195,6 +197,23 @@ def leader_command(controller: LeaderController, ctx: LeaderContext, cfg: Config
                             obs_closing_m_s=h_closing if sees else None,  # blind to obstacles here: brake, never steer
                             pair_vehicles=sf.leader_pair_vehicles_multicopter)  # a multicopter's only
     return cmd, fo
+
+
+def _turn_bound_on(ctx: LeaderContext, fo: FieldOutput, followers: tuple, closing: np.ndarray | None,
+                   cc: ConsensusConfig) -> np.ndarray:
+    """(B,) where a leader bounds its turn (:func:`consensus.turn_pace`): within
+    ``cc.pace_goal_m`` of its goal, a follower it hears more than ``cc.turn_lag_m`` from its
+    slot, its field goal-seeking (|F_rep| ≤ ``cc.turn_rep_frac``·|F_att|: never its avoidance)
+    and no perceived point closing in faster than ``cc.pace_mover_m_s`` (a slowed leader is
+    what movers ran into)."""
+    p_f, off_f, f_mask = followers
+    err = np.linalg.norm(p_f - (ctx.pos_m[..., None, :] + off_f), axis=-1)
+    on = np.max(np.where(f_mask, err, 0.0), axis=-1, initial=0.0) > cc.turn_lag_m
+    on &= np.linalg.norm(ctx.goal_m - ctx.pos_m, axis=-1) <= cc.pace_goal_m
+    on &= np.linalg.norm(fo.f_rep, axis=-1) <= cc.turn_rep_frac * np.linalg.norm(fo.f_att, axis=-1)
+    if closing is not None:
+        on &= ~np.any(closing > cc.pace_mover_m_s, axis=-1)
+    return on
 
 
 def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off_nbr: np.ndarray, w_nbr: np.ndarray,

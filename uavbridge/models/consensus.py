@@ -248,6 +248,37 @@ def accel_to_command(state: np.ndarray, u: np.ndarray, kin: KinematicsConfig, v_
     return clip_command(cmd, kin)
 
 
+def turn_boost(state_i: np.ndarray, u_form: np.ndarray, cmd: np.ndarray, cc: ConsensusConfig,
+               kin: KinematicsConfig, free: tuple | None = None) -> np.ndarray:
+    """The follower's turn with its formation pull's lateral part turned harder (CHOICE,
+    ``cc.turn_gain`` g > 1; docs/models.md "The final turn"): Ω += (g − 1)·s·(u_form·n̂)/v,
+    s = min(1, |u_form| / u_form_max) (the whole gain only for a saturated pull, a follower
+    10 m or more from its slot), above v_turn_min only, within Ω_max; its speed command as
+    it was. :func:`accel_to_command` realises a lateral acceleration u_n as Ω = u_n / v, and
+    the law's caps hold a follower at 20 m/s to 0.4-0.5 rad/s while its leader turns onto
+    its goal at up to Ω_max. ``free`` (its scan's points, mask, arena bounds; see
+    :func:`follower_control`) with ``cc.turn_clear_m`` > 0: the extra turn only where a
+    corridor ``cc.mover_escape_width_m`` either side of the heading it turns to is free for
+    ``cc.turn_clear_m`` (:func:`free_length`)."""
+    psi = state_i[..., 2]
+    v = state_i[..., 3]
+    n_hat = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)
+    u_n = np.sum(u_form * n_hat, axis=-1)
+    scale = np.minimum(1.0, norm(u_form) / cc.u_form_max_m_s2)
+    fast = v >= cc.v_turn_min_m_s
+    extra = np.where(fast, (cc.turn_gain - 1.0) * scale * u_n / np.where(fast, v, 1.0), 0.0)
+    if free is not None and cc.turn_clear_m > 0.0 and np.any(extra != 0.0):
+        omega = kin.k_omega * cmd[..., 1] + extra
+        ahead = psi + np.clip(omega, -kin.omega_max_rad_s, kin.omega_max_rad_s) * cc.turn_clear_s
+        dirs = np.stack([np.cos(ahead), np.sin(ahead)], axis=-1)[..., None, :]
+        pts, pts_mask, lo, hi = free
+        length = free_length(state_i[..., :2], dirs, pts, pts_mask, cc.mover_escape_width_m, np.inf, lo, hi)[..., 0]
+        extra = np.where(length >= cc.turn_clear_m, extra, 0.0)
+    out = cmd.copy()
+    out[..., 1] = cmd[..., 1] + extra / kin.k_omega
+    return clip_command(out, kin)
+
+
 class FollowerEscape:
     """A follower's way out of an APF local minimum (its slot straight behind an obstacle,
     a pocket between two): the leader's apf-escape vortex, on board every follower.
@@ -365,6 +396,8 @@ def follower_control(
                                      cc.separation_range_m + 2.0 * kin.vehicle_radius_m, cc.k_damp_separation)
     u = clip_norm(u_form + u_avd + u_sep, cc.u_max_m_s2)
     cmd = accel_to_command(state_i, u, kin, cc.v_turn_min_m_s)
+    if cc.turn_gain > 1.0:
+        cmd = turn_boost(state_i, u_form, cmd, cc, kin, free)
     # speed cap: never accelerate past v_follower_max (eq 3's clip then holds it there)
     cmd[..., 0] = np.minimum(cmd[..., 0], (cc.v_follower_max_m_s - state_i[..., 3]) / kin.k_a)
     return u, cmd
@@ -399,3 +432,30 @@ def formation_pace(p_l: np.ndarray, p_f: np.ndarray, off_rel: np.ndarray, mask: 
     if goal_m is not None and cc.pace_goal_m < np.inf:
         pace = np.where(norm(np.asarray(goal_m) - p_l) > cc.pace_goal_m, 1.0, pace)
     return pace
+
+
+def turn_pace(state_l: np.ndarray, v_des: np.ndarray, on: np.ndarray, cc: ConsensusConfig,
+              kin: KinematicsConfig) -> np.ndarray:
+    """The leader's desired velocity (..., 2) with its turn bounded where ``on`` (...,)
+    (CHOICE, ``cc.turn_lat_max_m_s2``; docs/models.md "The final turn"): a unicycle that
+    servoes its heading onto v_des turns at Ω = min(Ω_max, k_ψ|e|) (e: v_des's angle off
+    its heading ψ), its lateral acceleration v·Ω; where that exceeds a = turn_lat_max, v_des
+    is turned back toward ψ until k_ψ|e'| = a / v (so Ω ≤ a / v) and its speed is capped at
+    max(turn_v_min, a / Ω) (Ω of the unbounded turn): it slows into the turn its followers,
+    whose lateral acceleration the law caps at u_form_max, can fly with it."""
+    psi = state_l[..., 2]
+    v = state_l[..., 3]
+    speed = norm(v_des)
+    psi_d = np.arctan2(v_des[..., 1], v_des[..., 0])
+    e = np.arctan2(np.sin(psi_d - psi), np.cos(psi_d - psi))
+    a = cc.turn_lat_max_m_s2
+    omega = np.minimum(kin.omega_max_rad_s, kin.k_heading * np.abs(e))
+    on = on & (speed > 1e-6) & (v * omega > a)
+    if not np.any(on):
+        return v_des
+    e_max = a / (np.maximum(v, 1e-6) * kin.k_heading)
+    e_new = np.clip(e, -e_max, e_max)
+    cap = np.maximum(cc.turn_v_min_m_s, a / np.maximum(omega, 1e-9))
+    s_new = np.minimum(speed, cap)
+    out = np.stack([s_new * np.cos(psi + e_new), s_new * np.sin(psi + e_new)], axis=-1)
+    return np.where(on[..., None], out, v_des)
