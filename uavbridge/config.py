@@ -329,15 +329,19 @@ class ConsensusConfig:
     #: unicycle follower turns its formation pull's lateral part turn_gain times harder than
     #: Ω = u_n / v (the extra scaled by |u_form| / u_form_max), within Ω_max; 1 = off. With
     #: turn_clear_m > 0 the extra only where its scan (and geofence) leave the heading it
-    #: would have after turn_clear_s of the boosted turn free for turn_clear_m.
+    #: would have after turn_clear_s of the boosted turn free for turn_clear_m. Off: with
+    #: turn_lat_max_m_s2 5 it read about +1.5 points of swarm success and two follower-obstacle
+    #: episodes more on validation seeds 0 and 1 (two draws each, docs/models.md).
     turn_gain: float = 1.0
     turn_clear_m: float = 0.0
     turn_clear_s: float = 1.0
+    turn_when_repelled: bool = True  # off: none while a perceived point repels it (eq 19 > 0)
     #: CHOICE (not in the paper; consensus.turn_pace, step._turn_bound_on): a unicycle leader
     #: that hears a follower more than turn_lag_m from its slot on its final approach
     #: (pace_goal_m), its field goal-seeking (|F_rep| <= turn_rep_frac |F_att|) and no mover
     #: closing (pace_mover_m_s), bounds its lateral acceleration v·Ω to turn_lat_max_m_s2
-    #: (turning slower, slowing to max(turn_v_min_m_s, a / Ω)); inf = off.
+    #: (turning slower, slowing to max(turn_v_min_m_s, a / Ω)); inf = off (alone, 5 read
+    #: −1.0 / +0.5 points on seeds 0 / 1, docs/models.md "The final turn").
     turn_lat_max_m_s2: float = math.inf
     turn_lag_m: float = 5.0
     turn_rep_frac: float = 1.0

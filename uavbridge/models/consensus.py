@@ -249,7 +249,7 @@ def accel_to_command(state: np.ndarray, u: np.ndarray, kin: KinematicsConfig, v_
 
 
 def turn_boost(state_i: np.ndarray, u_form: np.ndarray, cmd: np.ndarray, cc: ConsensusConfig,
-               kin: KinematicsConfig, free: tuple | None = None) -> np.ndarray:
+               kin: KinematicsConfig, free: tuple | None = None, off: np.ndarray | None = None) -> np.ndarray:
     """The follower's turn with its formation pull's lateral part turned harder (CHOICE,
     ``cc.turn_gain`` g > 1; docs/models.md "The final turn"): Ω += (g − 1)·s·(u_form·n̂)/v,
     s = min(1, |u_form| / u_form_max) (the whole gain only for a saturated pull, a follower
@@ -259,7 +259,8 @@ def turn_boost(state_i: np.ndarray, u_form: np.ndarray, cmd: np.ndarray, cc: Con
     its goal at up to Ω_max. ``free`` (its scan's points, mask, arena bounds; see
     :func:`follower_control`) with ``cc.turn_clear_m`` > 0: the extra turn only where a
     corridor ``cc.mover_escape_width_m`` either side of the heading it turns to is free for
-    ``cc.turn_clear_m`` (:func:`free_length`)."""
+    ``cc.turn_clear_m`` (:func:`free_length`); none where ``off`` (...,) (with
+    ``cc.turn_when_repelled`` off: where a perceived point repels the follower)."""
     psi = state_i[..., 2]
     v = state_i[..., 3]
     n_hat = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)
@@ -267,6 +268,8 @@ def turn_boost(state_i: np.ndarray, u_form: np.ndarray, cmd: np.ndarray, cc: Con
     scale = np.minimum(1.0, norm(u_form) / cc.u_form_max_m_s2)
     fast = v >= cc.v_turn_min_m_s
     extra = np.where(fast, (cc.turn_gain - 1.0) * scale * u_n / np.where(fast, v, 1.0), 0.0)
+    if off is not None:
+        extra = np.where(off, 0.0, extra)
     if free is not None and cc.turn_clear_m > 0.0 and np.any(extra != 0.0):
         omega = kin.k_omega * cmd[..., 1] + extra
         ahead = psi + np.clip(omega, -kin.omega_max_rad_s, kin.omega_max_rad_s) * cc.turn_clear_s
@@ -397,7 +400,9 @@ def follower_control(
     u = clip_norm(u_form + u_avd + u_sep, cc.u_max_m_s2)
     cmd = accel_to_command(state_i, u, kin, cc.v_turn_min_m_s)
     if cc.turn_gain > 1.0:
-        cmd = turn_boost(state_i, u_form, cmd, cc, kin, free)
+        # with turn_when_repelled off, no extra turn while an obstacle or a mover repels it
+        off = None if cc.turn_when_repelled else np.any(mags > 0.0, axis=-1)
+        cmd = turn_boost(state_i, u_form, cmd, cc, kin, free, off)
     # speed cap: never accelerate past v_follower_max (eq 3's clip then holds it there)
     cmd[..., 0] = np.minimum(cmd[..., 0], (cc.v_follower_max_m_s - state_i[..., 3]) / kin.k_a)
     return u, cmd
