@@ -97,3 +97,27 @@ def test_turn_gain_leaves_a_follower_in_its_slot_alone():
     boosted = cons.turn_boost(state, np.array([[-8.0 * np.sin(0.3), 8.0 * np.cos(0.3)]]), cmd, cc, KIN)
     assert boosted[0, 0] == cmd[0, 0]
     assert KIN.k_omega * boosted[0, 1] == pytest.approx(KIN.k_omega * 0.2 + 8.0 / 15.0)
+
+
+def test_leader_command_bounds_its_turn_only_when_it_hears_a_lagging_wedge():
+    from uavbridge.leader import ApfController, LeaderContext
+
+    bound = replace(DEFAULT, consensus=replace(DEFAULT.consensus, turn_lat_max_m_s2=5.0))
+    # heading north at 20 m/s, its goal 60 m due east (final approach, nothing perceived)
+    ctx = LeaderContext(np.array([[0.0, 0.0, 0.0, 20.0]]), np.array([[0.0, 60.0]]), np.zeros((1, 1, 2)),
+                        np.zeros((1, 1), bool), np.full((1, 2), 1e4), np.full((1, 2), -1e4), np.array([800]))
+    off = np.array([[[-30.0, -30.0], [-30.0, 30.0]]])  # two followers' slots relative to the leader
+    lagging = (np.array([[[-80.0, -30.0], [-80.0, 30.0]]]), off, np.ones((1, 2), bool))  # 50 m behind
+    others = (lagging[0], np.zeros((1, 2, 2)), np.ones((1, 2), bool))
+    free, _ = S.leader_command(ApfController(DEFAULT, 1.5, 100.0), ctx, DEFAULT, others, None, lagging)
+    cmd, _ = S.leader_command(ApfController(bound, 1.5, 100.0), ctx, bound, others, None, lagging)
+    assert 20.0 * abs(KIN.k_omega * free[0, 1]) > 5.0 * 4  # unbounded: a hard turn onto the goal
+    assert 20.0 * abs(KIN.k_omega * cmd[0, 1]) <= 5.0 + 1e-9
+    # alone (no follower heard), or with its wedge in its slots: as without the bound, bit for bit
+    alone, _ = S.leader_command(ApfController(bound, 1.5, 100.0), ctx, bound)
+    assert np.array_equal(alone, S.leader_command(ApfController(DEFAULT, 1.5, 100.0), ctx, DEFAULT)[0])
+    in_slots = (off.copy(), off, np.ones((1, 2), bool))
+    calm, _ = S.leader_command(ApfController(bound, 1.5, 100.0), ctx, bound, (off.copy(),) + others[1:], None,
+                               in_slots)
+    assert np.array_equal(calm, S.leader_command(ApfController(DEFAULT, 1.5, 100.0), ctx, DEFAULT,
+                                                 (off.copy(),) + others[1:], None, in_slots)[0])
