@@ -299,6 +299,12 @@ class ConsensusConfig:
     trail_closing_steps: int = 20
     trail_min_closing_m: float = 5.0
     trail_static_m_s: float = 0.5
+    #: CHOICE (docs/models.md "The trail's end at the slot"): the trail is flown only up to
+    #: its point nearest the follower's slot, searched ahead of where the follower is on it
+    #: (beyond it the trail leads away from the slot, to the leader): a follower there leaves
+    #: it, one nearest that point or past it does not join. Validation 200 seed 0 / seed 1
+    #: swarm 88.5 / 89.5 -> 89.5 / 90.5 %, dynamic 92.5 -> 95.0 %, local-minima 100 %.
+    trail_end_at_slot: bool = True
     #: CHOICE (not in the paper; consensus.mover_escape, docs/models.md "Movers and the
     #: followers"): a follower that a perceived point closes in on faster than
     #: mover_escape_closing_m_s, within mover_escape_horizon_s of contact (range less its

@@ -132,14 +132,23 @@ class LeaderTrail:
         # the trail's last trail_engage_m lead to the leader itself, not to the slot: never
         # flown (the follower leaves the trail there, its slot is near)
         usable = np.maximum(n - 1 - int(np.ceil(cc.trail_engage_m / cc.trail_spacing_m)), 0)
-        leave = on & (near_slot | (clear_n >= cc.trail_release_steps) | ~seen[ix] | (prog >= usable))
-        engage = ~on & far[ix] & blocked & (usable >= 2)
         # only the points up to the last usable one of any candidate are ever read
         pts = pts[:, :int(usable.max()) + 1]
         t_idx = np.arange(pts.shape[-2])
         dist = _norm2(pts - p[:, None, :])  # (C, T)
         dist = np.where(t_idx[None] <= usable[:, None], dist, np.inf)
         c_idx = np.arange(pts.shape[0])[:, None]
+        if cc.trail_end_at_slot:
+            # nor past its point nearest the slot, ahead of where it is on the trail: beyond
+            # it the trail leads away from the slot (dyn-0-001: a follower flew it on from 41
+            # to 53 m out)
+            start = np.where(on, prog, np.argmin(dist, axis=-1))
+            d_slot = _norm2(pts - slot_m[ix][:, None, :])
+            d_slot = np.where((t_idx[None] >= start[:, None]) & (t_idx[None] <= usable[:, None]), d_slot, np.inf)
+            usable = np.minimum(usable, np.argmin(d_slot, axis=-1))
+            dist = np.where(t_idx[None] <= usable[:, None], dist, np.inf)
+        leave = on & (near_slot | (clear_n >= cc.trail_release_steps) | ~seen[ix] | (prog >= usable))
+        engage = ~on & far[ix] & blocked & (usable >= 2)
         prog = np.where(engage, np.argmin(dist, axis=-1), prog)
         on = (on & ~leave) | (engage & (prog < usable))
         # progress along the trail: the nearest point of the window ahead (never back)

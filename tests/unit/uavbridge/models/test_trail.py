@@ -70,3 +70,40 @@ def test_the_trail_never_leads_to_the_leader_itself():
         u, on = trail.update(pos[None], np.zeros((1, 2)), np.array([[0.0, 10.0 + 0.01 * t]]),
                              np.array([[60.0, 0.0]]), np.array([True]), rel, mask, 1.0, 25.0)
         assert not on[0]
+
+
+def _fly_past_the_slot(cc, steps=300):
+    """A leader's trail due north from the origin to 200 m north; the follower's slot 15 m
+    east of the trail's point 60 m north, behind a wall 8 m east of the trail (north 10 to
+    110: the line to the slot is blocked all along). The follower, a point mass, flies the
+    trail's guidance where it is on it and holds where not. Returns its positions on the
+    trail."""
+    trail = LeaderTrail(cc)
+    wall = np.stack([np.linspace(10.0, 110.0, 101), np.full(101, 8.0)], -1)
+    slot = np.array([[60.0, 15.0]])
+    pos, vel = np.array([0.0, -1.0]), np.zeros(2)
+    flown = []
+    for t in range(steps):
+        lead = np.array([[min(2.0 * t, 200.0), 0.0]])
+        moving = t >= 100  # the trail is whole before the follower moves
+        u, on = trail.update(pos[None], vel[None], lead, slot, np.array([True]), (wall - pos)[None],
+                             np.ones((1, len(wall)), bool), 1.0, 25.0)
+        if moving and on[0]:
+            vel = vel + 0.1 * u[0]
+            vel *= min(1.0, 25.0 / max(np.linalg.norm(vel), 1e-9))
+            pos = pos + 0.1 * vel
+            flown.append(pos.copy())
+        elif moving:
+            vel = np.zeros(2)
+    return np.array(flown)
+
+
+def test_the_trail_ends_at_its_point_nearest_the_slot():
+    """Beyond its point nearest the follower's slot the trail leads away from the slot (to
+    the leader): with ``trail_end_at_slot`` the follower leaves it there (dyn-0-001's UAV 3
+    flew it on from 41 to 53 m out); without, it flies on to the trail's end."""
+    on = _fly_past_the_slot(replace(CC, trail_end_at_slot=True))
+    assert len(on) > 0 and on[:, 0].max() > 50.0, "never flew the trail up to the slot"
+    assert on[:, 0].max() < 70.0, on[:, 0].max()
+    off = _fly_past_the_slot(replace(CC, trail_end_at_slot=False))
+    assert off[:, 0].max() > 150.0  # the trail on, away from the slot
