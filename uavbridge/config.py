@@ -303,7 +303,9 @@ class ConsensusConfig:
     #: its point nearest the follower's slot, searched ahead of where the follower is on it
     #: (beyond it the trail leads away from the slot, to the leader): a follower there leaves
     #: it, one nearest that point or past it does not join. Validation 200 seed 0 / seed 1
-    #: swarm 88.5 / 89.5 -> 89.5 / 90.5 %, dynamic 92.5 -> 95.0 %, local-minima 100 %.
+    #: swarm 88.5 / 89.5 -> 89.5 / 90.5 %, dynamic 92.5 -> 95.0 %, local-minima 100 %. The
+    #: unicycle's followers only: on a multicopter's, validation seed 0 read leader 93.0 /
+    #: swarm 80.0 % / 9 follower-obstacle episodes / 1 contact against 94.5 / 84.0 % / 6 / 0.
     trail_end_at_slot: bool = True
     #: CHOICE (not in the paper; consensus.mover_escape, docs/models.md "Movers and the
     #: followers"): a follower that a perceived point closes in on faster than

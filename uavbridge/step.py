@@ -233,7 +233,8 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     if trail is not None and lead is not None and cc.trail:
         leader_m, slot_m, seen, pts, pts_mask = lead
         guide = trail.update(view[..., :2], velocity_ned(view), leader_m, slot_m, seen, pts, pts_mask,
-                             kin.vehicle_radius_m, cc.v_follower_max_m_s)
+                             kin.vehicle_radius_m, cc.v_follower_max_m_s,
+                             cc.trail_end_at_slot and kin.airframe != MULTICOPTER)  # the unicycle's only
     free = None
     if cc.mover_escape and obs_closing_m_s is not None and kin.airframe != MULTICOPTER:
         # where it can fly: its scan's sectors, its geofence (a multicopter's filter flees movers itself)

@@ -93,11 +93,12 @@ class LeaderTrail:
 
     def update(self, pos_m: np.ndarray, vel_m_s: np.ndarray, leader_m: np.ndarray, slot_m: np.ndarray,
                seen: np.ndarray, scan_rel_m: np.ndarray, scan_mask: np.ndarray,
-               radius_m: float, v_max_m_s: float) -> tuple[np.ndarray, np.ndarray]:
+               radius_m: float, v_max_m_s: float, end_at_slot: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
         """pos/vel (..., 2) the follower's own; leader_m, slot_m (..., 2) where it hears the
         leader and where its slot is then (``seen`` (...,) False: not heard, ignored);
-        scan points (..., K, 2) / mask of its range scan (every sector). Returns (u (..., 2)
-        m/s^2, on (...,) bool)."""
+        scan points (..., K, 2) / mask of its range scan (every sector); ``end_at_slot``:
+        the trail ends at its point nearest the slot (None: ``cc.trail_end_at_slot``).
+        Returns (u (..., 2) m/s^2, on (...,) bool)."""
         cc = self.cc
         shape = pos_m.shape[:-1]
         if self.shape != shape:
@@ -138,7 +139,7 @@ class LeaderTrail:
         dist = _norm2(pts - p[:, None, :])  # (C, T)
         dist = np.where(t_idx[None] <= usable[:, None], dist, np.inf)
         c_idx = np.arange(pts.shape[0])[:, None]
-        if cc.trail_end_at_slot:
+        if cc.trail_end_at_slot if end_at_slot is None else end_at_slot:
             # nor past its point nearest the slot, ahead of where it is on the trail: beyond
             # it the trail leads away from the slot (dyn-0-001: a follower flew it on from 41
             # to 53 m out)
