@@ -44,11 +44,12 @@ def _flight(airframe: str, vehicles: int, escape: bool):
     sc = with_vehicles(builtin("several"), vehicles)
     m = Mission.from_scenario(sc, cfg)
     if escape:  # it fires among these steps: a short window, any progress is none, any pull;
-        # the leader's trail is taken whenever the line to the slot is blocked, and kept
+        # the leader's trail is taken whenever the line to the slot is blocked, and kept (not
+        # ended at its point nearest the slot: these random steps' trails would end at once)
         m = replace(m, consensus=replace(m.consensus, escape=True, escape_window_steps=3, escape_min_progress_m=1e6,
                                          escape_pull_m_s2=0.0, trail_engage_m=0.0, trail_min_closing_m=1e6,
                                          trail_closing_steps=2, trail_spacing_m=0.1, trail_release_steps=1000,
-                                         trail_release_m=0.0))
+                                         trail_release_m=0.0, trail_end_at_slot=False))
     return cfg, sc, m
 
 
