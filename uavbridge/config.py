@@ -325,6 +325,48 @@ class ConsensusConfig:
     #: run's nearest point (a mover one run with an obstacle behind it, which the law did not
     #: see until it was the nearer: validation-1-0099; step.hidden_movers). Unicycle only.
     hidden_movers: bool = True
+    #: CHOICE (session 13, docs/models.md "Airframes"; obstacle_motion.MoverTracks): a
+    #: multicopter's followers estimate movers' velocity VECTORS from successive scans: the
+    #: circle each local minimum's face fits (radius within track_radius_m, rms ≤
+    #: track_fit_rms_m), its centre tracked in the mission frame (gate track_gate_m per
+    #: step, α-β fading memory track_theta); known after track_min_scans scans; a minimum
+    #: whose face gives no anchor keeps its track, predicted on, for track_coast_scans. The
+    #: unicycle's flights do not read it. Off: with the sidestep below it cost the
+    #: multicopter's validation 200 seed 0 / seed 1 swarm success 84.0 / 81.5 -> 78.5 / 78.0 %
+    #: (measured, not kept; the estimate itself is within 0.1 m/s of the truth, docs).
+    mover_tracks: bool = False
+    track_radius_m: tuple[float, float] = (1.0, 40.0)
+    track_fit_rms_m: float = 0.2
+    track_gate_m: float = 2.0
+    track_theta: float = 0.85
+    track_min_scans: int = 4
+    track_coast_scans: int = 10
+    #: a face (obstacle_motion._face): the sectors the range climbs to from its minimum, no
+    #: step larger than track_face_step_share of the range + 1 m (another obstacle's edge),
+    #: track_face_sectors[0] either side (then the narrower ones where it fits nothing), for
+    #: the track_fit_minima nearest minima; a corner: two lines (rms ≤ track_line_rms_m)
+    #: whose angle's sine is ≥ track_corner_sin (30°)
+    track_face_step_share: float = 0.2
+    track_face_sectors: tuple[int, ...] = (5, 3)
+    track_fit_minima: int = 8
+    track_line_rms_m: float = 0.05
+    track_corner_sin: float = 0.5
+    #: CHOICE (session 13; consensus.mover_sidestep): a multicopter follower no faster than
+    #: sidestep_speed_m_s within sidestep_hold_m of the band an upstream tracked mover
+    #: (faster than sidestep_mover_m_s, its front reaching it within sidestep_horizon_s)
+    #: sweeps steps across the mover's velocity to sidestep_clear_m outside it (at most
+    #: sidestep_speed_max_m_s, time constant sidestep_tau_s) on the side its scan leaves
+    #: free (a corridor sidestep_width_m either side of its path: its filter keeps the
+    #: obstacles' margins), and holds there until the mover has passed (with mover_tracks).
+    mover_sidestep: bool = True
+    sidestep_mover_m_s: float = 1.0
+    sidestep_speed_m_s: float = 4.0
+    sidestep_horizon_s: float = 4.0
+    sidestep_hold_m: float = 6.0
+    sidestep_clear_m: float = 5.0
+    sidestep_speed_max_m_s: float = 8.0
+    sidestep_tau_s: float = 0.5
+    sidestep_width_m: float = 1.5
 
     def __post_init__(self) -> None:
         _require(self.n_uav >= 1, "n_uav must be >= 1")

@@ -163,6 +163,7 @@ def run_episodes(
     controller.reset(b)
     accel_memory = S.AccelEstimate()  # every vehicle's last telemetry velocity (a multicopter's filter)
     obstacle_memory = S.ObstacleMotion()  # every vehicle's last scan (obstacle closing speeds)
+    track_memory = S.MoverTracks()  # every vehicle's movers' tracks (a multicopter's followers)
 
     if formation:
         cc = ccs[0]
@@ -243,6 +244,7 @@ def run_episodes(
                 rows.keep(trail, keep)
             rows.keep(accel_memory, keep)
             rows.keep(obstacle_memory, keep)
+            rows.keep(track_memory, keep)
             controller.keep(keep)
             ids, b = ids[keep], keep.size
         pos = state[..., :2]
@@ -272,6 +274,7 @@ def run_episodes(
         hz = None if unicycle and cfg.sensor.motion_points == "runs" else \
             S.filter_hazards(scan, rel, mask, cfg, closing)  # the filter's obstacle points
         acc = S.own_acceleration(accel_memory, view, cfg)
+        tracks = S.mover_tracks(track_memory, scan, view, rel, mask, cfg) if formation else None
         cmd[:, lead], fo = S.leader_command(controller, ctx, cfg, others, cc if formation else None, followers_heard,
                                             None if hz is None else tuple(None if h is None else h[:, lead] for h in hz),
                                             None if acc is None else acc[:, lead],
@@ -287,7 +290,7 @@ def run_episodes(
                 view, hpos[:, topo.nbr], hvel[:, topo.nbr], off[:, topo.nbr], topo.weight, off,
                 rel, mask, hpos[:, None, :, :].repeat(v, axis=1), hvel[:, None, :, :].repeat(v, axis=1),
                 omask, cc, kin, cfg.safety, closing, hz, acc, escape, trail, lead_in,
-                (world.arena_min_m[:, None, :], world.arena_max_m[:, None, :], cfg.sensor))
+                (world.arena_min_m[:, None, :], world.arena_max_m[:, None, :], cfg.sensor), tracks)
             cmd[:, followers] = cmd_f[:, followers]
         onboard_cmd = cmd
         if mavlink_float32 or not unicycle:

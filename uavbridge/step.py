@@ -47,7 +47,7 @@ from uavbridge.models import consensus as cons
 from uavbridge.models.airframe import AccelEstimate, Unicycle, airframe_of
 from uavbridge.models.control import force_to_velocity, mavlink_setpoint
 from uavbridge.models.kinematics import velocity_ned, wrap_pi
-from uavbridge.models.obstacle_motion import ObstacleMotion
+from uavbridge.models.obstacle_motion import MoverTracks, ObstacleMotion, minima_circles
 from uavbridge.models.safety import fence_points, safety_filter
 from uavbridge.models.trail import LeaderTrail  # noqa: F401 (S.LeaderTrail for the callers)
 from uavbridge.models.metrics import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT
@@ -205,7 +205,8 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
                      accel: np.ndarray | None = None, escape: cons.FollowerEscape | None = None,
                      trail: LeaderTrail | None = None,
                      lead: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
-                     fence: tuple[np.ndarray, np.ndarray, SensorConfig] | None = None) -> np.ndarray:
+                     fence: tuple[np.ndarray, np.ndarray, SensorConfig] | None = None,
+                     tracks: tuple | None = None) -> np.ndarray:
     """[a_c, ω_c] (..., 2) of followers (:func:`uavbridge.models.consensus.follower_control`:
     eq 21 on the topology neighbours, own obstacle avoidance, separation from ``p_o``),
     through the safety filter (obstacle points and every vehicle heard; ``safety`` None:
@@ -220,7 +221,9 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
     and ``lead`` what it needs (:func:`trail_view`: where each hears the leader, its slot
     then, heard, its scan's sector points and mask); None (or ``cc.trail`` off): no trail;
     ``fence`` = (arena_min, arena_max (..., 2), sensor): the geofence's walls join the
-    filter's hazards (``safety.follower_fence``; None: not known)."""
+    filter's hazards (``safety.follower_fence``; None: not known); ``tracks``: the movers'
+    tracks of :func:`mover_tracks` (a multicopter's: its followers step out of a mover's
+    path, :func:`uavbridge.models.consensus.mover_sidestep`; None: not known)."""
     if hazards is not None and len(hazards) > 3:  # the law reads the runs' nearest points
         minima = (rel_m, mask, obs_closing_m_s)
         rel_m, mask, obs_closing_m_s = hazards[3:6]
@@ -241,6 +244,11 @@ def follower_command(view: np.ndarray, p_nbr: np.ndarray, v_nbr: np.ndarray, off
         free = (pts, pts_mask) + ((fence[0], fence[1]) if fence is not None else (None, None))
     u, cmd = cons.follower_control(view, p_nbr, v_nbr, off_nbr, w_nbr, off_self, rel_m, mask, p_o, v_o, o_mask,
                                    cc, kin, obs_closing_m_s, escape, guide, free)
+    if tracks is not None and cc.mover_sidestep and kin.airframe == MULTICOPTER and hazards is not None:
+        side = cons.mover_sidestep(view[..., :2], velocity_ned(view), tracks, hazards[0], hazards[1],
+                                   (fence[0], fence[1]) if fence is not None else (None, None), cc, kin)
+        if side is not None:
+            u = np.where(side[0][..., None], side[1], u)
     cmd = airframe_of(kin).accel_command(view, u, cmd, kin, cc.v_follower_max_m_s)
     h_rel, h_mask, h_closing = (rel_m, mask, None) if hazards is None else hazards[:3]
     if fence is not None and (safety.follower_fence or (safety.follower_fence_trail and guide is not None)):
@@ -309,6 +317,22 @@ def obstacle_motion(memory: ObstacleMotion, view: np.ndarray, rel_m: np.ndarray,
         return None
     return memory.update(rel_m, mask, view[..., :2], cfg.kin.dt_s, cc.obstacle_gate_m, cc.obstacle_closing_cap_m_s,
                          math.radians(cfg.sensor.increment_deg) / 2)
+
+
+def mover_tracks(memory: MoverTracks, scan_cm: np.ndarray, view: np.ndarray, rel_m: np.ndarray, mask: np.ndarray,
+                 cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The movers' velocity vectors a multicopter's followers estimate (CHOICE,
+    ``cc.mover_tracks``; :class:`uavbridge.models.obstacle_motion.MoverTracks`): per local
+    minimum rel_m / mask (..., K) of :func:`perception`, (anchor relative to the vehicle
+    (..., K, 2), radius (..., K; 0: a corner), velocity (..., K, 2), scans tracked (..., K),
+    0: no anchor; each sector's minimum (..., 72));
+    None for the unicycle or with it off. Call it once per step, every step."""
+    cc = cfg.consensus
+    if cfg.kin.airframe != MULTICOPTER or not cc.mover_tracks:
+        return None
+    centre, radius, ok, seg = minima_circles(scan_cm, rel_m, mask, cfg.sensor, cc)
+    return memory.update(centre, radius, ok, view[..., :2], cfg.kin.dt_s, cc.track_gate_m, cc.track_theta, rel_m, mask,
+                         cc.track_coast_scans) + (seg,)
 
 
 def own_acceleration(memory: AccelEstimate, view: np.ndarray, cfg: Config) -> np.ndarray | None:
@@ -467,7 +491,8 @@ def arrived(pos_m: np.ndarray, goal_m: np.ndarray, goal_radius_m: np.ndarray) ->
 
 
 __all__ = ["formation_settled", "SLOT_TOLERANCE_M", "SETTLE_STEPS", "SETTLED_SPEED_M_S", "spawn_states", "telemetry_view",
-           "perception", "filter_hazards", "leader_command", "follower_command", "trail_view", "obstacle_motion", "own_acceleration",
+           "perception", "filter_hazards", "leader_command", "follower_command", "trail_view", "obstacle_motion",
+           "mover_tracks", "MoverTracks", "own_acceleration",
            "hold_command", "crossing", "crossing_telemetry", "hidden_movers",
            "inner_loop", "advance", "contacts", "obstacle_contacts", "touching", "min_gap", "slot_errors", "outcome",
            "arrived"]

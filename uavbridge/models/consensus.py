@@ -292,6 +292,91 @@ class FollowerEscape:
         return vortex
 
 
+def mover_sidestep(pos_m: np.ndarray, vel_m_s: np.ndarray, tracks: tuple, pts_m: np.ndarray, pts_mask: np.ndarray,
+                   arena: tuple, cc: ConsensusConfig, kin: KinematicsConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """A multicopter follower's step out of a mover's path (CHOICE, ``cc.mover_sidestep``,
+    docs/models.md "Airframes", session 13): (on (...,), its acceleration (..., 2)); None
+    where no follower steps aside.
+
+    ``tracks`` = (anchor rel (..., K, 2), radius (..., K), velocity V (..., K, 2), scans
+    tracked (..., K), each sector's minimum (..., 72)) of :func:`uavbridge.step.mover_tracks`;
+    ``pts_m`` / ``pts_mask`` (..., 72) its scan's sector points; ``arena`` = (min, max)
+    (..., 2) its geofence or (None, None). A mover is a track known for ``track_min_scans``
+    and faster than ``sidestep_mover_m_s``; its path is the band its body sweeps along V̂:
+    across V̂ its body spans its sector points (and its circle, where one fits), and it is
+    *upstream* while part of it lies behind the follower along V̂ and its front reaches the
+    follower within ``sidestep_horizon_s``. A follower no faster than ``sidestep_speed_m_s``
+    along V̂ whose disc is within ``sidestep_hold_m`` of that band of an upstream mover steps
+    out across V̂ (holonomic: at once), toward the band's nearer edge where its scan (the
+    other sectors) and geofence leave it the way free (a corridor ``sidestep_width_m``
+    either side; else the other edge; neither: it does not step): its velocity servoes onto
+    ``sidestep_clear_m`` outside the band across V̂ (at most ``sidestep_speed_max_m_s``) and
+    0 along it, with time constant ``sidestep_tau_s``. The band's edge holds it there until
+    the mover has passed; then its law takes it back to its slot."""
+    c_rel, radius, vel, count, seg = tracks
+    sp = np.linalg.norm(vel, axis=-1)
+    mover = (count >= cc.track_min_scans) & (sp > cc.sidestep_mover_m_s)
+    if not mover.any():
+        return None
+    k = mover.shape[-1]
+    vh = vel / np.where(sp > 1e-9, sp, 1.0)[..., None]
+    # slow along the mover's path (its speed across it is the step itself)
+    mover &= np.abs(np.sum(vh * vel_m_s[..., None, :], axis=-1)) <= cc.sidestep_speed_m_s
+    nh = np.stack([-vh[..., 1], vh[..., 0]], -1)  # across the path
+    mine = (seg[..., None, :] == np.arange(k)[:, None]) & pts_mask[..., None, :]  # (..., K, 72)
+    e = np.einsum("...kx,...sx->...ks", nh, pts_m)  # across V̂, of every sector point
+    a = np.einsum("...kx,...sx->...ks", vh, pts_m)  # along V̂
+    big = 1e9
+    e_lo = np.min(np.where(mine, e, big), axis=-1)
+    e_hi = np.max(np.where(mine, e, -big), axis=-1)
+    a_lo = np.min(np.where(mine, a, big), axis=-1)
+    a_hi = np.max(np.where(mine, a, -big), axis=-1)
+    circ = radius > 0.0
+    ce, ca = np.sum(nh * c_rel, axis=-1), np.sum(vh * c_rel, axis=-1)
+    e_lo = np.where(circ, np.minimum(e_lo, ce - radius), e_lo)
+    e_hi = np.where(circ, np.maximum(e_hi, ce + radius), e_hi)
+    a_lo = np.where(circ, np.minimum(a_lo, ca - radius), a_lo)
+    a_hi = np.where(circ, np.maximum(a_hi, ca + radius), a_hi)
+    rr = kin.vehicle_radius_m
+    # the follower's clearance outside the band (negative: inside it), to either edge
+    out_hi, out_lo = -e_hi - rr, e_lo - rr  # stepping to +n̂ leaves the band past e_hi, to −n̂ past e_lo
+    clear = np.maximum(out_hi, out_lo)
+    t_arr = np.maximum(-a_hi - rr, 0.0) / np.where(sp > 1e-9, sp, 1.0)
+    upstream = mover & (a_lo < rr) & (t_arr <= cc.sidestep_horizon_s)
+    threat = upstream & (clear < cc.sidestep_hold_m)
+    if not threat.any():
+        return None
+    # the mover that arrives first
+    j = np.argmin(np.where(threat, t_arr, np.inf), axis=-1)
+    on = np.take_along_axis(threat, j[..., None], -1)[..., 0]
+
+    def pick(q: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(q, j[..., None], -1)[..., 0]
+
+    nj = np.take_along_axis(nh, j[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
+    hi_need, lo_need = cc.sidestep_clear_m - pick(out_hi), cc.sidestep_clear_m - pick(out_lo)  # to move, m
+    dirs = np.stack([nj, -nj], axis=-2)  # (..., 2, 2): +n̂ (past e_hi), −n̂ (past e_lo)
+    need = np.stack([hi_need, lo_need], -1)
+    own = np.take_along_axis(mine, j[..., None, None].repeat(mine.shape[-1], -1), axis=-2)[..., 0, :]
+    others = pts_mask & ~own  # the rest of its scan: where it can go
+    free = free_length(pos_m, dirs, pts_m, others, cc.sidestep_width_m, np.inf, arena[0], arena[1])
+    fits = free >= np.maximum(need, 0.0)
+    pref = np.where(need[..., 0] <= need[..., 1], 0, 1)
+    alt = 1 - pref
+    side = np.where(np.take_along_axis(fits, pref[..., None], -1)[..., 0], pref,
+                    np.where(np.take_along_axis(fits, alt[..., None], -1)[..., 0], alt, -1))
+    on &= side >= 0
+    if not on.any():
+        return None
+    side = np.maximum(side, 0)
+    d = np.take_along_axis(dirs, side[..., None, None].repeat(2, -1), axis=-2)[..., 0, :]
+    go = np.maximum(np.take_along_axis(need, side[..., None], -1)[..., 0], 0.0)
+    v_across = np.minimum(go / cc.sidestep_tau_s, cc.sidestep_speed_max_m_s)
+    v_des = d * v_across[..., None]  # and nothing along the path
+    u = clip_norm((v_des - vel_m_s) / cc.sidestep_tau_s, kin.multicopter.acc_max_m_s2)
+    return on, np.where(on[..., None], u, 0.0)
+
+
 def follower_control(
     state_i: np.ndarray,
     p_j: np.ndarray, v_j: np.ndarray, off_j: np.ndarray, w_ij: np.ndarray, off_i: np.ndarray,

@@ -1,6 +1,7 @@
 """Row protocol of the per-vehicle step memories, for deciding several vehicles in one call.
 
 A memory of the pipeline (:class:`~uavbridge.models.obstacle_motion.ObstacleMotion`,
+:class:`~uavbridge.models.obstacle_motion.MoverTracks`,
 :class:`~uavbridge.models.airframe.AccelEstimate`,
 :class:`~uavbridge.models.consensus.FollowerEscape`,
 :class:`~uavbridge.models.trail.LeaderTrail`) holds the state of a batch of
@@ -29,7 +30,7 @@ import numpy as np
 
 from uavbridge.models.airframe import AccelEstimate
 from uavbridge.models.consensus import FollowerEscape
-from uavbridge.models.obstacle_motion import ObstacleMotion
+from uavbridge.models.obstacle_motion import MoverTracks, ObstacleMotion
 from uavbridge.models.trail import LeaderTrail
 
 _PROTOCOL: dict[type, tuple[Callable[[Any], Hashable], Callable[[Sequence[Any]], Any],
@@ -75,27 +76,34 @@ def _rows(a: np.ndarray, i: int) -> np.ndarray:
     return a[i:i + 1]
 
 
-# -- ObstacleMotion: the last scan (points, mask, position), or None (forgotten / never)
-def _om_stack(mems: Sequence[ObstacleMotion]) -> ObstacleMotion:
-    out = ObstacleMotion()
-    if mems[0]._prev is not None:
-        out._prev = tuple(np.concatenate([m._prev[k] for m in mems]) for k in range(3))  # type: ignore[index]
-    return out
+# -- ObstacleMotion: the last scan (points, mask, position); MoverTracks: the last scan's
+# tracks (anchor, velocity, radius, count, point, scans coasted); either a tuple of arrays or None
+def _tuple_stack(cls: type) -> Callable[[Sequence[Any]], Any]:
+    def stack_(mems: Sequence[Any]) -> Any:
+        out = cls()
+        if mems[0]._prev is not None:
+            out._prev = tuple(np.concatenate([m._prev[k] for m in mems]) for k in range(len(mems[0]._prev)))
+        return out
+    return stack_
 
 
-def _om_unstack(batch: ObstacleMotion, mems: Sequence[ObstacleMotion]) -> None:
+def _tuple_unstack(batch: Any, mems: Sequence[Any]) -> None:
     prev = batch._prev
     for i, m in enumerate(mems):
-        m._prev = None if prev is None else tuple(_rows(a, i) for a in prev)  # type: ignore[assignment]
+        m._prev = None if prev is None else tuple(_rows(a, i) for a in prev)
 
 
-def _om_keep(batch: ObstacleMotion, rows: np.ndarray) -> None:
+def _tuple_keep(batch: Any, rows: np.ndarray) -> None:
     if batch._prev is not None:
-        batch._prev = tuple(a[rows] for a in batch._prev)  # type: ignore[assignment]
+        batch._prev = tuple(a[rows] for a in batch._prev)
 
 
-register(ObstacleMotion, lambda m: (m._prev is None, None if m._prev is None else m._prev[0].shape[1:]),
-         _om_stack, _om_unstack, _om_keep)
+def _tuple_key(m: Any) -> Hashable:
+    return (m._prev is None, None if m._prev is None else m._prev[0].shape[1:])
+
+
+register(ObstacleMotion, _tuple_key, _tuple_stack(ObstacleMotion), _tuple_unstack, _tuple_keep)
+register(MoverTracks, _tuple_key, _tuple_stack(MoverTracks), _tuple_unstack, _tuple_keep)
 
 
 # -- AccelEstimate: the last velocity, or None

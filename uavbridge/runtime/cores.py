@@ -231,6 +231,7 @@ class FollowerCore:
         self.accel = S.AccelEstimate()  # the last telemetry velocity: its own acceleration
         self.escape = cons.FollowerEscape(self.cc)  # its way out of a local minimum
         self.trail = S.LeaderTrail(self.cc)  # the leader's path as it heard it
+        self.tracks = S.MoverTracks()  # the movers' tracks (a multicopter's)
         self.arena_min_m, self.arena_max_m = mission.arena_min_m, mission.arena_max_m  # its geofence
 
     def forget(self) -> None:
@@ -240,11 +241,12 @@ class FollowerCore:
         self.accel.forget()
         self.escape.forget()
         self.trail.forget()
+        self.tracks.forget()
 
     def memories(self) -> tuple:
         """Its per-step memories, in the order :func:`decide_followers` passes them to the
         pipeline (each with a row protocol, :mod:`uavbridge.models.memory_rows`)."""
-        return self.obstacles, self.accel, self.escape, self.trail
+        return self.obstacles, self.accel, self.escape, self.trail, self.tracks
 
     def decide(self, state: np.ndarray, dist_cm: np.ndarray, heard: Heard, others: Heard | None = None,
                vel_ned: tuple[float, float] | None = None, yaw_rad: float | None = None) -> Decision:
@@ -333,9 +335,10 @@ def _decide_group(cores: list[FollowerCore], inputs: list[FollowerInput], others
     p_o, v_o, o_mask = (np.stack([o[k] for o in others]) if n > 1 else others[0][k][None] for k in range(3))
     mems = [core.memories() for core in cores]
     batch = mems[0] if n == 1 else [rows.stack([m[k] for m in mems]) for k in range(len(mems[0]))]
-    obstacles, accel, escape, trail = batch
+    obstacles, accel, escape, trail, tracks_mem = batch
     rel, mask = S.perception(dist, cfg.sensor)
     closing = S.obstacle_motion(obstacles, st, rel, mask, cfg)
+    tracks = S.mover_tracks(tracks_mem, dist, st, rel, mask, cfg)
     lead = None
     if cc.trail:  # where each hears the leader, and its slot then
         lid = cc.leader_id
@@ -346,7 +349,7 @@ def _decide_group(cores: list[FollowerCore], inputs: list[FollowerInput], others
     cmd = S.follower_command(st, p_j, v_j, off_j, w, off_self, rel, mask, p_o, v_o, o_mask, cc, cfg.kin, cfg.safety,
                              closing, S.filter_hazards(dist, rel, mask, cfg, closing),
                              S.own_acceleration(accel, st, cfg), escape, trail, lead,
-                             (np.array([c0.arena_min_m]), np.array([c0.arena_max_m]), cfg.sensor))
+                             (np.array([c0.arena_min_m]), np.array([c0.arena_max_m]), cfg.sensor), tracks)
     x0 = inputs[0]
     vel, yaw_rate = S.crossing(st, cmd, cfg.kin,
                                vel_ned_m_s=None if x0.vel_ned is None else np.array([x.vel_ned for x in inputs], float),

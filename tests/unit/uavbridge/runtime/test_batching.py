@@ -30,8 +30,9 @@ def _bits(dec) -> list[int]:
 
 
 def _memory_bits(core: FollowerCore) -> list[bytes]:
-    om, acc, esc, trail = core.memories()
+    om, acc, esc, trail, tracks = core.memories()
     out = [] if om._prev is None else [a.tobytes() for a in om._prev]
+    out += [] if tracks._prev is None else [a.tobytes() for a in tracks._prev]
     out += [] if acc._prev is None else [acc._prev.tobytes()]
     if trail.shape is not None:  # the trail's points up to its count (a stacked row is padded past it)
         out += [trail.pts[0, :int(trail.n[0])].tobytes(), str(trail.k).encode()]

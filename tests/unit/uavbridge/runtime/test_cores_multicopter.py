@@ -44,7 +44,7 @@ def test_the_follower_core_is_the_offline_step_of_a_multicopter():
     second[:, :2] += velocity_ned(first) * CFG.kin.dt_s
     second[:, 3] = np.clip(first[:, 3] + rng.uniform(-1, 1, 6), 0, None)  # accelerating: a₀ ≠ 0
     cores = {i: FollowerCore(CFG, m, i) for i in m.consensus.follower_ids}
-    obstacles, accel = ObstacleMotion(), AccelEstimate()
+    obstacles, accel, tracks_mem = ObstacleMotion(), AccelEstimate(), S.MoverTracks()
     for k, state in enumerate((first, second)):
         scan = scan_cm(state[None, :, :2], world, CFG.sensor)[0]
         vel = velocity_ned(state)
@@ -52,12 +52,13 @@ def test_the_follower_core_is_the_offline_step_of_a_multicopter():
         rel, mask = S.perception(scan[None], CFG.sensor)
         closing = S.obstacle_motion(obstacles, state[None], rel, mask, CFG)
         acc = S.own_acceleration(accel, state[None], CFG)
+        tracks = S.mover_tracks(tracks_mem, scan[None], state[None], rel, mask, CFG)
         assert (acc is None) == (k == 0)
         pos = state[None, :, :2]
         want = S.follower_command(state[None], pos[:, topo.nbr], vel[None][:, topo.nbr], off[None][:, topo.nbr],
                                   topo.weight[None], off[None], rel, mask, pos[:, None].repeat(6, axis=1),
                                   vel[None, None].repeat(6, axis=1), omask, m.consensus, CFG.kin, CFG.safety,
-                                  closing, S.filter_hazards(scan[None], rel, mask, CFG, closing), acc)
+                                  closing, S.filter_hazards(scan[None], rel, mask, CFG, closing), acc, tracks=tracks)
         for i, core in cores.items():
             got = core.decide(state[i - 1], scan[i - 1], heard)
             np.testing.assert_allclose(got.cmd, want[0, i - 1], atol=1e-9)
