@@ -149,3 +149,41 @@ def test_a_pinned_multicopter_follower_steps_out_of_the_movers_path_and_comes_ba
 def test_without_the_movers_velocities_the_pinned_follower_is_struck():
     hit, _ = _fly(OFF, _pinned())
     assert hit
+
+
+def test_stacked_track_memories_evolve_row_by_row_as_each_alone():
+    from uavbridge.models import memory_rows as rows
+    world = make_world([("circle", (340.0, 330.0), 12.0), ("square", (250.0, 260.0), 7.5)],
+                       velocities=[(3.0, -4.0), (-2.0, 4.0)])
+    starts = [np.array([300.0, 300.0]), np.array([280.0, 310.0])]
+    alone = [MoverTracks(), MoverTracks()]
+    outs_alone, outs_batch = [], []
+    w = world
+    for step in range(8):
+        pos = [p + step * DT * np.array([1.0, 2.0]) for p in starts]
+        scans = [scan_cm(p[None, None], w, MC.sensor) for p in pos]
+        per = []
+        for mem, p, sc in zip(alone, pos, scans):
+            rel, mask = S.perception(sc, MC.sensor)
+            view = np.zeros((1, 1, 4))
+            view[..., :2] = p
+            per.append(S.mover_tracks(mem, sc, view, rel, mask, MC))
+        outs_alone.append(per)
+        w = step_obstacles(w, DT)
+    # the same scans through one stacked memory of two rows, split back each step
+    mems = [MoverTracks(), MoverTracks()]
+    w = world
+    for step in range(8):
+        pos = [p + step * DT * np.array([1.0, 2.0]) for p in starts]
+        sc = np.concatenate([scan_cm(p[None, None], w, MC.sensor) for p in pos])
+        rel, mask = S.perception(sc, MC.sensor)
+        view = np.zeros((2, 1, 4))
+        view[:, 0, :2] = pos
+        batch = rows.stack(mems)
+        got = S.mover_tracks(batch, sc, view, rel, mask, MC)
+        rows.unstack(batch, mems)
+        for i in range(2):
+            for a, b in zip(got, outs_alone[step][i]):
+                np.testing.assert_array_equal(a[i:i + 1], b)
+        w = step_obstacles(w, DT)
+    assert any((o[i][3] >= MC.consensus.track_min_scans).any() for o in outs_alone for i in range(2))
