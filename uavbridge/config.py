@@ -307,6 +307,11 @@ class ConsensusConfig:
     #: unicycle's followers only: on a multicopter's, validation seed 0 read leader 93.0 /
     #: swarm 80.0 % / 9 follower-obstacle episodes / 1 contact against 94.5 / 84.0 % / 6 / 0.
     trail_end_at_slot: bool = True
+    #: the cap only where the trail's point nearest the slot is within trail_end_within_m of
+    #: it (inf: always). 30 m measured, not kept (docs/models.md "Larger formations"): the
+    #: 12/24/48-UAV wedges back to about session 12's figures, validation 200 seed 0 with 2
+    #: follower-obstacle episodes against 1.
+    trail_end_within_m: float = math.inf
     #: CHOICE (not in the paper; consensus.mover_escape, docs/models.md "Movers and the
     #: followers"): a follower that a perceived point closes in on faster than
     #: mover_escape_closing_m_s, within mover_escape_horizon_s of contact (range less its

@@ -146,7 +146,11 @@ class LeaderTrail:
             start = np.where(on, prog, np.argmin(dist, axis=-1))
             d_slot = _norm2(pts - slot_m[ix][:, None, :])
             d_slot = np.where((t_idx[None] >= start[:, None]) & (t_idx[None] <= usable[:, None]), d_slot, np.inf)
-            usable = np.minimum(usable, np.argmin(d_slot, axis=-1))
+            end = np.argmin(d_slot, axis=-1)
+            # only where that point is near the slot (a wide wedge's wing slot lies far off
+            # the trail: leaving the trail there is leaving it in the clutter it went round)
+            near_end = np.take_along_axis(d_slot, end[:, None], axis=-1)[:, 0] <= cc.trail_end_within_m
+            usable = np.where(near_end, np.minimum(usable, end), usable)
             dist = np.where(t_idx[None] <= usable[:, None], dist, np.inf)
         leave = on & (near_slot | (clear_n >= cc.trail_release_steps) | ~seen[ix] | (prog >= usable))
         engage = ~on & far[ix] & blocked & (usable >= 2)
