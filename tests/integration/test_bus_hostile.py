@@ -12,6 +12,7 @@ import struct
 import time
 
 import pytest
+import zenoh
 from hypothesis import given, settings, strategies as st
 
 from uavbridge.runtime import wire
@@ -96,8 +97,14 @@ async def test_hostile_sample_is_a_counted_drop_and_changes_nothing(request, nam
             if now_ms is not None:  # the receiver is flying: its vehicle clock checks stamps
                 r.agent.flying, r.agent.now_ms = True, now_ms
 
-            net.put(_key(swarm, where), payload)
-            await until(lambda: r.drops_total() > n_drops, timeout_s=10.0, what=f"{name} dropped")
+            # BLOCK: the attacker's publisher waits for room in its own transmit queue rather
+            # than dropping the sample there (the default for a put): a 4 MiB payload is
+            # hundreds of fragments, and on a loaded box the queue can fill (the likely cause of
+            # one CI failure, one CPU hog beside three workers: 'not reached in 10 s'; not
+            # reproduced). What is tested is what
+            # the receiver does with a sample that reaches it; the bound is only a liveness cap.
+            net.put(_key(swarm, where), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            await until(lambda: r.drops_total() > n_drops, timeout_s=60.0, what=f"{name} dropped")
             await quiet(0.1)
             counts = r.bus.drops if counter == "bus" else r.agent.drops
             assert counts[reason] == 1, (dict(r.bus.drops), dict(r.agent.drops))
